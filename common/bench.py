@@ -1,0 +1,34 @@
+"""`dcuav bench ...`: the benchmarks the project ships.
+
+Each benchmark measures against a baseline timed in the same run and reports medians (the
+machines are shared and noisy). A module listed in `_BENCH_MODULES` exposes
+``register_bench(subparsers)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import statistics
+import time
+from collections.abc import Callable
+
+_BENCH_MODULES = (
+    "uav.bench",  # planner
+)
+
+
+def register(sub) -> None:
+    parser = sub.add_parser("bench", help="run a shipped benchmark")
+    bench_sub = parser.add_subparsers(dest="benchmark", required=True, metavar="BENCHMARK")
+    for name in _BENCH_MODULES:
+        importlib.import_module(name).register_bench(bench_sub)
+
+
+def median_time_s(fn: Callable[[], object], repeats: int) -> tuple[float, list[float]]:
+    """Median wall time of `fn()` over `repeats` calls, and every sample."""
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - t0)
+    return statistics.median(samples), samples

@@ -1,0 +1,51 @@
+"""The `dcuav` command: a thin argparse shell over callable entry points.
+
+Each command lives with the code it drives; a module listed in `_COMMAND_MODULES` exposes
+``register(subparsers)`` that adds its sub-commands with ``set_defaults(func=...)``. `func`
+takes the parsed namespace and returns the exit code. Heavy imports (rerun, casadi, zenoh)
+stay inside the command functions, so `dcuav uav` never pays for rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+_COMMAND_MODULES = (
+    "uav.cli",  # plan, uav
+    "gcu.cli",  # run, gcu
+    "common.bench",  # bench planner | avoidance | ...
+)
+
+
+class CliError(Exception):
+    """A bad argument: printed as one line naming it, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="dcuav",
+        description="Safe UAV trajectory planning with the decomposition-coordination method.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in _COMMAND_MODULES:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CliError as exc:
+        print(f"dcuav {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dcuav {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,324 @@
+"""The quadrotor model of the paper (SPEC section 1), written once for every user.
+
+The planner (`uav.planner`), the simulator and the GCU all import this module. Everything is
+vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`.
+
+State layout (earth frame, SI units, angles in rad)::
+
+    index  0  1  2  3   4   5   6    7      8    9     10      11
+    name   x  y  z  vx  vy  vz  phi  theta  psi  dphi  dtheta  dpsi
+
+Control layout: ``u = [u1, u2, u3, u4]`` = thrust (N), roll, pitch and yaw torque (N m).
+
+Equations (SPEC section 1, the paper's misprints corrected)::
+
+    x_ddot     = u1 (S_th C_ph C_ps + S_ph S_ps) / m
+    y_ddot     = u1 (S_th C_ph S_ps - S_ph C_ps) / m
+    z_ddot     = u1 C_th C_ph / m - g
+    phi_ddot   = ((Iy - Iz) dtheta dpsi - Ir dtheta Omega + u2) / Ix
+    theta_ddot = ((Iz - Ix) dphi dpsi   + Ir dphi Omega   + u3) / Iy
+    psi_ddot   = ((Ix - Iy) dphi dtheta                   + u4) / Iz
+    Omega      = w2 + w3 - w1 - w4   (signed rotor speeds from `rotor_speeds`)
+
+Euler-angle rates are taken equal to body rates (the paper's small-angle assumption).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------
+# Layout: the only place where the 12 states and 4 controls are named.
+STATE_NAMES = (
+    "x_m", "y_m", "z_m", "vx_mps", "vy_mps", "vz_mps",
+    "phi_rad", "theta_rad", "psi_rad", "dphi_radps", "dtheta_radps", "dpsi_radps",
+)  # fmt: skip
+CONTROL_NAMES = ("u1_N", "u2_Nm", "u3_Nm", "u4_Nm")
+ROTOR_NAMES = ("w1_radps", "w2_radps", "w3_radps", "w4_radps")
+NX = len(STATE_NAMES)
+NU = len(CONTROL_NAMES)
+POS = slice(0, 3)
+VEL = slice(3, 6)
+ANG = slice(6, 9)
+RATE = slice(9, 12)
+
+
+@dataclass(frozen=True)
+class Params:
+    """Physical parameters of the quadrotor (Table 1 of the paper).
+
+    m: mass (kg); g: gravity (m/s^2); l: arm length (m); Ix, Iy, Iz: body inertias (kg m^2);
+    Ir: rotor inertia (kg m^2); k: lift constant; d: drag constant (u1 = k sum w_i^2,
+    u4 = d (w4^2 + w2^2 - w3^2 - w1^2)).
+    """
+
+    name: str
+    m: float
+    g: float
+    l: float  # noqa: E741 - the paper's symbol for the arm length
+    Ix: float
+    Iy: float
+    Iz: float
+    Ir: float
+    k: float
+    d: float
+
+    def __post_init__(self) -> None:
+        for field in ("m", "g", "l", "Ix", "Iy", "Iz", "k", "d"):
+            value = getattr(self, field)
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"parameter {field} must be finite and > 0, got {value!r}")
+        if not (np.isfinite(self.Ir) and self.Ir >= 0):
+            raise ValueError(f"parameter Ir must be finite and >= 0, got {self.Ir!r}")
+
+    @property
+    def hover_thrust_N(self) -> float:
+        return self.m * self.g
+
+    def values(self) -> dict[str, float]:
+        """The numeric values, as they go into JSON output and recordings."""
+        out = asdict(self)
+        out.pop("name")
+        return out
+
+
+# Named parameter sets. Each ambiguous reading of Table 1 is decided here, once.
+PARAM_SETS: dict[str, Params] = {
+    # Table 1 as printed, with the one correction the extraction forces: the inertia exponents
+    # lost their minus sign (2e3 kg m^2 for a 0.5 kg vehicle is impossible), so 2e-3, 2.9e-3,
+    # 4.8e-3 and 2.02e-5. k and d are taken literally (3.74 and 1.31, decimal commas read as
+    # points): the paper gives them no exponent and no unit. With them the rotor speeds of
+    # Fig. 7 are of order 0.6 rad/s.
+    "paper": Params("paper", m=0.5, g=9.8, l=0.2, Ix=2e-3, Iy=2.9e-3, Iz=4.8e-3, Ir=2.02e-5,
+                    k=3.74, d=1.31),
+    # The same inertias with k and d read as having lost an exponent as well (3.74e-5 N s^2,
+    # 1.31e-6 N m s^2, typical of a small quadrotor): rotor speeds of order 180 rad/s. The
+    # optimal J1 of Case 1 is the same to 1e-10 (SPEC section 6): Omega enters only through Ir.
+    "paper-si": Params("paper-si", m=0.5, g=9.8, l=0.2, Ix=2e-3, Iy=2.9e-3, Iz=4.8e-3,
+                       Ir=2.02e-5, k=3.74e-5, d=1.31e-6),
+}  # fmt: skip
+
+
+def get_params(name: str | Params) -> Params:
+    """Resolve a parameter-set name (or pass a `Params` through)."""
+    if isinstance(name, Params):
+        return name
+    try:
+        return PARAM_SETS[name]
+    except KeyError:
+        known = ", ".join(sorted(PARAM_SETS))
+        raise ValueError(f"unknown parameter set {name!r} (known: {known})") from None
+
+
+# ---------------------------------------------------------------------------------------------
+# Rotor speeds. a_i = G_i . u are the squared rotor speeds (SPEC section 1).
+def _rotor_matrix(p: Params) -> np.ndarray:
+    """G (4, 4) with w_i^2 = (G @ u)_i."""
+    lk = p.l * p.k
+    return 0.25 * np.array(
+        [
+            [1 / p.k, 0.0, -2 / lk, -1 / p.d],
+            [1 / p.k, -2 / lk, 0.0, 1 / p.d],
+            [1 / p.k, 0.0, 2 / lk, -1 / p.d],
+            [1 / p.k, 2 / lk, 0.0, 1 / p.d],
+        ]
+    )
+
+
+ROTOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # rotors 1, 3 counter-clockwise (positive)
+# Omega = w2 + w3 - w1 - w4 with signed speeds = sum_i OMEGA_SIGNS_i * |w_i|
+_OMEGA_SIGNS = np.array([-1.0, -1.0, 1.0, 1.0])
+
+
+class InfeasibleCommand(ValueError):
+    """A control that the rotors cannot produce (a negative squared rotor speed)."""
+
+
+def rotor_speeds_squared(u: np.ndarray, p: Params) -> np.ndarray:
+    """w_i^2 (..., 4) for controls u (..., 4); negative entries mark infeasible commands."""
+    return np.asarray(u, dtype=float) @ _rotor_matrix(p).T
+
+
+def rotor_speeds(u: np.ndarray, p: Params, *, strict: bool = True) -> np.ndarray:
+    """Signed rotor speeds w (..., 4) in rad/s from controls u (..., 4).
+
+    A negative value under a root means the rotors cannot produce the command. With
+    `strict` (default) that raises `InfeasibleCommand` naming the step and rotor; with
+    ``strict=False`` those entries are NaN (never clipped) so the caller can report them.
+    """
+    a = rotor_speeds_squared(u, p)
+    bad = a < 0
+    if strict and np.any(bad):
+        idx = np.argwhere(bad)[0]
+        raise InfeasibleCommand(
+            f"control {np.asarray(u)[tuple(idx[:-1])].tolist()} at index {tuple(idx[:-1])} "
+            f"needs w{idx[-1] + 1}^2 = {a[tuple(idx)]:.6g} < 0: the rotors cannot produce it"
+        )
+    with np.errstate(invalid="ignore"):
+        return ROTOR_SIGNS * np.sqrt(np.where(bad, np.nan, a))
+
+
+def controls_from_rotor_speeds(w: np.ndarray, p: Params) -> np.ndarray:
+    """Controls u (..., 4) from rotor speeds w (..., 4) (SPEC section 1, the forward map)."""
+    s = np.asarray(w, dtype=float) ** 2
+    u1 = p.k * s.sum(axis=-1)
+    u2 = p.l * p.k * (s[..., 3] - s[..., 1])
+    u3 = p.l * p.k * (s[..., 2] - s[..., 0])
+    u4 = p.d * (s[..., 3] + s[..., 1] - s[..., 2] - s[..., 0])
+    return np.stack([u1, u2, u3, u4], axis=-1)
+
+
+def _omega_terms(u: np.ndarray, p: Params, order: int):
+    """Omega(u) and, up to `order`, its gradient (..., 4) and Hessian (..., 4, 4).
+
+    Omega = sum_i s_i sqrt(a_i), a = G u. Where a_i < 0 the command is infeasible and Omega
+    is NaN (the planner treats a NaN as a rejected step; nothing is clipped).
+    """
+    G = _rotor_matrix(p)
+    a = u @ G.T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r = np.sqrt(np.where(a < 0, np.nan, a))
+        omega = r @ _OMEGA_SIGNS
+        if order == 0:
+            return omega, None, None
+        c1 = _OMEGA_SIGNS / (2.0 * r)  # d sqrt(a_i)/d a_i
+        grad = c1 @ G
+        if order == 1:
+            return omega, grad, None
+        c2 = -_OMEGA_SIGNS / (4.0 * r**3)
+        hess = np.einsum("...i,ij,ik->...jk", c2, G, G)
+    return omega, grad, hess
+
+
+# ---------------------------------------------------------------------------------------------
+# Dynamics
+def dynamics(x: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
+    """Continuous-time state derivative x_dot (..., 12) = f(x, u)."""
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    sph, sth, sps = np.sin(x[..., 6]), np.sin(x[..., 7]), np.sin(x[..., 8])
+    cph, cth, cps = np.cos(x[..., 6]), np.cos(x[..., 7]), np.cos(x[..., 8])
+    dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
+    u1 = u[..., 0]
+    omega, _, _ = _omega_terms(u, p, 0)
+    xd = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (NX,)))
+    xd[..., 0:3] = x[..., 3:6]
+    xd[..., 3] = u1 * (sth * cph * cps + sph * sps) / p.m
+    xd[..., 4] = u1 * (sth * cph * sps - sph * cps) / p.m
+    xd[..., 5] = u1 * cth * cph / p.m - p.g
+    xd[..., 6:9] = x[..., 9:12]
+    xd[..., 9] = ((p.Iy - p.Iz) * dth * dps - p.Ir * dth * omega + u[..., 1]) / p.Ix
+    xd[..., 10] = ((p.Iz - p.Ix) * dph * dps + p.Ir * dph * omega + u[..., 2]) / p.Iy
+    xd[..., 11] = ((p.Ix - p.Iy) * dph * dth + u[..., 3]) / p.Iz
+    return xd
+
+
+def euler_step(x: np.ndarray, u: np.ndarray, dt: float, p: Params) -> np.ndarray:
+    """One forward-Euler step p_{k+1} = p_k + dt f(p_k, u_k) (SPEC section 2)."""
+    return np.asarray(x, dtype=float) + dt * dynamics(x, u, p)
+
+
+def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, p: Params) -> np.ndarray:
+    """States (N+1, 12) from x0 (12,) under controls (N, 4)."""
+    states = np.empty((len(controls) + 1, NX))
+    states[0] = x0
+    for k, uk in enumerate(controls):
+        states[k + 1] = euler_step(states[k], uk, dt, p)
+    return states
+
+
+def jacobians(x: np.ndarray, u: np.ndarray, p: Params) -> tuple[np.ndarray, np.ndarray]:
+    """Analytic Jacobians of the continuous dynamics: df/dx (..., 12, 12), df/du (..., 12, 4)."""
+    fx, fu, _ = _derivatives(x, u, p, None, 1)
+    return fx, fu
+
+
+def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
+    """Derivatives of the Euler step F(x, u) = x + dt f(x, u), batched over stages.
+
+    Returns ``(Fx (..., 12, 12), Fu (..., 12, 4), hess)`` where, for ``order == 2``, `hess` is
+    the Hessian of ``lam . F`` as the blocks ``(Hxx (..., 12, 12), Hux (..., 4, 12),
+    Huu (..., 4, 4))``; lam is (..., 12). This is what the planner's Newton steps need.
+    """
+    fx, fu, hess = _derivatives(x, u, p, lam, order)
+    fx *= dt
+    fx += np.eye(NX)
+    fu *= dt
+    if hess is not None:
+        hess = tuple(h * dt for h in hess)
+    return fx, fu, hess
+
+
+def _derivatives(x, u, p: Params, lam, order: int):
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    sph, sth, sps = np.sin(x[..., 6]), np.sin(x[..., 7]), np.sin(x[..., 8])
+    cph, cth, cps = np.cos(x[..., 6]), np.cos(x[..., 7]), np.cos(x[..., 8])
+    dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
+    u1 = u[..., 0]
+    omega, domega, ddomega = _omega_terms(u, p, order)
+
+    # Thrust directions a, b, c (x, y, z rows) and their angle derivatives (phi, theta, psi).
+    a = sth * cph * cps + sph * sps
+    b = sth * cph * sps - sph * cps
+    c = cth * cph
+    da = np.stack([-sth * sph * cps + cph * sps, cth * cph * cps, -sth * cph * sps + sph * cps], -1)
+    db = np.stack([-sth * sph * sps - cph * cps, cth * cph * sps, sth * cph * cps + sph * sps], -1)
+    dc = np.stack([-cth * sph, -sth * cph, np.zeros_like(c)], -1)
+
+    fx = np.zeros(batch + (NX, NX))
+    fu = np.zeros(batch + (NX, NU))
+    i3 = np.arange(3)
+    fx[..., i3, i3 + 3] = 1.0
+    fx[..., i3 + 6, i3 + 9] = 1.0
+    fx[..., 3, 6:9] = (u1 / p.m)[..., None] * da
+    fx[..., 4, 6:9] = (u1 / p.m)[..., None] * db
+    fx[..., 5, 6:9] = (u1 / p.m)[..., None] * dc
+    fu[..., 3, 0] = a / p.m
+    fu[..., 4, 0] = b / p.m
+    fu[..., 5, 0] = c / p.m
+    # Rotational rows.
+    fx[..., 9, 10] = ((p.Iy - p.Iz) * dps - p.Ir * omega) / p.Ix
+    fx[..., 9, 11] = (p.Iy - p.Iz) * dth / p.Ix
+    fx[..., 10, 9] = ((p.Iz - p.Ix) * dps + p.Ir * omega) / p.Iy
+    fx[..., 10, 11] = (p.Iz - p.Ix) * dph / p.Iy
+    fx[..., 11, 9] = (p.Ix - p.Iy) * dth / p.Iz
+    fx[..., 11, 10] = (p.Ix - p.Iy) * dph / p.Iz
+    fu[..., 9, :] = (-p.Ir * dth)[..., None] * domega / p.Ix
+    fu[..., 10, :] = (p.Ir * dph)[..., None] * domega / p.Iy
+    fu[..., 9, 1] += 1.0 / p.Ix
+    fu[..., 10, 2] += 1.0 / p.Iy
+    fu[..., 11, 3] = 1.0 / p.Iz
+    if order < 2:
+        return fx, fu, None
+
+    lam = np.asarray(lam, dtype=float)
+    l3, l4, l5 = lam[..., 3] / p.m, lam[..., 4] / p.m, lam[..., 5] / p.m
+    l9, l10, l11 = lam[..., 9], lam[..., 10], lam[..., 11]
+    # Second angle derivatives of a, b, c, ordered (pp, tt, ss, pt, ps, ts).
+    a2 = (-a, -sth * cph * cps, -a, -cth * sph * cps, sth * sph * sps + cph * cps, -cth * cph * sps)
+    b2 = (-b, -sth * cph * sps, -b, -cth * sph * sps, -sth * sph * cps + cph * sps, cth * cph * cps)
+    zero = np.zeros_like(c)
+    c2 = (-c, -c, zero, sth * sph, zero, zero)
+    w2 = [l3 * a2[i] + l4 * b2[i] + l5 * c2[i] for i in range(6)]
+    hxx = np.zeros(batch + (NX, NX))
+    for (i, j), w in zip(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), w2, strict=True):
+        hxx[..., 6 + i, 6 + j] = u1 * w
+        hxx[..., 6 + j, 6 + i] = u1 * w
+    # Bilinear rate terms of the rotational rows.
+    for (i, j), w in (
+        ((10, 11), l9 * (p.Iy - p.Iz) / p.Ix),
+        ((9, 11), l10 * (p.Iz - p.Ix) / p.Iy),
+        ((9, 10), l11 * (p.Ix - p.Iy) / p.Iz),
+    ):
+        hxx[..., i, j] = w
+        hxx[..., j, i] = w
+    hux = np.zeros(batch + (NU, NX))
+    hux[..., 0, 6:9] = l3[..., None] * da + l4[..., None] * db + l5[..., None] * dc
+    hux[..., :, 10] = (-l9 * p.Ir / p.Ix)[..., None] * domega
+    hux[..., :, 9] = (l10 * p.Ir / p.Iy)[..., None] * domega
+    huu = (-l9 * p.Ir * dth / p.Ix + l10 * p.Ir * dph / p.Iy)[..., None, None] * ddomega
+    return fx, fu, (hxx, hux, huu)
