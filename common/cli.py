@@ -23,8 +23,15 @@ class CliError(Exception):
     """A bad argument: printed as one line naming it, exit code 2."""
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments give one line naming the argument (and exit code 2), not a usage dump."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="dcuav",
         description="Safe UAV trajectory planning with the decomposition-coordination method.",
     )
@@ -42,6 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     except CliError as exc:
         print(f"dcuav {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`dcuav plan --json | head`)
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print(f"dcuav {args.command}: interrupted", file=sys.stderr)
         return 130

@@ -188,7 +188,8 @@ def _omega_terms(u: np.ndarray, p: Params, order: int):
         if order == 1:
             return omega, grad, None
         c2 = -_OMEGA_SIGNS / (4.0 * r**3)
-        hess = np.einsum("...i,ij,ik->...jk", c2, G, G)
+        GG = (G[:, :, None] * G[:, None, :]).reshape(4, 16)  # G_i G_i^T, row i
+        hess = (c2 @ GG).reshape(c2.shape[:-1] + (4, 4))
     return omega, grad, hess
 
 
@@ -251,35 +252,44 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
     return fx, fu, hess
 
 
+_FX_BASE = np.zeros((NX, NX))
+_FX_BASE[POS, VEL] = np.eye(3)
+_FX_BASE[ANG, RATE] = np.eye(3)
+_HXX_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
 def _derivatives(x, u, p: Params, lam, order: int):
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    sph, sth, sps = np.sin(x[..., 6]), np.sin(x[..., 7]), np.sin(x[..., 8])
-    cph, cth, cps = np.cos(x[..., 6]), np.cos(x[..., 7]), np.cos(x[..., 8])
+    s, c = np.sin(x[..., ANG]), np.cos(x[..., ANG])
+    sph, sth, sps = s[..., 0], s[..., 1], s[..., 2]
+    cph, cth, cps = c[..., 0], c[..., 1], c[..., 2]
     dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
-    u1 = u[..., 0]
+    u1m = u[..., 0] / p.m
     omega, domega, ddomega = _omega_terms(u, p, order)
 
     # Thrust directions a, b, c (x, y, z rows) and their angle derivatives (phi, theta, psi).
-    a = sth * cph * cps + sph * sps
-    b = sth * cph * sps - sph * cps
-    c = cth * cph
-    da = np.stack([-sth * sph * cps + cph * sps, cth * cph * cps, -sth * cph * sps + sph * cps], -1)
-    db = np.stack([-sth * sph * sps - cph * cps, cth * cph * sps, sth * cph * cps + sph * sps], -1)
-    dc = np.stack([-cth * sph, -sth * cph, np.zeros_like(c)], -1)
-
-    fx = np.zeros(batch + (NX, NX))
+    cph_cps, cph_sps, sph_cps, sph_sps = cph * cps, cph * sps, sph * cps, sph * sps
+    a = sth * cph_cps + sph_sps
+    b = sth * cph_sps - sph_cps
+    cc = cth * cph
+    fx = np.broadcast_to(_FX_BASE, batch + (NX, NX)).copy()
     fu = np.zeros(batch + (NX, NU))
-    i3 = np.arange(3)
-    fx[..., i3, i3 + 3] = 1.0
-    fx[..., i3 + 6, i3 + 9] = 1.0
-    fx[..., 3, 6:9] = (u1 / p.m)[..., None] * da
-    fx[..., 4, 6:9] = (u1 / p.m)[..., None] * db
-    fx[..., 5, 6:9] = (u1 / p.m)[..., None] * dc
+    d = fx[..., 3:6, 6:9]  # d(thrust direction)/d(angles), scaled by u1/m below
+    d[..., 0, 0] = -sth * sph_cps + cph_sps
+    d[..., 0, 1] = cth * cph_cps
+    d[..., 0, 2] = -sth * cph_sps + sph_cps
+    d[..., 1, 0] = -sth * sph_sps - cph_cps
+    d[..., 1, 1] = cth * cph_sps
+    d[..., 1, 2] = a
+    d[..., 2, 0] = -cth * sph
+    d[..., 2, 1] = -sth * cph
+    dirs = d.copy() if order >= 2 else None
+    d *= u1m[..., None, None]
     fu[..., 3, 0] = a / p.m
     fu[..., 4, 0] = b / p.m
-    fu[..., 5, 0] = c / p.m
+    fu[..., 5, 0] = cc / p.m
     # Rotational rows.
     fx[..., 9, 10] = ((p.Iy - p.Iz) * dps - p.Ir * omega) / p.Ix
     fx[..., 9, 11] = (p.Iy - p.Iz) * dth / p.Ix
@@ -287,8 +297,8 @@ def _derivatives(x, u, p: Params, lam, order: int):
     fx[..., 10, 11] = (p.Iz - p.Ix) * dph / p.Iy
     fx[..., 11, 9] = (p.Ix - p.Iy) * dth / p.Iz
     fx[..., 11, 10] = (p.Ix - p.Iy) * dph / p.Iz
-    fu[..., 9, :] = (-p.Ir * dth)[..., None] * domega / p.Ix
-    fu[..., 10, :] = (p.Ir * dph)[..., None] * domega / p.Iy
+    fu[..., 9, :] = (-p.Ir / p.Ix * dth)[..., None] * domega
+    fu[..., 10, :] = (p.Ir / p.Iy * dph)[..., None] * domega
     fu[..., 9, 1] += 1.0 / p.Ix
     fu[..., 10, 2] += 1.0 / p.Iy
     fu[..., 11, 3] = 1.0 / p.Iz
@@ -296,28 +306,33 @@ def _derivatives(x, u, p: Params, lam, order: int):
         return fx, fu, None
 
     lam = np.asarray(lam, dtype=float)
-    l3, l4, l5 = lam[..., 3] / p.m, lam[..., 4] / p.m, lam[..., 5] / p.m
+    lv = lam[..., 3:6] / p.m
+    l3, l4, l5 = lv[..., 0], lv[..., 1], lv[..., 2]
     l9, l10, l11 = lam[..., 9], lam[..., 10], lam[..., 11]
-    # Second angle derivatives of a, b, c, ordered (pp, tt, ss, pt, ps, ts).
-    a2 = (-a, -sth * cph * cps, -a, -cth * sph * cps, sth * sph * sps + cph * cps, -cth * cph * sps)
-    b2 = (-b, -sth * cph * sps, -b, -cth * sph * sps, -sth * sph * cps + cph * sps, cth * cph * cps)
-    zero = np.zeros_like(c)
-    c2 = (-c, -c, zero, sth * sph, zero, zero)
-    w2 = [l3 * a2[i] + l4 * b2[i] + l5 * c2[i] for i in range(6)]
+    # Second angle derivatives of a, b, c, ordered as _HXX_PAIRS (pp, tt, ss, pt, ps, ts).
+    w = (
+        -(l3 * a + l4 * b + l5 * cc),
+        -sth * (l3 * cph_cps + l4 * cph_sps) - l5 * cc,
+        -(l3 * a + l4 * b),
+        -cth * (l3 * sph_cps + l4 * sph_sps) + l5 * sth * sph,
+        l3 * (sth * sph_sps + cph_cps) + l4 * (-sth * sph_cps + cph_sps),
+        cth * (-l3 * cph_sps + l4 * cph_cps),
+    )
     hxx = np.zeros(batch + (NX, NX))
-    for (i, j), w in zip(((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)), w2, strict=True):
-        hxx[..., 6 + i, 6 + j] = u1 * w
-        hxx[..., 6 + j, 6 + i] = u1 * w
+    for (i, j), wij in zip(_HXX_PAIRS, w, strict=True):
+        hxx[..., 6 + i, 6 + j] = u1m * p.m * wij
+        if i != j:
+            hxx[..., 6 + j, 6 + i] = hxx[..., 6 + i, 6 + j]
     # Bilinear rate terms of the rotational rows.
-    for (i, j), w in (
+    for (i, j), wij in (
         ((10, 11), l9 * (p.Iy - p.Iz) / p.Ix),
         ((9, 11), l10 * (p.Iz - p.Ix) / p.Iy),
         ((9, 10), l11 * (p.Ix - p.Iy) / p.Iz),
     ):
-        hxx[..., i, j] = w
-        hxx[..., j, i] = w
+        hxx[..., i, j] = wij
+        hxx[..., j, i] = wij
     hux = np.zeros(batch + (NU, NX))
-    hux[..., 0, 6:9] = l3[..., None] * da + l4[..., None] * db + l5[..., None] * dc
+    hux[..., 0, 6:9] = (lv[..., None, :] @ dirs)[..., 0, :]
     hux[..., :, 10] = (-l9 * p.Ir / p.Ix)[..., None] * domega
     hux[..., :, 9] = (l10 * p.Ir / p.Iy)[..., None] * domega
     huu = (-l9 * p.Ir * dth / p.Ix + l10 * p.Ir * dph / p.Iy)[..., None, None] * ddomega

@@ -1,23 +1,71 @@
-"""Decomposition-coordination (DC) trajectory planner: public entry point `plan`.
+"""Decomposition-coordination (DC) trajectory planner (SPEC sections 2-3).
 
-(Interface stub: the solver is being written; fields and signature are final.)
+The problem: forward-Euler dynamics p_{k+1} = f(p_k, u_k) over N stages, p_0 = start, and
+either the hard terminal constraint p_N = p_d (the paper's; then E = w1 J1) or a soft
+terminal (minimax E = max(w1 J1, w2 J2)). J1 = 1/2 sum ||u_k||^2, J2 = 1/2 ||p_N - p_d||^2.
+
+How the paper's structure maps onto the code. The coordination variables are the paper's
+(z_k, beta_k): z_k is the predicted output state of stage k (the state p_{k+1} it hands to
+stage k+1) and beta_{k+1} = -mu_k is the price of that coupling. With them fixed, the N stage
+sub-problems are independent: stage k owns its control u_k (and, in the paper's gradient
+form, its own copies p_k, mu_k). The two coordinators differ in how the levels are solved:
+
+* ``NewtonCoordinator`` (the default). Lower level: every stage takes a Newton step on its
+  own stationarity condition dL/du_k = 0 for the current coordination values, all stages at
+  once (batched 4 x 4 solves), and condenses its local Newton system into its sensitivity to
+  the coordination variables. Upper level: one Newton step on the coordination conditions
+  (state coupling p_{k+1} = f(p_k, u_k), costate coupling beta_k = -A_k^T mu_k and the
+  terminal condition), whose Jacobian is block-tridiagonal in (z, beta) and is solved by
+  LAPACK's banded LU (`scipy.linalg.lapack.dgbsv`), then each stage back-substitutes its own
+  control update. A backtracking line search on the squared KKT residual makes it converge
+  from the straight-line guess; near the solution full steps give quadratic convergence. The
+  fixed point is the KKT point of the whole problem, so it is the optimum an independent
+  solver finds (tests compare with CasADi + IPOPT).
+* ``GradientCoordinator``: the paper's gradient flows (eqs. 36-43) with the adaptive
+  coefficient lambda bounded by the Lyapunov condition 0 < lambda < |B/A|. B needs the unknown
+  solution; it is estimated from the change of the coordination-gradient energy observed over
+  the previous step (see `GradientCoordinator`). Kept to reproduce the paper; it is slow.
+
+Split of the objective across stages: stage k carries w1/2 ||u_k||^2 (they sum to w1 J1; the
+paper's E_k / N with E_k = N w1/2 ||u_k||^2) and, for the soft terminal, the last stage also
+carries the terminal term. The soft minimax is solved as min a w1 J1 + (1 - a) w2 J2 with the
+scalar a in (0, 1) found by bracketing so that w1 J1 = w2 J2 (the minimax point of two
+objectives lies where they are equal on the Pareto front).
 """
 
 from __future__ import annotations
 
+import functools
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import lapack
 
-from common.model import Params
+from common.model import (
+    NX,
+    Params,
+    discrete_derivatives,
+    euler_step,
+    get_params,
+    rotor_speeds,
+    rotor_speeds_squared,
+)
+
+TERMINAL_MODES = ("hard", "soft")
+_EYE4 = np.eye(4)
 
 
 @dataclass(frozen=True)
 class PlanResult:
-    """The outcome of one planning problem (SPEC sections 2-3).
+    """The outcome of one planning problem.
 
     states: (N+1, 12) array, p_0 .. p_N; controls: (N, 4) array, u_0 .. u_{N-1};
-    rotor_speeds: (N, 4) array (rad/s, signed; NaN where the command is infeasible).
+    rotor_speeds: (N, 4) array in rad/s, signed (NaN where a command is infeasible).
+    residuals (max-abs): ``dynamics`` p_{k+1} - f(p_k, u_k) for k < N-1; ``terminal``
+    f(p_{N-1}, u_{N-1}) - p_d (hard) or the last stage's defect (soft); ``coupling`` the
+    coordination conditions (costate coupling between stages); ``stationarity`` the stage
+    conditions dL/du_k.
     """
 
     states: np.ndarray
@@ -29,20 +77,509 @@ class PlanResult:
     converged: bool
     stop_reason: str
     iterations: int
-    residuals: dict[str, float]  # max-abs: dynamics, coupling, terminal (and stationarity)
-    residual_history: np.ndarray  # (iterations+1,) max-abs KKT residual per coordination step
-    lambda_history: np.ndarray  # (iterations,) coordination step length per iteration
+    residuals: dict[str, float]
+    residual_history: np.ndarray  # (iterations + 1,) max-abs KKT residual per step
+    lambda_history: np.ndarray  # (iterations,) coordination step length per step
     solve_time_s: float
     dt: float
     params: Params
     coordinator: str
     terminal: str
-    goal: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(12))
+    goal: np.ndarray = field(repr=False)
+    weights: tuple[float, float] = (0.5, 0.5)
+    multipliers: np.ndarray | None = field(default=None, repr=False)  # (N, 12) mu_k
 
     @property
     def steps(self) -> int:
         return len(self.controls)
 
+    @property
+    def rotors_feasible(self) -> bool:
+        return bool(np.all(np.isfinite(self.rotor_speeds)))
 
-def plan(start, goal, *, steps=10, dt=1.0, params="paper", coordinator=None) -> PlanResult:
-    raise NotImplementedError
+    def times_s(self, t0_s: float = 0.0) -> np.ndarray:
+        """(N+1,) simulated times of the states."""
+        return t0_s + self.dt * np.arange(self.steps + 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Coordinators (settings are frozen dataclasses, validated on construction).
+@dataclass(frozen=True)
+class NewtonCoordinator:
+    """Newton coordination of exact stage Newton steps (the default).
+
+    tol: stop when the max-abs KKT residual is below it. max_iter: bound on coordination
+    steps. max_angle_step_rad: a step moves no Euler angle by more than this (the
+    linearisation of the thrust direction is trusted that far). yaw_regularisation: the
+    objective is almost flat along yaw (yaw torque costs ~1e-6 of J1 and yaw turns the thrust
+    only through the tilt), which makes the KKT matrix nearly singular; a proximal term
+    c * r on the yaw states, r the current max-abs KKT residual, keeps the steps there short
+    and vanishes at the solution (the fixed point is unchanged, the convergence stays
+    superlinear, as with Levenberg-Marquardt's mu ~ ||r||). nonmonotone: the line search
+    accepts a step that decreases the squared KKT residual below the largest of the last
+    `nonmonotone` values (Grippo-Lampariello-Lucidi). min_step: smallest step tried.
+    """
+
+    tol: float = 1e-9
+    max_iter: int = 80
+    max_angle_step_rad: float = 0.5
+    yaw_regularisation: float = 0.3
+    nonmonotone: int = 4
+    min_step: float = 1e-6
+    name: str = "newton"
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "tol", "max_iter", "max_angle_step_rad", "nonmonotone")
+        _check_positive(self, "min_step")
+        if not (np.isfinite(self.yaw_regularisation) and self.yaw_regularisation >= 0):
+            raise ValueError(f"yaw_regularisation must be >= 0, got {self.yaw_regularisation}")
+
+
+@dataclass(frozen=True)
+class GradientCoordinator:
+    """The paper's gradient coordination (eqs. 36-43) with its adaptive coefficient.
+
+    Each iteration runs `inner_steps` gradient steps of every stage sub-problem (batched:
+    p_k, u_k descend, mu_k ascends with steps lam_p, lam_u, lam_mu), then one upper-level step
+    z <- z - lam grad_z L, beta <- beta + lam grad_beta L. lam adapts: with
+    Phi = 1/2 sum(||S_k||^2 + ||R_k||^2) the coordination-gradient energy (S, R the
+    upper-level gradients, A = Phi), the observed change of Phi over the last step gives
+    B_hat = (dPhi - A lam^2) / lam, and the next lam = safety * |B_hat / A|, which keeps
+    0 < lam < |B/A| (the Lyapunov condition) whenever B_hat is exact.
+    """
+
+    tol: float = 1e-8
+    max_iter: int = 20_000
+    inner_steps: int = 1
+    lam_p: float = 1e-4  # on Case 1, 1e-3 drifts away and 1e-2 diverges (residual -> inf)
+    lam_u: float = 1e-6  # torques act through 1/Ix = 500: larger steps diverge
+    lam_mu: float = 1e-4
+    lam0: float = 1e-2
+    lam_max: float = 1.0
+    safety: float = 0.5
+    name: str = "gradient"
+
+    def __post_init__(self) -> None:
+        _check_positive(self, "tol", "max_iter", "inner_steps", "lam_p", "lam_u", "lam_mu")
+        _check_positive(self, "lam0", "lam_max", "safety")
+        if self.safety >= 1:
+            raise ValueError(f"safety must be < 1 (lam < |B/A|), got {self.safety}")
+
+
+COORDINATORS = {"newton": NewtonCoordinator, "gradient": GradientCoordinator}
+
+
+def _check_positive(obj, *names: str) -> None:
+    for name in names:
+        value = getattr(obj, name)
+        if not (np.isfinite(value) and value > 0):
+            raise ValueError(f"{type(obj).__name__}.{name} must be > 0, got {value!r}")
+
+
+def get_coordinator(coordinator=None):
+    """Resolve None (default), a name or a coordinator settings object."""
+    if coordinator is None:
+        return NewtonCoordinator()
+    if isinstance(coordinator, str):
+        try:
+            return COORDINATORS[coordinator]()
+        except KeyError:
+            known = ", ".join(sorted(COORDINATORS))
+            raise ValueError(f"unknown coordinator {coordinator!r} (known: {known})") from None
+    if isinstance(coordinator, NewtonCoordinator | GradientCoordinator):
+        return coordinator
+    raise ValueError(f"coordinator must be a name or settings object, got {coordinator!r}")
+
+
+def as_state(value, name: str) -> np.ndarray:
+    """A 3-vector (position at rest) or a 12-vector (full state) -> (12,) state."""
+    try:
+        arr = np.asarray(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a vector of 3 or 12 numbers, got {value!r}") from None
+    if arr.size not in (3, NX):
+        raise ValueError(f"{name} must have 3 or 12 components, got {arr.size}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    if arr.size == 3:
+        arr = np.concatenate([arr, np.zeros(NX - 3)])
+    return arr
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Problem:
+    """One discretised OCP: stage weights cu (effort) and cT (soft terminal, None = hard)."""
+
+    x0: np.ndarray
+    goal: np.ndarray
+    steps: int
+    dt: float
+    p: Params
+    cu: float = 1.0
+    cT: float | None = None
+
+    @property
+    def soft(self) -> bool:
+        return self.cT is not None
+
+    def straight_line(self) -> tuple[np.ndarray, np.ndarray]:
+        """Initial guess: states interpolated between start and goal, controls at hover."""
+        s = np.linspace(0.0, 1.0, self.steps + 1)[:, None]
+        X = self.x0 + s * (self.goal - self.x0)
+        U = np.zeros((self.steps, 4))
+        U[:, 0] = self.p.hover_thrust_N
+        return X, U
+
+    def defects(self, X, U) -> np.ndarray:
+        """(N, 12): f(p_k, u_k) - p_{k+1} (p_N = goal for the hard terminal)."""
+        return euler_step(X[:-1], U, self.dt, self.p) - X[1:]
+
+
+@functools.lru_cache(maxsize=64)
+def _band_layout(nb: int) -> tuple[np.ndarray, np.ndarray]:
+    """Where the entries of a block-tridiagonal (nb x nb blocks of 12) matrix go in LAPACK's
+    band storage (kl = ku = 23): (flat band index, flat index into the (nb, 3, 12, 12)
+    array of [sub, diag, super] blocks) for every entry that exists."""
+    kl = ku = 2 * NX - 1
+    bi = np.arange(nb)[:, None, None, None]
+    off = np.array([-1, 0, 1])[None, :, None, None]
+    r = np.arange(NX)[None, None, :, None]
+    c = np.arange(NX)[None, None, None, :]
+    rows = np.broadcast_to(NX * bi + r, (nb, 3, NX, NX))
+    cols = np.broadcast_to(NX * (bi + off) + c, (nb, 3, NX, NX))
+    valid = np.broadcast_to((bi + off >= 0) & (bi + off < nb), rows.shape)
+    band_row = kl + ku + rows - cols
+    rows_ab = 2 * kl + ku + 1
+    # The band array is Fortran-ordered (what LAPACK takes without a copy).
+    return (cols * rows_ab + band_row)[valid], np.flatnonzero(valid)
+
+
+class _NewtonSolver:
+    """Newton coordination; the block-tridiagonal upper-level system in banded storage."""
+
+    def __init__(self, prob: _Problem):
+        self.prob = prob
+        # Unknown blocks (12 each): dlam_j at 2j-2 (j = 1..N), dx_j at 2j-1 (j = 1..N-1, and N
+        # when the terminal is soft). Equation blocks: defect_k at 2k, costate_k at 2k-1.
+        self.nb = 2 * prob.steps if prob.soft else 2 * prob.steps - 1
+        self.n = NX * self.nb
+        self.kl = self.ku = 2 * NX - 1
+        self.band_flat, self.block_flat = _band_layout(self.nb)
+        rows_ab = 2 * self.kl + self.ku + 1
+        self.ab_flat = np.zeros(rows_ab * self.n)  # reused every step
+        self.ab = self.ab_flat.reshape(self.n, rows_ab).T  # its Fortran-ordered band view
+
+    # -- the KKT residual of the whole problem ----------------------------------------------
+    def residual(self, X, U, Lam, order: int):
+        """Residual blocks and, on request, derivatives. Lam (N, 12): lam_{k+1} = mu_k."""
+        prob = self.prob
+        D = prob.defects(X, U)
+        Fx, Fu, H = discrete_derivatives(X[:-1], U, Lam, prob.dt, prob.p, order)
+        ru = prob.cu * U + (Lam[:, None, :] @ Fu)[:, 0, :]
+        rx = (Lam[1:, None, :] @ Fx[1:])[:, 0, :] - Lam[:-1]
+        rN = prob.cT * (X[-1] - prob.goal) - Lam[-1] if prob.soft else None
+        return D, ru, rx, rN, Fx, Fu, H
+
+    @staticmethod
+    def merit(D, ru, rx, rN) -> tuple[float, float]:
+        """(squared 2-norm, max-abs) of the KKT residual; inf when anything is not finite."""
+        parts = [D.ravel(), ru.ravel(), rx.ravel()] + ([rN] if rN is not None else [])
+        r = np.concatenate(parts)
+        if not np.all(np.isfinite(r)):
+            return np.inf, np.inf
+        return float(r @ r), float(np.max(np.abs(r), initial=0.0))
+
+    # -- one Newton step: lower level (stages, batched), then upper level (banded) -----------
+    def step(self, X, U, Lam, res):
+        prob = self.prob
+        N = prob.steps
+        D, ru, rx, rN, A, B, (Q, S, Huu) = res
+        R = Huu + prob.cu * _EYE4
+        # Lower level: each stage's Newton system for its own control, condensed into its
+        # sensitivity to the coordination variables (all stages at once).
+        Rinv = np.linalg.inv(R)
+        RinvS = Rinv @ S
+        BT = np.swapaxes(B, 1, 2)
+        Ahat = A - B @ RinvS
+        Qhat = Q - np.swapaxes(S, 1, 2) @ RinvS
+        P = B @ Rinv @ BT
+        Rru = (Rinv @ ru[:, :, None])[:, :, 0]
+        # Upper level: block-tridiagonal system in (dlam, dx).
+        eye = np.eye(NX)
+        blocks = np.zeros((self.nb, 3, NX, NX))  # (block row, [sub, diag, super])
+        rhs = np.empty((self.nb, NX))
+        e = 2 * N  # defect rows 0, 2, .., 2N-2; costate rows 1, 3, .., 2N-3 (2N-1: soft)
+        blocks[0:e:2, 1] = -P
+        rhs[0:e:2] = -D + (B @ Rru[:, :, None])[:, :, 0]
+        if N > 1:
+            blocks[2:e:2, 0] = Ahat[1:]
+            blocks[1 : e - 1 : 2, 0] = -eye
+            blocks[1 : e - 1 : 2, 1] = Qhat[1:]
+            blocks[1 : e - 1 : 2, 2] = np.swapaxes(Ahat[1:], 1, 2)
+            blocks[0 : e - 2 : 2, 2] = -eye
+            rhs[1 : e - 1 : 2] = -rx + (np.swapaxes(S[1:], 1, 2) @ Rru[1:, :, None])[:, :, 0]
+        if prob.soft:
+            blocks[e - 1, 0] = -eye
+            blocks[e - 1, 1] = prob.cT * eye
+            blocks[e - 2, 2] = -eye
+            rhs[e - 1] = -rN
+        self.ab_flat.fill(0.0)
+        self.ab_flat[self.band_flat] = blocks.reshape(-1)[self.block_flat]
+        _, _, sol, info = lapack.dgbsv(
+            self.kl, self.ku, self.ab, rhs.reshape(-1), overwrite_ab=True, overwrite_b=True
+        )
+        if info != 0:
+            return None
+        sol = sol.reshape(self.nb, NX)
+        dLam = sol[0::2]
+        dX = np.zeros_like(X)
+        dX[1 : 1 + len(sol[1::2])] = sol[1::2]
+        # Each stage back-substitutes its own control update.
+        dU = -(Rru + (RinvS @ dX[:-1, :, None])[:, :, 0] + (Rinv @ BT @ dLam[:, :, None])[:, :, 0])
+        return dX, dU, dLam
+
+    def solve(self, X, U, Lam, settings: NewtonCoordinator):
+        res = self.residual(X, U, Lam, 2)
+        phi, rmax = self.merit(*res[:4])
+        residuals, lambdas, merits = [rmax], [], [phi]
+        reason = "converged" if rmax <= settings.tol else "max_iterations"
+        yaw = [8, 11]  # psi, dpsi (common.model layout)
+        for _ in range(settings.max_iter if reason != "converged" else 0):
+            if not np.isfinite(phi):
+                reason = "nonfinite"
+                break
+            Q, S, Huu = res[6]
+            if settings.yaw_regularisation > 0:
+                Q = Q.copy()
+                Q[:, yaw, yaw] += settings.yaw_regularisation * min(rmax, 1.0)
+            step = self.step(X, U, Lam, (*res[:6], (Q, S, Huu)))
+            if step is None:
+                reason = "singular_coordination"
+                break
+            dX, dU, dLam = step
+            dang = np.max(np.abs(dX[:, 6:9]))
+            alpha = min(1.0, settings.max_angle_step_rad / dang) if dang > 0 else 1.0
+            reference = max(merits[-settings.nonmonotone :])
+            rejected_nonfinite = False
+            while alpha >= settings.min_step:
+                Xt, Ut, Lt = X + alpha * dX, U + alpha * dU, Lam + alpha * dLam
+                trial = self.residual(Xt, Ut, Lt, 2)
+                phi_t, rmax_t = self.merit(*trial[:4])
+                if phi_t <= (1.0 - 1e-4 * alpha) * reference:
+                    break
+                rejected_nonfinite = not np.isfinite(phi_t)
+                alpha *= 0.5
+            else:
+                infeasible = rejected_nonfinite and np.any(
+                    rotor_speeds_squared(U + 2 * alpha * dU, self.prob.p) < 0
+                )
+                reason = "infeasible_rotor_command" if infeasible else "line_search_failed"
+                break
+            X, U, Lam, res = Xt, Ut, Lt, trial
+            phi, rmax = phi_t, rmax_t
+            residuals.append(rmax)
+            lambdas.append(alpha)
+            merits.append(phi)
+            if rmax <= settings.tol:
+                reason = "converged"
+                break
+        return X, U, Lam, reason, np.array(residuals), np.array(lambdas)
+
+
+# ---------------------------------------------------------------------------------------------
+class _GradientSolver:
+    """The paper's two-level gradient scheme, all stages updated together."""
+
+    def __init__(self, prob: _Problem):
+        if prob.soft:
+            raise ValueError("the gradient coordinator implements the hard terminal only")
+        self.prob = prob
+
+    def solve(self, X, U, settings: GradientCoordinator):
+        prob = self.prob
+        N, dt, p = prob.steps, prob.dt, prob.p
+        P = X[:-1].copy()  # stage copies p_k (p_0 stays fixed)
+        Z = X[1:].copy()  # z_k, k = 0..N-1 (z_{N-1} = p_d stays fixed)
+        Mu = np.zeros((N, NX))
+        Beta = np.zeros((N, NX))  # beta_k, k = 1..N-1 (row 0 unused)
+        lam = settings.lam0
+        residuals, lambdas = [], []
+
+        def coordination_gradients():
+            Sz = -Mu[:-1] - Beta[1:]  # dL/dz_k, k = 0..N-2
+            Rb = P[1:] - Z[:-1]  # dL/dbeta_k, k = 1..N-1
+            return Sz, Rb
+
+        def kkt_max():
+            F, Fu, _ = discrete_derivatives(P, U, None, dt, p, 1)
+            ru = prob.cu * U + (Mu[:, None, :] @ Fu)[:, 0, :]
+            rp = (Mu[1:, None, :] @ F[1:])[:, 0, :] + Beta[1:]
+            dmu = euler_step(P, U, dt, p) - Z
+            parts = (ru, rp, dmu, *coordination_gradients())
+            r = np.concatenate([part.ravel() for part in parts])
+            return float(np.max(np.abs(r))) if np.all(np.isfinite(r)) else np.inf
+
+        residuals.append(kkt_max())
+        Sz, Rb = coordination_gradients()
+        energy = 0.5 * (np.sum(Sz**2) + np.sum(Rb**2))
+        reason = "max_iterations"
+        for _ in range(settings.max_iter):
+            for _ in range(settings.inner_steps):
+                A_, B_, _ = discrete_derivatives(P, U, None, dt, p, 1)
+                gu = prob.cu * U + (Mu[:, None, :] @ B_)[:, 0, :]
+                gp = (Mu[:, None, :] @ A_)[:, 0, :] + Beta
+                gmu = euler_step(P, U, dt, p) - Z
+                U = U - settings.lam_u * gu
+                P[1:] = P[1:] - settings.lam_p * gp[1:]
+                Mu = Mu + settings.lam_mu * gmu
+            Sz, Rb = coordination_gradients()
+            Z[:-1] = Z[:-1] - lam * Sz
+            Beta[1:] = Beta[1:] + lam * Rb
+            Sz, Rb = coordination_gradients()
+            new_energy = 0.5 * (np.sum(Sz**2) + np.sum(Rb**2))
+            lambdas.append(lam)
+            r = kkt_max()
+            residuals.append(r)
+            if not np.isfinite(r):
+                reason = "diverged"
+                break
+            if r <= settings.tol:
+                reason = "converged"
+                break
+            # Adaptive coefficient: dPhi = A lam^2 + B lam, A = Phi (see the class docstring).
+            A_coef = max(energy, 1e-300)
+            B_hat = (new_energy - energy - A_coef * lam**2) / lam
+            lam = float(np.clip(settings.safety * abs(B_hat / A_coef), 1e-12, settings.lam_max))
+            energy = new_energy
+        X = np.vstack([P, prob.goal[None, :]])
+        return X, U, Mu, reason, np.array(residuals), np.array(lambdas)
+
+
+# ---------------------------------------------------------------------------------------------
+def plan(
+    start,
+    goal,
+    *,
+    steps: int = 10,
+    dt: float = 1.0,
+    params: str | Params = "paper",
+    coordinator=None,
+    terminal: str = "hard",
+    weights: tuple[float, float] = (0.5, 0.5),
+) -> PlanResult:
+    """Plan an optimal trajectory from `start` to `goal` with the DC method.
+
+    start, goal: 3-vectors (positions at rest) or 12-vectors (full states). steps: N;
+    dt: step in s; params: a parameter-set name of `common.model.PARAM_SETS` or `Params`;
+    coordinator: None (the default Newton coordination), "newton", "gradient" or a settings
+    object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2 J2);
+    weights: (w1, w2), w_i >= 0, summing to 1.
+    """
+    t_start = time.perf_counter()
+    x0 = as_state(start, "start")
+    xg = as_state(goal, "goal")
+    if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+        raise ValueError(f"steps must be an integer >= 1, got {steps!r}")
+    if not (isinstance(dt, int | float) and np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt must be a finite number > 0, got {dt!r}")
+    p = get_params(params)
+    settings = get_coordinator(coordinator)
+    if terminal not in TERMINAL_MODES:
+        raise ValueError(f"terminal must be one of {TERMINAL_MODES}, got {terminal!r}")
+    w = np.asarray(weights, dtype=float)
+    if w.shape != (2,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
+        raise ValueError(f"weights must be two numbers >= 0 summing to 1, got {weights!r}")
+
+    if terminal == "hard":
+        prob = _Problem(x0, xg, int(steps), float(dt), p)
+        out = _solve(prob, settings, *prob.straight_line())
+    else:
+        prob, out = _solve_minimax(x0, xg, int(steps), float(dt), p, w, settings)
+    X, U, Lam, reason, hist, lams = out
+
+    J1 = 0.5 * float(np.sum(U**2))
+    J2 = 0.5 * float(np.sum((X[-1] - xg) ** 2))
+    E = max(w[0] * J1, w[1] * J2)
+    # Final residuals, evaluated afresh on the returned trajectory.
+    D, ru, rx, _, _, _, _ = _NewtonSolver(prob).residual(X, U, Lam, 1)
+    residuals = {
+        "dynamics": float(np.max(np.abs(D[:-1]), initial=0.0)),
+        "terminal": float(np.max(np.abs(D[-1]))),
+        "coupling": float(np.max(np.abs(rx), initial=0.0)),
+        "stationarity": float(np.max(np.abs(ru))),
+    }
+    return PlanResult(
+        states=X,
+        controls=U,
+        rotor_speeds=rotor_speeds(U, p, strict=False),
+        J1=J1,
+        J2=J2,
+        E=E,
+        converged=reason == "converged",
+        stop_reason=reason,
+        iterations=len(lams),
+        residuals=residuals,
+        residual_history=hist,
+        lambda_history=lams,
+        solve_time_s=time.perf_counter() - t_start,
+        dt=float(dt),
+        params=p,
+        coordinator=settings.name,
+        terminal=terminal,
+        goal=xg,
+        weights=(float(w[0]), float(w[1])),
+        multipliers=Lam,
+    )
+
+
+def _solve(prob: _Problem, settings, X, U, Lam=None):
+    """Run one coordinator on one problem from a guess; (X, U, Lam, reason, hist, lams)."""
+    if isinstance(settings, GradientCoordinator):
+        return _GradientSolver(prob).solve(X.copy(), U.copy(), settings)
+    if Lam is None:
+        Lam = np.zeros((prob.steps, NX))
+    return _NewtonSolver(prob).solve(X, U, Lam, settings)
+
+
+def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
+    """Soft terminal: min max(w1 J1, w2 J2) via the scalarisation a w1 J1 + (1 - a) w2 J2.
+
+    h(a) = w1 J1(a) - w2 J2(a) decreases with a (more weight on effort, less on the goal):
+    h > 0 as a -> 0 (the goal is reached at any effort) and h < 0 as a -> 1 (no effort, the
+    goal missed). The minimax point is its root, found by bisection on the log-odds of a in
+    [-15, 15]; every inner solve is warm-started from the last converged one (and retried
+    from the straight-line guess if that fails). Returns the final problem and solver output,
+    with the residual and step histories of all inner solves.
+    """
+    if isinstance(settings, GradientCoordinator):
+        raise ValueError("the soft-terminal minimax needs the newton coordinator")
+    if w[0] == 0 or w[1] == 0:
+        raise ValueError(f"the soft-terminal minimax needs both weights > 0, got {w.tolist()}")
+    straight = _Problem(x0, xg, steps, dt, p).straight_line()
+    warm = (*straight, None)
+    hist, lams = [], []
+    lo, hi = -15.0, 15.0
+    prob = out = None
+    for _ in range(max_outer):
+        s_mid = 0.5 * (lo + hi)
+        a = 1.0 / (1.0 + np.exp(-s_mid))
+        prob = _Problem(x0, xg, steps, dt, p, cu=a * w[0], cT=(1 - a) * w[1])
+        out = _solve(prob, settings, *warm)
+        if out[3] != "converged":
+            out = _solve(prob, settings, *straight)
+        hist.extend(out[4])
+        lams.extend(out[5])
+        if out[3] != "converged":
+            break
+        X, U, Lam = out[:3]
+        warm = (X, U, Lam)
+        wJ1, wJ2 = w[0] * 0.5 * np.sum(U**2), w[1] * 0.5 * np.sum((X[-1] - xg) ** 2)
+        if abs(wJ1 - wJ2) <= 1e-9 * max(wJ1, wJ2, 1e-12) or hi - lo < 1e-12:
+            break
+        if wJ1 > wJ2:
+            lo = s_mid
+        else:
+            hi = s_mid
+    X, U, Lam, reason = out[:4]
+    return prob, (X, U, Lam, reason, np.array(hist), np.array(lams))
