@@ -25,6 +25,7 @@ Euler-angle rates are taken equal to body rates (the paper's small-angle assumpt
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -114,10 +115,11 @@ def get_params(name: str | Params) -> Params:
 
 # ---------------------------------------------------------------------------------------------
 # Rotor speeds. a_i = G_i . u are the squared rotor speeds (SPEC section 1).
+@functools.lru_cache(maxsize=32)
 def _rotor_matrix(p: Params) -> np.ndarray:
-    """G (4, 4) with w_i^2 = (G @ u)_i."""
+    """G (4, 4) with w_i^2 = (G @ u)_i (cached per parameter set; read-only)."""
     lk = p.l * p.k
-    return 0.25 * np.array(
+    G = 0.25 * np.array(
         [
             [1 / p.k, 0.0, -2 / lk, -1 / p.d],
             [1 / p.k, -2 / lk, 0.0, 1 / p.d],
@@ -125,6 +127,8 @@ def _rotor_matrix(p: Params) -> np.ndarray:
             [1 / p.k, 2 / lk, 0.0, 1 / p.d],
         ]
     )
+    G.setflags(write=False)
+    return G
 
 
 ROTOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # rotors 1, 3 counter-clockwise (positive)
@@ -151,10 +155,11 @@ def rotor_speeds(u: np.ndarray, p: Params, *, strict: bool = True) -> np.ndarray
     a = rotor_speeds_squared(u, p)
     bad = a < 0
     if strict and np.any(bad):
-        idx = np.argwhere(bad)[0]
+        idx = tuple(int(i) for i in np.argwhere(bad)[0])
+        step, rotor = idx[:-1], idx[-1]
         raise InfeasibleCommand(
-            f"control {np.asarray(u)[tuple(idx[:-1])].tolist()} at index {tuple(idx[:-1])} "
-            f"needs w{idx[-1] + 1}^2 = {a[tuple(idx)]:.6g} < 0: the rotors cannot produce it"
+            f"control {np.asarray(u)[step].tolist()} at index {step} needs "
+            f"w{rotor + 1}^2 = {a[idx]:.6g} < 0: the rotors cannot produce it"
         )
     with np.errstate(invalid="ignore"):
         return ROTOR_SIGNS * np.sqrt(np.where(bad, np.nan, a))
@@ -178,42 +183,39 @@ def _omega_terms(u: np.ndarray, p: Params, order: int):
     """
     G = _rotor_matrix(p)
     a = u @ G.T
-    with np.errstate(invalid="ignore", divide="ignore"):
-        r = np.sqrt(np.where(a < 0, np.nan, a))
-        omega = r @ _OMEGA_SIGNS
-        if order == 0:
-            return omega, None, None
-        c1 = _OMEGA_SIGNS / (2.0 * r)  # d sqrt(a_i)/d a_i
-        grad = c1 @ G
-        if order == 1:
-            return omega, grad, None
-        c2 = -_OMEGA_SIGNS / (4.0 * r**3)
-        GG = (G[:, :, None] * G[:, None, :]).reshape(4, 16)  # G_i G_i^T, row i
-        hess = (c2 @ GG).reshape(c2.shape[:-1] + (4, 4))
+    if np.any(a <= 0):  # rare: infeasible (NaN) or zero-speed (infinite slope) rotors
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return _omega_from(np.where(a < 0, np.nan, a), G, p, order)
+    return _omega_from(a, G, p, order)
+
+
+def _omega_from(a, G, p: Params, order: int):
+    r = np.sqrt(a)
+    omega = r @ _OMEGA_SIGNS
+    if order == 0:
+        return omega, None, None
+    grad = (_OMEGA_SIGNS / (2.0 * r)) @ G  # d sqrt(a_i)/d a_i = 1 / (2 sqrt(a_i))
+    if order == 1:
+        return omega, grad, None
+    c2 = -_OMEGA_SIGNS / (4.0 * r**3)
+    hess = (c2 @ _rotor_outer(p)).reshape(c2.shape[:-1] + (4, 4))
     return omega, grad, hess
+
+
+@functools.lru_cache(maxsize=32)
+def _rotor_outer(p: Params) -> np.ndarray:
+    """(4, 16): row i is G_i G_i^T flattened."""
+    G = _rotor_matrix(p)
+    out = (G[:, :, None] * G[:, None, :]).reshape(4, 16)
+    out.setflags(write=False)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
 # Dynamics
 def dynamics(x: np.ndarray, u: np.ndarray, p: Params) -> np.ndarray:
-    """Continuous-time state derivative x_dot (..., 12) = f(x, u)."""
-    x = np.asarray(x, dtype=float)
-    u = np.asarray(u, dtype=float)
-    sph, sth, sps = np.sin(x[..., 6]), np.sin(x[..., 7]), np.sin(x[..., 8])
-    cph, cth, cps = np.cos(x[..., 6]), np.cos(x[..., 7]), np.cos(x[..., 8])
-    dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
-    u1 = u[..., 0]
-    omega, _, _ = _omega_terms(u, p, 0)
-    xd = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (NX,)))
-    xd[..., 0:3] = x[..., 3:6]
-    xd[..., 3] = u1 * (sth * cph * cps + sph * sps) / p.m
-    xd[..., 4] = u1 * (sth * cph * sps - sph * cps) / p.m
-    xd[..., 5] = u1 * cth * cph / p.m - p.g
-    xd[..., 6:9] = x[..., 9:12]
-    xd[..., 9] = ((p.Iy - p.Iz) * dth * dps - p.Ir * dth * omega + u[..., 1]) / p.Ix
-    xd[..., 10] = ((p.Iz - p.Ix) * dph * dps + p.Ir * dph * omega + u[..., 2]) / p.Iy
-    xd[..., 11] = ((p.Ix - p.Iy) * dph * dth + u[..., 3]) / p.Iz
-    return xd
+    """Continuous-time state derivative x_dot (..., 12) = f(x, u) (equations above)."""
+    return _terms(x, u, p, None, 0)[0]
 
 
 def euler_step(x: np.ndarray, u: np.ndarray, dt: float, p: Params) -> np.ndarray:
@@ -232,7 +234,7 @@ def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, p: Params) -> np.nd
 
 def jacobians(x: np.ndarray, u: np.ndarray, p: Params) -> tuple[np.ndarray, np.ndarray]:
     """Analytic Jacobians of the continuous dynamics: df/dx (..., 12, 12), df/du (..., 12, 4)."""
-    fx, fu, _ = _derivatives(x, u, p, None, 1)
+    _, fx, fu, _ = _terms(x, u, p, None, 1)
     return fx, fu
 
 
@@ -243,13 +245,21 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
     the Hessian of ``lam . F`` as the blocks ``(Hxx (..., 12, 12), Hux (..., 4, 12),
     Huu (..., 4, 4))``; lam is (..., 12). This is what the planner's Newton steps need.
     """
-    fx, fu, hess = _derivatives(x, u, p, lam, order)
+    return euler_terms(x, u, lam, dt, p, order)[1:]
+
+
+def euler_terms(x, u, lam, dt: float, p: Params, order: int = 2):
+    """The Euler step F(x, u) (..., 12) and its derivatives (see `discrete_derivatives`),
+    from one evaluation of the trigonometric terms: what a Newton iteration needs."""
+    xd, fx, fu, hess = _terms(x, u, p, lam, order)
+    xd *= dt
+    xd += x
     fx *= dt
     fx += np.eye(NX)
     fu *= dt
     if hess is not None:
         hess = tuple(h * dt for h in hess)
-    return fx, fu, hess
+    return xd, fx, fu, hess
 
 
 _FX_BASE = np.zeros((NX, NX))
@@ -258,7 +268,8 @@ _FX_BASE[ANG, RATE] = np.eye(3)
 _HXX_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
 
 
-def _derivatives(x, u, p: Params, lam, order: int):
+def _terms(x, u, p: Params, lam, order: int):
+    """(x_dot, df/dx, df/du, Hessian blocks of lam . f) up to `order` (None beyond it)."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
@@ -274,6 +285,17 @@ def _derivatives(x, u, p: Params, lam, order: int):
     a = sth * cph_cps + sph_sps
     b = sth * cph_sps - sph_cps
     cc = cth * cph
+    xd = np.empty(batch + (NX,))
+    xd[..., POS] = x[..., VEL]
+    xd[..., 3] = u1m * a
+    xd[..., 4] = u1m * b
+    xd[..., 5] = u1m * cc - p.g
+    xd[..., ANG] = x[..., RATE]
+    xd[..., 9] = ((p.Iy - p.Iz) * dth * dps - p.Ir * dth * omega + u[..., 1]) / p.Ix
+    xd[..., 10] = ((p.Iz - p.Ix) * dph * dps + p.Ir * dph * omega + u[..., 2]) / p.Iy
+    xd[..., 11] = ((p.Ix - p.Iy) * dph * dth + u[..., 3]) / p.Iz
+    if order < 1:
+        return xd, None, None, None
     fx = np.broadcast_to(_FX_BASE, batch + (NX, NX)).copy()
     fu = np.zeros(batch + (NX, NU))
     d = fx[..., 3:6, 6:9]  # d(thrust direction)/d(angles), scaled by u1/m below
@@ -303,7 +325,7 @@ def _derivatives(x, u, p: Params, lam, order: int):
     fu[..., 10, 2] += 1.0 / p.Iy
     fu[..., 11, 3] = 1.0 / p.Iz
     if order < 2:
-        return fx, fu, None
+        return xd, fx, fu, None
 
     lam = np.asarray(lam, dtype=float)
     lv = lam[..., 3:6] / p.m
@@ -336,4 +358,4 @@ def _derivatives(x, u, p: Params, lam, order: int):
     hux[..., :, 10] = (-l9 * p.Ir / p.Ix)[..., None] * domega
     hux[..., :, 9] = (l10 * p.Ir / p.Iy)[..., None] * domega
     huu = (-l9 * p.Ir * dth / p.Ix + l10 * p.Ir * dph / p.Iy)[..., None, None] * ddomega
-    return fx, fu, (hxx, hux, huu)
+    return xd, fx, fu, (hxx, hux, huu)

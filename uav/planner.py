@@ -47,6 +47,7 @@ from common.model import (
     Params,
     discrete_derivatives,
     euler_step,
+    euler_terms,
     get_params,
     rotor_speeds,
     rotor_speeds_squared,
@@ -274,8 +275,8 @@ class _NewtonSolver:
     def residual(self, X, U, Lam, order: int):
         """Residual blocks and, on request, derivatives. Lam (N, 12): lam_{k+1} = mu_k."""
         prob = self.prob
-        D = prob.defects(X, U)
-        Fx, Fu, H = discrete_derivatives(X[:-1], U, Lam, prob.dt, prob.p, order)
+        F, Fx, Fu, H = euler_terms(X[:-1], U, Lam, prob.dt, prob.p, order)
+        D = F - X[1:]
         ru = prob.cu * U + (Lam[:, None, :] @ Fu)[:, 0, :]
         rx = (Lam[1:, None, :] @ Fx[1:])[:, 0, :] - Lam[:-1]
         rN = prob.cT * (X[-1] - prob.goal) - Lam[-1] if prob.soft else None
