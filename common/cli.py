@@ -57,5 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # `python -m common.cli`: run the imported module, whose CliError
+    from common.cli import main as _main  # is the class the command modules raise
+
+    sys.exit(_main())

@@ -55,6 +55,7 @@ from common.model import (
 
 TERMINAL_MODES = ("hard", "soft")
 _EYE4 = np.eye(4)
+_EYE12 = np.eye(NX)
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,7 @@ class NewtonCoordinator:
     `nonmonotone` values (Grippo-Lampariello-Lucidi). min_step: smallest step tried.
     """
 
-    tol: float = 1e-9
+    tol: float = 1e-10  # max-abs KKT residual, unscaled: at least as strict as IPOPT at 1e-10
     max_iter: int = 80
     max_angle_step_rad: float = 0.5
     yaw_regularisation: float = 0.3
@@ -307,7 +308,7 @@ class _NewtonSolver:
         P = B @ Rinv @ BT
         Rru = (Rinv @ ru[:, :, None])[:, :, 0]
         # Upper level: block-tridiagonal system in (dlam, dx).
-        eye = np.eye(NX)
+        eye = _EYE12
         blocks = np.zeros((self.nb, 3, NX, NX))  # (block row, [sub, diag, super])
         rhs = np.empty((self.nb, NX))
         e = 2 * N  # defect rows 0, 2, .., 2N-2; costate rows 1, 3, .., 2N-3 (2N-1: soft)
