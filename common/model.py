@@ -255,17 +255,89 @@ def euler_terms(x, u, lam, dt: float, p: Params, order: int = 2):
     xd *= dt
     xd += x
     fx *= dt
-    fx += np.eye(NX)
+    fx += _EYE12
     fu *= dt
     if hess is not None:
         hess = tuple(h * dt for h in hess)
     return xd, fx, fu, hess
 
 
+_EYE12 = np.eye(NX)
 _FX_BASE = np.zeros((NX, NX))
 _FX_BASE[POS, VEL] = np.eye(3)
 _FX_BASE[ANG, RATE] = np.eye(3)
+# (i, j) angle pairs of the second derivatives, and where each goes in the 12 x 12 Hessian.
 _HXX_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+_HXX_FLAT = np.array([NX * (6 + i) + 6 + j for i, j in _HXX_PAIRS]
+                     + [NX * (6 + j) + 6 + i for i, j in _HXX_PAIRS[3:]])  # fmt: skip
+_HXX_SRC = np.array([0, 1, 2, 3, 4, 5, 3, 4, 5])
+
+
+def _thrust_direction_terms(s: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """The unit thrust direction t = R(phi, theta, psi) e3 and its angle derivatives.
+
+    s, c: (..., 3) sines and cosines of (phi, theta, psi). Returns (..., 30): t (3), then
+    dt_r/d(phi, theta, psi) for r = x, y, z (9, row-major), then the second derivatives of
+    each t_r in the order of _HXX_PAIRS (18, r-major). These are the formulas; `_terms`
+    evaluates them through `_THRUST_BASIS` (below), an exact re-expression.
+    """
+    sph, sth, sps = s[..., 0], s[..., 1], s[..., 2]
+    cph, cth, cps = c[..., 0], c[..., 1], c[..., 2]
+    a = sth * cph * cps + sph * sps
+    b = sth * cph * sps - sph * cps
+    cc = cth * cph
+    zero = np.zeros_like(a)
+    return np.stack(
+        [
+            a, b, cc,
+            -sth * sph * cps + cph * sps, cth * cph * cps, -sth * cph * sps + sph * cps,
+            -sth * sph * sps - cph * cps, cth * cph * sps, sth * cph * cps + sph * sps,
+            -cth * sph, -sth * cph, zero,
+            # d2a: pp, tt, ss, pt, ps, ts
+            -a, -sth * cph * cps, -a, -cth * sph * cps, sth * sph * sps + cph * cps,
+            -cth * cph * sps,
+            # d2b
+            -b, -sth * cph * sps, -b, -cth * sph * sps, -sth * sph * cps + cph * sps,
+            cth * cph * cps,
+            # d2c
+            -cc, -cc, zero, sth * sph, zero, zero,
+        ],
+        axis=-1,
+    )  # fmt: skip
+
+
+def _trig_monomials(s: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(..., 27): every product f(phi) g(theta) h(psi) with f, g, h in {1, sin, cos}."""
+    t = np.stack([np.ones_like(s), s, c], axis=-1)  # (..., 3 angles, 3)
+    m = t[..., 0, :, None, None] * t[..., 1, None, :, None] * t[..., 2, None, None, :]
+    return m.reshape(m.shape[:-3] + (27,))
+
+
+def _thrust_terms_at(angles: np.ndarray) -> np.ndarray:
+    return _thrust_direction_terms(np.sin(angles), np.cos(angles))
+
+
+def _fit_thrust_basis() -> np.ndarray:
+    """Coefficients C (27, 30) with _thrust_direction_terms = _trig_monomials @ C.
+
+    Every term is a signed sum of trigonometric monomials, so the least-squares fit on a few
+    random angles is exact (checked to 1e-12 on fresh angles): one matrix product then
+    evaluates all 30 terms for all stages at once.
+    """
+    rng = np.random.default_rng(12345)
+    fit, check = rng.uniform(-np.pi, np.pi, (2, 200, 3))
+    basis, target = _trig_monomials(np.sin(fit), np.cos(fit)), _thrust_terms_at(fit)
+    C = np.linalg.lstsq(basis, target, rcond=None)[0]
+    C[np.abs(C) < 1e-12] = 0.0
+    C = np.round(C)  # the coefficients are integers (0, +-1): make them exactly so
+    err = np.abs(_trig_monomials(np.sin(check), np.cos(check)) @ C - _thrust_terms_at(check)).max()
+    if err > 1e-12:
+        raise AssertionError(f"thrust-direction basis is not exact (error {err:.1e})")
+    C.setflags(write=False)
+    return C
+
+
+_THRUST_BASIS = _fit_thrust_basis()
 
 
 def _terms(x, u, p: Params, lam, order: int):
@@ -273,45 +345,29 @@ def _terms(x, u, p: Params, lam, order: int):
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    s, c = np.sin(x[..., ANG]), np.cos(x[..., ANG])
-    sph, sth, sps = s[..., 0], s[..., 1], s[..., 2]
-    cph, cth, cps = c[..., 0], c[..., 1], c[..., 2]
+    ang = x[..., ANG]
     dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
     u1m = u[..., 0] / p.m
     omega, domega, ddomega = _omega_terms(u, p, order)
+    # Thrust direction t (3), its angle Jacobian (3 x 3) and second derivatives (3 x 6).
+    basis = _THRUST_BASIS if order >= 2 else _THRUST_BASIS[:, : 3 if order == 0 else 12]
+    terms = _trig_monomials(np.sin(ang), np.cos(ang)) @ basis
 
-    # Thrust directions a, b, c (x, y, z rows) and their angle derivatives (phi, theta, psi).
-    cph_cps, cph_sps, sph_cps, sph_sps = cph * cps, cph * sps, sph * cps, sph * sps
-    a = sth * cph_cps + sph_sps
-    b = sth * cph_sps - sph_cps
-    cc = cth * cph
     xd = np.empty(batch + (NX,))
     xd[..., POS] = x[..., VEL]
-    xd[..., 3] = u1m * a
-    xd[..., 4] = u1m * b
-    xd[..., 5] = u1m * cc - p.g
+    xd[..., VEL] = u1m[..., None] * terms[..., 0:3]
+    xd[..., 5] -= p.g
     xd[..., ANG] = x[..., RATE]
     xd[..., 9] = ((p.Iy - p.Iz) * dth * dps - p.Ir * dth * omega + u[..., 1]) / p.Ix
     xd[..., 10] = ((p.Iz - p.Ix) * dph * dps + p.Ir * dph * omega + u[..., 2]) / p.Iy
     xd[..., 11] = ((p.Ix - p.Iy) * dph * dth + u[..., 3]) / p.Iz
     if order < 1:
         return xd, None, None, None
+    dirs = terms[..., 3:12].reshape(batch + (3, 3))
     fx = np.broadcast_to(_FX_BASE, batch + (NX, NX)).copy()
     fu = np.zeros(batch + (NX, NU))
-    d = fx[..., 3:6, 6:9]  # d(thrust direction)/d(angles), scaled by u1/m below
-    d[..., 0, 0] = -sth * sph_cps + cph_sps
-    d[..., 0, 1] = cth * cph_cps
-    d[..., 0, 2] = -sth * cph_sps + sph_cps
-    d[..., 1, 0] = -sth * sph_sps - cph_cps
-    d[..., 1, 1] = cth * cph_sps
-    d[..., 1, 2] = a
-    d[..., 2, 0] = -cth * sph
-    d[..., 2, 1] = -sth * cph
-    dirs = d.copy() if order >= 2 else None
-    d *= u1m[..., None, None]
-    fu[..., 3, 0] = a / p.m
-    fu[..., 4, 0] = b / p.m
-    fu[..., 5, 0] = cc / p.m
+    fx[..., VEL, ANG] = u1m[..., None, None] * dirs
+    fu[..., VEL, 0] = terms[..., 0:3] / p.m
     # Rotational rows.
     fx[..., 9, 10] = ((p.Iy - p.Iz) * dps - p.Ir * omega) / p.Ix
     fx[..., 9, 11] = (p.Iy - p.Iz) * dth / p.Ix
@@ -328,23 +384,14 @@ def _terms(x, u, p: Params, lam, order: int):
         return xd, fx, fu, None
 
     lam = np.asarray(lam, dtype=float)
-    lv = lam[..., 3:6] / p.m
-    l3, l4, l5 = lv[..., 0], lv[..., 1], lv[..., 2]
+    lv = lam[..., VEL] / p.m
     l9, l10, l11 = lam[..., 9], lam[..., 10], lam[..., 11]
-    # Second angle derivatives of a, b, c, ordered as _HXX_PAIRS (pp, tt, ss, pt, ps, ts).
-    w = (
-        -(l3 * a + l4 * b + l5 * cc),
-        -sth * (l3 * cph_cps + l4 * cph_sps) - l5 * cc,
-        -(l3 * a + l4 * b),
-        -cth * (l3 * sph_cps + l4 * sph_sps) + l5 * sth * sph,
-        l3 * (sth * sph_sps + cph_cps) + l4 * (-sth * sph_cps + cph_sps),
-        cth * (-l3 * cph_sps + l4 * cph_cps),
-    )
-    hxx = np.zeros(batch + (NX, NX))
-    for (i, j), wij in zip(_HXX_PAIRS, w, strict=True):
-        hxx[..., 6 + i, 6 + j] = u1m * p.m * wij
-        if i != j:
-            hxx[..., 6 + j, 6 + i] = hxx[..., 6 + i, 6 + j]
+    # lam_v . u1 t(angles) / m: angle-angle block, and the u1-angle cross terms.
+    second = terms[..., 12:30].reshape(batch + (3, 6))
+    w = (lv[..., None, :] @ second)[..., 0, :] * u[..., 0, None]
+    hxx = np.zeros(batch + (NX * NX,))
+    hxx[..., _HXX_FLAT] = w[..., _HXX_SRC]
+    hxx = hxx.reshape(batch + (NX, NX))
     # Bilinear rate terms of the rotational rows.
     for (i, j), wij in (
         ((10, 11), l9 * (p.Iy - p.Iz) / p.Ix),
@@ -354,7 +401,7 @@ def _terms(x, u, p: Params, lam, order: int):
         hxx[..., i, j] = wij
         hxx[..., j, i] = wij
     hux = np.zeros(batch + (NU, NX))
-    hux[..., 0, 6:9] = (lv[..., None, :] @ dirs)[..., 0, :]
+    hux[..., 0, ANG] = (lv[..., None, :] @ dirs)[..., 0, :]
     hux[..., :, 10] = (-l9 * p.Ir / p.Ix)[..., None] * domega
     hux[..., :, 9] = (l10 * p.Ir / p.Iy)[..., None] * domega
     huu = (-l9 * p.Ir * dth / p.Ix + l10 * p.Ir * dph / p.Iy)[..., None, None] * ddomega
