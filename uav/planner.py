@@ -386,7 +386,7 @@ class _NewtonSolver:
             if rmax <= settings.tol:
                 reason = "converged"
                 break
-        return X, U, Lam, reason, np.array(residuals), np.array(lambdas)
+        return X, U, Lam, reason, np.array(residuals), np.array(lambdas), res[:3]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -455,7 +455,8 @@ class _GradientSolver:
             lam = float(np.clip(settings.safety * abs(B_hat / A_coef), 1e-12, settings.lam_max))
             energy = new_energy
         X = np.vstack([P, prob.goal[None, :]])
-        return X, U, Mu, reason, np.array(residuals), np.array(lambdas)
+        kkt = _NewtonSolver(prob).residual(X, U, Mu, 1)[:3]
+        return X, U, Mu, reason, np.array(residuals), np.array(lambdas), kkt
 
 
 # ---------------------------------------------------------------------------------------------
@@ -498,13 +499,12 @@ def plan(
         out = _solve(prob, settings, *prob.straight_line())
     else:
         prob, out = _solve_minimax(x0, xg, int(steps), float(dt), p, w, settings)
-    X, U, Lam, reason, hist, lams = out
+    X, U, Lam, reason, hist, lams, (D, ru, rx) = out
 
     J1 = 0.5 * float(np.sum(U**2))
     J2 = 0.5 * float(np.sum((X[-1] - xg) ** 2))
     E = max(w[0] * J1, w[1] * J2)
-    # Final residuals, evaluated afresh on the returned trajectory.
-    D, ru, rx, _, _, _, _ = _NewtonSolver(prob).residual(X, U, Lam, 1)
+    # Residuals of the returned trajectory (the solver evaluated them at its last point).
     residuals = {
         "dynamics": float(np.max(np.abs(D[:-1]), initial=0.0)),
         "terminal": float(np.max(np.abs(D[-1]))),
@@ -536,7 +536,10 @@ def plan(
 
 
 def _solve(prob: _Problem, settings, X, U, Lam=None):
-    """Run one coordinator on one problem from a guess; (X, U, Lam, reason, hist, lams)."""
+    """Run one coordinator on one problem from a guess.
+
+    Returns (X, U, Lam, reason, residual history, step history, (D, ru, rx)), the last being
+    the KKT residual blocks at the returned point."""
     if isinstance(settings, GradientCoordinator):
         return _GradientSolver(prob).solve(X.copy(), U.copy(), settings)
     if Lam is None:
@@ -584,4 +587,4 @@ def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
         else:
             hi = s_mid
     X, U, Lam, reason = out[:4]
-    return prob, (X, U, Lam, reason, np.array(hist), np.array(lams))
+    return prob, (X, U, Lam, reason, np.array(hist), np.array(lams), out[6])
