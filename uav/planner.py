@@ -55,7 +55,6 @@ from common.model import (
 
 TERMINAL_MODES = ("hard", "soft")
 _EYE4 = np.eye(4)
-_EYE12 = np.eye(NX)
 
 
 @dataclass(frozen=True)
@@ -238,23 +237,52 @@ class _Problem:
         return euler_step(X[:-1], U, self.dt, self.p) - X[1:]
 
 
+_KL = _KU = 2 * NX - 1  # band widths of a block-tridiagonal matrix of 12 x 12 blocks
+_AB_ROWS = 2 * _KL + _KU + 1  # rows of LAPACK's band storage for dgbsv
+
+
+def _band_index(block_rows, block_cols, diagonal_only: bool = False) -> np.ndarray:
+    """Flat indices, in Fortran-ordered band storage, of the entries of blocks (i, j).
+
+    Returns (K, 12, 12) (or (K, 12) for `diagonal_only`) for K blocks; the entry (r, c) of
+    block (i, j) is A[12 i + r, 12 j + c], stored at ab[KL + KU + row - col, col].
+    """
+    i = np.asarray(block_rows)[:, None, None]
+    j = np.asarray(block_cols)[:, None, None]
+    r = np.arange(NX)[None, :, None]
+    c = r.transpose(0, 2, 1) if not diagonal_only else r
+    row, col = NX * i + r, NX * j + c
+    flat = col * _AB_ROWS + (_KL + _KU + row - col)
+    return flat[:, :, 0] if diagonal_only else flat
+
+
 @functools.lru_cache(maxsize=64)
-def _band_layout(nb: int) -> tuple[np.ndarray, np.ndarray]:
-    """Where the entries of a block-tridiagonal (nb x nb blocks of 12) matrix go in LAPACK's
-    band storage (kl = ku = 23): (flat band index, flat index into the (nb, 3, 12, 12)
-    array of [sub, diag, super] blocks) for every entry that exists."""
-    kl = ku = 2 * NX - 1
-    bi = np.arange(nb)[:, None, None, None]
-    off = np.array([-1, 0, 1])[None, :, None, None]
-    r = np.arange(NX)[None, None, :, None]
-    c = np.arange(NX)[None, None, None, :]
-    rows = np.broadcast_to(NX * bi + r, (nb, 3, NX, NX))
-    cols = np.broadcast_to(NX * (bi + off) + c, (nb, 3, NX, NX))
-    valid = np.broadcast_to((bi + off >= 0) & (bi + off < nb), rows.shape)
-    band_row = kl + ku + rows - cols
-    rows_ab = 2 * kl + ku + 1
-    # The band array is Fortran-ordered (what LAPACK takes without a copy).
-    return (cols * rows_ab + band_row)[valid], np.flatnonzero(valid)
+def _band_layout(steps: int, soft: bool) -> dict[str, np.ndarray]:
+    """Where each stage block goes in the band matrix of the upper-level system.
+
+    Unknown blocks: dlam_j at 2j-2 (j = 1..N), dx_j at 2j-1 (j = 1..N-1, and N when the
+    terminal is soft). Equation blocks: defect_k at 2k, costate_k at 2k-1. The matrix:
+    defect_k = [Ahat_k (x_k) | -P_k (lam_{k+1}) | -I (x_{k+1})] and
+    costate_k = [-I (lam_k) | Qhat_k (x_k) | Ahat_k^T (lam_{k+1})].
+    """
+    k0, k1 = np.arange(steps), np.arange(1, steps)
+    eye_rows = [2 * k1 - 1, 2 * k1 - 2]  # costate_k at lam_k; defect_{k-1} at x_k
+    eye_cols = [2 * k1 - 2, 2 * k1 - 1]
+    if soft:
+        eye_rows += [[2 * steps - 1], [2 * steps - 2]]
+        eye_cols += [[2 * steps - 2], [2 * steps - 1]]
+    layout = {
+        "P": _band_index(2 * k0, 2 * k0),
+        "Ahat": _band_index(2 * k1, 2 * k1 - 1),
+        "Qhat": _band_index(2 * k1 - 1, 2 * k1 - 1),
+        "AhatT": _band_index(2 * k1 - 1, 2 * k1),
+        "minus_eye": _band_index(np.concatenate(eye_rows), np.concatenate(eye_cols), True),
+        "terminal": _band_index([2 * steps - 1], [2 * steps - 1], True) if soft else None,
+    }
+    for value in layout.values():
+        if value is not None:
+            value.setflags(write=False)
+    return layout
 
 
 class _NewtonSolver:
@@ -266,11 +294,9 @@ class _NewtonSolver:
         # when the terminal is soft). Equation blocks: defect_k at 2k, costate_k at 2k-1.
         self.nb = 2 * prob.steps if prob.soft else 2 * prob.steps - 1
         self.n = NX * self.nb
-        self.kl = self.ku = 2 * NX - 1
-        self.band_flat, self.block_flat = _band_layout(self.nb)
-        rows_ab = 2 * self.kl + self.ku + 1
-        self.ab_flat = np.zeros(rows_ab * self.n)  # reused every step
-        self.ab = self.ab_flat.reshape(self.n, rows_ab).T  # its Fortran-ordered band view
+        self.layout = _band_layout(prob.steps, prob.soft)
+        self.ab_flat = np.zeros(_AB_ROWS * self.n)  # reused every step
+        self.ab = self.ab_flat.reshape(self.n, _AB_ROWS).T  # its Fortran-ordered band view
 
     # -- the KKT residual of the whole problem ----------------------------------------------
     def residual(self, X, U, Lam, order: int):
@@ -307,29 +333,24 @@ class _NewtonSolver:
         Qhat = Q - np.swapaxes(S, 1, 2) @ RinvS
         P = B @ Rinv @ BT
         Rru = (Rinv @ ru[:, :, None])[:, :, 0]
-        # Upper level: block-tridiagonal system in (dlam, dx).
-        eye = _EYE12
-        blocks = np.zeros((self.nb, 3, NX, NX))  # (block row, [sub, diag, super])
+        # Upper level: the block-tridiagonal system in (dlam, dx), in band storage.
+        lay, ab = self.layout, self.ab_flat
+        ab.fill(0.0)
+        ab[lay["P"]] = -P
+        ab[lay["minus_eye"]] = -1.0
         rhs = np.empty((self.nb, NX))
         e = 2 * N  # defect rows 0, 2, .., 2N-2; costate rows 1, 3, .., 2N-3 (2N-1: soft)
-        blocks[0:e:2, 1] = -P
         rhs[0:e:2] = -D + (B @ Rru[:, :, None])[:, :, 0]
         if N > 1:
-            blocks[2:e:2, 0] = Ahat[1:]
-            blocks[1 : e - 1 : 2, 0] = -eye
-            blocks[1 : e - 1 : 2, 1] = Qhat[1:]
-            blocks[1 : e - 1 : 2, 2] = np.swapaxes(Ahat[1:], 1, 2)
-            blocks[0 : e - 2 : 2, 2] = -eye
+            ab[lay["Ahat"]] = Ahat[1:]
+            ab[lay["AhatT"]] = np.swapaxes(Ahat[1:], 1, 2)
+            ab[lay["Qhat"]] = Qhat[1:]
             rhs[1 : e - 1 : 2] = -rx + (np.swapaxes(S[1:], 1, 2) @ Rru[1:, :, None])[:, :, 0]
         if prob.soft:
-            blocks[e - 1, 0] = -eye
-            blocks[e - 1, 1] = prob.cT * eye
-            blocks[e - 2, 2] = -eye
+            ab[lay["terminal"]] = prob.cT
             rhs[e - 1] = -rN
-        self.ab_flat.fill(0.0)
-        self.ab_flat[self.band_flat] = blocks.reshape(-1)[self.block_flat]
         _, _, sol, info = lapack.dgbsv(
-            self.kl, self.ku, self.ab, rhs.reshape(-1), overwrite_ab=True, overwrite_b=True
+            _KL, _KU, self.ab, rhs.reshape(-1), overwrite_ab=True, overwrite_b=True
         )
         if info != 0:
             return None
