@@ -124,7 +124,7 @@ class NewtonCoordinator:
     tol: float = 1e-10  # max-abs KKT residual, unscaled: at least as strict as IPOPT at 1e-10
     max_iter: int = 80
     max_angle_step_rad: float = 0.5
-    yaw_regularisation: float = 0.3
+    yaw_regularisation: float = 0.1
     nonmonotone: int = 4
     min_step: float = 1e-6
     name: str = "newton"
@@ -231,6 +231,15 @@ class _Problem:
         U = np.zeros((self.steps, 4))
         U[:, 0] = self.p.hover_thrust_N
         return X, U
+
+    def hover_multipliers(self) -> np.ndarray:
+        """(N, 12) multipliers that make every stage condition exact at the straight-line
+        guess: at zero angles the thrust acts on vz alone, so cu u1 + (dt / m) mu_vz = 0 with
+        u1 = m g, and a constant mu_vz satisfies the costate coupling (mu_z = 0). Starting
+        from them instead of zeros saves about one Newton iteration."""
+        Lam = np.zeros((self.steps, NX))
+        Lam[:, 5] = -self.cu * self.p.m**2 * self.p.g / self.dt
+        return Lam
 
     def defects(self, X, U) -> np.ndarray:
         """(N, 12): f(p_k, u_k) - p_{k+1} (p_N = goal for the hard terminal)."""
@@ -517,7 +526,7 @@ def plan(
 
     if terminal == "hard":
         prob = _Problem(x0, xg, int(steps), float(dt), p)
-        out = _solve(prob, settings, *prob.straight_line())
+        out = _solve(prob, settings, *prob.straight_line(), prob.hover_multipliers())
     else:
         prob, out = _solve_minimax(x0, xg, int(steps), float(dt), p, w, settings)
     X, U, Lam, reason, hist, lams, (D, ru, rx) = out
@@ -561,7 +570,7 @@ def _solve(prob: _Problem, settings, X, U, Lam=None):
 
     Returns (X, U, Lam, reason, residual history, step history, (D, ru, rx)), the last being
     the KKT residual blocks at the returned point."""
-    if isinstance(settings, GradientCoordinator):
+    if isinstance(settings, GradientCoordinator):  # the paper's: its multipliers start at 0
         return _GradientSolver(prob).solve(X.copy(), U.copy(), settings)
     if Lam is None:
         Lam = np.zeros((prob.steps, NX))
