@@ -14,6 +14,9 @@ from collections.abc import Callable
 
 _BENCH_MODULES = (
     "uav.bench",  # planner
+    "common.bench_recording",  # recording
+    "gcu.bench",  # avoidance
+    "common.bench_runtime",  # runtime (Zenoh: replanning latency, lockstep wall time)
 )
 
 

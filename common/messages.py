@@ -1,0 +1,353 @@
+"""The messages between the UAV agents and the GCU supervisor, as plain frozen dataclasses.
+
+Both sides import this module. The in-process loop (`gcu.sim`) hands these objects from one
+side to the other; the Zenoh runtime encodes the same objects (`common.wire`), so the two give
+the same outcome. Fields are only str, int, float, bool, None, float64 numpy arrays (shape in
+each field's ``metadata["wire"]["shape"]``, None = any length), tuples of those, Literal
+strings, or another message dataclass. Every message validates itself on construction
+(`__post_init__`) and raises `MessageError` (a ValueError) naming the field and the value:
+a receiver builds the dataclass from what arrived and so decodes at the edge.
+
+Exchange (one UAV, lockstep, within one tick at sim time t)::
+
+    UAV --UavState-->      GCU    (every tick: full state, the approved plan it flies)
+    GCU --Verdict-->       UAV    (monitoring found a conflict ahead: intermediate goals/hold)
+    UAV --PlanProposal-->  GCU    (a plan from its current full state)
+    GCU --Verdict-->       UAV    approved | intermediate_goals | hold | continue
+    ...                           (bounded: the GCU ends every negotiation with approved
+                                   or continue within its attempt limits)
+    GCU --ObstacleStates--> all   (the world at t, for loggers and displays)
+
+Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array float64:
+
+- `Conflict`: sim_time_s, step, obstacle_id, clearance_m, uav_position_m (3,),
+  uav_velocity_mps (3,), obstacle_position_m (3,), obstacle_velocity_mps (3,).
+- `UavState`: uav_id, sim_time_s, state (12,) [layout of `common.model`], plan_id (the approved
+  plan being flown, -1: none), reached.
+- `PlanProposal`: uav_id, plan_id (per-UAV counter), sim_time_s (time of states[0]), dt_s,
+  purpose ("goal" | "hold"), target_m (3,) (the end of the last leg), intermediate_goals_m (K, 3),
+  leg_ends (K+1 ints: index in `states` where each leg ends), states (S+1, 12), controls (S, 4),
+  converged, feasible (every rotor speed real), max_residual (planner residual, max over legs),
+  solve_time_s (wall time of planning, informative only), residual_history (I+1,) and
+  lambda_history (I,) (the planner's, concatenated over the legs; entry 0 of the residual
+  history of every leg after the first dropped).
+- `Verdict`: uav_id, plan_id (the proposal answered, or the approved plan monitored),
+  sim_time_s, decision, intermediate_goals_m (K, 3) (for "intermediate_goals": plan through
+  these, then to the goal), hold_target_m (3,) or None (for "hold": plan to this point at
+  rest), safe (the approved plan passed every check), min_clearance_m (of the checked plan,
+  inf when nothing was checked), conflict (the first conflict found, or None), attempt,
+  reason (human-readable).
+- `ObstacleStates`: sim_time_s, ids (M str), shapes (M of "sphere" | "box"), positions_m (M, 3),
+  velocities_mps (M, 3), half_sizes_m (M, 3) (a sphere: its radius thrice), yaw_rad (M,).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+SCHEMA_VERSION = 1
+DECISIONS = ("approved", "intermediate_goals", "hold", "continue")
+PURPOSES = ("goal", "hold")
+
+
+class MessageError(ValueError):
+    """A message field with a wrong value: names the field and the value."""
+
+    def __init__(self, message: str, field_name: str, problem: str, value: Any = None):
+        self.field = f"{message}.{field_name}"
+        self.problem = problem
+        super().__init__(f"{self.field}: {problem} (got {_short(value)})")
+
+
+def _short(value: Any) -> str:
+    if isinstance(value, np.ndarray):
+        return f"array shape={value.shape} dtype={value.dtype}"
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _shape(*dims: int | None) -> dict[str, Any]:
+    return {"wire": {"shape": dims}}
+
+
+def _validate(msg: Any) -> None:
+    """Coerce array fields to float64 of their declared shape; check numbers and strings."""
+    name = type(msg).__name__
+    for f in fields(msg):
+        value = getattr(msg, f.name)
+        shape = f.metadata.get("wire", {}).get("shape")
+        if shape is not None:
+            if value is None and f.metadata.get("optional"):
+                continue
+            try:
+                arr = np.array(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise MessageError(name, f.name, "must be a float array", value) from None
+            ok = arr.ndim == len(shape) and all(
+                want is None or want == got for want, got in zip(shape, arr.shape, strict=False)
+            )
+            if not ok:
+                shown = tuple("N" if s is None else s for s in shape)
+                raise MessageError(name, f.name, f"must have shape {shown}", arr)
+            if f.metadata.get("finite", True) and not np.all(np.isfinite(arr)):
+                raise MessageError(name, f.name, "must be finite", arr)
+            arr.flags.writeable = False
+            object.__setattr__(msg, f.name, arr)
+
+
+def _check_str(msg: str, name: str, value: Any, allowed: tuple[str, ...] | None = None) -> None:
+    if not isinstance(value, str) or not value:
+        raise MessageError(msg, name, "must be a non-empty string", value)
+    if allowed is not None and value not in allowed:
+        raise MessageError(msg, name, f"must be one of {list(allowed)}", value)
+
+
+def _check_number(msg: str, name: str, value: Any, *, ge: float | None = None, finite=True):
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise MessageError(msg, name, "must be a number", value)
+    if math.isnan(value) or (finite and not math.isfinite(value)):
+        raise MessageError(msg, name, "must be finite" if finite else "must not be NaN", value)
+    if ge is not None and not value >= ge:
+        raise MessageError(msg, name, f"must be >= {ge}", value)
+
+
+def _check_int(msg: str, name: str, value: Any, *, ge: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < ge:
+        raise MessageError(msg, name, f"must be an integer >= {ge}", value)
+
+
+def _check_bool(msg: str, name: str, value: Any) -> None:
+    if not isinstance(value, bool | np.bool_):
+        raise MessageError(msg, name, "must be a bool", value)
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Conflict:
+    """The first moment a trajectory comes closer than the safety radius to something.
+
+    sim_time_s: time of closest approach within the first violating interval; step: index of
+    the trajectory segment (states[step] -> states[step + 1]); obstacle_id: an obstacle id,
+    ``uav:<id>`` for another UAV, or ``bounds:<face>`` for a world bound; clearance_m: the
+    minimum clearance there (negative: inside).
+    """
+
+    sim_time_s: float
+    step: int
+    obstacle_id: str
+    clearance_m: float
+    uav_position_m: np.ndarray = field(metadata=_shape(3))
+    uav_velocity_mps: np.ndarray = field(metadata=_shape(3))
+    obstacle_position_m: np.ndarray = field(metadata=_shape(3))
+    obstacle_velocity_mps: np.ndarray = field(metadata=_shape(3))
+
+    def __post_init__(self) -> None:
+        n = "Conflict"
+        _check_number(n, "sim_time_s", self.sim_time_s)
+        _check_int(n, "step", self.step, ge=0)
+        _check_str(n, "obstacle_id", self.obstacle_id)
+        _check_number(n, "clearance_m", self.clearance_m)
+        _validate(self)
+
+
+@dataclass(frozen=True)
+class UavState:
+    """UAV -> GCU every tick: its full state and the approved plan it flies (-1: none)."""
+
+    uav_id: str
+    sim_time_s: float
+    state: np.ndarray = field(metadata=_shape(12))
+    plan_id: int = -1
+    reached: bool = False
+
+    def __post_init__(self) -> None:
+        n = "UavState"
+        _check_str(n, "uav_id", self.uav_id)
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        _check_int(n, "plan_id", self.plan_id, ge=-1)
+        _check_bool(n, "reached", self.reached)
+        _validate(self)
+
+    @property
+    def position_m(self) -> np.ndarray:
+        return self.state[0:3]
+
+
+@dataclass(frozen=True)
+class PlanProposal:
+    """UAV -> GCU: a trajectory planned from the UAV's current full state.
+
+    states: (S+1, 12) at times sim_time_s + k dt_s; controls: (S, 4); the legs end at the
+    state indices `leg_ends` (the last one is S), at `intermediate_goals_m` (K, 3) in order
+    and finally at `target_m` (the goal, or the hold point of a "hold" proposal).
+    """
+
+    uav_id: str
+    plan_id: int
+    sim_time_s: float
+    dt_s: float
+    purpose: Literal["goal", "hold"]
+    target_m: np.ndarray = field(metadata=_shape(3))
+    intermediate_goals_m: np.ndarray = field(metadata=_shape(None, 3))
+    leg_ends: tuple[int, ...]
+    states: np.ndarray = field(metadata=_shape(None, 12))
+    controls: np.ndarray = field(metadata=_shape(None, 4))
+    converged: bool = True
+    feasible: bool = True
+    max_residual: float = 0.0
+    solve_time_s: float = 0.0
+    residual_history: np.ndarray = field(default_factory=lambda: np.zeros(0), metadata=_shape(None))
+    lambda_history: np.ndarray = field(default_factory=lambda: np.zeros(0), metadata=_shape(None))
+
+    def __post_init__(self) -> None:
+        n = "PlanProposal"
+        _check_str(n, "uav_id", self.uav_id)
+        _check_int(n, "plan_id", self.plan_id, ge=0)
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        _check_number(n, "dt_s", self.dt_s)
+        if not self.dt_s > 0:
+            raise MessageError(n, "dt_s", "must be > 0", self.dt_s)
+        _check_str(n, "purpose", self.purpose, PURPOSES)
+        _check_bool(n, "converged", self.converged)
+        _check_bool(n, "feasible", self.feasible)
+        _check_number(n, "max_residual", self.max_residual, ge=0, finite=False)
+        _check_number(n, "solve_time_s", self.solve_time_s, ge=0)
+        _validate(self)
+        steps = len(self.controls)
+        if steps < 1 or len(self.states) != steps + 1:
+            raise MessageError(
+                n, "states", f"must have len(controls) + 1 = {steps + 1} rows", self.states
+            )
+        ends = tuple(self.leg_ends)
+        if (
+            len(ends) != len(self.intermediate_goals_m) + 1
+            or any(isinstance(e, bool) or not isinstance(e, int | np.integer) for e in ends)
+            or any(b <= a for a, b in zip(ends, ends[1:], strict=False))
+            or ends[0] < 1
+            or ends[-1] != steps
+        ):
+            raise MessageError(
+                n, "leg_ends", f"must be K+1 increasing ints ending at {steps}", self.leg_ends
+            )
+        object.__setattr__(self, "leg_ends", tuple(int(e) for e in ends))
+
+    @property
+    def steps(self) -> int:
+        return len(self.controls)
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """(S+1,) simulated time of every state."""
+        return self.sim_time_s + self.dt_s * np.arange(self.steps + 1)
+
+    @property
+    def positions_m(self) -> np.ndarray:
+        """(S+1, 3) positions."""
+        return self.states[:, 0:3]
+
+    @property
+    def end_time_s(self) -> float:
+        return self.sim_time_s + self.dt_s * self.steps
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """GCU -> UAV: the answer to a proposal, or an intervention found by monitoring.
+
+    decision: "approved" (fly proposal `plan_id`), "intermediate_goals" (plan through
+    `intermediate_goals_m` then to the goal and propose), "hold" (plan to `hold_target_m` at
+    rest and propose), "continue" (keep flying the approved plan `plan_id`).
+    """
+
+    uav_id: str
+    plan_id: int
+    sim_time_s: float
+    decision: Literal["approved", "intermediate_goals", "hold", "continue"]
+    intermediate_goals_m: np.ndarray = field(
+        default_factory=lambda: np.zeros((0, 3)), metadata=_shape(None, 3)
+    )
+    hold_target_m: np.ndarray | None = field(default=None, metadata=_shape(3) | {"optional": True})
+    safe: bool = True
+    min_clearance_m: float = math.inf
+    conflict: Conflict | None = None
+    attempt: int = 0
+    reason: str = ""
+
+    def __post_init__(self) -> None:
+        n = "Verdict"
+        _check_str(n, "uav_id", self.uav_id)
+        _check_int(n, "plan_id", self.plan_id, ge=-1)
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        _check_str(n, "decision", self.decision, DECISIONS)
+        _check_bool(n, "safe", self.safe)
+        _check_number(n, "min_clearance_m", self.min_clearance_m, finite=False)
+        _check_int(n, "attempt", self.attempt, ge=0)
+        if not isinstance(self.reason, str):
+            raise MessageError(n, "reason", "must be a string", self.reason)
+        if self.conflict is not None and not isinstance(self.conflict, Conflict):
+            raise MessageError(n, "conflict", "must be a Conflict or None", self.conflict)
+        _validate(self)
+        if self.decision == "hold" and self.hold_target_m is None:
+            raise MessageError(n, "hold_target_m", "required for a hold", None)
+        if self.decision == "intermediate_goals" and len(self.intermediate_goals_m) == 0:
+            raise MessageError(
+                n,
+                "intermediate_goals_m",
+                "required for intermediate_goals",
+                self.intermediate_goals_m,
+            )
+
+
+@dataclass(frozen=True)
+class ObstacleStates:
+    """GCU -> all: every obstacle the GCU knows of at `sim_time_s`."""
+
+    sim_time_s: float
+    ids: tuple[str, ...]
+    shapes: tuple[str, ...]
+    positions_m: np.ndarray = field(metadata=_shape(None, 3))
+    velocities_mps: np.ndarray = field(metadata=_shape(None, 3))
+    half_sizes_m: np.ndarray = field(metadata=_shape(None, 3))
+    yaw_rad: np.ndarray = field(metadata=_shape(None))
+
+    def __post_init__(self) -> None:
+        n = "ObstacleStates"
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        for i, s in enumerate(self.ids):
+            _check_str(n, f"ids[{i}]", s)
+        for i, s in enumerate(self.shapes):
+            _check_str(n, f"shapes[{i}]", s, ("sphere", "box"))
+        object.__setattr__(self, "ids", tuple(self.ids))
+        object.__setattr__(self, "shapes", tuple(self.shapes))
+        _validate(self)
+        m = len(self.ids)
+        for name in ("shapes", "positions_m", "velocities_mps", "half_sizes_m", "yaw_rad"):
+            if len(getattr(self, name)) != m:
+                raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(self, name))
+
+
+MESSAGE_TYPES = (Conflict, UavState, PlanProposal, Verdict, ObstacleStates)
+
+
+def to_plain(value: Any) -> Any:
+    """A message (or anything holding messages) as JSON-ready data: arrays become lists,
+    a dataclass becomes ``{"type": name, **fields}``."""
+    if is_dataclass(value) and not isinstance(value, type):
+        out = {"type": type(value).__name__}
+        out.update({f.name: to_plain(getattr(value, f.name)) for f in fields(value)})
+        return out
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, dict):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [to_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return value

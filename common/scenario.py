@@ -1,0 +1,509 @@
+"""Scenarios: TOML files describing a world, its UAVs and its moving obstacles.
+
+One constructor reads a file, `Scenario.from_file(path)`; `Scenario.load(name_or_path)` also
+finds the scenarios shipped in ``scenarios/`` by name (`shipped()` lists them). The resolved
+scenario goes back to a plain dict with `Scenario.to_dict()` (the same layout as the TOML, every
+default filled in), and `Scenario.from_dict(data)` builds it again through the same validation,
+so a run records exactly what it ran and a process can be handed it over the wire:
+``Scenario.from_dict(s.to_dict()) == s``.
+
+Schema (SI units, the unit in every name; `[gcu]` and every key marked optional may be left out)::
+
+    [scenario]
+    name = "case2"              # [A-Za-z0-9_-]{1,64}
+    description = "..."         # optional
+    seed = 0                    # optional, int >= 0 (for anything random a run does)
+    steps = 10                  # N per (sub-)trajectory, int >= 4
+    dt_s = 1.0                  # planner step
+    params = "paper"            # a parameter set of common.model.PARAM_SETS
+    duration_s = 120            # bound on simulated time
+    safety_radius_m = 0.5       # required clearance: UAV centre to every obstacle surface
+
+    [world]
+    bounds_min_m = [0, 0, 0]    # the UAV centre keeps safety_radius_m inside these bounds
+    bounds_max_m = [30, 50, 60]
+
+    [gcu]                       # optional: the supervisor's settings (defaults shown)
+    enabled = true              # false: every plan is approved unchecked (a baseline)
+    margin_m = 0.5              # extra distance of intermediate goals beyond the safety radius
+    max_attempts = 8            # proposals reviewed per negotiation before falling back
+    max_hold_attempts = 4       # hold / retreat proposals reviewed before the best is taken
+    max_intermediate_goals = 3  # intermediate goals in one plan at most
+    hold_horizon_s = 10         # hover after a plan's end, checked too (default: steps x dt_s)
+    reaction_s = 5              # a conflict nearer than this in time is handled at once (hold)
+
+    [[uav]]                     # one or more
+    id = "uav1"                 # [A-Za-z0-9_-]{1,64}, unique
+    start_m = [5, 7, 2]         # at rest
+    goal_m = [10, 33, 45]       # to be reached at rest
+
+    [[obstacle]]                # zero or more
+    id = "ball1"                # unique
+    shape = "sphere"            # "sphere" with radius_m, or "box" with size_m and yaw_rad
+    radius_m = 1.5
+    # size_m = [sx, sy, sz]     # box: full edge lengths; yaw_rad (optional, 0): about z
+    position_m = [7, 15, 18]    # at t = 0 ...
+    velocity_mps = [0, 0.5, 0]  # ... moving at constant velocity (optional: static)
+    # waypoints = [[t_s, x, y, z], ...]  instead of position_m/velocity_mps: a piecewise-
+    #                           # linear path, held before the first and after the last point
+    # known_from_s = 0          # optional: the GCU learns of this obstacle at this time only
+    #                           # (a pop-up obstacle; it exists all along)
+
+Every problem raises `ScenarioError` naming the file, the key and what is wrong, e.g.
+``scenarios/case2.toml: obstacle[1] ("ball1").radius_m: must be > 0, got -1.0``.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+from common.model import PARAM_SETS
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+_NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+Vec3 = tuple[float, float, float]
+
+
+class ScenarioError(ValueError):
+    """A scenario that cannot be used: names the source, the key and the problem."""
+
+    def __init__(self, source: str, key: str, problem: str):
+        self.source = source
+        self.key = key
+        self.problem = problem
+        super().__init__(f"{source}: {key}: {problem}")
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class UavSpec:
+    """One UAV: `id`, `start_m` (at rest) and `goal_m` (to be reached at rest)."""
+
+    id: str
+    start_m: Vec3
+    goal_m: Vec3
+
+
+@dataclass(frozen=True)
+class ObstacleSpec:
+    """One obstacle: a sphere (`radius_m`) or a box (`size_m` edge lengths, `yaw_rad` about z).
+
+    Motion: `waypoints` ((t_s, x, y, z) tuples, piecewise linear, held outside their time span)
+    when given, otherwise `position_m` at t = 0 moving at constant `velocity_mps`.
+    `known_from_s`: the GCU knows of the obstacle from this time on (0: from the start).
+    """
+
+    id: str
+    shape: str
+    radius_m: float | None = None
+    size_m: Vec3 | None = None
+    yaw_rad: float = 0.0
+    position_m: Vec3 | None = None
+    velocity_mps: Vec3 = (0.0, 0.0, 0.0)
+    waypoints: tuple[tuple[float, float, float, float], ...] | None = None
+    known_from_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class GcuSpec:
+    """The supervisor's settings (see the module docstring for each key)."""
+
+    enabled: bool = True
+    margin_m: float = 0.5
+    max_attempts: int = 8
+    max_hold_attempts: int = 4
+    max_intermediate_goals: int = 3
+    hold_horizon_s: float = 10.0  # when left out of a file: steps x dt_s
+    reaction_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A fully resolved scenario (every default filled in). Build it with `from_file`,
+    `load` or `from_dict`; `to_dict` gives it back as plain data."""
+
+    name: str
+    steps: int
+    dt_s: float
+    params: str
+    duration_s: float
+    safety_radius_m: float
+    bounds_min_m: Vec3
+    bounds_max_m: Vec3
+    uavs: tuple[UavSpec, ...]
+    obstacles: tuple[ObstacleSpec, ...] = ()
+    gcu: GcuSpec = field(default_factory=GcuSpec)
+    seed: int = 0
+    description: str = ""
+    source: str = field(default="<dict>", compare=False)
+
+    # -- constructors ------------------------------------------------------------------------
+    @classmethod
+    def from_file(cls, path: str | Path) -> Scenario:
+        """Read and validate a TOML scenario file."""
+        path = Path(path)
+        source = str(path)
+        try:
+            with path.open("rb") as fh:
+                data = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ScenarioError(source, "file", "no such file") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ScenarioError(source, "toml", f"not valid TOML ({exc})") from None
+        return cls.from_dict(data, source=source)
+
+    @classmethod
+    def load(cls, name_or_path: str | Path) -> Scenario:
+        """A shipped scenario by name (``case2``) or a TOML file by path."""
+        text = str(name_or_path)
+        path = Path(text)
+        if path.suffix == ".toml" or path.exists() or "/" in text:
+            return cls.from_file(path)
+        if not _NAME_RE.fullmatch(text):
+            raise ScenarioError(text, "name", "not a scenario name or a .toml path")
+        candidate = SCENARIO_DIR / f"{text}.toml"
+        if not candidate.is_file():
+            known = ", ".join(shipped()) or "none"
+            raise ScenarioError(text, "name", f"no shipped scenario of that name (known: {known})")
+        return cls.from_file(candidate)
+
+    @classmethod
+    def from_dict(cls, data: Any, *, source: str = "<dict>") -> Scenario:
+        """Validate plain data in the TOML layout (what `to_dict` returns)."""
+        return _Reader(source).scenario(data)
+
+    # -- plain data --------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved scenario in the TOML layout: only str, int, float, bool, lists, dicts."""
+        head = {
+            "name": self.name,
+            "description": self.description,
+            "seed": self.seed,
+            "steps": self.steps,
+            "dt_s": self.dt_s,
+            "params": self.params,
+            "duration_s": self.duration_s,
+            "safety_radius_m": self.safety_radius_m,
+        }
+        gcu = {f.name: getattr(self.gcu, f.name) for f in fields(GcuSpec)}
+        out: dict[str, Any] = {
+            "scenario": head,
+            "world": {
+                "bounds_min_m": list(self.bounds_min_m),
+                "bounds_max_m": list(self.bounds_max_m),
+            },
+            "gcu": gcu,
+            "uav": [
+                {"id": u.id, "start_m": list(u.start_m), "goal_m": list(u.goal_m)}
+                for u in self.uavs
+            ],
+            "obstacle": [_obstacle_dict(o) for o in self.obstacles],
+        }
+        return out
+
+    # -- conveniences ------------------------------------------------------------------------
+    @property
+    def uav_ids(self) -> tuple[str, ...]:
+        return tuple(u.id for u in self.uavs)
+
+    def uav(self, uav_id: str) -> UavSpec:
+        for u in self.uavs:
+            if u.id == uav_id:
+                return u
+        raise KeyError(f"scenario {self.name!r} has no UAV {uav_id!r} (has {list(self.uav_ids)})")
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some top-level fields or `gcu` settings changed, validated again.
+
+        Keys of `GcuSpec` (``enabled=False``) go to `[gcu]`, others to `[scenario]`.
+        """
+        data = self.to_dict()
+        gcu_keys = {f.name for f in fields(GcuSpec)}
+        for key, value in changes.items():
+            section = "gcu" if key in gcu_keys else "scenario"
+            data[section][key] = value
+        return Scenario.from_dict(data, source=f"{self.source} (modified)")
+
+
+def shipped() -> list[str]:
+    """Names of the scenarios shipped in ``scenarios/``."""
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def _obstacle_dict(o: ObstacleSpec) -> dict[str, Any]:
+    d: dict[str, Any] = {"id": o.id, "shape": o.shape}
+    if o.shape == "sphere":
+        d["radius_m"] = o.radius_m
+    else:
+        d["size_m"] = list(o.size_m)
+        d["yaw_rad"] = o.yaw_rad
+    if o.waypoints is not None:
+        d["waypoints"] = [list(w) for w in o.waypoints]
+    else:
+        d["position_m"] = list(o.position_m)
+        d["velocity_mps"] = list(o.velocity_mps)
+    d["known_from_s"] = o.known_from_s
+    return d
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation: one reader, every error names source, key and problem.
+_SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle"}
+_SCENARIO_KEYS = {
+    "name", "description", "seed", "steps", "dt_s", "params", "duration_s", "safety_radius_m",
+}  # fmt: skip
+_WORLD_KEYS = {"bounds_min_m", "bounds_max_m"}
+_UAV_KEYS = {"id", "start_m", "goal_m"}
+_OBSTACLE_KEYS = {
+    "id", "shape", "radius_m", "size_m", "yaw_rad", "position_m", "velocity_mps", "waypoints",
+    "known_from_s",
+}  # fmt: skip
+
+
+def _item_key(section: str, index: int, item: Any) -> str:
+    """``obstacle[2] ("ball1")``: the index, and the id when it is a usable name."""
+    uid = item.get("id") if isinstance(item, dict) else None
+    if isinstance(uid, str) and _NAME_RE.fullmatch(uid):
+        return f'{section}[{index}] ("{uid}")'
+    return f"{section}[{index}]"
+
+
+class _Reader:
+    def __init__(self, source: str):
+        self.source = source
+
+    def fail(self, key: str, problem: str):
+        raise ScenarioError(self.source, key, problem)
+
+    # -- primitives --------------------------------------------------------------------------
+    def table(self, value: Any, key: str, allowed: set[str], required: set[str]) -> dict:
+        if not isinstance(value, dict):
+            self.fail(key, f"must be a table, got {type(value).__name__}")
+        for k in value:
+            if k not in allowed:
+                self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {sorted(allowed)})")
+        for k in sorted(required):
+            if k not in value:
+                self.fail(f"{key}.{k}" if key else k, "missing")
+        return value
+
+    def number(self, value: Any, key: str, *, gt=None, ge=None) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(key, f"must be a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(key, f"must be finite, got {value!r}")
+        if gt is not None and not value > gt:
+            self.fail(key, f"must be > {gt}, got {value!r}")
+        if ge is not None and not value >= ge:
+            self.fail(key, f"must be >= {ge}, got {value!r}")
+        return value
+
+    def integer(self, value: Any, key: str, *, ge: int) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(key, f"must be an integer, got {value!r}")
+        if value < ge:
+            self.fail(key, f"must be >= {ge}, got {value!r}")
+        return int(value)
+
+    def boolean(self, value: Any, key: str) -> bool:
+        if not isinstance(value, bool):
+            self.fail(key, f"must be true or false, got {value!r}")
+        return value
+
+    def string(self, value: Any, key: str) -> str:
+        if not isinstance(value, str):
+            self.fail(key, f"must be a string, got {value!r}")
+        return value
+
+    def name(self, value: Any, key: str) -> str:
+        value = self.string(value, key)
+        if not _NAME_RE.fullmatch(value):
+            self.fail(key, f"must match [A-Za-z0-9_-]{{1,64}}, got {value!r}")
+        return value
+
+    def vector(self, value: Any, key: str, n: int = 3, *, gt=None) -> tuple[float, ...]:
+        if not isinstance(value, list | tuple) or len(value) != n:
+            self.fail(key, f"must be a list of {n} numbers, got {value!r}")
+        return tuple(self.number(v, f"{key}[{i}]", gt=gt) for i, v in enumerate(value))
+
+    # -- sections ----------------------------------------------------------------------------
+    def scenario(self, data: Any) -> Scenario:
+        top = self.table(data, "", _SECTIONS, {"scenario", "world", "uav"})
+        head = self.table(
+            top["scenario"],
+            "scenario",
+            _SCENARIO_KEYS,
+            {"name", "steps", "dt_s", "params", "duration_s", "safety_radius_m"},
+        )
+        name = self.name(head["name"], "scenario.name")
+        description = self.string(head.get("description", ""), "scenario.description")
+        seed = self.integer(head.get("seed", 0), "scenario.seed", ge=0)
+        steps = self.integer(head["steps"], "scenario.steps", ge=4)
+        dt_s = self.number(head["dt_s"], "scenario.dt_s", gt=0)
+        params = self.string(head["params"], "scenario.params")
+        if params not in PARAM_SETS:
+            self.fail(
+                "scenario.params", f"unknown parameter set {params!r} (known: {sorted(PARAM_SETS)})"
+            )
+        duration_s = self.number(head["duration_s"], "scenario.duration_s", gt=0)
+        safety = self.number(head["safety_radius_m"], "scenario.safety_radius_m", gt=0)
+
+        world = self.table(top["world"], "world", _WORLD_KEYS, _WORLD_KEYS)
+        lo = self.vector(world["bounds_min_m"], "world.bounds_min_m")
+        hi = self.vector(world["bounds_max_m"], "world.bounds_max_m")
+        for i, axis in enumerate("xyz"):
+            if not hi[i] - lo[i] > 2 * safety:
+                self.fail(
+                    "world.bounds_max_m",
+                    f"{axis}: the world must be wider than 2 x safety_radius_m "
+                    f"({lo[i]} .. {hi[i]})",
+                )
+
+        gcu = self.gcu(top.get("gcu", {}), steps, dt_s)
+        uavs = self.uavs(top["uav"], lo, hi, safety)
+        obstacles = self.obstacles(top.get("obstacle", []), {u.id for u in uavs})
+        return Scenario(
+            name=name,
+            description=description,
+            seed=seed,
+            steps=steps,
+            dt_s=dt_s,
+            params=params,
+            duration_s=duration_s,
+            safety_radius_m=safety,
+            bounds_min_m=lo,
+            bounds_max_m=hi,
+            uavs=uavs,
+            obstacles=obstacles,
+            gcu=gcu,
+            source=self.source,
+        )
+
+    def gcu(self, value: Any, steps: int, dt_s: float) -> GcuSpec:
+        allowed = {f.name for f in fields(GcuSpec)}
+        t = self.table(value, "gcu", allowed, set())
+        d = GcuSpec()
+        horizon = t.get("hold_horizon_s")
+        return GcuSpec(
+            enabled=self.boolean(t.get("enabled", d.enabled), "gcu.enabled"),
+            margin_m=self.number(t.get("margin_m", d.margin_m), "gcu.margin_m", ge=0),
+            max_attempts=self.integer(
+                t.get("max_attempts", d.max_attempts), "gcu.max_attempts", ge=1
+            ),
+            max_hold_attempts=self.integer(
+                t.get("max_hold_attempts", d.max_hold_attempts), "gcu.max_hold_attempts", ge=1
+            ),
+            max_intermediate_goals=self.integer(
+                t.get("max_intermediate_goals", d.max_intermediate_goals),
+                "gcu.max_intermediate_goals",
+                ge=1,
+            ),
+            hold_horizon_s=(
+                steps * dt_s
+                if horizon is None
+                else self.number(horizon, "gcu.hold_horizon_s", ge=0)
+            ),
+            reaction_s=self.number(t.get("reaction_s", d.reaction_s), "gcu.reaction_s", ge=0),
+        )
+
+    def uavs(self, value: Any, lo, hi, safety: float) -> tuple[UavSpec, ...]:
+        if not isinstance(value, list) or not value:
+            self.fail("uav", "must be a non-empty array of tables ([[uav]])")
+        out, seen = [], set()
+        for i, item in enumerate(value):
+            key = _item_key("uav", i, item)
+            t = self.table(item, key, _UAV_KEYS, _UAV_KEYS)
+            uid = self.name(t["id"], f"uav[{i}].id")
+            if uid in seen:
+                self.fail(f"{key}.id", f"duplicate id {uid!r}")
+            seen.add(uid)
+            start = self.vector(t["start_m"], f"{key}.start_m")
+            goal = self.vector(t["goal_m"], f"{key}.goal_m")
+            for what, p in (("start_m", start), ("goal_m", goal)):
+                for j, axis in enumerate("xyz"):
+                    if not (lo[j] + safety <= p[j] <= hi[j] - safety):
+                        self.fail(
+                            f"{key}.{what}",
+                            f"{axis} = {p[j]} is not within the world bounds less "
+                            f"safety_radius_m ({lo[j] + safety} .. {hi[j] - safety})",
+                        )
+            out.append(UavSpec(uid, start, goal))
+        return tuple(out)
+
+    def obstacles(self, value: Any, uav_ids: set[str]) -> tuple[ObstacleSpec, ...]:
+        if not isinstance(value, list):
+            self.fail("obstacle", "must be an array of tables ([[obstacle]])")
+        out, seen = [], set()
+        for i, item in enumerate(value):
+            key = _item_key("obstacle", i, item)
+            t = self.table(item, key, _OBSTACLE_KEYS, {"id", "shape"})
+            oid = self.name(t["id"], f"obstacle[{i}].id")
+            if oid in seen or oid in uav_ids:
+                self.fail(f"{key}.id", f"duplicate id {oid!r}")
+            seen.add(oid)
+            out.append(self.obstacle(t, key, oid))
+        return tuple(out)
+
+    def obstacle(self, t: dict, key: str, oid: str) -> ObstacleSpec:
+        shape = self.string(t["shape"], f"{key}.shape")
+        radius = size = None
+        yaw = 0.0
+        if shape == "sphere":
+            for bad in ("size_m", "yaw_rad"):
+                if bad in t:
+                    self.fail(f"{key}.{bad}", 'only for shape = "box"')
+            if "radius_m" not in t:
+                self.fail(f"{key}.radius_m", "missing (a sphere needs radius_m)")
+            radius = self.number(t["radius_m"], f"{key}.radius_m", gt=0)
+        elif shape == "box":
+            if "radius_m" in t:
+                self.fail(f"{key}.radius_m", 'only for shape = "sphere"')
+            if "size_m" not in t:
+                self.fail(f"{key}.size_m", "missing (a box needs size_m = [sx, sy, sz])")
+            size = self.vector(t["size_m"], f"{key}.size_m", gt=0)
+            yaw = self.number(t.get("yaw_rad", 0.0), f"{key}.yaw_rad")
+        else:
+            self.fail(f"{key}.shape", f'must be "sphere" or "box", got {shape!r}')
+
+        position = waypoints = None
+        velocity = (0.0, 0.0, 0.0)
+        if "waypoints" in t:
+            for bad in ("position_m", "velocity_mps"):
+                if bad in t:
+                    self.fail(f"{key}.{bad}", "give either waypoints or position_m/velocity_mps")
+            waypoints = self.waypoints(t["waypoints"], f"{key}.waypoints")
+        else:
+            if "position_m" not in t:
+                self.fail(f"{key}.position_m", "missing (or give waypoints)")
+            position = self.vector(t["position_m"], f"{key}.position_m")
+            velocity = self.vector(t.get("velocity_mps", [0.0, 0.0, 0.0]), f"{key}.velocity_mps")
+        known = self.number(t.get("known_from_s", 0.0), f"{key}.known_from_s", ge=0)
+        return ObstacleSpec(
+            id=oid,
+            shape=shape,
+            radius_m=radius,
+            size_m=size,
+            yaw_rad=yaw,
+            position_m=position,
+            velocity_mps=velocity,
+            waypoints=waypoints,
+            known_from_s=known,
+        )
+
+    def waypoints(self, value: Any, key: str):
+        if not isinstance(value, list) or not value:
+            self.fail(key, "must be a non-empty list of [t_s, x, y, z]")
+        rows = tuple(self.vector(w, f"{key}[{i}]", 4) for i, w in enumerate(value))
+        for i in range(1, len(rows)):
+            if not rows[i][0] > rows[i - 1][0]:
+                self.fail(
+                    f"{key}[{i}][0]",
+                    f"times must increase strictly, got {rows[i][0]} after {rows[i - 1][0]}",
+                )
+        return rows

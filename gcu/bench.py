@@ -1,0 +1,243 @@
+"""`dcuav bench avoidance`: random scenes of moving obstacles, flown with the GCU on and off.
+
+Each scene (seeded, reproducible: scene i of seed S is `random_scene(S, i)`) is one UAV from a
+random start to a random goal 15..35 m away in a 40 x 40 x 25 m room, with spheres and yawed
+boxes (0.5..4 m) moving at constant velocity at 0.2..0.8 x the UAV's mean speed on the straight
+flight (so the UAV can outrun them) in random directions: 2..5 placed to cross the UAV's
+straight plan at a random time (so without the GCU nearly every flight collides), and 2..6 more
+as background traffic anywhere in the room (they get in the way of detours). Starts and goals
+keep 2 x the safety radius from every obstacle at all times (otherwise no goal could be
+reached safely).
+
+Reported: goal-reached rate, collision rate (flights with clearance below the safety radius
+anywhere), the distribution of each flight's minimum clearance, interventions (conflicts the
+GCU found) and replans per flight, simulated flight time, and the planner's wall time per plan
+and per flight. Targets (issue 3): no flight below the safety radius; >= 99 % goals reached.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common.scenario import Scenario
+from gcu.response import ResponseModel
+from gcu.sim import run_scenario
+from gcu.world import Motion, Obstacle, World
+
+ROOM_M = (40.0, 40.0, 25.0)
+SAFETY_M = 0.5
+STEPS, DT_S = 10, 1.0
+DURATION_S = 120.0
+
+
+def random_scene(seed: int, index: int) -> Scenario:
+    """Scene `index` of the benchmark with `seed` (independent of every other scene)."""
+    rng = np.random.default_rng([seed, index])
+    room = np.array(ROOM_M)
+    inset = 3.0
+    for _ in range(100):
+        start = rng.uniform(inset, room - inset)
+        goal = rng.uniform(inset, room - inset)
+        if 15.0 <= np.linalg.norm(goal - start) <= 35.0:
+            break
+    nominal = ResponseModel(STEPS, DT_S).leg(np.r_[start, np.zeros(9)], goal)[:, 0:3]
+    cruise = np.linalg.norm(goal - start) / (STEPS * DT_S)
+    bounds = World((), [0, 0, 0], room)
+    obstacles = []
+    n_path, n_background = int(rng.integers(2, 6)), int(rng.integers(2, 7))
+    for j in range(n_path + n_background):
+        for _ in range(20):
+            if j < n_path:
+                spec = _random_obstacle(rng, f"obs{j}", nominal, cruise)
+            else:  # background traffic: anywhere in the room, any time
+                anywhere = rng.uniform(0.0, room, size=(2, 3))
+                spec = _random_obstacle(
+                    rng, f"bg{j - n_path}", anywhere, cruise, t_range=(0.0, 1.0)
+                )
+            ob = _as_obstacle(spec)
+            if _keeps_clear(bounds.with_obstacles([ob]), start, goal):
+                obstacles.append(spec)
+                break
+    data = {
+        "scenario": {
+            "name": f"bench-{seed}-{index}",
+            "description": "random avoidance scene (gcu.bench.random_scene)",
+            "seed": int(seed),
+            "steps": STEPS,
+            "dt_s": DT_S,
+            "params": "paper",
+            "duration_s": DURATION_S,
+            "safety_radius_m": SAFETY_M,
+        },
+        "world": {"bounds_min_m": [0.0, 0.0, 0.0], "bounds_max_m": list(ROOM_M)},
+        "uav": [{"id": "uav1", "start_m": start.tolist(), "goal_m": goal.tolist()}],
+        "obstacle": obstacles,
+    }
+    return Scenario.from_dict(data, source=f"gcu.bench.random_scene({seed}, {index})")
+
+
+def _random_obstacle(rng, oid: str, nominal: np.ndarray, cruise: float, t_range=None) -> dict:
+    """An obstacle crossing the path `nominal` ((K, 3) at t = 0, dt, ...) within t_range."""
+    lo, hi = t_range if t_range is not None else (2.0, STEPS * DT_S - 1.0)
+    t_cross = rng.uniform(lo, hi)
+    k = int(t_cross // DT_S)
+    frac = t_cross / DT_S - k
+    at = nominal[k] + frac * (nominal[k + 1] - nominal[k])
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    speed = rng.uniform(0.2, 0.8) * cruise
+    velocity = speed * direction
+    if rng.random() < 0.5:
+        size = {"radius_m": float(rng.uniform(0.5, 2.0))}
+        shape, extent = "sphere", size["radius_m"]
+    else:
+        dims = rng.uniform(0.5, 4.0, size=3)
+        size = {"size_m": dims.tolist(), "yaw_rad": float(rng.uniform(-np.pi, np.pi))}
+        shape, extent = "box", float(dims.min()) / 2
+    centre = at + rng.uniform(-0.5, 0.5, size=3) * extent
+    return {
+        "id": oid,
+        "shape": shape,
+        **size,
+        "position_m": (centre - velocity * t_cross).tolist(),
+        "velocity_mps": velocity.tolist(),
+    }
+
+
+def _as_obstacle(spec: dict) -> Obstacle:
+    motion = Motion.constant_velocity(spec["position_m"], spec["velocity_mps"])
+    if spec["shape"] == "sphere":
+        return Obstacle.sphere(spec["id"], spec["radius_m"], motion)
+    return Obstacle.box(spec["id"], spec["size_m"], motion, yaw_rad=spec["yaw_rad"])
+
+
+def _keeps_clear(world: World, start: np.ndarray, goal: np.ndarray) -> bool:
+    """Start and goal stay >= 2 x the safety radius from the obstacle over the whole run."""
+    for p in (start, goal):
+        check = world.check([0.0, DURATION_S], [p, p], 2 * SAFETY_M)
+        obstacle_clear = check.step_clearance_m[:, : len(world.obstacles)]
+        if obstacle_clear.size and obstacle_clear.min() < 2 * SAFETY_M:
+            return False
+    return True
+
+
+def _pct(values, q) -> float:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
+
+
+def run_avoidance(count: int, seed: int, *, progress=None) -> dict:
+    """Fly `count` random scenes with the GCU on and off; the figures as a dict."""
+    out = {"count": count, "seed": seed, "safety_radius_m": SAFETY_M, "params": "paper"}
+    for mode, enabled in (("gcu_on", True), ("gcu_off", False)):
+        flights = []
+        wall0 = time.perf_counter()
+        for i in range(count):
+            scene = random_scene(seed, i)
+            res = run_scenario(scene, gcu_enabled=enabled)
+            u = res.summary["uavs"]["uav1"]
+            flights.append(
+                {
+                    "index": i,
+                    "reached": u["reached"],
+                    "min_clearance_m": u["min_clearance_m"],
+                    "collided": u["min_clearance_m"] < SAFETY_M,
+                    "interventions": res.interventions["uav1"],
+                    "replans": u["replans"],
+                    "sim_time_s": res.summary["sim_time_s"],
+                    "plan_times_s": res.solve_times_s["uav1"],
+                    "obstacles": len(scene.obstacles),
+                }
+            )
+            if progress is not None and (i + 1) % 20 == 0:
+                progress(f"  {mode}: {i + 1}/{count} scenes")
+        wall = time.perf_counter() - wall0
+        plan_times = [t for f in flights for t in f["plan_times_s"]]
+        clear = [f["min_clearance_m"] for f in flights]
+        out[mode] = {
+            "reached_rate": sum(f["reached"] for f in flights) / count,
+            "collision_rate": sum(f["collided"] for f in flights) / count,
+            "min_clearance_m": {
+                "min": min(clear),
+                "p1": _pct(clear, 1),
+                "p5": _pct(clear, 5),
+                "median": _pct(clear, 50),
+            },
+            "interventions_per_flight": statistics.fmean(f["interventions"] for f in flights),
+            "flights_with_intervention": sum(f["interventions"] > 0 for f in flights),
+            "replans_per_flight": statistics.fmean(f["replans"] for f in flights),
+            "sim_time_s_median": _pct([f["sim_time_s"] for f in flights], 50),
+            "plans": len(plan_times),
+            "plan_time_s_median": _pct(plan_times, 50),
+            "plan_time_s_p95": _pct(plan_times, 95),
+            "planning_s_per_flight_median": _pct([sum(f["plan_times_s"]) for f in flights], 50),
+            "wall_time_s": wall,
+            "failures": [
+                {k: f[k] for k in ("index", "reached", "min_clearance_m")}
+                for f in flights
+                if f["collided"] or not f["reached"]
+            ],
+        }
+    return out
+
+
+def report(fig: dict) -> list[str]:
+    lines = [
+        f"avoidance benchmark: {fig['count']} random scenes, seed {fig['seed']}, "
+        f"safety radius {fig['safety_radius_m']} m, params {fig['params']!r}"
+    ]
+    for mode in ("gcu_on", "gcu_off"):
+        m = fig[mode]
+        c = m["min_clearance_m"]
+        lines += [
+            f"{'GCU on ' if mode == 'gcu_on' else 'GCU off'}: "
+            f"reached {100 * m['reached_rate']:.1f} %, "
+            f"collisions {100 * m['collision_rate']:.1f} % of flights",
+            f"  min clearance per flight: min {c['min']:.2f} m, p1 {c['p1']:.2f}, "
+            f"p5 {c['p5']:.2f}, median {c['median']:.2f} m",
+            f"  interventions {m['interventions_per_flight']:.2f} per flight "
+            f"({m['flights_with_intervention']} flights), "
+            f"replans {m['replans_per_flight']:.2f} per flight, "
+            f"flight time median {m['sim_time_s_median']:.0f} s",
+            f"  planning: {m['plans']} plans, {1e3 * m['plan_time_s_median']:.1f} ms median, "
+            f"{1e3 * m['plan_time_s_p95']:.1f} ms p95, "
+            f"{m['planning_s_per_flight_median']:.2f} s per flight (median); "
+            f"wall {m['wall_time_s']:.1f} s",
+        ]
+        if m["failures"] and mode == "gcu_on":
+            lines.append(f"  failed scenes (index): {[f['index'] for f in m['failures']]}")
+    return lines
+
+
+def _cmd_avoidance(args) -> int:
+    from common.cli import CliError
+
+    if args.count < 1:
+        raise CliError(f"--count must be >= 1, got {args.count}")
+    if args.seed < 0:
+        raise CliError(f"--seed must be >= 0, got {args.seed}")
+    fig = run_avoidance(args.count, args.seed, progress=print)
+    print("\n".join(report(fig)))
+    if args.out:
+        path = Path(args.out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(fig, indent=1) + "\n")
+        print(f"figures written to {path}")
+    on = fig["gcu_on"]
+    return 0 if on["collision_rate"] == 0 and on["reached_rate"] >= 0.99 else 1
+
+
+def register_bench(sub) -> None:
+    p = sub.add_parser(
+        "avoidance",
+        help="random moving-obstacle scenes flown with the GCU on and off",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("--count", type=int, default=200, help="number of scenes (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
+    p.add_argument("--out", help="also write the figures as JSON to this file")
+    p.set_defaults(func=_cmd_avoidance)

@@ -1,0 +1,829 @@
+"""The GCU's supervision logic, pure (no I/O, no clock, no randomness): it checks every plan a
+UAV proposes, chooses intermediate goals, falls back to a checked hold, and monitors the rest
+of every approved flight as time advances (SPEC section 4).
+
+It talks only in the messages of `common.messages`:
+
+- `on_state(UavState)`: a UAV's full state at a tick (also recorded for the summary);
+- `monitor(t_s) -> [Verdict]`: re-check every approved flight from now on against what the
+  GCU knows now; a new conflict starts a negotiation (an "intermediate_goals" or "hold"
+  verdict the UAV answers with a `PlanProposal`);
+- `review(PlanProposal) -> Verdict`: approve it, or ask for another plan;
+- `done(t_s)`, `summary()`: the end of the run and its summary (the contract of issue 3).
+
+What a check covers. A proposal is checked from its first state to its last, then hovering at
+its end for `hold_horizon_s` (a UAV at rest cannot dodge at once), against the obstacles the
+GCU knows at that time, the world bounds, and every other UAV's approved plan (a sphere of
+radius safety_radius_m moving along it, hovering at its end forever; so centres stay 2 x
+safety_radius_m apart). Safe means clearance >= safety_radius_m (+ `CHECK_EPS_M`) everywhere,
+computed exactly in continuous time (`gcu.world`).
+
+The intermediate-goal rule (the paper leaves it open: "chosen based on the orientation, speed
+and size of the obstacle"; picture: docs/intermediate-goals.svg). From the first conflict, at
+time t_c, with the UAV at p moving along d (unit velocity) and the obstacle's centre c moving
+at v:
+
+1. Escape plane: the plane through c perpendicular to d. Its first axis e1 is
+   - speed: if the obstacle crosses the path (|v_perp| >= `MIN_CROSSING_SPEED_MPS`,
+     v_perp = v - (v.d) d), e1 = -v_perp/|v_perp|: pass *behind* it, where it has already been;
+   - else, if the UAV passes off-centre, e1 = the direction from c to p in the plane: keep to
+     the side the UAV is already on (the smallest deviation);
+   - else (head-on through a static obstacle), orientation: e1 = the plane direction along
+     which the obstacle is thinnest (smallest support), e.g. around a wall's short edge.
+2. Directions e = cos(a) e1 + sin(a) e2 (e2 = d x e1), a = 0, +-45, +-90, +-135, 180 degrees,
+   in that order of preference, and two "yield" directions along -d (stop short, let it pass).
+3. Size and orientation: g = c + r e with r = h(e) + s + m, h(e) the obstacle's extent along e
+   (R for a sphere; sum_i h_i |e . a_i| for a box of half sizes h_i and yawed axes a_i),
+   s = safety_radius_m, m = margin_m + |v| dt (speed: what the obstacle covers in one step);
+   then the same directions at 2 r. Goals are kept inside the bounds (less s + margin_m).
+   A world bound in conflict gives goals pushed inwards; another UAV is a sphere of radius s.
+4. Ranking: every candidate route (current state -> the intermediate goals so far with g
+   inserted in the leg of the conflict -> goal) is predicted with `ResponseModel` (the
+   linear-quadratic model of the planner) and checked exactly; a route still in conflict
+   later than before gets a further goal from its new conflict (up to
+   `max_intermediate_goals`). Routes predicted safe come first (fewest goals, then the rule's
+   order), then the others by how late their first conflict is.
+5. Bounded attempts: the UAV plans the routes in that order, each checked exactly, at most
+   `max_attempts`; the first safe one is approved.
+
+Fallback. When no route is safe: if the flight already approved stays safe for more than
+`reaction_s` (or the UAV hovers safely), the verdict is "continue" and it is tried again at the
+next tick. Otherwise hold: the UAV plans to a hold point (stop where it is, stop further on,
+retreat away from the obstacle or to its last rest point, ranked by the same prediction), each
+checked, at most `max_hold_attempts`; the first safe one is approved, and if none is, the one
+whose first conflict is latest (then with the largest clearance) is approved with safe=false.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from common.messages import Conflict, PlanProposal, UavState, Verdict
+from common.scenario import Scenario
+from gcu.response import ResponseModel
+from gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
+
+CHECK_EPS_M = 1e-9  # approvals demand clearance >= safety radius + this (float round-off)
+MIN_CROSSING_SPEED_MPS = 0.2  # below this an obstacle counts as not crossing the path
+GOAL_TOLERANCE_M = 0.1  # a UAV within this of its goal (at rest) has reached it
+REST_SPEED_MPS = 1e-6
+_FAN_DEG = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+_BEAM = 3  # routes carried to the next depth of the intermediate-goal search
+_UNSAFE_TRIES = 2  # routes predicted unsafe that are still tried (the furthest-reaching)
+
+
+@dataclass(frozen=True)
+class SupervisorSettings:
+    """What the supervisor needs from a scenario (see `common.scenario` for each key)."""
+
+    enabled: bool
+    safety_radius_m: float
+    margin_m: float
+    max_attempts: int
+    max_hold_attempts: int
+    max_intermediate_goals: int
+    hold_horizon_s: float
+    reaction_s: float
+    steps: int
+    dt_s: float
+    params: str
+    duration_s: float
+
+    @classmethod
+    def from_scenario(cls, sc: Scenario, *, enabled: bool | None = None) -> SupervisorSettings:
+        g = sc.gcu
+        return cls(
+            enabled=g.enabled if enabled is None else bool(enabled),
+            safety_radius_m=sc.safety_radius_m,
+            margin_m=g.margin_m,
+            max_attempts=g.max_attempts,
+            max_hold_attempts=g.max_hold_attempts,
+            max_intermediate_goals=g.max_intermediate_goals,
+            hold_horizon_s=g.hold_horizon_s,
+            reaction_s=g.reaction_s,
+            steps=sc.steps,
+            dt_s=sc.dt_s,
+            params=sc.params,
+            duration_s=sc.duration_s,
+        )
+
+    @property
+    def required_m(self) -> float:
+        return self.safety_radius_m + CHECK_EPS_M
+
+
+# ---------------------------------------------------------------------------------------------
+# The rule (pure functions, tested on their own).
+@dataclass(frozen=True)
+class Candidate:
+    """A candidate intermediate goal: where, why (`label`) and its place in the rule's order."""
+
+    point_m: np.ndarray
+    label: str
+    rank: int
+
+
+def _unit(v: np.ndarray) -> tuple[np.ndarray, float]:
+    n = float(np.linalg.norm(v))
+    return (v / n if n > 1e-12 else np.zeros(3)), n
+
+
+def _perpendicular(d: np.ndarray) -> np.ndarray:
+    """A unit vector perpendicular to unit d (world up projected, else x)."""
+    for ref in (np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])):
+        e, n = _unit(ref - (ref @ d) * d)
+        if n > 1e-6:
+            return e
+    return np.array([0.0, 1.0, 0.0])
+
+
+def candidate_goals(
+    conflict: Conflict,
+    obstacle: Obstacle | None,
+    *,
+    safety_radius_m: float,
+    margin_m: float,
+    dt_s: float,
+    bounds_min_m: np.ndarray,
+    bounds_max_m: np.ndarray,
+    fallback_direction: np.ndarray | None = None,
+) -> list[Candidate]:
+    """Intermediate goals for one conflict, in the rule's order of preference (module doc).
+
+    obstacle: the obstacle in conflict (None for a world bound).
+    """
+    p = np.asarray(conflict.uav_position_m, float)
+    c = np.asarray(conflict.obstacle_position_m, float)
+    v = np.asarray(conflict.obstacle_velocity_mps, float)
+    s, lo, hi = safety_radius_m, np.asarray(bounds_min_m, float), np.asarray(bounds_max_m, float)
+    inset = s + margin_m
+    out: list[Candidate] = []
+
+    def add(point: np.ndarray, label: str) -> None:
+        point = np.clip(point, lo + inset, hi - inset)
+        out.append(Candidate(point, label, len(out)))
+
+    if obstacle is None:  # a world bound: push the conflict point inwards
+        face = BOUND_FACES.index(conflict.obstacle_id)
+        axis, sign = face % 3, (1.0 if face < 3 else -1.0)
+        for k in (1.0, 2.0):
+            g = p.copy()
+            wall = (lo if face < 3 else hi)[axis]
+            g[axis] = wall + sign * k * inset
+            add(g, f"inside {conflict.obstacle_id}")
+        return out
+
+    d, dn = _unit(np.asarray(conflict.uav_velocity_mps, float))
+    if dn < 1e-6:
+        d, dn = (
+            _unit(np.asarray(fallback_direction, float))
+            if fallback_direction is not None
+            else (d, 0)
+        )
+    if dn < 1e-6:
+        d, dn = _unit(p - c)
+    if dn < 1e-6:
+        d = np.array([1.0, 0.0, 0.0])
+    v_perp = v - (v @ d) * d
+    rel = p - c
+    rel_perp = rel - (rel @ d) * d
+    e1, vn = _unit(-v_perp)
+    why = "behind"
+    if vn < MIN_CROSSING_SPEED_MPS:
+        e1, rn = _unit(rel_perp)
+        why = "own side"
+        if rn < 1e-6:
+            base = _perpendicular(d)
+            base2 = np.cross(d, base)
+            angles = np.deg2rad(np.arange(0.0, 180.0, 22.5))
+            dirs = np.cos(angles)[:, None] * base + np.sin(angles)[:, None] * base2
+            e1 = dirs[int(np.argmin(obstacle.support_m(dirs)))]
+            why = "narrow side"
+    e2 = np.cross(d, e1)
+    m = margin_m + float(np.linalg.norm(v)) * dt_s
+    fan = np.deg2rad(np.array(_FAN_DEG))
+    dirs = np.cos(fan)[:, None] * e1 + np.sin(fan)[:, None] * e2
+    reach = obstacle.support_m(dirs) + s
+    for scale in (1.0, 2.0):
+        for j, (e, r) in enumerate(zip(dirs, reach, strict=True)):
+            add(c + (scale * r + m) * e, f"{why} {_FAN_DEG[j]:+.0f} deg x{scale:.0f}")
+        r_back = float(obstacle.support_m(-d)) + s
+        add(c - (scale * r_back + m) * d, f"yield x{scale:.0f}")
+    return out
+
+
+def hold_targets(
+    state: np.ndarray,
+    conflict: Conflict | None,
+    obstacle: Obstacle | None,
+    last_rest_m: np.ndarray,
+    *,
+    safety_radius_m: float,
+    margin_m: float,
+    steps: int,
+    dt_s: float,
+    bounds_min_m: np.ndarray,
+    bounds_max_m: np.ndarray,
+) -> list[Candidate]:
+    """Hold points for a UAV in `state`: stop here, stop further on, retreat (away from the
+    obstacle in conflict, up, down) or back to its last rest point."""
+    p, v = np.asarray(state[0:3], float), np.asarray(state[3:6], float)
+    inset = safety_radius_m + margin_m
+    lo, hi = np.asarray(bounds_min_m, float) + inset, np.asarray(bounds_max_m, float) - inset
+    horizon = steps * dt_s
+    out: list[Candidate] = []
+
+    def add(point, label):
+        out.append(Candidate(np.clip(point, lo, hi), label, len(out)))
+
+    add(p, "hold here")
+    if np.linalg.norm(v) > REST_SPEED_MPS:
+        add(p + 0.3 * horizon * v, "stop ahead")
+    if conflict is not None:
+        c = np.asarray(conflict.obstacle_position_m, float)
+        away, n = _unit(p - c)
+        if n < 1e-6:
+            away = _perpendicular(_unit(v)[0] if np.linalg.norm(v) > 0 else np.array([1.0, 0, 0]))
+        reach = (float(obstacle.support_m(away)) if obstacle is not None else 0.0) + inset
+        vo = float(np.linalg.norm(conflict.obstacle_velocity_mps))
+        for k in (1.0, 2.0):
+            add(p + away * (k * reach + vo * dt_s), f"retreat x{k:.0f}")
+    add(np.asarray(last_rest_m, float), "back to last rest point")
+    up = np.array([0.0, 0.0, 1.0])
+    add(p + up * 2 * inset, "up")
+    add(p - up * 2 * inset, "down")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class _Route:
+    """A candidate route: intermediate goals (K, 3), its rule ranks, predicted outcome."""
+
+    goals: np.ndarray
+    ranks: tuple[int, ...]
+    labels: tuple[str, ...]
+    first_conflict_s: float = math.inf
+    min_clearance_m: float = math.inf
+    tier: int = 2  # 0: predicted safe with margin, 1: without margin, 2: predicted unsafe
+
+
+@dataclass
+class _Negotiation:
+    """One UAV's negotiation at one tick."""
+
+    t_s: float
+    mode: str  # "goal" | "hold"
+    base_goals: np.ndarray  # the intermediate goals of the route the conflict was found on
+    base_conflict_s: float
+    queue: list = field(default_factory=list)  # _Route (goal mode) or Candidate (hold mode)
+    tried: set = field(default_factory=set)
+    attempts: int = 0
+    hold_attempts: int = 0
+    holds: list = field(default_factory=list)  # (first_conflict_s, min_clearance_m, plan_id)
+    from_monitor: bool = False
+
+
+@dataclass
+class _Uav:
+    uav_id: str
+    start_m: np.ndarray
+    goal_m: np.ndarray
+    state: np.ndarray
+    t_s: float = 0.0
+    flown: list = field(default_factory=list)  # [t_s, x, y, z]
+    approved: PlanProposal | None = None
+    approved_safe: bool = True
+    reached: bool = False
+    replans: int = 0
+    interventions: int = 0
+    intermediate_goals: list = field(default_factory=list)
+    negotiation: _Negotiation | None = None
+    last_rest_m: np.ndarray | None = None
+
+
+class Supervisor:
+    """The GCU's logic for one scenario. Deterministic: the same calls give the same answers.
+
+    UAVs are handled in sorted id order; `monitor` and `done`/`summary` follow that order too.
+    """
+
+    def __init__(self, scenario: Scenario, *, enabled: bool | None = None):
+        self.scenario = scenario
+        self.settings = SupervisorSettings.from_scenario(scenario, enabled=enabled)
+        self.world = World.from_scenario(scenario)
+        self.response = ResponseModel(scenario.steps, scenario.dt_s, scenario.params)
+        self.t_s = 0.0
+        self.events: list[dict] = []
+        self._uavs: dict[str, _Uav] = {}
+        for spec in sorted(scenario.uavs, key=lambda u: u.id):
+            start = np.zeros(12)
+            start[0:3] = spec.start_m
+            self._uavs[spec.id] = _Uav(
+                spec.id,
+                np.array(spec.start_m, float),
+                np.array(spec.goal_m, float),
+                start,
+                last_rest_m=np.array(spec.start_m, float),
+            )
+
+    # -- inputs ------------------------------------------------------------------------------
+    def on_state(self, msg: UavState) -> None:
+        """Record a UAV's state at a tick."""
+        u = self._uav(msg.uav_id)
+        u.state = np.array(msg.state, dtype=float)
+        u.t_s = float(msg.sim_time_s)
+        self.t_s = max(self.t_s, u.t_s)
+        if not u.flown or msg.sim_time_s > u.flown[-1][0]:
+            u.flown.append([float(msg.sim_time_s), *map(float, msg.state[0:3])])
+        at_rest = np.linalg.norm(u.state[3:6]) <= REST_SPEED_MPS
+        if at_rest:
+            u.last_rest_m = u.state[0:3].copy()
+        if (
+            at_rest
+            and np.linalg.norm(u.state[0:3] - u.goal_m) <= GOAL_TOLERANCE_M
+            and not u.reached
+        ):
+            u.reached = True
+            self._event(u, "reached", f"reached its goal at t = {u.t_s:g} s")
+
+    def done(self, t_s: float) -> bool:
+        """The run is over: every UAV reached its goal, or the duration is spent."""
+        return all(u.reached for u in self._uavs.values()) or t_s >= self.settings.duration_s - 1e-9
+
+    # -- monitoring --------------------------------------------------------------------------
+    def monitor(self, t_s: float) -> list[Verdict]:
+        """Re-check the rest of every approved flight; a verdict for each UAV in conflict."""
+        self.t_s = max(self.t_s, float(t_s))
+        out: list[Verdict] = []
+        if not self.settings.enabled:
+            return out
+        for u in self._uavs.values():
+            if u.approved is None:
+                continue
+            times, pos, offset = self._remaining(u)
+            check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+            if check.safe:
+                continue
+            u.interventions += 1
+            conflict = check.conflict
+            self._event(u, "conflict", f"monitoring: {self._describe(conflict)}")
+            k_abs = conflict.step + offset
+            goals, insert_at = self._remaining_goals(u, k_abs)
+            neg = _Negotiation(t_s, "goal", goals, conflict.sim_time_s, from_monitor=True)
+            u.negotiation = neg
+            neg.queue = self._search_routes(u, goals, insert_at, conflict)
+            if neg.queue:
+                out.append(self._next_goal_verdict(u, neg, u.approved.plan_id, conflict, check))
+            else:
+                out.append(self._fallback(u, neg, u.approved.plan_id, conflict, check))
+        return out
+
+    # -- review ------------------------------------------------------------------------------
+    def review(self, proposal: PlanProposal) -> Verdict:
+        """Approve a proposal, or answer with the next intermediate goals / hold / continue."""
+        u = self._uav(proposal.uav_id)
+        neg = u.negotiation
+        if neg is None or neg.t_s != u.t_s:
+            neg = u.negotiation = _Negotiation(u.t_s, "goal", np.zeros((0, 3)), math.inf)
+        if not self.settings.enabled:
+            return self._approve(u, proposal, None, safe=True, reason="GCU disabled: unchecked")
+        problem = self._invalid(u, proposal)
+        check = None
+        if problem is None:
+            times, pos = self._path_with_tail(proposal.times_s, proposal.positions_m)
+            check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+            if check.safe:
+                return self._approve(u, proposal, check, safe=True, reason="safe")
+            problem = self._describe(check.conflict)
+        if proposal.purpose == "hold":
+            neg.hold_attempts += 1
+            first = check.conflict.sim_time_s if check is not None else -math.inf
+            clear = check.min_clearance_m if check is not None else -math.inf
+            neg.holds.append((first, clear, proposal.plan_id, proposal))
+        else:
+            neg.attempts += 1
+            if neg.attempts == 1 and not neg.from_monitor:
+                u.interventions += 1  # a new conflict (monitoring counts its own)
+            self._learn(u, neg, proposal, check)
+        self._event(u, "rejected", f"plan {proposal.plan_id} ({proposal.purpose}): {problem}")
+        conflict = check.conflict if check is not None else None
+        # Routes predicted unsafe are only worth a plan when the UAV cannot just go on.
+        if (
+            neg.mode == "goal"
+            and neg.attempts < self.settings.max_attempts
+            and neg.queue
+            and (neg.queue[0].tier < 2 or not self._can_continue(u))
+        ):
+            return self._next_goal_verdict(u, neg, proposal.plan_id, conflict, check)
+        return self._fallback(u, neg, proposal.plan_id, conflict, check)
+
+    def _can_continue(self, u: _Uav) -> bool:
+        if u.approved is None:
+            return False
+        times, pos, _ = self._remaining(u)
+        cur = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+        return cur.safe or cur.conflict.sim_time_s > u.t_s + self.settings.reaction_s
+
+    # -- summary -----------------------------------------------------------------------------
+    def summary(self) -> dict:
+        """The run summary of issue 3's contract, from the states the UAVs reported.
+
+        Per UAV: `reached` (at rest within `GOAL_TOLERANCE_M` of its goal at some tick),
+        `final_error_m` (last reported position to goal), `min_clearance_m` (exact, over the
+        flown straight segments, to every obstacle of the scenario whether the GCU knew it or
+        not, to the world bounds and to the other UAVs' flown paths as spheres of
+        safety_radius_m), `collisions` (episodes of consecutive flown segments closer than
+        safety_radius_m to one obstacle, bound or UAV), `replans` (plans the GCU asked for:
+        intermediate-goal and hold verdicts), `intermediate_goals_m` (of the approved plans,
+        in order, each once), `flown` ([t_s, x, y, z] at every tick). `ok`: every UAV reached
+        its goal and kept min_clearance_m >= safety_radius_m.
+        """
+        s = self.settings.safety_radius_m
+        paths = {}
+        for u in self._uavs.values():
+            flown = np.asarray(u.flown, dtype=float).reshape(-1, 4)
+            if len(flown) == 1:  # one sample: the point over one step
+                flown = np.vstack([flown, flown + [self.settings.dt_s, 0, 0, 0]])
+            paths[u.uav_id] = flown
+        uavs = {}
+        for u in self._uavs.values():
+            flown = paths[u.uav_id]
+            others = [
+                Obstacle.sphere(f"uav:{oid}", s, Motion.path(f[:, 0], f[:, 1:4]))
+                for oid, f in paths.items()
+                if oid != u.uav_id
+            ]
+            world = self.world.with_obstacles(others)
+            check = world.check(flown[:, 0], flown[:, 1:4], s)
+            below = check.step_clearance_m < s  # (S, M)
+            episodes = int(np.sum(below[0]) + np.sum(below[1:] & ~below[:-1]))
+            final = np.asarray(u.flown[-1][1:4])
+            uavs[u.uav_id] = {
+                "reached": bool(u.reached),
+                "final_error_m": float(np.linalg.norm(final - u.goal_m)),
+                "collisions": episodes,
+                "min_clearance_m": float(check.min_clearance_m),
+                "replans": int(u.replans),
+                "intermediate_goals_m": [list(map(float, g)) for g in u.intermediate_goals],
+                "flown": [list(map(float, row)) for row in u.flown],
+            }
+        ok = all(v["reached"] and v["min_clearance_m"] >= s for v in uavs.values())
+        return {
+            "scenario": self.scenario.name,
+            "ok": bool(ok),
+            "sim_time_s": float(self.t_s),
+            "uavs": uavs,
+        }
+
+    def interventions(self) -> dict[str, int]:
+        """Conflicts the GCU found (in proposals and by monitoring), per UAV."""
+        return {u.uav_id: u.interventions for u in self._uavs.values()}
+
+    # =========================================================================================
+    def _uav(self, uav_id: str) -> _Uav:
+        try:
+            return self._uavs[uav_id]
+        except KeyError:
+            raise ValueError(f"unknown uav_id {uav_id!r} (known: {sorted(self._uavs)})") from None
+
+    def _event(self, u: _Uav, kind: str, text: str) -> None:
+        self.events.append({"sim_time_s": u.t_s, "uav": u.uav_id, "kind": kind, "text": text})
+
+    @staticmethod
+    def _describe(conflict: Conflict | None) -> str:
+        if conflict is None:
+            return "no conflict"
+        return (
+            f"conflict with {conflict.obstacle_id} at t = {conflict.sim_time_s:.2f} s "
+            f"(step {conflict.step}), clearance {conflict.clearance_m:.2f} m"
+        )
+
+    def _invalid(self, u: _Uav, p: PlanProposal) -> str | None:
+        if abs(p.sim_time_s - u.t_s) > 1e-9:
+            return f"stale: starts at t = {p.sim_time_s} s, the UAV reported t = {u.t_s} s"
+        if abs(p.dt_s - self.settings.dt_s) > 1e-12:
+            return f"dt_s {p.dt_s} differs from the scenario's {self.settings.dt_s}"
+        if np.max(np.abs(p.states[0] - u.state)) > 1e-9:
+            return "does not start at the state the UAV reported"
+        if not p.converged:
+            return "the planner did not converge"
+        if not p.feasible:
+            return "a command the rotors cannot produce"
+        return None
+
+    def _path_with_tail(self, times: np.ndarray, pos: np.ndarray):
+        h = self.settings.hold_horizon_s
+        if h <= 0:
+            return times, pos
+        return np.append(times, times[-1] + h), np.vstack([pos, pos[-1:]])
+
+    def _world_for(self, uav_id: str, t_s: float | None = None) -> World:
+        """What the GCU knows now plus every other UAV's approved plan (or hover)."""
+        t = self.t_s if t_s is None else t_s
+        s = self.settings.safety_radius_m
+        traffic = []
+        for o in self._uavs.values():
+            if o.uav_id == uav_id:
+                continue
+            if o.approved is not None:
+                motion = Motion.path(o.approved.times_s, o.approved.positions_m)
+            else:
+                motion = Motion.path([o.t_s], [o.state[0:3]])
+            traffic.append(Obstacle.sphere(f"uav:{o.uav_id}", s, motion))
+        return self.world.known_at(t).with_obstacles(traffic)
+
+    def _remaining(self, u: _Uav):
+        """Times and positions of the approved flight from the UAV's current time, with the
+        hover tail, and the index of the current state in the plan."""
+        p = u.approved
+        i = int(round((u.t_s - p.sim_time_s) / p.dt_s))
+        i = min(max(i, 0), p.steps)
+        times, pos = p.times_s[i:], p.positions_m[i:]
+        if len(times) == 1:
+            times = np.array([u.t_s, u.t_s + self.settings.hold_horizon_s + p.dt_s])
+            pos = np.vstack([pos, pos])
+            return times, pos, i
+        t, q = self._path_with_tail(times, pos)
+        return t, q, i
+
+    def _remaining_goals(self, u: _Uav, k_abs: int):
+        """The approved plan's intermediate goals not yet reached, and where a goal for a
+        conflict in segment k_abs goes in that list."""
+        p = u.approved
+        i = int(round((u.t_s - p.sim_time_s) / p.dt_s))
+        if p.purpose == "hold":
+            return np.zeros((0, 3)), 0
+        ends = np.asarray(p.leg_ends)
+        keep = [j for j in range(len(p.intermediate_goals_m)) if ends[j] > i]
+        goals = p.intermediate_goals_m[keep] if keep else np.zeros((0, 3))
+        leg = int(np.searchsorted(ends, k_abs, side="right"))  # leg of segment k_abs
+        insert_at = min(max(leg - (len(p.intermediate_goals_m) - len(keep)), 0), len(goals))
+        return goals, insert_at
+
+    def _approve(
+        self, u: _Uav, p: PlanProposal, check: PathCheck | None, *, safe: bool, reason: str
+    ) -> Verdict:
+        neg = u.negotiation
+        attempts = 0 if neg is None else neg.attempts + neg.hold_attempts
+        u.approved = p
+        u.approved_safe = safe
+        u.negotiation = None
+        if p.purpose == "goal":
+            for g in p.intermediate_goals_m:
+                g = [float(x) for x in g]
+                if g not in u.intermediate_goals:
+                    u.intermediate_goals.append(g)
+        self._event(
+            u,
+            "approved",
+            f"plan {p.plan_id} ({p.purpose}, "
+            f"{len(p.intermediate_goals_m)} intermediate goals): {reason}",
+        )
+        return Verdict(
+            uav_id=u.uav_id,
+            plan_id=p.plan_id,
+            sim_time_s=u.t_s,
+            decision="approved",
+            safe=safe,
+            min_clearance_m=check.min_clearance_m if check is not None else math.inf,
+            conflict=None if check is None else check.conflict,
+            attempt=attempts,
+            reason=reason,
+        )
+
+    def _next_goal_verdict(self, u, neg, plan_id, conflict, check) -> Verdict:
+        route = neg.queue.pop(0)
+        neg.tried.add(route.goals.tobytes())
+        u.replans += 1
+        self._event(
+            u,
+            "intermediate_goals",
+            f"{[g.round(2).tolist() for g in route.goals]} ({', '.join(route.labels)})",
+        )
+        return Verdict(
+            uav_id=u.uav_id,
+            plan_id=plan_id,
+            sim_time_s=u.t_s,
+            decision="intermediate_goals",
+            intermediate_goals_m=route.goals,
+            safe=False,
+            min_clearance_m=check.min_clearance_m if check is not None else math.inf,
+            conflict=conflict,
+            attempt=neg.attempts,
+            reason=f"{self._describe(conflict)}; try via {', '.join(route.labels)}",
+        )
+
+    def _learn(self, u: _Uav, neg: _Negotiation, p: PlanProposal, check: PathCheck | None) -> None:
+        """After a failed goal proposal: if it got further than the base route, search on from
+        its conflict (its routes go first)."""
+        if check is None or check.conflict is None:
+            return
+        c = check.conflict
+        if neg.base_conflict_s == math.inf and len(p.intermediate_goals_m) == 0:
+            neg.base_goals, neg.base_conflict_s = np.zeros((0, 3)), c.sim_time_s
+            neg.queue = self._search_routes(u, neg.base_goals, 0, c)
+            return
+        if (
+            c.sim_time_s > neg.base_conflict_s + 1e-9
+            and len(p.intermediate_goals_m) < self.settings.max_intermediate_goals
+        ):
+            leg = int(np.searchsorted(np.asarray(p.leg_ends), c.step, side="right"))
+            fresh = self._search_routes(
+                u, p.intermediate_goals_m, min(leg, len(p.intermediate_goals_m)), c
+            )
+            fresh = [
+                r
+                for r in fresh
+                if r.goals.tobytes() not in neg.tried and r.first_conflict_s == math.inf
+            ]
+            neg.queue = fresh + neg.queue
+            neg.base_goals, neg.base_conflict_s = p.intermediate_goals_m, c.sim_time_s
+
+    def _obstacle_of(self, u: _Uav, obstacle_id: str) -> Obstacle | None:
+        if obstacle_id.startswith("bounds:"):
+            return None
+        if obstacle_id.startswith("uav:"):
+            return Obstacle.sphere(
+                obstacle_id, self.settings.safety_radius_m, Motion.path([0.0], [np.zeros(3)])
+            )
+        return self.world.obstacle(obstacle_id)
+
+    def _search_routes(
+        self, u: _Uav, goals: np.ndarray, insert_at: int, conflict: Conflict
+    ) -> list[_Route]:
+        """Candidate routes for a conflict, ranked by the predicted outcome (module doc, 4)."""
+        st = self.settings
+        world = self._world_for(u.uav_id)
+        x0 = u.state
+        frontier = [(np.asarray(goals, float).reshape(-1, 3), int(insert_at), conflict, (), ())]
+        routes: list[_Route] = []
+        to_goal = u.goal_m - x0[0:3]
+        for _depth in range(st.max_intermediate_goals - len(goals)):
+            batch: list[_Route] = []
+            for base, at, c, ranks, labels in frontier:
+                cands = candidate_goals(
+                    c,
+                    self._obstacle_of(u, c.obstacle_id),
+                    safety_radius_m=st.safety_radius_m,
+                    margin_m=st.margin_m,
+                    dt_s=st.dt_s,
+                    bounds_min_m=self.world.bounds_min_m,
+                    bounds_max_m=self.world.bounds_max_m,
+                    fallback_direction=to_goal,
+                )
+                for cand in cands:
+                    new = np.vstack([base[:at], cand.point_m[None], base[at:]])
+                    batch.append(_Route(new, ranks + (cand.rank,), labels + (cand.label,)))
+            if not batch:
+                break
+            g = np.stack([r.goals for r in batch])
+            pos = self.response.chain(x0, g, u.goal_m)
+            times = u.t_s + st.dt_s * np.arange(pos.shape[1])
+            times, pos = self._path_with_tail_batch(times, pos)
+            res = world.check_batch(times, pos, st.required_m + 0.5 * st.margin_m)
+            for r, t1, mc in zip(batch, res.first_conflict_s, res.min_clearance_m, strict=True):
+                r.first_conflict_s, r.min_clearance_m = float(t1), float(mc)
+            routes.extend(batch)
+            # Carry the routes that got furthest (but are not safe) one level deeper.
+            unsafe = [
+                r
+                for r in batch
+                if r.first_conflict_s < math.inf and r.first_conflict_s > c.sim_time_s
+            ]
+            unsafe.sort(key=lambda r: (-r.first_conflict_s, -r.min_clearance_m, r.ranks))
+            frontier = []
+            for r in unsafe[:_BEAM]:
+                path = self.response.chain(x0, r.goals[None], u.goal_m)[0]
+                t = u.t_s + st.dt_s * np.arange(len(path))
+                t, path = self._path_with_tail(t, path)
+                chk = world.check(t, path, st.required_m + 0.5 * st.margin_m)
+                if chk.conflict is None:
+                    continue
+                leg = min(chk.conflict.step // st.steps, len(r.goals))
+                frontier.append((r.goals, leg, chk.conflict, r.ranks, r.labels))
+            if any(r.first_conflict_s == math.inf for r in batch) or not frontier:
+                break
+        # Tiers: predicted safe with the margin; predicted safe without it; the two that got
+        # furthest (a real plan differs a little from the prediction and may do better).
+        for r in routes:
+            r.tier = (
+                0
+                if r.first_conflict_s == math.inf
+                else (1 if r.min_clearance_m >= st.required_m else 2)
+            )
+        safe = sorted((r for r in routes if r.tier == 0), key=lambda r: (len(r.goals), r.ranks))
+        near = sorted(
+            (r for r in routes if r.tier == 1),
+            key=lambda r: (-r.min_clearance_m, len(r.goals), r.ranks),
+        )
+        rest = sorted(
+            (r for r in routes if r.tier == 2),
+            key=lambda r: (-r.first_conflict_s, -r.min_clearance_m, len(r.goals), r.ranks),
+        )
+        return (safe + near + rest[:_UNSAFE_TRIES])[: st.max_attempts]
+
+    def _path_with_tail_batch(self, times, pos):
+        h = self.settings.hold_horizon_s
+        if h <= 0:
+            return times, pos
+        return np.append(times, times[-1] + h), np.concatenate([pos, pos[:, -1:]], axis=1)
+
+    def _fallback(self, u: _Uav, neg: _Negotiation, plan_id: int, conflict, check) -> Verdict:
+        st = self.settings
+        # Keep flying (or hovering on) the approved flight while it is safe long enough.
+        if neg.mode == "goal" and u.approved is not None:
+            times, pos, _ = self._remaining(u)
+            cur = self._world_for(u.uav_id).check(times, pos, st.required_m)
+            if cur.safe or cur.conflict.sim_time_s > u.t_s + st.reaction_s:
+                u.negotiation = None
+                why = (
+                    "still safe" if cur.safe else f"{self._describe(cur.conflict)}: retry next tick"
+                )
+                self._event(
+                    u, "continue", f"no safe route in {neg.attempts} attempts; approved plan {why}"
+                )
+                return Verdict(
+                    uav_id=u.uav_id,
+                    plan_id=u.approved.plan_id,
+                    sim_time_s=u.t_s,
+                    decision="continue",
+                    safe=cur.safe,
+                    min_clearance_m=cur.min_clearance_m,
+                    conflict=cur.conflict,
+                    attempt=neg.attempts,
+                    reason=f"no safe route found; keep flying plan {u.approved.plan_id} ({why})",
+                )
+        if neg.mode == "goal":
+            neg.mode = "hold"
+            neg.queue = self._rank_holds(u, conflict)
+        if neg.queue and neg.hold_attempts < st.max_hold_attempts:
+            target = neg.queue.pop(0)
+            u.replans += 1
+            self._event(u, "hold", f"{target.label} at {target.point_m.round(2).tolist()}")
+            return Verdict(
+                uav_id=u.uav_id,
+                plan_id=plan_id,
+                sim_time_s=u.t_s,
+                decision="hold",
+                hold_target_m=target.point_m,
+                safe=False,
+                min_clearance_m=check.min_clearance_m if check is not None else math.inf,
+                conflict=conflict,
+                attempt=neg.attempts + neg.hold_attempts,
+                reason=f"no safe route: {target.label}",
+            )
+        if not neg.holds:  # nothing flyable was proposed (e.g. the planner kept failing)
+            u.negotiation = None
+            keep = u.approved.plan_id if u.approved is not None else -1
+            self._event(u, "continue", "no flyable hold was proposed")
+            return Verdict(
+                uav_id=u.uav_id,
+                plan_id=keep,
+                sim_time_s=u.t_s,
+                decision="continue",
+                safe=False,
+                conflict=conflict,
+                attempt=neg.attempts + neg.hold_attempts,
+                reason="no flyable hold was proposed; keep the current plan",
+            )
+        first, clear, best_id, best = max(neg.holds, key=lambda h: (h[0], h[1], -h[2]))
+        times, pos = self._path_with_tail(best.times_s, best.positions_m)
+        chk = self._world_for(u.uav_id).check(times, pos, st.required_m)
+        verdict = self._approve(u, best, chk, safe=False, reason="best hold found (not safe)")
+        return verdict
+
+    def _rank_holds(self, u: _Uav, conflict: Conflict | None) -> list:
+        st = self.settings
+        obstacle = self._obstacle_of(u, conflict.obstacle_id) if conflict is not None else None
+        cands = hold_targets(
+            u.state,
+            conflict,
+            obstacle,
+            u.last_rest_m if u.last_rest_m is not None else u.state[0:3],
+            safety_radius_m=st.safety_radius_m,
+            margin_m=st.margin_m,
+            steps=st.steps,
+            dt_s=st.dt_s,
+            bounds_min_m=self.world.bounds_min_m,
+            bounds_max_m=self.world.bounds_max_m,
+        )
+        targets = np.stack([c.point_m for c in cands])
+        states = self.response.leg(np.broadcast_to(u.state, (len(cands), 12)), targets)
+        times = u.t_s + st.dt_s * np.arange(states.shape[1])
+        times, pos = self._path_with_tail_batch(times, states[:, :, 0:3])
+        res = self._world_for(u.uav_id).check_batch(times, pos, st.required_m + 0.5 * st.margin_m)
+        # Predicted safe ones in the order of `hold_targets` (hold here first), then the others
+        # by how late their first conflict comes and by clearance.
+        order = sorted(
+            range(len(cands)),
+            key=lambda i: (
+                (0, cands[i].rank, 0.0)
+                if res.first_conflict_s[i] == math.inf
+                else (1, -res.first_conflict_s[i], -res.min_clearance_m[i])
+            ),
+        )
+        return [cands[i] for i in order]

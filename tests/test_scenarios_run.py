@@ -1,0 +1,100 @@
+"""Every shipped scenario flies in-process and is ok; the written summary is read back and
+checked on its own (the contract's keys, the goal, the clearance of the flown path)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from common.cli import main
+from common.scenario import Scenario, shipped
+from gcu.sim import run_scenario, write_outputs
+from gcu.world import Motion, Obstacle, World
+
+TOP_KEYS = {"scenario", "ok", "sim_time_s", "uavs"}
+UAV_KEYS = {
+    "reached", "final_error_m", "collisions", "min_clearance_m", "replans", "intermediate_goals_m",
+    "flown",
+}  # fmt: skip
+
+
+def verify_summary(summary: dict, sc: Scenario) -> None:
+    """Check a summary from its data alone, against the scenario's world."""
+    assert set(summary) == TOP_KEYS
+    assert summary["scenario"] == sc.name
+    s = sc.safety_radius_m
+    paths = {}
+    for uid, u in summary["uavs"].items():
+        assert set(u) == UAV_KEYS
+        flown = np.array(u["flown"], dtype=float)
+        assert flown.shape[1] == 4 and flown[0, 0] == 0.0
+        assert np.allclose(np.diff(flown[:, 0]), sc.dt_s)  # a sample at every planner step
+        assert np.allclose(flown[0, 1:], sc.uav(uid).start_m)
+        paths[uid] = flown
+    world = World.from_scenario(sc)
+    for uid, u in summary["uavs"].items():
+        flown = paths[uid]
+        others = [
+            Obstacle.sphere(f"uav:{o}", s, Motion.path(f[:, 0], f[:, 1:4]))
+            for o, f in paths.items()
+            if o != uid
+        ]
+        check = world.with_obstacles(others).check(flown[:, 0], flown[:, 1:4], s)
+        assert check.min_clearance_m == pytest.approx(u["min_clearance_m"], abs=1e-9)
+        error = float(np.linalg.norm(flown[-1, 1:4] - sc.uav(uid).goal_m))
+        assert error == pytest.approx(u["final_error_m"], abs=1e-9)
+    ok = all(
+        u["reached"] and u["final_error_m"] <= 0.1 and u["min_clearance_m"] >= s
+        for u in summary["uavs"].values()
+    )
+    assert summary["ok"] == ok
+
+
+@pytest.mark.parametrize("name", shipped())
+def test_every_shipped_scenario_runs_in_process_and_is_ok(name, tmp_path):
+    sc = Scenario.load(name)
+    res = run_scenario(sc)
+    path = write_outputs(res, tmp_path)
+    summary = json.loads(path.read_text())
+    verify_summary(summary, sc)
+    assert summary["ok"], json.dumps({k: v for k, v in summary.items() if k != "uavs"})
+    for u in summary["uavs"].values():
+        assert u["collisions"] == 0 and u["min_clearance_m"] >= sc.safety_radius_m
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert Scenario.from_dict(run["scenario"]) == sc  # the run records what it ran
+    assert run["runtime"] == "in-process"
+
+
+@pytest.mark.parametrize("name", [n for n in shipped() if n != "case1"])
+def test_scenes_are_not_trivial_without_the_gcu(name):
+    """With every plan approved unchecked, every scene but free-space Case 1 collides."""
+    sc = Scenario.load(name)
+    res = run_scenario(sc, gcu_enabled=False)
+    verify_summary(res.summary, sc)
+    assert not res.summary["ok"]
+    assert any(u["collisions"] > 0 for u in res.summary["uavs"].values())
+
+
+def test_case2_needs_the_gcu_twice_like_the_paper():
+    """Case 2: an intermediate goal at the first check, a second one from monitoring (the
+    paper's T1 = [T_d1, T_d2, T_d])."""
+    res = run_scenario(Scenario.load("case2"))
+    u = res.summary["uavs"]["uav1"]
+    assert len(u["intermediate_goals_m"]) == 2 and u["replans"] == 2
+    kinds = [e["kind"] for e in res.events]
+    assert "conflict" in kinds  # found by monitoring, in flight
+
+
+def test_dcuav_run_in_process_exit_codes(tmp_path, capsys):
+    assert main(["run", "case1", "--in-process", "--out", str(tmp_path / "c1"), "--quiet"]) == 0
+    assert json.loads((tmp_path / "c1" / "summary.json").read_text())["ok"] is True
+    assert (
+        main(
+            ["run", "case2", "--in-process", "--no-gcu", "--out", str(tmp_path / "off"), "--quiet"]
+        )
+        == 1
+    )
+    assert main(["run", "no_such_scene", "--in-process"]) == 2
+    assert "no shipped scenario" in capsys.readouterr().err

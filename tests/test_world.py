@@ -1,0 +1,294 @@
+"""The continuous-time clearance of `gcu.world` against brute-force dense sampling, an
+independent minimiser, and properties that must hold for any motion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize_scalar
+
+from gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
+
+DENSE = 20001  # samples per interval for the brute-force references
+BIG = [-1e3, -1e3, -1e3], [1e3, 1e3, 1e3]  # bounds far away (their clearance never matters)
+
+coord = st.floats(-10, 10, allow_nan=False)
+vec = st.tuples(coord, coord, coord).map(np.array)
+size = st.floats(0.05, 4.0)
+
+
+def box_distance_reference(q: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Signed distance to an axis-aligned box, by projection (written independently):
+    outside, the distance to the clamped point; inside, minus the distance to the nearest face."""
+    clamped = np.clip(q, -half, half)
+    outside = np.linalg.norm(q - clamped, axis=-1)
+    inside = np.all(np.abs(q) <= half, axis=-1)
+    depth = np.min(half - np.abs(q), axis=-1)
+    return np.where(inside, -depth, outside)
+
+
+def lipschitz_gap(dr: np.ndarray, n: int = DENSE) -> float:
+    """How far the sampled minimum may sit above the true one: |dr| / (2 (n - 1)) (the
+    distance function is 1-Lipschitz in space, the point moves |dr| per unit s)."""
+    return float(np.linalg.norm(dr)) / (2 * (n - 1)) + 1e-12
+
+
+# ---------------------------------------------------------------------------------------------
+# Closed forms on one interval.
+@settings(max_examples=300, deadline=None)
+@given(vec, vec, st.floats(0.05, 5.0))
+def test_sphere_interval_minimum_matches_dense_sampling(r0, dr, radius):
+    c, s = _sphere_min(r0, dr, np.float64(radius))
+    ss = np.linspace(0.0, 1.0, DENSE)
+    sampled = np.linalg.norm(r0 + ss[:, None] * dr, axis=-1) - radius
+    # The exact minimum is never above any sample, and at most the Lipschitz gap below them.
+    assert c <= sampled.min() + 1e-12
+    assert sampled.min() - c <= lipschitz_gap(dr)
+    assert 0.0 <= s <= 1.0
+    assert np.isclose(np.linalg.norm(r0 + s * dr) - radius, c, atol=1e-12)
+
+
+@settings(max_examples=300, deadline=None)
+@given(vec, vec, st.tuples(size, size, size).map(np.array), st.integers(0, 3))
+def test_box_interval_minimum_matches_dense_sampling(q0, dq, half, zero_axis):
+    if zero_axis < 3:  # motion parallel to a face: the degenerate crossings
+        dq = dq.copy()
+        dq[zero_axis] = 0.0
+    c, s = _box_min(q0, dq, half)
+    ss = np.linspace(0.0, 1.0, DENSE)
+    sampled = box_distance_reference(q0 + ss[:, None] * dq, half)
+    assert c <= sampled.min() + 1e-12
+    assert sampled.min() - c <= lipschitz_gap(dq)
+    assert np.isclose(box_distance_reference(q0 + s * dq, half), c, atol=1e-12)
+
+
+def test_box_minimum_agrees_with_an_independent_minimiser():
+    """Bounded scalar minimisation (scipy) of the convex distance along the segment."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        q0, dq = rng.normal(size=3) * 4, rng.normal(size=3) * 6
+        half = rng.uniform(0.1, 3.0, size=3)
+        c, _ = _box_min(q0, dq, half)
+        ref = minimize_scalar(
+            lambda s, q0=q0, dq=dq, half=half: float(box_distance_reference(q0 + s * dq, half)),
+            bounds=(0.0, 1.0),
+            method="bounded",
+            options={"xatol": 1e-10},
+        )
+        ends = min(box_distance_reference(q0, half), box_distance_reference(q0 + dq, half))
+        # The minimiser converges to 1e-10 in s; the closed form must be at least as low.
+        assert c <= min(ref.fun, ends) + 1e-9
+        assert min(ref.fun, ends) - c <= np.linalg.norm(dq) * 1e-8 + 1e-9
+
+
+# ---------------------------------------------------------------------------------------------
+# Whole paths against whole moving worlds.
+def dense_clearance(world: World, times, positions, n_per_step=4001):
+    """Brute force: sample every segment densely, measure every obstacle directly."""
+    times, positions = np.asarray(times, float), np.asarray(positions, float)
+    out = []
+    for k in range(len(times) - 1):
+        t = np.linspace(times[k], times[k + 1], n_per_step)
+        s = (t - times[k]) / (times[k + 1] - times[k])
+        p = positions[k] + s[:, None] * (positions[k + 1] - positions[k])
+        cols = []
+        for ob in world.obstacles:
+            c = ob.motion.position(t)
+            if ob.shape == "sphere":
+                cols.append(np.linalg.norm(p - c, axis=-1) - ob.radius_m)
+            else:
+                rel = p - c
+                cy, sy = np.cos(ob.yaw_rad), np.sin(ob.yaw_rad)
+                q = np.stack(
+                    [cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1], rel[:, 2]],
+                    -1,
+                )
+                cols.append(box_distance_reference(q, np.asarray(ob.half_size_m)))
+        cols += [p[:, i] - world.bounds_min_m[i] for i in range(3)]
+        cols += [world.bounds_max_m[i] - p[:, i] for i in range(3)]
+        out.append(np.min(np.stack(cols, -1), axis=0))
+    return np.array(out)  # (S, M+6)
+
+
+def moving_world() -> World:
+    return World(
+        (
+            Obstacle.sphere("ball", 1.2, Motion.constant_velocity([2, 8, 3], [1.5, -0.8, 0.2])),
+            Obstacle.box(
+                "crate",
+                [3.0, 1.0, 2.0],
+                Motion.path([0.0, 3.0, 5.5, 9.0], [[10, 0, 4], [6, 4, 5], [6, 9, 3], [0, 2, 4]]),
+                yaw_rad=0.7,
+            ),
+            Obstacle.sphere("still", 0.8, Motion.path([0.0], [[4, 4, 4]])),
+        ),
+        [-5, -5, 0],
+        [20, 20, 12],
+    )
+
+
+def test_path_clearance_matches_dense_sampling_per_step():
+    world = moving_world()
+    times = np.arange(0.0, 11.0)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        pos = np.cumsum(rng.normal(size=(11, 3)) * 2.0, axis=0) + [4, 4, 4]
+        exact = world.check(times, pos, 0.5).step_clearance_m
+        brute = dense_clearance(world, times, pos)
+        steps = np.linalg.norm(np.diff(pos, axis=0), axis=1) + 10.0  # relative speed bound
+        gap = steps[:, None] / (2 * 4000)
+        assert np.all(exact <= brute + 1e-9)
+        assert np.all(brute - exact <= gap + 1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(coord, coord, coord), min_size=3, max_size=6),
+    st.floats(0.2, 2.0),
+    vec,
+    vec,
+    st.floats(-3.2, 3.2),
+)
+def test_properties_of_path_checks(points, dt, c0, v, yaw):
+    """Exact minimum <= every sampled clearance; a safe path is safe at every instant; the
+    batch check agrees with the single one; the reported conflict is real."""
+    pos = np.array(points, dtype=float)
+    times = dt * np.arange(len(pos))
+    world = World(
+        (
+            Obstacle.sphere("s", 1.0, Motion.constant_velocity(c0, v)),
+            Obstacle.box("b", [2.0, 0.5, 1.0], Motion.constant_velocity(-c0, -v), yaw_rad=yaw),
+        ),
+        *BIG,
+    )
+    chk = world.check(times, pos, 0.5)
+    brute = dense_clearance(world, times, pos, n_per_step=501)
+    assert np.all(chk.step_clearance_m <= brute + 1e-9)
+    assert chk.min_clearance_m == pytest.approx(chk.step_clearance_m.min())
+    assert chk.safe == (chk.min_clearance_m >= 0.5)
+    batch = world.check_batch(times, np.stack([pos, pos + 100.0]), 0.5)
+    assert batch.min_clearance_m[0] == pytest.approx(chk.min_clearance_m)
+    if chk.conflict is not None:
+        c = chk.conflict
+        assert batch.first_conflict_s[0] == pytest.approx(c.sim_time_s)
+        assert times[c.step] <= c.sim_time_s <= times[c.step + 1]
+        # The reported positions are the UAV's and the obstacle's at that time.
+        k = c.step
+        frac = (c.sim_time_s - times[k]) / dt
+        assert np.allclose(c.uav_position_m, pos[k] + frac * (pos[k + 1] - pos[k]))
+        ob = world.obstacle(c.obstacle_id)
+        assert np.allclose(c.obstacle_position_m, ob.motion.position(c.sim_time_s))
+        assert c.clearance_m < 0.5
+        # Nothing earlier: every segment before the conflict's is clear.
+        assert np.all(chk.step_clearance_m[:k] >= 0.5)
+
+
+def test_a_whole_obstacle_between_two_samples_is_caught():
+    """At 5 m/s and dt = 1 s a 1 m ball fits between two samples; sampling sees 1.5 m."""
+    world = World((Obstacle.sphere("ball", 1.0, Motion.path([0.0], [[2.5, 0.3, 5.0]])),), *BIG)
+    times = np.array([0.0, 1.0])
+    pos = np.array([[0.0, 0.0, 5.0], [5.0, 0.0, 5.0]])
+    at_samples = min(np.linalg.norm(p - [2.5, 0.3, 5.0]) - 1.0 for p in pos)
+    assert at_samples > 1.5
+    chk = world.check(times, pos, 0.5)
+    assert not chk.safe
+    assert chk.min_clearance_m == pytest.approx(0.3 - 1.0)
+    assert chk.conflict.sim_time_s == pytest.approx(0.5)
+    assert chk.conflict.obstacle_id == "ball"
+
+
+def test_crossing_in_time_not_in_space_is_safe_and_timing_matters():
+    """Two paths through the same point: a conflict only if they are there together."""
+    ball = Obstacle.sphere(
+        "ball", 0.5, Motion.constant_velocity([0.0, -10.0, 5.0], [0.0, 2.0, 0.0])
+    )
+    world = World((ball,), *BIG)
+    times = np.arange(0.0, 11.0)
+    through = np.c_[np.linspace(-10, 10, 11), np.zeros(11), np.full(11, 5.0)]  # at x = 0 at t = 5
+    assert not world.check(times, through, 0.5).safe
+    late = World(
+        (
+            Obstacle.sphere(
+                "ball", 0.5, Motion.constant_velocity([0.0, -30.0, 5.0], [0.0, 2.0, 0.0])
+            ),
+        ),
+        *BIG,
+    )
+    assert late.check(times, through, 0.5).safe
+
+
+def test_world_bounds_are_obstacles():
+    world = World((), [0, 0, 0], [10, 10, 10])
+    times = np.array([0.0, 1.0, 2.0])
+    pos = np.array([[5, 5, 2.0], [5, 5, 0.8], [5, 5, 0.2]])
+    chk = world.check(times, pos, 0.5)
+    assert chk.ids == BOUND_FACES
+    assert not chk.safe
+    assert chk.conflict.obstacle_id == "bounds:z_min"
+    assert chk.conflict.step == 1
+    assert chk.conflict.clearance_m == pytest.approx(0.2)
+    assert np.allclose(chk.conflict.obstacle_position_m, [5, 5, 0])
+
+
+def test_yaw_turns_the_box():
+    long_x = Obstacle.box("b", [6.0, 1.0, 1.0], Motion.path([0.0], [[0, 0, 0]]), yaw_rad=0.0)
+    long_y = Obstacle.box("b", [6.0, 1.0, 1.0], Motion.path([0.0], [[0, 0, 0]]), yaw_rad=np.pi / 2)
+    times, pos = np.array([0.0, 1.0]), np.array([[2.5, -3, 0], [2.5, 3, 0]])  # crosses x = 2.5
+    assert World((long_x,), *BIG).check(times, pos, 0.1).min_clearance_m == pytest.approx(-0.5)
+    assert World((long_y,), *BIG).check(times, pos, 0.1).min_clearance_m == pytest.approx(2.0)
+    assert long_y.support_m(np.array([0.0, 1.0, 0.0])) == pytest.approx(3.0)
+    assert long_x.support_m(np.array([0.0, 1.0, 0.0])) == pytest.approx(0.5)
+
+
+def test_motion_interpolates_holds_and_extrapolates():
+    m = Motion.path([0, 10, 20], [[0, 0, 0], [10, 0, 0], [10, 10, 0]])
+    assert np.allclose(
+        m.position([-5, 0, 5, 10, 15, 30]),
+        [[0, 0, 0], [0, 0, 0], [5, 0, 0], [10, 0, 0], [10, 5, 0], [10, 10, 0]],
+    )
+    assert np.allclose(
+        m.velocity([-5, 5, 10, 15, 30]), [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 1, 0], [0, 0, 0]]
+    )
+    c = Motion.constant_velocity([1, 2, 3], [1, -1, 0], t0_s=2.0)
+    assert np.allclose(c.position([0.0, 2.0, 4.0]), [[-1, 4, 3], [1, 2, 3], [3, 0, 3]])
+    with pytest.raises(ValueError, match="increase"):
+        Motion.path([0, 0], [[0, 0, 0], [1, 1, 1]])
+
+
+def test_known_at_and_snapshot():
+    pop = Obstacle.sphere(
+        "pop", 1.0, Motion.constant_velocity([1, 1, 1], [1, 0, 0]), known_from_s=5.0
+    )
+    world = World((pop, Obstacle.box("b", [2, 2, 2], Motion.path([0.0], [[5, 5, 5]]))), *BIG)
+    assert [o.id for o in world.known_at(4.9).obstacles] == ["b"]
+    assert [o.id for o in world.known_at(5.0).obstacles] == ["pop", "b"]
+    snap = world.snapshot(6.0)
+    assert snap.ids == ("pop", "b")
+    assert np.allclose(snap.positions_m, [[7, 1, 1], [5, 5, 5]])
+    assert np.allclose(snap.half_sizes_m, [[1, 1, 1], [1, 1, 1]])
+
+
+def test_checks_are_vectorised_over_many_paths_and_obstacles():
+    """One call for 64 paths x 30 segments x 20 obstacles (the shape the GCU's ranking uses)."""
+    rng = np.random.default_rng(0)
+    obs = tuple(
+        Obstacle.sphere(
+            f"s{i}", 1.0, Motion.constant_velocity(rng.uniform(0, 30, 3), rng.normal(size=3))
+        )
+        if i % 2
+        else Obstacle.box(
+            f"b{i}",
+            rng.uniform(1, 3, 3),
+            Motion.constant_velocity(rng.uniform(0, 30, 3), rng.normal(size=3)),
+            yaw_rad=1.0,
+        )
+        for i in range(20)
+    )
+    world = World(obs, [-50] * 3, [80] * 3)
+    pos = rng.uniform(0, 30, size=(64, 31, 3))
+    times = np.arange(31.0)
+    batch = world.check_batch(times, pos, 0.5)
+    singles = [world.check(times, p, 0.5) for p in pos[:4]]
+    assert np.allclose(batch.min_clearance_m[:4], [c.min_clearance_m for c in singles])
