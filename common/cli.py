@@ -13,9 +13,11 @@ import importlib
 import sys
 
 _COMMAND_MODULES = (
-    "uav.cli",  # plan, uav
-    "gcu.cli",  # run, gcu
-    "common.bench",  # bench planner | avoidance | ...
+    "uav.cli",  # plan
+    "gcu.cli",  # run
+    "common.services",  # gcu, uav (the Zenoh services)
+    "common.logger",  # record (the Rerun logger service)
+    "common.bench",  # bench planner | avoidance | runtime | recording
 )
 
 

@@ -1,0 +1,167 @@
+"""`dcuav bench runtime`: what the Zenoh runtime costs, against the in-process loop.
+
+For Case 2 and a 10-UAV crossing grid (`grid_scenario`), each run `--repeats` times in
+lockstep with one OS process per role (`common.launch.run_multiprocess`, no logger):
+
+- replanning latency: the wall time from the GCU detecting a conflict (a verdict asking for
+  another plan, from monitoring or from a review) to the UAV acknowledging the approval of
+  its new plan, i.e. holding a new approved plan. It covers the GCU's search for intermediate
+  goals, the UAV's planning and every message in between (`GcuNode.replan_latencies_s`).
+  Median and p95 over every negotiation of every repeat;
+- wall time of the whole run (`dcuav run`: starting every process, the flight, the end), and
+  of the flight alone (the GCU's loop from the first tick to the summary, from run.json),
+  medians;
+- the baseline, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`).
+
+Every run must give the in-process summary (checked: a benchmark of a wrong run is void).
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+GRID_SPAN_M = (10.0, 40.0)
+
+
+def grid_scenario_dict(per_side: int = 5) -> dict:
+    """2 x `per_side` UAVs on a crossing grid at one altitude: `per_side` fly east along
+    y lanes, as many fly north along x lanes offset by 1 m, so every lane crosses every other
+    and the GCU must deconflict them (each approved plan is traffic for the others)."""
+    if per_side < 2:
+        raise ValueError(f"per_side must be >= 2, got {per_side}")
+    lo, hi = GRID_SPAN_M
+    lanes = [lo + (hi - lo) * i / (per_side - 1) for i in range(per_side)]
+    uavs = [{"id": f"e{i}", "start_m": [3.0, y, 10.0], "goal_m": [47.0, y, 10.0]}
+            for i, y in enumerate(lanes)]  # fmt: skip
+    uavs += [{"id": f"n{i}", "start_m": [x + 1.0, 3.0, 10.0], "goal_m": [x + 1.0, 47.0, 10.0]}
+             for i, x in enumerate(lanes)]  # fmt: skip
+    return {
+        "scenario": {
+            "name": f"grid{2 * per_side}",
+            "description": f"{2 * per_side} UAVs crossing a grid of lanes at one altitude",
+            "steps": 10,
+            "dt_s": 1.0,
+            "params": "paper",
+            "duration_s": 120,
+            "safety_radius_m": 0.5,
+        },
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [50, 50, 30]},
+        "uav": uavs,
+    }
+
+
+def grid_scenario_toml(per_side: int = 5) -> str:
+    """`grid_scenario_dict` as a TOML file's text (what the UAV processes load)."""
+    d = grid_scenario_dict(per_side)
+
+    def value(v) -> str:
+        if isinstance(v, str):
+            return json.dumps(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = ["[scenario]", *(f"{k} = {value(v)}" for k, v in d["scenario"].items()), ""]
+    lines += ["[world]", *(f"{k} = {value(v)}" for k, v in d["world"].items())]
+    for u in d["uav"]:
+        lines += ["", "[[uav]]", *(f"{k} = {value(v)}" for k, v in u.items())]
+    return "\n".join(lines) + "\n"
+
+
+def _percentile(samples: list[float], q: float) -> float:
+    return float(np.percentile(samples, q)) if samples else float("nan")
+
+
+def bench_scene(scenario: str, repeats: int) -> dict:
+    """Medians of `repeats` in-process and multiprocess runs of `scenario` (name or path)."""
+    from common.launch import run_multiprocess
+    from common.scenario import Scenario
+    from gcu.sim import run_scenario
+
+    sc = Scenario.load(scenario)
+    base, total, flight, latencies = [], [], [], []
+    reference = None
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        reference = run_scenario(sc).summary
+        base.append(time.perf_counter() - t0)
+        with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
+            t0 = time.perf_counter()
+            summary = run_multiprocess(scenario, tmp, record=False, progress=False)
+            total.append(time.perf_counter() - t0)
+            run = json.loads((Path(tmp) / "run.json").read_text())
+        if summary != reference:
+            raise RuntimeError(f"{sc.name}: the multiprocess run differs from the in-process one")
+        flight.append(run["flight_time_s"])
+        latencies += run["replan_latency_s"]
+    return {
+        "scenario": sc.name,
+        "uavs": len(sc.uavs),
+        "ok": bool(reference["ok"]),
+        "sim_time_s": reference["sim_time_s"],
+        "repeats": repeats,
+        "in_process_wall_s": statistics.median(base),
+        "multiprocess_wall_s": statistics.median(total),
+        "multiprocess_flight_s": statistics.median(flight),
+        "replans": len(latencies),
+        "replan_latency_median_s": _percentile(latencies, 50),
+        "replan_latency_p95_s": _percentile(latencies, 95),
+    }
+
+
+def run_bench(args) -> int:
+    from common.cli import CliError
+
+    if args.repeats < 1:
+        raise CliError(f"--repeats must be >= 1, got {args.repeats}")
+    if args.grid < 2:
+        raise CliError(f"--grid must be >= 2, got {args.grid}")
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
+        grid = Path(tmp) / f"grid{2 * args.grid}.toml"
+        grid.write_text(grid_scenario_toml(args.grid))
+        for scenario in (args.scenario, str(grid)):
+            rows.append(bench_scene(scenario, args.repeats))
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"dcuav bench runtime: lockstep, one process per role, medians of {args.repeats} runs")
+    head = (
+        f"{'scenario':<10} {'uavs':>4} {'sim s':>6} {'in-proc s':>9} {'dcuav run s':>11} "
+        f"{'flight s':>8} {'replans':>7} {'latency med ms':>14} {'p95 ms':>7}"
+    )
+    print(head)
+    for r in rows:
+        print(
+            f"{r['scenario']:<10} {r['uavs']:>4} {r['sim_time_s']:>6.0f} "
+            f"{r['in_process_wall_s']:>9.2f} {r['multiprocess_wall_s']:>11.2f} "
+            f"{r['multiprocess_flight_s']:>8.2f} {r['replans']:>7} "
+            f"{1e3 * r['replan_latency_median_s']:>14.1f} {1e3 * r['replan_latency_p95_s']:>7.1f}"
+        )
+    print(
+        "dcuav run s: the whole command (process start-up included); flight s: the GCU's loop; "
+        "latency: conflict detected -> new plan approved and held by the UAV"
+    )
+    return 0
+
+
+def register_bench(sub) -> None:
+    p = sub.add_parser(
+        "runtime",
+        help="Zenoh runtime: replanning latency and lockstep wall time (Case 2, 10 UAVs)",
+        description=__doc__.split("\n\n")[0],
+    )
+    p.add_argument("--repeats", type=int, default=3, help="runs per scene (default 3)")
+    p.add_argument("--scenario", default="case2", help="the single-UAV scene (default case2)")
+    p.add_argument(
+        "--grid", type=int, default=5, metavar="K",
+        help="the multi-UAV scene: 2 x K UAVs on a crossing grid (default 5, 10 UAVs)",
+    )  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.set_defaults(func=run_bench)

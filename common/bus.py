@@ -1,0 +1,385 @@
+"""Zenoh plumbing: configuration from explicit arguments, sessions, counted publishers, receivers.
+
+Topology used by the runtime (see `common.launch`): the GCU is the hub, a ``peer`` that listens
+on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by default, or
+``tcp/127.0.0.1:<port>``); every UAV and the logger are ``client``s connecting to it, so the hub
+routes every sample and a logger sees all traffic. Multicast scouting is always off; nothing
+listens unless told to (zenoh's default peer listener ``tcp/[::]:0`` is replaced by the explicit
+list), and endpoints must be loopback unless ``allow_remote`` is set.
+
+Environment (read only by `BusConfig.from_env`, used by the service commands):
+``DCUAV_ZENOH_MODE`` (peer | client | router), ``DCUAV_ZENOH_LISTEN`` and
+``DCUAV_ZENOH_CONNECT`` (comma-separated endpoints), ``DCUAV_ZENOH_LEASE_MS``.
+
+Pitfalls handled here (../shared/NOTES-deps.md): BLOCK congestion control for everything
+counted (DROP lost 15-80 % of bursts); a put before the remote subscriber is known is lost, so
+`CountedPublisher.wait_matched`; callbacks run on zenoh threads and exceptions in them are only
+logged by zenoh, so `Receiver` catches everything and hands decoded messages to a queue that
+the node's own thread drains; a callback subscriber alive at exit hangs the interpreter, so
+`open_session` closes in ``finally``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from common import wire
+
+log = logging.getLogger("dcuav.bus")
+
+MODES = ("peer", "client", "router")
+_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream")
+ENV_MODE = "DCUAV_ZENOH_MODE"
+ENV_LISTEN = "DCUAV_ZENOH_LISTEN"
+ENV_CONNECT = "DCUAV_ZENOH_CONNECT"
+ENV_LEASE = "DCUAV_ZENOH_LEASE_MS"
+
+
+class BusError(ValueError):
+    """A bad bus setting (names the setting and the value) or a bus that is not there."""
+
+
+def _check_endpoint(setting: str, endpoint: str, allow_remote: bool) -> str:
+    if not isinstance(endpoint, str) or "/" not in endpoint:
+        raise BusError(f"{setting}: endpoint must look like proto/address, got {endpoint!r}")
+    proto, address = endpoint.split("/", 1)
+    if proto not in _PROTOCOLS:
+        raise BusError(f"{setting}: protocol {proto!r} not one of {', '.join(_PROTOCOLS)}")
+    if proto == "unixsock-stream":
+        if not address.startswith("/"):
+            raise BusError(f"{setting}: unixsock-stream needs an absolute path, got {endpoint!r}")
+        return endpoint
+    address = address.split("#", 1)[0]
+    host, sep, port = address.rpartition(":")
+    if not sep or not port.isdigit() or not 0 <= int(port) < 65536:
+        raise BusError(f"{setting}: {endpoint!r} needs host:port")
+    if not allow_remote:
+        bare = host.strip("[]")
+        try:
+            loopback = bare == "localhost" or ipaddress.ip_address(bare).is_loopback
+        except ValueError:
+            loopback = False
+        if not loopback:
+            raise BusError(
+                f"{setting}: {endpoint!r} is not a loopback address (use allow_remote to permit)"
+            )
+    return endpoint
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How one process joins the bus.
+
+    mode: zenoh mode; listen / connect: endpoints (``tcp/127.0.0.1:7447``,
+    ``unixsock-stream/<abs path>``); lease_ms: the lease this node announces, which decides how
+    fast the others notice that it died (zenoh's default is 10 s); connect_timeout_ms: how long
+    a client keeps trying to reach its hub before `open_session` fails; allow_remote: permit
+    non-loopback endpoints.
+    """
+
+    mode: Literal["peer", "client", "router"] = "peer"
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    lease_ms: int = 1000
+    connect_timeout_ms: int = 10_000
+    allow_remote: bool = False
+
+    def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise BusError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
+        object.__setattr__(self, "listen", tuple(self.listen))
+        object.__setattr__(self, "connect", tuple(self.connect))
+        for name in ("listen", "connect"):
+            for ep in getattr(self, name):
+                _check_endpoint(name, ep, self.allow_remote)
+        if self.mode == "client" and not self.connect:
+            raise BusError("mode client needs at least one connect endpoint")
+        if self.mode == "client" and self.listen:
+            raise BusError("mode client cannot listen")
+        if not (isinstance(self.lease_ms, int) and 100 <= self.lease_ms <= 600_000):
+            raise BusError(f"lease_ms must be an int in [100, 600000], got {self.lease_ms!r}")
+        if not (isinstance(self.connect_timeout_ms, int) and self.connect_timeout_ms > 0):
+            raise BusError(
+                f"connect_timeout_ms must be a positive int, got {self.connect_timeout_ms!r}"
+            )
+
+    @classmethod
+    def from_env(
+        cls,
+        env: Mapping[str, str] | None = None,
+        *,
+        default_mode: str = "peer",
+        default_endpoint: str | None = None,
+        **overrides: Any,
+    ) -> BusConfig:
+        """Settings resolved per field: an override (not None) > DCUAV_ZENOH_* > the default.
+
+        With neither listen nor connect endpoints from anywhere, `default_endpoint` is
+        connected to by a client and listened on otherwise.
+        """
+        env = os.environ if env is None else env
+        values: dict[str, Any] = {"mode": env.get(ENV_MODE, "").strip() or default_mode}
+        for key, name in ((ENV_LISTEN, "listen"), (ENV_CONNECT, "connect")):
+            if env.get(key, "").strip():
+                values[name] = tuple(e.strip() for e in env[key].split(",") if e.strip())
+        if env.get(ENV_LEASE, "").strip():
+            try:
+                values["lease_ms"] = int(env[ENV_LEASE])
+            except ValueError:
+                raise BusError(f"{ENV_LEASE} must be an int, got {env[ENV_LEASE]!r}") from None
+        values.update({k: v for k, v in overrides.items() if v is not None})
+        if default_endpoint and not values.get("listen") and not values.get("connect"):
+            side = "connect" if values["mode"] == "client" else "listen"
+            values[side] = (default_endpoint,)
+        return cls(**values)
+
+    def to_json(self) -> dict[str, Any]:
+        """The whole zenoh configuration (only these keys; everything else zenoh's default)."""
+        cfg: dict[str, Any] = {
+            "mode": self.mode,
+            "connect": {"endpoints": list(self.connect)},
+            "scouting": {"multicast": {"enabled": False}, "delay": 0},
+            "transport": {"link": {"tx": {"lease": self.lease_ms}}},
+            "adminspace": {"enabled": False},
+        }
+        if self.mode != "client":
+            cfg["listen"] = {"endpoints": list(self.listen)}
+        if self.connect:
+            cfg["connect"]["timeout_ms"] = self.connect_timeout_ms
+        return cfg
+
+    def to_zenoh(self):
+        import zenoh
+
+        return zenoh.Config.from_json5(json.dumps(self.to_json()))
+
+
+def hub_and_client(endpoint: str, lease_ms: int = 1000) -> tuple[BusConfig, BusConfig]:
+    """The hub (GCU) config listening on `endpoint` and the config of everything else."""
+    return (
+        BusConfig(mode="peer", listen=(endpoint,), lease_ms=lease_ms),
+        BusConfig(mode="client", connect=(endpoint,), lease_ms=lease_ms),
+    )
+
+
+@contextlib.contextmanager
+def open_session(config: BusConfig) -> Iterator[Any]:
+    """A zenoh session for `config`, closed on exit whatever happens."""
+    import zenoh
+
+    zenoh.init_log_from_env_or("error")
+    try:
+        session = zenoh.open(config.to_zenoh())
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open a zenoh session ({config.mode}, {exc})") from None
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+# ---------------------------------------------------------------------------------------------
+class CountedPublisher:
+    """A publisher of messages (reliable, BLOCK congestion control), counting what it sent."""
+
+    def __init__(self, session: Any, key: str, *, express: bool = True):
+        import zenoh
+
+        self.key = key
+        self.sent = 0
+        self._pub = session.declare_publisher(
+            key,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            express=express,
+        )
+
+    def put(self, msg: Any) -> None:
+        self._pub.put(wire.encode(msg))
+        self.sent += 1
+
+    def put_raw(self, payload: bytes) -> None:
+        """Send bytes as they are (tests inject malformed payloads with this)."""
+        self._pub.put(payload)
+        self.sent += 1
+
+    @property
+    def matched(self) -> bool:
+        return bool(self._pub.matching_status.matching)
+
+    def wait_matched(self, timeout_s: float) -> bool:
+        """Wait until some subscriber matches this key (a put before that is lost)."""
+        return wait_until(lambda: self.matched, timeout_s)
+
+    def undeclare(self) -> None:
+        self._pub.undeclare()
+
+
+def wait_until(predicate: Callable[[], bool], timeout_s: float, poll_s: float = 0.002) -> bool:
+    """Poll `predicate` until it holds or `timeout_s` passes; returns its last value.
+
+    For conditions zenoh exposes only as state (matching status); events use `Inbox.get`.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if predicate():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Inbound:
+    """A decoded message and the key it came on."""
+
+    key: str
+    msg: Any
+
+
+@dataclass(frozen=True)
+class Presence:
+    """A liveliness token appeared (alive=True) or disappeared."""
+
+    key: str
+    alive: bool
+
+
+@dataclass
+class DropStats:
+    """What a node received (thread-safe): `accepted` valid messages, `dropped` invalid ones
+    (by reason), and `ignored` valid messages the node set aside (stale, duplicate, while
+    holding; by reason)."""
+
+    received: int = 0
+    accepted: int = 0
+    dropped: int = 0
+    ignored: int = 0
+    reasons: Counter = field(default_factory=Counter)
+    ignored_reasons: Counter = field(default_factory=Counter)
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
+    def count(self, ok: bool, reason: str = "") -> int:
+        """One sample received: valid (`ok`) or dropped for `reason`; the drops so far."""
+        with self._lock:
+            self.received += 1
+            if ok:
+                self.accepted += 1
+            else:
+                self.dropped += 1
+                self.reasons[reason] += 1
+            return self.dropped
+
+    def ignore(self, reason: str) -> None:
+        """A valid message the node did not act on."""
+        with self._lock:
+            self.ignored += 1
+            self.ignored_reasons[reason] += 1
+
+    def as_dict(self) -> dict[str, Any]:
+        with self._lock:
+            return {
+                "received": self.received,
+                "accepted": self.accepted,
+                "dropped": self.dropped,
+                "reasons": dict(self.reasons),
+                "ignored": self.ignored,
+                "ignored_reasons": dict(self.ignored_reasons),
+            }
+
+
+class Inbox:
+    """One queue per node: receivers and liveliness watchers put, the node's thread gets."""
+
+    def __init__(self) -> None:
+        self._q: queue.Queue = queue.Queue()
+        self.stats = DropStats()
+        self._subs: list[Any] = []
+
+    def put(self, item: Inbound | Presence) -> None:
+        self._q.put(item)
+
+    def get(self, timeout_s: float | None) -> Inbound | Presence | None:
+        """The next item, or None after `timeout_s` (None = wait forever)."""
+        try:
+            return self._q.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def get_nowait(self) -> Inbound | Presence | None:
+        try:
+            return self._q.get_nowait()
+        except queue.Empty:
+            return None
+
+    # -- declaring -----------------------------------------------------------------------------
+    def subscribe(self, session: Any, key_expr: str, expected: type | tuple[type, ...]) -> None:
+        """Decode every sample on `key_expr`; valid ones go to the queue, others are dropped."""
+        name = key_expr
+
+        def on_sample(sample: Any) -> None:
+            try:
+                key = str(sample.key_expr)
+                payload = sample.payload.to_bytes()
+                msg = wire.decode(payload, expected)
+            except wire.WireError as exc:
+                self._drop(name, str(exc))
+                return
+            except Exception as exc:  # never let a sample kill the receiver
+                self._drop(name, f"{type(exc).__name__}: {exc}")
+                return
+            self.stats.count(True)
+            self._q.put(Inbound(key, msg))
+
+        self._subs.append(session.declare_subscriber(key_expr, on_sample))
+
+    def watch(self, session: Any, key_expr: str) -> None:
+        """Liveliness of tokens matching `key_expr` (with history), as `Presence` items."""
+        import zenoh
+
+        def on_token(sample: Any) -> None:
+            try:
+                alive = sample.kind == zenoh.SampleKind.PUT
+                self._q.put(Presence(str(sample.key_expr), alive))
+            except Exception as exc:  # never let a callback raise into zenoh
+                log.error("liveliness callback failed: %s", exc)
+
+        self._subs.append(session.liveliness().declare_subscriber(key_expr, on_token, history=True))
+
+    def _drop(self, where: str, reason: str) -> None:
+        n = self.stats.count(False, reason.split(" (got", 1)[0])
+        if n <= 20 or n % 1000 == 0:
+            log.warning("dropped invalid message on %s (#%d): %s", where, n, reason)
+
+    def close(self) -> None:
+        """Undeclare every subscriber (before the session closes)."""
+        for sub in self._subs:
+            with contextlib.suppress(Exception):
+                sub.undeclare()
+        self._subs.clear()
+
+
+__all__ = [
+    "BusConfig",
+    "BusError",
+    "CountedPublisher",
+    "DropStats",
+    "Inbound",
+    "Inbox",
+    "Presence",
+    "hub_and_client",
+    "open_session",
+    "wait_until",
+]

@@ -1,0 +1,364 @@
+"""`dcuav run` over Zenoh: the GCU, one process per UAV and the logger as separate OS processes.
+
+`run_multiprocess` starts each as a fresh interpreter running a service command
+(``python -m common.cli gcu|uav ...``, ``python -m common.logger record ...``; nothing is
+forked after a session is open). They talk over loopback without a router: the GCU is the hub
+listening on a unix socket in a private temporary directory, everybody else a client of it
+(`common.bus`). Multicast scouting is off everywhere.
+
+Sequence, each step waited on with a timeout (never a fixed sleep):
+
+1. GCU: started, waits for its ``ready`` status line (session open, listening).
+2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
+   liveliness token is up, so the recording misses nothing.
+3. UAVs: all at once; the GCU reports ``started`` when every UAV's token is up.
+4. Progress: the GCU's status lines (one per step) are shown on stderr.
+5. End: the GCU writes ``summary.json``, reports ``done`` and exits; UAVs and the logger exit
+   on the run's `RunDone`. Anything still alive after a grace period is terminated.
+
+Ctrl-C or SIGTERM: every child gets SIGTERM (then SIGKILL after a grace period), is reaped,
+the temporary directory is removed, and `KeyboardInterrupt` propagates (exit code 130). The
+children run in their own sessions (so a terminal's Ctrl-C reaches only the launcher, which
+stops them in order) and watch their stdin: if the launcher itself dies, its pipes close and
+they exit.
+
+Status lines: a child writes ``@dcuav {json}`` lines on stdout (`status_line`); every other
+line of its output is passed through to stderr with the child's name.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from common.cli import CliError
+
+STATUS_PREFIX = "@dcuav "
+READY_TIMEOUT_S = 30.0
+GRACE_S = 5.0
+RECORDER_MODULE, RECORDER_COMMAND = "common.logger", "record"  # issue 5's logger process
+
+
+class LaunchError(CliError):
+    """A child failed to start, died, or stalled: says which and why (one line, exit 2)."""
+
+
+def status_line(event: str, **fields: Any) -> str:
+    """One machine-readable status line (what the services print for the launcher)."""
+    return STATUS_PREFIX + json.dumps({"event": event, **fields}, sort_keys=True)
+
+
+def parse_status(line: str) -> dict[str, Any] | None:
+    """The status in `line`, or None for ordinary output."""
+    if not line.startswith(STATUS_PREFIX):
+        return None
+    try:
+        status = json.loads(line[len(STATUS_PREFIX) :])
+    except json.JSONDecodeError:
+        return None
+    return status if isinstance(status, dict) and isinstance(status.get("event"), str) else None
+
+
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Child:
+    """One subprocess and the thread that reads its stdout into the launcher's queue."""
+
+    name: str
+    proc: subprocess.Popen
+    reader: threading.Thread | None = None
+    statuses: list[dict[str, Any]] = field(default_factory=list)
+
+    @property
+    def pid(self) -> int:
+        return self.proc.pid
+
+    def alive(self) -> bool:
+        return self.proc.poll() is None
+
+
+def _read_lines(child: Child, stream: IO[str], events: queue.Queue) -> None:
+    for line in stream:
+        line = line.rstrip("\n")
+        status = parse_status(line)
+        if status is None:
+            print(f"[{child.name}] {line}", file=sys.stderr, flush=True)
+        else:
+            events.put((child.name, status))
+    events.put((child.name, {"event": "eof"}))
+
+
+class Launcher:
+    """Starts and stops the children of one run; `stop_all` leaves nothing behind."""
+
+    def __init__(self, python: str = sys.executable) -> None:
+        self.python = python
+        self.children: dict[str, Child] = {}
+        self.events: queue.Queue = queue.Queue()
+        env = dict(os.environ)
+        for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
+            del env[key]  # the launcher passes explicit flags; stray settings must not leak in
+        env["PYTHONUNBUFFERED"] = "1"
+        self.env = env
+
+    def start(self, name: str, args: Sequence[str], module: str = "common.cli") -> Child:
+        cmd = [self.python, "-m", module, *args]
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.PIPE,  # kept open: its EOF tells the child the launcher is gone
+            stdout=subprocess.PIPE,
+            stderr=None,
+            text=True,
+            bufsize=1,
+            env=self.env,
+            start_new_session=True,
+        )
+        child = Child(name, proc)
+        child.reader = threading.Thread(
+            target=_read_lines, args=(child, proc.stdout, self.events), daemon=True
+        )
+        child.reader.start()
+        self.children[name] = child
+        return child
+
+    def wait_for(
+        self, predicate, timeout_s: float, what: str, *, watch: Sequence[str] = ()
+    ) -> tuple[str, dict[str, Any]]:
+        """The next status for which ``predicate(name, status)`` holds.
+
+        Raises `LaunchError` after `timeout_s`, or when a watched child ends first.
+        """
+        deadline = time.monotonic() + timeout_s
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            try:
+                name, status = self.events.get(timeout=min(remaining, 0.5))
+            except queue.Empty:
+                for w in watch:
+                    child = self.children.get(w)
+                    if child is not None and not child.alive() and not child.reader.is_alive():
+                        raise LaunchError(
+                            f"{w} exited with code {child.proc.returncode} while waiting for {what}"
+                        ) from None
+                continue
+            self.children[name].statuses.append(status)
+            if predicate(name, status):
+                return name, status
+            if status["event"] == "eof" and name in watch:
+                code = self.children[name].proc.wait(timeout=GRACE_S)
+                raise LaunchError(f"{name} exited with code {code} while waiting for {what}")
+            if status["event"] == "error" and name in watch:
+                raise LaunchError(f"{name}: {status.get('message', 'failed')}")
+
+    def wait_exit(self, names: Sequence[str], timeout_s: float) -> dict[str, int | None]:
+        """Exit codes of `names` (None for those still running after `timeout_s`)."""
+        deadline = time.monotonic() + timeout_s
+        codes: dict[str, int | None] = {}
+        for name in names:
+            proc = self.children[name].proc
+            try:
+                codes[name] = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                codes[name] = None
+        return codes
+
+    def stop_all(self, grace_s: float = GRACE_S) -> None:
+        """SIGTERM every live child, SIGKILL whatever is left after `grace_s`, reap all."""
+        live = [c for c in self.children.values() if c.alive()]
+        for child in live:
+            with contextlib.suppress(ProcessLookupError):
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for child in live:
+            try:
+                child.proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    child.proc.kill()
+        for child in self.children.values():
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                child.proc.wait(timeout=grace_s)
+            for stream in (child.proc.stdin, child.proc.stdout):
+                if stream is not None:
+                    with contextlib.suppress(OSError):
+                        stream.close()
+            if child.reader is not None:
+                child.reader.join(timeout=grace_s)
+
+
+@contextlib.contextmanager
+def _terminate_on_sigterm() -> Iterator[None]:
+    """SIGTERM raises KeyboardInterrupt (like Ctrl-C) while the run is on (main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+class _Progress:
+    """One line per second at most on stderr (rewritten in place on a terminal)."""
+
+    def __init__(self, label: str, enabled: bool) -> None:
+        self.label = label
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self.last = 0.0
+
+    def show(self, status: dict[str, Any], force: bool = False) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if not force and now - self.last < (0.2 if self.tty else 2.0):
+            return
+        self.last = now
+        text = (
+            f"[{self.label}] t={status.get('sim_time_s', 0):.1f}/{status.get('duration_s', 0):g} s"
+            f"  step {status.get('step', 0)}  reached {status.get('reached', 0)}"
+            f"/{status.get('uavs', 0)}  replans {status.get('replans', 0)}"
+        )
+        end = "\r" if self.tty and not force else "\n"
+        print(text.ljust(78), end=end, file=sys.stderr, flush=True)
+
+
+def _scenario_uav_ids(scenario: str) -> tuple[str, list[str], float]:
+    """The resolved name, UAV ids and duration of `scenario` (a shipped name or a file)."""
+    from common.scenario import Scenario
+
+    sc = Scenario.load(scenario)
+    return sc.name, [u.id for u in sc.uavs], float(sc.duration_s)
+
+
+def run_multiprocess(
+    scenario: str,
+    out_dir: str | Path | None = None,
+    *,
+    record: bool = True,
+    rate_hz: float | None = None,
+    progress: bool = True,
+    timeout_s: float | None = None,
+    stall_timeout_s: float = 300.0,
+    python: str = sys.executable,
+) -> dict[str, Any]:
+    """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
+
+    out_dir: where ``summary.json`` (and ``recording.rrd``) go; None keeps them in a temporary
+    directory that is removed afterwards. record: start the logger. rate_hz: real-time mode
+    (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
+    time (None: none, but a GCU silent for `stall_timeout_s` aborts the run).
+    """
+    try:
+        name, uav_ids, duration_s = _scenario_uav_ids(scenario)
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None
+    if rate_hz is not None and not rate_hz > 0:
+        raise CliError(f"--rate must be > 0, got {rate_hz!r}")
+    tmp = Path(tempfile.mkdtemp(prefix="dcuav-"))
+    out = Path(out_dir) if out_dir is not None else tmp / "out"
+    out.mkdir(parents=True, exist_ok=True)
+    run_id = f"{name[:40]}-{os.getpid()}-{secrets.token_hex(3)}".replace("_", "-")
+    endpoint = f"unixsock-stream/{tmp}/gcu.sock"
+    launcher = Launcher(python)
+    bar = _Progress(name, progress)
+    started = time.monotonic()
+    try:
+        with _terminate_on_sigterm():
+            gcu_args = [
+                "gcu", scenario, "--run", run_id, "--mode", "peer", "--listen", endpoint,
+                "--out", str(out), "--status", "--parent-watch",
+            ]  # fmt: skip
+            if record:
+                gcu_args.append("--expect-recorder")
+            if rate_hz is not None:
+                gcu_args += ["--rate", str(rate_hz)]
+            launcher.start("gcu", gcu_args)
+            launcher.wait_for(
+                lambda n, s: n == "gcu" and s["event"] == "ready",
+                READY_TIMEOUT_S,
+                "the GCU to listen",
+                watch=["gcu"],
+            )
+            client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
+            if record:
+                launcher.start(
+                    "recorder",
+                    [RECORDER_COMMAND, scenario, *client, "--out", str(out / "recording.rrd"),
+                     "--status", "--parent-watch"],
+                    module=RECORDER_MODULE,
+                )  # fmt: skip
+            for uav_id in uav_ids:
+                launcher.start(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
+                                        "--parent-watch"])  # fmt: skip
+            everyone = ["gcu", *uav_ids] + (["recorder"] if record else [])
+            launcher.wait_for(
+                lambda n, s: n == "gcu" and s["event"] == "started",
+                READY_TIMEOUT_S + 2.0 * len(uav_ids),
+                f"{len(uav_ids)} UAV(s){' and the logger' if record else ''} to join",
+                watch=everyone,
+            )
+            if progress:
+                pace = f"{rate_hz:g} Hz" if rate_hz else "lockstep"
+                print(
+                    f"[{name}] GCU, {len(uav_ids)} UAV process(es)"
+                    f"{' and the logger' if record else ''} up in "
+                    f"{time.monotonic() - started:.1f} s ({pace})",
+                    file=sys.stderr,
+                )
+            while True:
+                limit = stall_timeout_s
+                if timeout_s is not None:
+                    left = timeout_s - (time.monotonic() - started)
+                    if left <= 0:
+                        raise LaunchError(f"the run exceeded its wall-time bound of {timeout_s} s")
+                    limit = min(limit, left)
+                _, status = launcher.wait_for(
+                    lambda n, s: n == "gcu" and s["event"] in ("progress", "done"),
+                    limit,
+                    "progress from the GCU",
+                    watch=["gcu"],
+                )
+                if status["event"] == "done":
+                    bar.show(status, force=True)
+                    break
+                bar.show(status)
+            codes = launcher.wait_exit(everyone, 30.0)
+            if codes.get("gcu") not in (0, 1):
+                raise LaunchError(f"the GCU exited with code {codes.get('gcu')}")
+            late = [n for n, c in codes.items() if c is None]
+            if late:
+                print(f"[{name}] still running after the end, stopped: {', '.join(late)}",
+                      file=sys.stderr)  # fmt: skip
+            failed = [f"{n} ({c})" for n, c in codes.items() if c not in (None, 0, 1)]
+            if failed:
+                print(f"[{name}] exited abnormally: {', '.join(failed)}", file=sys.stderr)
+        summary_path = out / "summary.json"
+        try:
+            return json.loads(summary_path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise LaunchError(f"no readable summary at {summary_path}: {exc}") from None
+    finally:
+        launcher.stop_all()
+        shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,275 @@
+"""The service commands for deployment: ``dcuav gcu SCENARIO`` and ``dcuav uav SCENARIO --id ID``.
+
+Each runs one node (`gcu.node.GcuNode`, `uav.node.UavNode`) until the run ends, SIGINT or
+SIGTERM. Zenoh settings come from flags, else the environment (`common.bus`:
+``DCUAV_ZENOH_MODE``, ``DCUAV_ZENOH_LISTEN``, ``DCUAV_ZENOH_CONNECT``, ``DCUAV_ZENOH_LEASE_MS``),
+else these defaults: the GCU is a peer listening on ``tcp/127.0.0.1:7447``, a UAV a client
+connecting to it. Endpoints must be loopback unless ``--allow-remote``.
+
+``--status`` prints machine-readable ``@dcuav {json}`` lines for `common.launch`;
+``--parent-watch`` stops the node when its stdin closes (the launcher died). Exit codes: GCU 0
+if the summary is ``ok``, 1 if not; UAV 0 when the run ended normally; 130 on a signal; 2 on a
+bad argument; 3 when the bus or a peer failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import signal
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+ENV_RUN = "DCUAV_RUN"
+
+
+def _add_bus_flags(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("zenoh (flags override DCUAV_ZENOH_* environment variables)")
+    g.add_argument(
+        "--run",
+        default=None,
+        help=f"run id: keys are dcuav/<run>/... (default: ${ENV_RUN}, else the scenario name)",
+    )
+    g.add_argument(
+        "--mode",
+        choices=("peer", "client", "router"),
+        default=None,
+        help="zenoh mode (env DCUAV_ZENOH_MODE)",
+    )
+    g.add_argument(
+        "--listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to listen on, repeatable (env DCUAV_ZENOH_LISTEN, comma-separated)",
+    )
+    g.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint to connect to, repeatable (env DCUAV_ZENOH_CONNECT)",
+    )
+    g.add_argument(
+        "--lease-ms",
+        type=int,
+        default=None,
+        help="lease announced to the others (ms): how fast they notice that this node died "
+        "(env DCUAV_ZENOH_LEASE_MS, default 1000)",
+    )
+    g.add_argument("--allow-remote", action="store_true", help="permit non-loopback endpoints")
+    g.add_argument("--status", action="store_true", help="print @dcuav status lines")
+    g.add_argument("--parent-watch", action="store_true", help="stop when stdin closes")
+
+
+def register(sub) -> None:
+    gcu = sub.add_parser(
+        "gcu",
+        help="run the GCU service (world, clock, supervisor) over Zenoh",
+        description="The Ground Control Unit of one run: owns the world and the clock, checks "
+        "every proposed plan, deconflicts UAVs, writes summary.json.",
+    )
+    gcu.add_argument("scenario", help="shipped scenario name or TOML file")
+    gcu.add_argument("--out", type=Path, default=None, help="directory for summary.json")
+    gcu.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="real-time mode: simulated steps per wall-clock second (default: lockstep)",
+    )
+    gcu.add_argument(
+        "--expect-recorder", action="store_true", help="start the clock only once the logger is up"
+    )
+    gcu.add_argument(
+        "--join-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="how long to wait for every UAV to join (s)",
+    )
+    gcu.add_argument(
+        "--step-timeout",
+        type=float,
+        default=600.0,
+        metavar="S",
+        help="how long to wait for a UAV's report before declaring it lost (s)",
+    )
+    _add_bus_flags(gcu)
+    gcu.set_defaults(func=cmd_gcu)
+
+    uav = sub.add_parser(
+        "uav",
+        help="run one UAV service (DC planner) over Zenoh",
+        description="One UAV: plans with the DC planner, proposes, flies only approved plans, "
+        "holds if the GCU disappears.",
+    )
+    uav.add_argument("scenario", help="shipped scenario name or TOML file")
+    uav.add_argument("--id", required=True, dest="uav_id", help="the UAV id in the scenario")
+    uav.add_argument(
+        "--orphan-timeout",
+        type=float,
+        default=None,
+        metavar="S",
+        help="exit after holding this long without a GCU (s; default: hold until stopped)",
+    )
+    _add_bus_flags(uav)
+    uav.set_defaults(func=cmd_uav)
+
+
+def bus_config(args: argparse.Namespace, *, default_mode: str):
+    """The `BusConfig` of a service: flags, else the environment, else the defaults."""
+    from common.bus import BusConfig, BusError
+    from common.cli import CliError
+
+    try:
+        return BusConfig.from_env(
+            default_mode=default_mode,
+            default_endpoint=DEFAULT_ENDPOINT,
+            mode=args.mode,
+            listen=tuple(args.listen) if args.listen else None,
+            connect=tuple(args.connect) if args.connect else None,
+            lease_ms=args.lease_ms,
+            allow_remote=True if args.allow_remote else None,
+        )
+    except BusError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _load_scenario(name: str):
+    from common.cli import CliError
+    from common.scenario import Scenario
+
+    try:
+        return Scenario.load(name)
+    except (ValueError, OSError) as exc:
+        raise CliError(str(exc)) from None
+
+
+def _run_id(args: argparse.Namespace, scenario) -> str:
+    from common import wire
+    from common.cli import CliError
+
+    run = args.run or os.environ.get(ENV_RUN) or scenario.name
+    try:
+        return wire.check_name("run", run.replace("_", "-") if args.run is None else run)
+    except wire.WireError as exc:
+        raise CliError(f"--run: {exc}") from None
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event, parent_watch: bool) -> Iterator[None]:
+    """SIGINT/SIGTERM (and stdin EOF with `parent_watch`) set `stop`; a second signal raises."""
+
+    def handler(signum, frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    if parent_watch:
+        fd = sys.stdin.fileno()
+
+        def watch() -> None:
+            # os.read on the raw descriptor: a buffered reader's lock held by a daemon thread
+            # aborts the interpreter at exit.
+            with contextlib.suppress(OSError):
+                while os.read(fd, 4096):
+                    pass
+            stop.set()
+
+        threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    try:
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+
+def _status_printer(enabled: bool):
+    from common.launch import status_line
+
+    lock = threading.Lock()
+
+    def emit(event: str, **fields) -> None:
+        if enabled:
+            with lock:
+                print(status_line(event, **fields), flush=True)
+
+    return emit
+
+
+def cmd_gcu(args: argparse.Namespace) -> int:
+    from common.bus import BusError
+    from common.cli import CliError
+    from gcu.node import GcuNode, NodeError
+
+    scenario = _load_scenario(args.scenario)
+    if args.rate is not None and not args.rate > 0:
+        raise CliError(f"--rate must be > 0, got {args.rate}")
+    emit = _status_printer(args.status)
+    stop = threading.Event()
+    node = GcuNode(
+        scenario,
+        run=_run_id(args, scenario),
+        bus=bus_config(args, default_mode="peer"),
+        out_dir=args.out,
+        rate_hz=args.rate,
+        expect_recorder=args.expect_recorder,
+        join_timeout_s=args.join_timeout,
+        step_timeout_s=args.step_timeout,
+        on_status=emit,
+    )
+    with stop_on_signals(stop, args.parent_watch):
+        try:
+            node.configure()
+            node.activate()
+            emit("ready", run=node.run_id)
+            summary = node.run(stop)
+        except (BusError, NodeError) as exc:
+            emit("error", message=str(exc))
+            print(f"dcuav gcu: {exc}", file=sys.stderr)
+            return 3
+        finally:
+            node.shutdown()
+    if summary is None:
+        return 130
+    return 0 if summary.get("ok") else 1
+
+
+def cmd_uav(args: argparse.Namespace) -> int:
+    from common.bus import BusError
+    from common.cli import CliError
+    from uav.node import NodeError, UavNode
+
+    scenario = _load_scenario(args.scenario)
+    if args.uav_id not in [u.id for u in scenario.uavs]:
+        known = ", ".join(u.id for u in scenario.uavs)
+        raise CliError(f"--id {args.uav_id!r} is not a UAV of {scenario.name} (known: {known})")
+    emit = _status_printer(args.status)
+    stop = threading.Event()
+    node = UavNode(
+        scenario,
+        args.uav_id,
+        run=_run_id(args, scenario),
+        bus=bus_config(args, default_mode="client"),
+        orphan_timeout_s=args.orphan_timeout,
+        on_status=emit,
+    )
+    with stop_on_signals(stop, args.parent_watch):
+        try:
+            node.configure()
+            node.activate()
+            emit("ready", uav_id=args.uav_id)
+            ended = node.run(stop)
+        except (BusError, NodeError) as exc:
+            emit("error", message=str(exc))
+            print(f"dcuav uav {args.uav_id}: {exc}", file=sys.stderr)
+            return 3
+        finally:
+            node.shutdown()
+    return 0 if ended else 130

@@ -1,0 +1,745 @@
+"""The wire format of the Zenoh runtime: key space, envelope, safe arrays, edge validation.
+
+Key space
+=========
+
+Every key of one run lives under ``dcuav/<run>/`` (`run` matches ``[A-Za-z0-9_-]{1,64}``, so a
+key never contains a wildcard). `Keys` builds them; nothing else spells a key. Each key carries
+exactly the message classes listed; anything else arriving there is dropped and counted.
+
+==================================  ================  =========  ===================================
+key                                 message           from       meaning
+==================================  ================  =========  ===================================
+``dcuav/<run>/clock``               `Tick`            GCU        simulated time is now step x dt_s
+``dcuav/<run>/obstacles``           `ObstacleStates`  GCU        the known obstacles at that time
+``dcuav/<run>/uav/<id>/state``      `UavState`        UAV <id>   its full state at the tick
+``dcuav/<run>/uav/<id>/verdict``    `Turn`            GCU        its move: monitoring verdict or
+                                                                 None (round 0), then the verdict
+                                                                 on its last proposal (rounds 1..)
+``dcuav/<run>/uav/<id>/plan``       `Answer`          UAV <id>   a `PlanProposal`, or None
+``dcuav/<run>/events``              `RunEvent`        GCU, UAV   the event log (verdicts, holds)
+``dcuav/<run>/done``                `RunDone`         GCU        the run ended; the summary
+``dcuav/<run>/alive/gcu``           token             GCU        the GCU is up (liveliness)
+``dcuav/<run>/alive/uav/<id>``      token             UAV <id>   it is up and subscribed
+``dcuav/<run>/alive/recorder``      token             logger     it is up and subscribed
+==================================  ================  =========  ===================================
+
+One tick, lockstep (the order of `gcu.sim.run_scenario`, so both runtimes give the same
+outcome): ``Tick`` -> every ``UavState`` -> (GCU: ``on_state`` in sorted id order, ``done``,
+``monitor``) -> ``Turn`` round 0 to every UAV -> every ``Answer`` round 0 (the first proposals
+are planned in parallel: they depend on nothing the GCU decides later) -> per UAV in sorted id
+order: ``review`` -> ``Turn`` round r -> ``Answer`` round r, until the answer holds no
+proposal. Then the next ``Tick`` (the UAVs fly one step). Requests are idempotent: the GCU
+resends a request whose answer is late, and a UAV answers a repeated request again.
+
+Envelope
+========
+
+Every payload is one msgpack map ``{"v": SCHEMA_VERSION, "type": <class name>, "body": {...}}``.
+`body` holds every field of the message dataclass by name (all required, none unknown); a
+nested message is again ``{"type": ..., "body": ...}``. Decoding is directed by the type hints
+of the dataclass, so each field is checked where it arrives: its Python type, the dtype, ndim
+and shape of arrays, the range of bounded numbers, then the dataclass's own ``__post_init__``
+checks run. Any failure raises `WireError` naming the field and the value.
+
+Arrays
+======
+
+A numpy array travels as msgpack ext type `ARRAY_EXT` whose data is a msgpack header
+``[dtype, shape]`` followed by the raw little-endian bytes (C order). Decoding accepts only the
+dtypes in `ALLOWED_DTYPES`, at most `MAX_NDIM` dimensions, non-negative dimensions, and requires
+``prod(shape) * itemsize == len(raw)``. No pickle anywhere: an object dtype cannot even be
+named. Decoded arrays are owned copies (writeable), exactly like the arrays of the in-process
+loop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import re
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any, Literal
+
+import msgpack
+import numpy as np
+
+from common import messages
+
+SCHEMA_VERSION = messages.SCHEMA_VERSION  # one version for the domain and protocol messages
+ARRAY_EXT = 1
+ALLOWED_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "|u1", "|b1"})
+MAX_NDIM = 4
+MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
+MAX_STR_LEN = 4096
+_RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+
+
+class WireError(ValueError):
+    """A payload that is not a valid message: names the field (a dotted path) and the value."""
+
+    def __init__(self, field_path: str, problem: str, value: Any = dataclasses.MISSING):
+        self.field = field_path
+        self.problem = problem
+        shown = "" if value is dataclasses.MISSING else f" (got {_short_repr(value)})"
+        super().__init__(f"{field_path}: {problem}{shown}")
+
+
+def _short_repr(value: Any, limit: int = 80) -> str:
+    if isinstance(value, np.ndarray):
+        return f"array dtype={value.dtype} shape={value.shape}"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ---------------------------------------------------------------------------------------------
+# Field checks declared on dataclass fields: ``field(metadata=wire.spec(shape=(None, 12)))``.
+def spec(
+    *,
+    shape: tuple[int | None, ...] | None = None,
+    dtype: str | None = None,
+    ge: float | None = None,
+    le: float | None = None,
+    finite: bool | None = None,
+    max_len: int | None = None,
+) -> dict[str, Any]:
+    """Field metadata for extra checks at the edge.
+
+    shape: required array shape (None = any length on that axis); dtype: required array
+    dtype (default: any float, cast to float64); ge/le: bounds on a number; finite: reject NaN
+    and inf for a number (default for numbers: NaN rejected, inf allowed); max_len: the longest
+    string accepted (default `MAX_STR_LEN`).
+    """
+    out: dict[str, Any] = {}
+    for name, value in (
+        ("shape", shape), ("dtype", dtype), ("ge", ge), ("le", le), ("max_len", max_len)
+    ):  # fmt: skip
+        if value is not None:
+            out[name] = value
+    if finite is not None:
+        out["finite"] = finite
+    return {"wire": out}
+
+
+# Shapes of arrays in messages whose classes are not annotated with `spec`: (class, field).
+ARRAY_SHAPES: dict[tuple[str, str], tuple[int | None, ...]] = {}
+
+
+# ---------------------------------------------------------------------------------------------
+# Key space
+def check_name(kind: str, value: str) -> str:
+    """A run or UAV id usable as one key chunk: ``[A-Za-z0-9_-]{1,64}``."""
+    pattern = _RUN_RE if kind == "run" else _ID_RE
+    if not isinstance(value, str) or not pattern.fullmatch(value):
+        raise WireError(kind, "must match [A-Za-z0-9_-]{1,64}", value)
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """The keys of one run (see the table in the module docstring)."""
+
+    run: str
+
+    def __post_init__(self) -> None:
+        check_name("run", self.run)
+
+    @property
+    def root(self) -> str:
+        return f"dcuav/{self.run}"
+
+    @property
+    def all(self) -> str:
+        return f"{self.root}/**"
+
+    @property
+    def clock(self) -> str:
+        return f"{self.root}/clock"
+
+    @property
+    def obstacles(self) -> str:
+        return f"{self.root}/obstacles"
+
+    @property
+    def events(self) -> str:
+        return f"{self.root}/events"
+
+    @property
+    def done(self) -> str:
+        return f"{self.root}/done"
+
+    def uav_state(self, uav_id: str) -> str:
+        return f"{self.root}/uav/{check_name('uav_id', uav_id)}/state"
+
+    def uav_plan(self, uav_id: str) -> str:
+        return f"{self.root}/uav/{check_name('uav_id', uav_id)}/plan"
+
+    def uav_verdict(self, uav_id: str) -> str:
+        return f"{self.root}/uav/{check_name('uav_id', uav_id)}/verdict"
+
+    @property
+    def uav_states(self) -> str:
+        return f"{self.root}/uav/*/state"
+
+    @property
+    def uav_plans(self) -> str:
+        return f"{self.root}/uav/*/plan"
+
+    @property
+    def alive_gcu(self) -> str:
+        return f"{self.root}/alive/gcu"
+
+    def alive_uav(self, uav_id: str) -> str:
+        return f"{self.root}/alive/uav/{check_name('uav_id', uav_id)}"
+
+    @property
+    def alive_uavs(self) -> str:
+        return f"{self.root}/alive/uav/*"
+
+    @property
+    def alive_recorder(self) -> str:
+        return f"{self.root}/alive/recorder"
+
+    def uav_id_of(self, key: str) -> str:
+        """The UAV id in ``dcuav/<run>/uav/<id>/...`` or ``.../alive/uav/<id>``."""
+        parts = str(key).split("/")
+        if len(parts) >= 4 and parts[:2] == ["dcuav", self.run]:
+            if parts[2] == "uav":
+                return check_name("uav_id", parts[3])
+            if parts[2:4] == ["alive", "uav"] and len(parts) == 5:
+                return check_name("uav_id", parts[4])
+        raise WireError("key", f"not a UAV key of run {self.run!r}", str(key))
+
+
+# ---------------------------------------------------------------------------------------------
+# Messages of the runtime protocol itself (the domain messages are in common.messages).
+def _need(ok: bool, message: str) -> None:
+    if not ok:
+        raise ValueError(message)
+
+
+def _check_step_round(cls: str, step: Any, round_: Any) -> None:
+    for name, value in (("step", step), ("round", round_)):
+        _need(
+            type(value) is int and 0 <= value < 2**31,
+            f"{cls}.{name}: must be an int in [0, 2**31), got {value!r}",
+        )
+
+
+@dataclass(frozen=True)
+class Tick:
+    """GCU -> every UAV, on ``clock``: simulated time is now ``sim_time_s = step x dt_s``.
+
+    A UAV flies one step to reach it (none at step 0) and answers with its `UavState` on
+    ``uav/<id>/state``. A repeated tick (the GCU resends when an answer is late) is answered
+    with the same report again.
+    """
+
+    step: int
+    sim_time_s: float = field(metadata=spec(ge=0.0, finite=True))
+
+    def __post_init__(self) -> None:
+        _check_step_round("Tick", self.step, 0)
+
+
+@dataclass(frozen=True)
+class Turn:
+    """GCU -> one UAV, on ``uav/<id>/verdict``: its move in round `round` of tick `step`.
+
+    Round 0: `verdict` is the monitoring verdict for this UAV, or None ("propose a plan if you
+    need one"). Later rounds: the GCU's verdict on the UAV's last proposal. The UAV answers
+    every turn with an `Answer` of the same step and round.
+    """
+
+    uav_id: str
+    step: int
+    round: int
+    verdict: messages.Verdict | None
+
+    def __post_init__(self) -> None:
+        check_name("Turn.uav_id", self.uav_id)
+        _check_step_round("Turn", self.step, self.round)
+        if self.verdict is not None:
+            _need(
+                self.verdict.uav_id == self.uav_id,
+                f"Turn.verdict.uav_id: {self.verdict.uav_id!r} is not {self.uav_id!r}",
+            )
+
+
+@dataclass(frozen=True)
+class Answer:
+    """UAV -> GCU, on ``uav/<id>/plan``: its answer to the turn (`step`, `round`): a new
+    `PlanProposal`, or None (nothing to propose: approval stored, continue, or no plan needed).
+    """
+
+    uav_id: str
+    step: int
+    round: int
+    proposal: messages.PlanProposal | None
+
+    def __post_init__(self) -> None:
+        check_name("Answer.uav_id", self.uav_id)
+        _check_step_round("Answer", self.step, self.round)
+        if self.proposal is not None:
+            _need(
+                self.proposal.uav_id == self.uav_id,
+                f"Answer.proposal.uav_id: {self.proposal.uav_id!r} is not {self.uav_id!r}",
+            )
+
+
+@dataclass(frozen=True)
+class RunEvent:
+    """Anyone -> all, on ``events``: one line of the run's event log (GCU verdicts, a UAV
+    holding, ...). `source` is ``gcu`` or a UAV id."""
+
+    sim_time_s: float = field(metadata=spec(ge=0.0))
+    source: str
+    kind: str
+    text: str
+
+
+@dataclass(frozen=True)
+class RunDone:
+    """GCU -> all, on ``done``: the run ended (`reason`); `summary_json` is the summary of
+    issue 3's contract (``summary.json``) as JSON text."""
+
+    sim_time_s: float = field(metadata=spec(ge=0.0))
+    reason: str
+    ok: bool
+    summary_json: str = field(metadata=spec(max_len=MAX_PAYLOAD_BYTES))
+
+
+@cache
+def _hints(cls: type) -> dict[str, Any]:
+    return typing.get_type_hints(cls)
+
+
+# ---------------------------------------------------------------------------------------------
+# Arrays
+def _pack_array(arr: np.ndarray) -> msgpack.ExtType:
+    arr = np.asarray(arr)
+    dt = arr.dtype.newbyteorder("<") if arr.dtype.byteorder not in ("|", "<") else arr.dtype
+    arr = np.ascontiguousarray(arr, dtype=dt)
+    if arr.dtype.str not in ALLOWED_DTYPES:
+        raise WireError("array", f"dtype {arr.dtype.str} is not allowed", arr)
+    if arr.ndim > MAX_NDIM:
+        raise WireError("array", f"ndim {arr.ndim} > {MAX_NDIM}", arr)
+    header = msgpack.packb([arr.dtype.str, list(arr.shape)])
+    return msgpack.ExtType(ARRAY_EXT, header + arr.tobytes())
+
+
+class _RawArray:
+    """An array as it came off the wire, not yet checked against its field's hint."""
+
+    __slots__ = ("array",)
+
+    def __init__(self, array: np.ndarray):
+        self.array = array
+
+
+def _unpack_array(data: bytes) -> _RawArray:
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(data) + 1)
+    unpacker.feed(data)
+    try:
+        header = unpacker.unpack()
+    except (ValueError, TypeError, msgpack.UnpackException, msgpack.OutOfData) as exc:
+        raise WireError("array", f"unreadable header ({exc})") from None
+    offset = unpacker.tell()
+    if not (isinstance(header, list) and len(header) == 2):
+        raise WireError("array", "header must be [dtype, shape]", header)
+    dtype, shape = header
+    if not isinstance(dtype, str) or dtype not in ALLOWED_DTYPES:
+        raise WireError("array.dtype", f"not one of {sorted(ALLOWED_DTYPES)}", dtype)
+    if not isinstance(shape, list) or len(shape) > MAX_NDIM:
+        raise WireError("array.shape", f"must be a list of at most {MAX_NDIM} ints", shape)
+    if not all(type(n) is int and 0 <= n < 2**31 for n in shape):
+        raise WireError("array.shape", "dimensions must be ints in [0, 2**31)", shape)
+    raw = data[offset:]
+    itemsize = np.dtype(dtype).itemsize
+    if math.prod(shape) * itemsize != len(raw):
+        raise WireError(
+            "array",
+            f"shape {shape} x itemsize {itemsize} != {len(raw)} bytes of data",
+        )
+    return _RawArray(np.frombuffer(raw, dtype=dtype).reshape(shape).copy())
+
+
+def _ext_hook(code: int, data: bytes) -> Any:
+    if code != ARRAY_EXT:
+        raise WireError("ext", f"unknown msgpack ext type {code}")
+    return _unpack_array(data)
+
+
+# ---------------------------------------------------------------------------------------------
+# The codec: a registry of message classes by name, type-directed encoding and decoding.
+class Codec:
+    """Encodes and decodes the message dataclasses registered with it (names must be unique)."""
+
+    def __init__(self, *classes: type) -> None:
+        self._types: dict[str, type] = {}
+        self.register(*classes)
+
+    def register(self, *classes: type) -> None:
+        for cls in classes:
+            if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+                raise TypeError(f"{cls!r} is not a dataclass type")
+            known = self._types.get(cls.__name__)
+            if known is not None and known is not cls:
+                raise TypeError(f"two message classes named {cls.__name__}: {known!r}, {cls!r}")
+            _hints(cls)  # resolve the annotations now: a bad one fails at registration
+            self._types[cls.__name__] = cls
+
+    @property
+    def types(self) -> dict[str, type]:
+        """Every registered class by name."""
+        return dict(self._types)
+
+    # -- encoding ------------------------------------------------------------------------------
+    def encode(self, msg: Any) -> bytes:
+        """The msgpack payload of a registered message."""
+        name = type(msg).__name__
+        body = self._encode_body(msg, name)
+        try:
+            payload = msgpack.packb({"v": SCHEMA_VERSION, **body}, use_bin_type=True)
+        except (OverflowError, TypeError, ValueError) as exc:
+            raise WireError(name, f"cannot pack ({type(exc).__name__}: {exc})") from None
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise WireError(name, f"payload of {len(payload)} bytes is too large")
+        return payload
+
+    def _encode_body(self, msg: Any, path: str) -> dict[str, Any]:
+        cls = type(msg)
+        if self._types.get(cls.__name__) is not cls:
+            raise WireError(path, f"{cls.__name__} is not a registered message type")
+        hints = _hints(cls)
+        body = {
+            f.name: self._to_wire(getattr(msg, f.name), hints[f.name], f"{path}.{f.name}")
+            for f in dataclasses.fields(cls)
+        }
+        return {"type": cls.__name__, "body": body}
+
+    def _to_wire(self, value: Any, hint: Any, path: str) -> Any:
+        origin = typing.get_origin(hint)
+        if origin in (typing.Union, types.UnionType):
+            if value is None:
+                return None
+            for arg in typing.get_args(hint):
+                if arg is not type(None) and _matches(value, arg):
+                    return self._to_wire(value, arg, path)
+            raise WireError(path, f"value does not match {hint}", value)
+        if origin in (tuple, list):
+            args = typing.get_args(hint)
+            if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+                if len(value) != len(args):
+                    raise WireError(path, f"must have {len(args)} items", value)
+                return [
+                    self._to_wire(v, a, f"{path}[{i}]")
+                    for i, (v, a) in enumerate(zip(value, args, strict=True))
+                ]
+            item = args[0] if args else Any
+            return [self._to_wire(v, item, f"{path}[{i}]") for i, v in enumerate(value)]
+        if origin in (dict, Mapping):
+            args = typing.get_args(hint)
+            item = args[1] if args else Any
+            return {str(k): self._to_wire(v, item, f"{path}[{k!r}]") for k, v in value.items()}
+        if isinstance(hint, type):
+            if dataclasses.is_dataclass(hint):
+                return self._encode_body(value, path)
+            if hint is np.ndarray:
+                return _pack_array(value)
+            if hint in (float, int, bool) and not isinstance(value, np.ndarray):
+                return hint(value)
+        return self._untyped_to_wire(value, path)
+
+    def _untyped_to_wire(self, value: Any, path: str) -> Any:
+        if value is None or isinstance(value, (bool, str, bytes)):
+            return value
+        if isinstance(value, (int, np.integer)):
+            return int(value)
+        if isinstance(value, (float, np.floating)):
+            return float(value)
+        if isinstance(value, np.ndarray):
+            return _pack_array(value)
+        if isinstance(value, enum.Enum):
+            return self._untyped_to_wire(value.value, path)
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            return self._encode_body(value, path)
+        if isinstance(value, (list, tuple)):
+            return [self._untyped_to_wire(v, f"{path}[{i}]") for i, v in enumerate(value)]
+        if isinstance(value, Mapping):
+            return {str(k): self._untyped_to_wire(v, f"{path}[{k!r}]") for k, v in value.items()}
+        raise WireError(path, f"cannot encode a {type(value).__name__}", value)
+
+    # -- decoding ------------------------------------------------------------------------------
+    def decode(
+        self, payload: bytes | bytearray, expected: type | tuple[type, ...] | None = None
+    ) -> Any:
+        """The message in `payload`, every field validated; raises `WireError` otherwise.
+
+        expected: the message class(es) allowed on this key (anything else is rejected).
+        """
+        if not isinstance(payload, (bytes, bytearray)):
+            raise WireError("payload", "must be bytes", type(payload).__name__)
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise WireError("payload", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+        try:
+            obj = msgpack.unpackb(
+                bytes(payload), raw=False, strict_map_key=True, ext_hook=_ext_hook
+            )
+        except WireError:
+            raise
+        except (ValueError, TypeError, msgpack.UnpackException) as exc:
+            raise WireError("payload", f"not msgpack ({type(exc).__name__}: {exc})") from None
+        if not isinstance(obj, dict):
+            raise WireError("payload", "must be a map", obj)
+        if set(obj) != {"v", "type", "body"}:
+            raise WireError("payload", "keys must be exactly v, type, body", sorted(map(str, obj)))
+        version = obj["v"]
+        if type(version) is not int or version != SCHEMA_VERSION:
+            raise WireError(
+                "v", f"unsupported schema version (this end speaks {SCHEMA_VERSION})", version
+            )
+        msg = self._decode_body({"type": obj["type"], "body": obj["body"]}, None, "")
+        if expected is not None and not isinstance(msg, expected):
+            wanted = expected if isinstance(expected, tuple) else (expected,)
+            names = " or ".join(c.__name__ for c in wanted)
+            raise WireError("type", f"expected {names} on this key", type(msg).__name__)
+        return msg
+
+    def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
+        if not isinstance(obj, dict) or set(obj) != {"type", "body"}:
+            raise WireError(path or "message", "must be a map with type and body", obj)
+        name = obj["type"]
+        if not isinstance(name, str) or name not in self._types:
+            raise WireError(f"{path}.type" if path else "type", "unknown message type", name)
+        found = self._types[name]
+        if cls is not None and found is not cls:
+            raise WireError(path, f"expected a {cls.__name__}", name)
+        path = path or name
+        body = obj["body"]
+        if not isinstance(body, dict):
+            raise WireError(f"{path}.body", "must be a map", body)
+        fields = {f.name: f for f in dataclasses.fields(found)}
+        unknown = set(body) - set(fields)
+        if unknown:
+            raise WireError(path, f"unknown fields {sorted(map(str, unknown))}")
+        missing = set(fields) - set(body)
+        if missing:
+            raise WireError(path, f"missing fields {sorted(missing)}")
+        hints = _hints(found)
+        kwargs = {}
+        for fname, f in fields.items():
+            meta = dict(f.metadata.get("wire", {}))
+            if (name, fname) in ARRAY_SHAPES:
+                meta.setdefault("shape", ARRAY_SHAPES[(name, fname)])
+            kwargs[fname] = self._from_wire(body[fname], hints[fname], f"{path}.{fname}", meta)
+        try:
+            msg = found(**{k: v for k, v in kwargs.items() if fields[k].init})
+        except WireError:
+            raise
+        except (ValueError, TypeError) as exc:
+            raise WireError(path, f"rejected by {name}: {exc}") from None
+        return msg
+
+    def _from_wire(self, value: Any, hint: Any, path: str, meta: Mapping[str, Any]) -> Any:
+        origin = typing.get_origin(hint)
+        if hint is Any:
+            return _untyped(value)
+        if origin in (typing.Union, types.UnionType):
+            args = typing.get_args(hint)
+            if value is None:
+                if type(None) in args:
+                    return None
+                raise WireError(path, "must not be null")
+            problems = []
+            for arg in args:
+                if arg is type(None):
+                    continue
+                try:
+                    return self._from_wire(value, arg, path, meta)
+                except WireError as exc:
+                    problems.append(exc.problem)
+            raise WireError(path, f"matches none of {hint} ({'; '.join(problems)})", value)
+        if origin is Literal:
+            allowed = typing.get_args(hint)
+            if not any(type(value) is type(a) and value == a for a in allowed):
+                raise WireError(path, f"must be one of {list(allowed)}", _untyped(value))
+            return value
+        if origin in (tuple, list):
+            if not isinstance(value, list):
+                raise WireError(path, "must be a list", _untyped(value))
+            args = typing.get_args(hint)
+            if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
+                if len(value) != len(args):
+                    raise WireError(path, f"must have {len(args)} items, has {len(value)}")
+                return tuple(
+                    self._from_wire(v, a, f"{path}[{i}]", {})
+                    for i, (v, a) in enumerate(zip(value, args, strict=True))
+                )
+            item = args[0] if args else Any
+            items = [self._from_wire(v, item, f"{path}[{i}]", meta) for i, v in enumerate(value)]
+            return tuple(items) if origin is tuple else items
+        if origin in (dict, Mapping):
+            if not isinstance(value, dict):
+                raise WireError(path, "must be a map", _untyped(value))
+            args = typing.get_args(hint)
+            key_hint, item = (args[0], args[1]) if args else (str, Any)
+            out = {}
+            for k, v in value.items():
+                if key_hint is str and not isinstance(k, str):
+                    raise WireError(path, "keys must be strings", k)
+                out[k] = self._from_wire(v, item, f"{path}[{k!r}]", meta)
+            return out
+        if isinstance(hint, type):
+            if dataclasses.is_dataclass(hint):
+                return self._decode_body(value, hint, path)
+            if issubclass(hint, enum.Enum):
+                try:
+                    return hint(value)
+                except (ValueError, TypeError):
+                    raise WireError(path, f"not a {hint.__name__}", _untyped(value)) from None
+            return _scalar(value, hint, path, meta)
+        raise WireError(path, f"unsupported field type {hint}")
+
+
+def _matches(value: Any, hint: Any) -> bool:
+    """Whether `value` can be encoded as `hint` (to pick a member of a union)."""
+    origin = typing.get_origin(hint) or hint
+    if origin is Literal:
+        return value in typing.get_args(hint)
+    if not isinstance(origin, type):
+        return True
+    if origin is float:
+        return isinstance(value, (float, int, np.floating, np.integer)) and not isinstance(
+            value, bool
+        )
+    if origin is int:
+        return isinstance(value, (int, np.integer)) and not isinstance(value, bool)
+    if origin in (tuple, list):
+        return isinstance(value, (tuple, list))
+    if origin is dict:
+        return isinstance(value, Mapping)
+    return isinstance(value, origin)
+
+
+def _untyped(value: Any) -> Any:
+    if isinstance(value, _RawArray):
+        return value.array
+    if isinstance(value, list):
+        return [_untyped(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _untyped(v) for k, v in value.items()}
+    return value
+
+
+def _scalar(value: Any, hint: type, path: str, meta: Mapping[str, Any]) -> Any:
+    if hint is np.ndarray:
+        return _array(value, path, meta)
+    if hint is bool:
+        if type(value) is not bool:
+            raise WireError(path, "must be a bool", _untyped(value))
+        return value
+    if hint is int:
+        if type(value) is not int:
+            raise WireError(path, "must be an int", _untyped(value))
+        return _bounded(value, path, meta)
+    if hint is float:
+        if type(value) not in (int, float):
+            raise WireError(path, "must be a number", _untyped(value))
+        return _bounded(float(value), path, meta)
+    if hint is str:
+        if type(value) is not str:
+            raise WireError(path, "must be a string", _untyped(value))
+        if len(value) > meta.get("max_len", MAX_STR_LEN):
+            raise WireError(path, f"longer than {meta.get('max_len', MAX_STR_LEN)} characters")
+        return value
+    if hint is type(None):
+        if value is not None:
+            raise WireError(path, "must be null", _untyped(value))
+        return None
+    raise WireError(path, f"unsupported field type {hint.__name__}")
+
+
+def _bounded(value: float, path: str, meta: Mapping[str, Any]) -> Any:
+    if isinstance(value, float) and math.isnan(value):
+        raise WireError(path, "must not be NaN", value)
+    if meta.get("finite") and not math.isfinite(value):
+        raise WireError(path, "must be finite", value)
+    if "ge" in meta and not value >= meta["ge"]:
+        raise WireError(path, f"must be >= {meta['ge']}", value)
+    if "le" in meta and not value <= meta["le"]:
+        raise WireError(path, f"must be <= {meta['le']}", value)
+    return value
+
+
+def _array(value: Any, path: str, meta: Mapping[str, Any]) -> np.ndarray:
+    if not isinstance(value, _RawArray):
+        raise WireError(path, "must be an array", value)
+    arr = value.array
+    want_dtype = meta.get("dtype")
+    if want_dtype is not None:
+        if arr.dtype != np.dtype(want_dtype):
+            raise WireError(path, f"must have dtype {want_dtype}", arr)
+    elif arr.dtype.kind != "f":
+        raise WireError(path, "must be a float array", arr)
+    elif arr.dtype != np.float64:
+        arr = arr.astype(np.float64)
+    shape = meta.get("shape")
+    if shape is not None:
+        ok = len(shape) == arr.ndim and all(
+            want is None or want == got for want, got in zip(shape, arr.shape, strict=True)
+        )
+        if not ok:
+            shown = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+            raise WireError(path, f"must have shape {shown}", arr)
+    return arr
+
+
+# ---------------------------------------------------------------------------------------------
+# The codec of the runtime: the protocol messages above and every message of common.messages.
+CODEC = Codec(Tick, Turn, Answer, RunEvent, RunDone, *messages.MESSAGE_TYPES)
+
+
+def encode(msg: Any) -> bytes:
+    """`CODEC.encode`: the payload of any runtime message."""
+    return CODEC.encode(msg)
+
+
+def decode(payload: bytes | bytearray, expected: type | tuple[type, ...] | None = None) -> Any:
+    """`CODEC.decode`: the validated message in `payload`, or `WireError`."""
+    return CODEC.decode(payload, expected)
+
+
+def message_types() -> dict[str, type]:
+    """Every message class of the runtime by name."""
+    return CODEC.types
+
+
+def round_trip(msg: Any, codec: Codec = CODEC) -> Any:
+    """decode(encode(msg)): what a receiver gets."""
+    return codec.decode(codec.encode(msg))
+
+
+def fields_equal(a: Any, b: Any) -> bool:
+    """Deep equality of two messages, arrays compared bitwise (so NaN equals NaN)."""
+    if type(a) is not type(b):
+        return False
+    if dataclasses.is_dataclass(a):
+        return all(
+            fields_equal(getattr(a, f.name), getattr(b, f.name)) for f in dataclasses.fields(a)
+        )
+    if isinstance(a, np.ndarray):
+        return a.shape == b.shape and a.dtype == b.dtype and a.tobytes() == b.tobytes()
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(fields_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(fields_equal(a[k], b[k]) for k in a)
+    if isinstance(a, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b

@@ -1,0 +1,472 @@
+"""The GCU process role: `GcuNode` runs the `Supervisor` of one scenario over Zenoh.
+
+Lifecycle (explicit, like a ROS 2 lifecycle node): ``configure()`` builds the supervisor
+(which owns the world) from the scenario; ``activate()`` opens the session and declares
+subscribers, publishers and the liveliness token ``alive/gcu``; ``run(stop)`` waits for every
+UAV (and the logger if expected), drives the clock until the run ends and returns the summary;
+``shutdown()`` undeclares everything and closes the session (always call it, in ``finally``).
+
+The clock. In lockstep (default) simulated time advances only when every UAV has answered,
+and the supervisor is called in exactly the order of the in-process loop
+(`gcu.sim.run_scenario`, the tick sequence is in `common.wire`), so the same scenario gives
+the same summary as ``dcuav run --in-process``. Deconfliction is the supervisor's: each
+approved plan is a moving obstacle (a sphere of radius safety_radius_m) for the others, so
+centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a tick starts every
+1/rate_hz wall seconds; whatever a UAV has not answered by then is skipped for that tick (the
+UAV keeps flying its approved plan, or hovers), so that mode is not deterministic.
+
+A UAV whose liveliness token disappears, or that does not answer within `step_timeout_s`, is
+declared lost: the run goes on without it (its last state and approved plan stay in the
+supervisor, as traffic for the others) and its summary entry says it did not reach its goal.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from common import bus, wire
+from common.messages import UavState, Verdict
+from common.scenario import Scenario
+
+log = logging.getLogger("dcuav.gcu")
+
+RESEND_S = 2.0  # a request unanswered this long is sent again (requests are idempotent)
+LINGER_S = 10.0  # after the end, how long the GCU waits for the others to leave
+
+
+def _asks_replan(verdict: Verdict) -> bool:
+    """A verdict that reports a conflict and asks the UAV for another plan."""
+    return verdict.decision in ("intermediate_goals", "hold")
+
+
+class NodeError(RuntimeError):
+    """The node cannot go on: names the step and the cause (bus gone, UAVs never joined)."""
+
+
+@dataclass
+class _Peer:
+    """What the GCU knows of one UAV process."""
+
+    uav_id: str
+    alive: bool = False
+    lost: str = ""  # why it was declared lost ("" while it is in the run)
+    proposals: int = 0
+    solve_times_s: list | None = None
+    failed_plans: int = 0
+
+
+class GcuNode:
+    """The GCU of one run (see the module docstring for the lifecycle and the clock).
+
+    on_status: called as ``on_status(event, **fields)`` at ``started``, each ``progress``
+    step and ``done`` (the service prints them for the launcher; tests may record them).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        run: str,
+        bus: bus.BusConfig,
+        out_dir: str | Path | None = None,
+        rate_hz: float | None = None,
+        expect_recorder: bool = False,
+        join_timeout_s: float = 120.0,
+        step_timeout_s: float = 600.0,
+        on_status: Callable[..., None] | None = None,
+    ) -> None:
+        if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
+        self.scenario = scenario
+        self.run_id = wire.check_name("run", run)
+        self.keys = wire.Keys(run)
+        self.bus_config = bus
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.rate_hz = rate_hz
+        self.expect_recorder = expect_recorder
+        self.join_timeout_s = join_timeout_s
+        self.step_timeout_s = step_timeout_s
+        self.on_status = on_status or (lambda event, **fields: None)
+        self.state = "unconfigured"
+        self.supervisor = None
+        self.summary: dict | None = None
+        self.ticks = 0
+        self.wall_time_s = 0.0  # run(): joining, flying, the summary
+        self.flight_time_s = 0.0  # the ticks alone
+        # Wall time from the GCU detecting a conflict (a verdict asking for another plan) to
+        # the UAV acknowledging the approval of its new plan, one entry per negotiation.
+        self.replan_latencies_s: list[float] = []
+        self._stack = contextlib.ExitStack()
+        self._session = None
+        self._inbox: bus.Inbox | None = None
+        self._peers: dict[str, _Peer] = {}
+        self._recorder_alive = False
+        self._events_sent = 0
+        self._stop = None
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def configure(self) -> None:
+        from gcu.supervisor import Supervisor
+
+        self._require("unconfigured")
+        self.supervisor = Supervisor(self.scenario)
+        self._ids = sorted(self.scenario.uav_ids)
+        self._peers = {uid: _Peer(uid, solve_times_s=[]) for uid in self._ids}
+        from gcu.sim import max_rounds
+
+        self._max_rounds = max_rounds(self.scenario)
+        self.state = "configured"
+
+    def activate(self) -> None:
+        self._require("configured")
+        try:
+            self._session = self._stack.enter_context(bus.open_session(self.bus_config))
+            inbox = self._inbox = bus.Inbox()
+            self._stack.callback(inbox.close)
+            k = self.keys
+            inbox.subscribe(self._session, k.uav_states, UavState)
+            inbox.subscribe(self._session, k.uav_plans, wire.Answer)
+            inbox.watch(self._session, k.alive_uavs)
+            inbox.watch(self._session, k.alive_recorder)
+            self._pub_clock = self._publisher(k.clock)
+            self._pub_obstacles = self._publisher(k.obstacles)
+            self._pub_events = self._publisher(k.events)
+            self._pub_done = self._publisher(k.done)
+            self._pub_turn = {uid: self._publisher(k.uav_verdict(uid)) for uid in self._ids}
+            token = self._session.liveliness().declare_token(k.alive_gcu)
+            self._stack.callback(token.undeclare)
+        except BaseException:
+            self._stack.close()
+            raise
+        self.state = "active"
+
+    def shutdown(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        self._stack.close()
+        self._session = None
+        self.state = "finalized"
+
+    def _require(self, state: str) -> None:
+        if self.state != state:
+            raise NodeError(f"GcuNode is {self.state}, expected {state}")
+
+    def _publisher(self, key: str) -> bus.CountedPublisher:
+        pub = bus.CountedPublisher(self._session, key)
+        self._stack.callback(pub.undeclare)
+        return pub
+
+    @property
+    def drop_stats(self) -> dict:
+        """What the GCU's receivers dropped, by reason."""
+        return self._inbox.stats.as_dict() if self._inbox is not None else {}
+
+    # -- the run -------------------------------------------------------------------------------
+    def run(self, stop=None) -> dict | None:
+        """Fly the scenario; the summary, or None when `stop` (a threading.Event) was set."""
+        self._require("active")
+        self._stop = stop
+        wall0 = time.perf_counter()
+        try:
+            if not self._join():
+                return None
+            self.on_status("started", uavs=len(self._ids), run=self.run_id)
+            flight0 = time.perf_counter()
+            reason = self._loop()
+            self.flight_time_s = time.perf_counter() - flight0
+            if reason is None:
+                return None
+        finally:
+            self.wall_time_s = time.perf_counter() - wall0
+        sup = self.supervisor
+        self.summary = sup.summary()
+        self._publish_events()
+        self._write_outputs()
+        self._pub_done.put(
+            wire.RunDone(
+                sim_time_s=float(sup.t_s),
+                reason=reason,
+                ok=bool(self.summary["ok"]),
+                summary_json=json.dumps(self.summary, allow_nan=False),
+            )
+        )
+        self._linger()
+        self.on_status(
+            "done", ok=bool(self.summary["ok"]), reason=reason, **self._progress_fields()
+        )
+        self.state = "done"
+        return self.summary
+
+    def _linger(self) -> None:
+        """After `RunDone`: stay up (the hub of the run) until the UAVs and the logger have
+        left, at most `LINGER_S`, so none of them sees the GCU vanish before the end."""
+        self.state = "ending"
+        deadline = time.monotonic() + LINGER_S
+        while not self._stopped() and time.monotonic() < deadline:
+            if not any(p.alive for p in self._peers.values()) and not self._recorder_alive:
+                return
+            self._handle(self._inbox.get(0.05))
+
+    def _stopped(self) -> bool:
+        return self._stop is not None and self._stop.is_set()
+
+    def _join(self) -> bool:
+        """Wait for every UAV's token (and the logger's) and for their subscribers."""
+        deadline = time.monotonic() + self.join_timeout_s
+        while not self._stopped():
+            ready = all(p.alive for p in self._peers.values()) and (
+                self._recorder_alive or not self.expect_recorder
+            )
+            if ready and all(self._pub_turn[u].matched for u in self._ids):
+                return True
+            if time.monotonic() > deadline:
+                missing = [u for u, p in self._peers.items() if not p.alive]
+                if self.expect_recorder and not self._recorder_alive:
+                    missing.append("recorder")
+                waiting = ", ".join(missing) or "their subscribers"
+                raise NodeError(f"not joined after {self.join_timeout_s:g} s: {waiting}")
+            self._handle(self._inbox.get(0.05))
+        return False
+
+    def _loop(self) -> str | None:
+        """The ticks; returns why the run ended, or None when stopped."""
+        sc, sup = self.scenario, self.supervisor
+        dt = sc.dt_s
+        last_step = math.ceil(sc.duration_s / dt - 1e-9)
+        wall0 = time.monotonic()
+        for k in range(last_step + 1):
+            if self._stopped():
+                return None
+            t = k * dt
+            self.ticks = k
+            deadline = None if self.rate_hz is None else wall0 + (k + 1) / self.rate_hz
+            self._pub_obstacles.put(sup.world.snapshot(t))
+            tick = wire.Tick(step=k, sim_time_s=t)
+            states = self._gather(
+                lambda uids, tick=tick: self._pub_clock.put(tick),
+                self._live(),
+                lambda item, t=t: (
+                    isinstance(item.msg, UavState) and abs(item.msg.sim_time_s - t) <= 1e-9
+                ),
+                deadline,
+                f"states at t = {t:g} s",
+            )
+            if states is None:
+                return None
+            for uid in self._ids:
+                if uid in states:
+                    sup.on_state(states[uid])
+            if sup.done(t):
+                self._publish_events()
+                return "every goal reached" if t < sc.duration_s - 1e-9 else "duration spent"
+            pending = {v.uav_id: v for v in sup.monitor(t)}
+            detected = {u: time.perf_counter() for u, v in pending.items() if _asks_replan(v)}
+            answers = self._turns(k, 0, {u: pending.get(u) for u in states}, deadline)
+            if answers is None:
+                return None
+            for uid in self._ids:
+                if uid not in answers:
+                    continue
+                msg = answers[uid].proposal
+                for r in range(1, self._max_rounds + 1):
+                    if msg is None:
+                        break
+                    self._note_proposal(uid, msg)
+                    verdict = sup.review(msg)
+                    if _asks_replan(verdict):
+                        detected.setdefault(uid, time.perf_counter())
+                    reply = self._turns(k, r, {uid: verdict}, deadline)
+                    if reply is None:
+                        return None
+                    if uid not in reply:
+                        msg = None
+                        break
+                    if verdict.decision == "approved" and uid in detected:
+                        # The UAV has acknowledged: it now holds the new approved plan.
+                        self.replan_latencies_s.append(time.perf_counter() - detected.pop(uid))
+                    msg = reply[uid].proposal
+                if msg is not None:
+                    raise NodeError(
+                        f"{uid}: negotiation at t = {t:g} s exceeded {self._max_rounds} rounds"
+                    )
+            self._publish_events()
+            self.on_status("progress", **self._progress_fields(t))
+            if deadline is not None:
+                self._idle_until(deadline)
+                if self._stopped():
+                    return None
+        return "duration spent"
+
+    def _turns(self, step: int, round_: int, verdicts: dict[str, Verdict | None], deadline):
+        """Send each UAV its turn; their answers (uav_id -> Answer) or None when stopped."""
+        turns = {
+            uid: wire.Turn(uav_id=uid, step=step, round=round_, verdict=v)
+            for uid, v in verdicts.items()
+        }
+        return self._gather(
+            lambda uids: [self._pub_turn[u].put(turns[u]) for u in uids],
+            [u for u in turns if not self._peers[u].lost],
+            lambda item: (
+                isinstance(item.msg, wire.Answer)
+                and (item.msg.step, item.msg.round) == (step, round_)
+            ),
+            deadline,
+            f"answers to step {step} round {round_}",
+        )
+
+    def _gather(self, send, uids, matches, deadline, what: str):
+        """Send the request (``send(uids)``) and collect one matching reply from each UAV.
+
+        Late replies trigger a resend to those still silent; a UAV that is lost, or silent
+        until `step_timeout_s` (lockstep) or the tick `deadline` (real time), is left out.
+        None when stopped.
+        """
+        uids = sorted(set(uids))
+        if not uids:
+            return {}
+        send(uids)
+        sent = time.monotonic()
+        got: dict[str, Any] = {}
+        give_up = time.monotonic() + self.step_timeout_s if deadline is None else deadline
+        while True:
+            waiting = [u for u in uids if u not in got and not self._peers[u].lost]
+            if not waiting:
+                return got
+            if self._stopped():
+                return None
+            now = time.monotonic()
+            if now >= give_up:
+                if deadline is None:
+                    for uid in waiting:
+                        self._lose(uid, f"no {what} within {self.step_timeout_s:g} s")
+                    continue
+                return got  # real time: the tick moves on without them
+            if now - sent > RESEND_S:
+                log.info("resending %s to %s", what, ", ".join(waiting))
+                send(waiting)
+                sent = now
+            item = self._inbox.get(min(0.1, max(0.0, give_up - now)))
+            if item is None or not self._handle(item):
+                continue
+            uid = self._sender(item)
+            if uid in waiting and matches(item):
+                got[uid] = item.msg
+
+    def _idle_until(self, deadline: float) -> None:
+        """Real time: handle liveliness and drop late replies until the next tick is due."""
+        while not self._stopped():
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            self._handle(self._inbox.get(min(left, 0.1)))
+
+    # -- inputs --------------------------------------------------------------------------------
+    def _handle(self, item) -> bool:
+        """Update liveliness; True for a message from a known UAV (key and content agree)."""
+        if item is None:
+            return False
+        if isinstance(item, bus.Presence):
+            if item.key == self.keys.alive_recorder:
+                self._recorder_alive = item.alive
+                return False
+            with contextlib.suppress(wire.WireError):
+                uid = self.keys.uav_id_of(item.key)
+                peer = self._peers.get(uid)
+                if peer is not None:
+                    peer.alive = item.alive
+                    if not item.alive and self.state == "active" and not peer.lost:
+                        self._lose(uid, "its liveliness token disappeared")
+            return False
+        uid = self._sender(item)
+        if uid is None:
+            self._inbox.stats.ignore("from an unknown UAV, or uav_id differs from its key")
+            return False
+        return True
+
+    def _sender(self, item) -> str | None:
+        try:
+            uid = self.keys.uav_id_of(item.key)
+        except wire.WireError:
+            return None
+        if uid not in self._peers or getattr(item.msg, "uav_id", uid) != uid:
+            return None
+        return uid
+
+    def _lose(self, uid: str, why: str) -> None:
+        peer = self._peers[uid]
+        if not peer.lost:
+            peer.lost = why
+            log.warning("UAV %s lost: %s", uid, why)
+            t = float(self.supervisor.t_s) if self.supervisor is not None else 0.0
+            self._pub_events.put(wire.RunEvent(sim_time_s=t, source="gcu", kind="lost",
+                                               text=f"{uid} lost: {why}"))  # fmt: skip
+
+    def _live(self) -> list[str]:
+        return [u for u in self._ids if not self._peers[u].lost]
+
+    def _note_proposal(self, uid: str, proposal) -> None:
+        peer = self._peers[uid]
+        peer.proposals += 1
+        peer.solve_times_s.append(float(proposal.solve_time_s))
+        if not proposal.converged:
+            peer.failed_plans += 1
+
+    # -- outputs -------------------------------------------------------------------------------
+    def _publish_events(self) -> None:
+        events = self.supervisor.events
+        for ev in events[self._events_sent :]:
+            self._pub_events.put(
+                wire.RunEvent(
+                    sim_time_s=float(ev["sim_time_s"]),
+                    source=str(ev["uav"]),
+                    kind=str(ev["kind"]),
+                    text=str(ev["text"])[: wire.MAX_STR_LEN],
+                )
+            )
+        self._events_sent = len(events)
+
+    def _progress_fields(self, t: float | None = None) -> dict:
+        sup = self.supervisor
+        return {
+            "step": self.ticks,
+            "sim_time_s": float(sup.t_s if t is None else t),
+            "duration_s": float(self.scenario.duration_s),
+            "uavs": len(self._ids),
+            "reached": sum(1 for ev in sup.events if ev["kind"] == "reached"),
+            "replans": sum(1 for ev in sup.events if ev["kind"] in ("intermediate_goals", "hold")),
+            "lost": sorted(u for u, p in self._peers.items() if p.lost),
+        }
+
+    def _write_outputs(self) -> None:
+        if self.out_dir is None:
+            return
+        from gcu.sim import RunResult, write_outputs
+
+        sup = self.supervisor
+        result = RunResult(
+            summary=self.summary,
+            scenario=self.scenario.to_dict(),
+            events=list(sup.events),
+            interventions=sup.interventions(),
+            solve_times_s={u: list(p.solve_times_s) for u, p in self._peers.items()},
+            failed_plans={u: p.failed_plans for u, p in self._peers.items()},
+            ticks=self.ticks,
+            wall_time_s=self.wall_time_s,
+        )
+        write_outputs(result, self.out_dir)
+        run_json = self.out_dir / "run.json"
+        extra = json.loads(run_json.read_text())
+        extra["runtime"] = "zenoh-" + ("lockstep" if self.rate_hz is None else "realtime")
+        extra["rate_hz"] = self.rate_hz
+        extra["lost"] = {u: p.lost for u, p in self._peers.items() if p.lost}
+        extra["dropped_messages"] = self.drop_stats
+        extra["replan_latency_s"] = list(self.replan_latencies_s)
+        extra["flight_time_s"] = self.flight_time_s
+        run_json.write_text(json.dumps(extra, indent=1, allow_nan=False) + "\n")

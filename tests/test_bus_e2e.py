@@ -1,0 +1,508 @@
+"""The runtime over real Zenoh sessions in this process (loopback, multicast scouting off).
+
+Tier 1 of the messaging tests (STYLE.md): peers are objects here, each with its own session on
+a private unix socket, counting exactly what arrived. Every wait has a timeout; every session
+is closed in ``finally`` (a callback subscriber alive at exit would hang the interpreter).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import shutil
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from common import bus, messages, wire
+
+WAIT_S = 10.0
+
+
+@pytest.fixture
+def endpoint():
+    """A unix-socket endpoint in a short private directory (socket paths max ~100 bytes)."""
+    tmp = Path(tempfile.mkdtemp(prefix="dcuav-t-"))
+    try:
+        yield f"unixsock-stream/{tmp}/hub.sock"
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+@contextlib.contextmanager
+def hub_and_clients(endpoint: str, n: int):
+    """An open hub session and `n` client sessions connected to it; all closed at the end."""
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    with contextlib.ExitStack() as stack:
+        hub = stack.enter_context(bus.open_session(hub_cfg))
+        clients = [stack.enter_context(bus.open_session(client_cfg)) for _ in range(n)]
+        yield hub, clients
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration
+def test_config_is_explicit_and_scouting_is_off():
+    cfg = bus.BusConfig(mode="peer", listen=("tcp/127.0.0.1:7447",), lease_ms=500)
+    js = cfg.to_json()
+    assert js["scouting"]["multicast"]["enabled"] is False
+    assert js["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
+    assert js["transport"]["link"]["tx"]["lease"] == 500
+    # A peer told to listen nowhere gets an empty list, not zenoh's default tcp/[::]:0.
+    assert bus.BusConfig(mode="peer").to_json()["listen"]["endpoints"] == []
+    cfg.to_zenoh()  # zenoh accepts every key
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "words"),
+    [
+        ({"mode": "router2"}, "mode must be one of"),
+        ({"mode": "client"}, "needs at least one connect"),
+        ({"mode": "client", "connect": ("tcp/127.0.0.1:1",), "listen": ("tcp/127.0.0.1:2",)},
+         "cannot listen"),
+        ({"listen": ("tcp/0.0.0.0:7447",)}, "not a loopback"),
+        ({"listen": ("tcp/[::]:7447",)}, "not a loopback"),
+        ({"connect": ("tcp/10.0.0.1:7447",)}, "not a loopback"),
+        ({"listen": ("tcp/127.0.0.1",)}, "host:port"),
+        ({"listen": ("unixsock-stream/rel/path",)}, "absolute path"),
+        ({"listen": ("serial/ttyS0",)}, "protocol"),
+        ({"lease_ms": 5}, "lease_ms"),
+    ],
+)  # fmt: skip
+def test_bad_configs_are_refused_by_name(kwargs, words):
+    with pytest.raises(bus.BusError, match=words):
+        bus.BusConfig(**kwargs)
+
+
+def test_remote_endpoints_need_allow_remote():
+    cfg = bus.BusConfig(mode="client", connect=("tcp/10.0.0.1:7447",), allow_remote=True)
+    assert cfg.connect == ("tcp/10.0.0.1:7447",)
+
+
+def test_from_env_precedence():
+    env = {
+        bus.ENV_MODE: "client",
+        bus.ENV_CONNECT: "tcp/127.0.0.1:7001, tcp/127.0.0.1:7002",
+        bus.ENV_LEASE: "2000",
+    }
+    cfg = bus.BusConfig.from_env(env)
+    assert (cfg.mode, cfg.connect, cfg.lease_ms) == (
+        "client",
+        ("tcp/127.0.0.1:7001", "tcp/127.0.0.1:7002"),
+        2000,
+    )
+    # Explicit arguments (flags) win over the environment; None means "not given".
+    cfg = bus.BusConfig.from_env(env, connect=("tcp/127.0.0.1:9",), lease_ms=None)
+    assert cfg.connect == ("tcp/127.0.0.1:9",) and cfg.lease_ms == 2000
+    # Nothing anywhere: the default endpoint, connected by a client, listened on otherwise.
+    assert bus.BusConfig.from_env({}, default_endpoint="tcp/127.0.0.1:7447").listen == (
+        "tcp/127.0.0.1:7447",
+    )
+    cfg = bus.BusConfig.from_env({}, default_mode="client", default_endpoint="tcp/127.0.0.1:7447")
+    assert cfg.connect == ("tcp/127.0.0.1:7447",)
+    with pytest.raises(bus.BusError, match="must be an int"):
+        bus.BusConfig.from_env({bus.ENV_LEASE: "soon"})
+
+
+def test_client_without_hub_fails_with_bus_error(endpoint):
+    cfg = bus.BusConfig(mode="client", connect=(endpoint,), connect_timeout_ms=300)
+    with pytest.raises(bus.BusError, match="cannot open"), bus.open_session(cfg):
+        pass
+
+
+# ---------------------------------------------------------------------------------------------
+# Receiving: valid messages arrive, invalid ones are dropped and counted, nothing crashes.
+def test_invalid_messages_are_dropped_counted_and_the_receiver_survives(endpoint, caplog):
+    keys = wire.Keys("t1")
+    with hub_and_clients(endpoint, 1) as (hub, (client,)):
+        inbox = bus.Inbox()
+        try:
+            inbox.subscribe(hub, keys.clock, wire.Tick)
+            pub = bus.CountedPublisher(client, keys.clock)
+            assert pub.wait_matched(WAIT_S)
+            bad = [
+                b"",
+                b"\xc1",
+                b"not msgpack at all",
+                wire.encode(wire.RunEvent(sim_time_s=0.0, source="x", kind="k", text="t")),
+                wire.encode(wire.Tick(step=1, sim_time_s=1.0))[:-2],
+            ]
+            for i in range(3):
+                for payload in bad:
+                    pub.put_raw(payload)
+                pub.put(wire.Tick(step=i, sim_time_s=float(i)))
+            got = []
+            while len(got) < 3:
+                item = inbox.get(WAIT_S)
+                assert item is not None, f"only {len(got)} valid messages arrived"
+                got.append(item)
+            assert [m.msg.step for m in got] == [0, 1, 2]
+            assert all(m.key == keys.clock for m in got)
+            assert bus.wait_until(lambda: inbox.stats.received == 18, WAIT_S)
+            stats = inbox.stats.as_dict()
+            assert (stats["accepted"], stats["dropped"]) == (3, 15)
+            assert sum(stats["reasons"].values()) == 15
+            assert any("expected Tick" in r for r in stats["reasons"])
+            assert "dropped invalid message" in caplog.text
+        finally:
+            inbox.close()
+
+
+def test_blocking_publisher_loses_nothing_in_a_burst(endpoint):
+    keys = wire.Keys("t2")
+    n = 2000
+    with hub_and_clients(endpoint, 2) as (_hub, (a, b)):
+        inbox = bus.Inbox()
+        try:
+            inbox.subscribe(b, keys.events, wire.RunEvent)
+            pub = bus.CountedPublisher(a, keys.events)  # client -> hub -> client
+            assert pub.wait_matched(WAIT_S)
+            for i in range(n):
+                pub.put(
+                    wire.RunEvent(sim_time_s=float(i), source="a", kind="burst", text="x" * 200)
+                )
+            assert bus.wait_until(lambda: inbox.stats.accepted == n, 30.0), inbox.stats
+            times = []
+            while (item := inbox.get_nowait()) is not None:
+                times.append(item.msg.sim_time_s)
+            assert times == [float(i) for i in range(n)]  # all of them, in order
+        finally:
+            inbox.close()
+
+
+def test_liveliness_reports_appear_and_disappear(endpoint):
+    keys = wire.Keys("t3")
+    with hub_and_clients(endpoint, 2) as (_hub, (watcher, other)):
+        inbox = bus.Inbox()
+        try:
+            inbox.watch(watcher, keys.alive_uavs)
+            token = other.liveliness().declare_token(keys.alive_uav("uav1"))
+            seen = inbox.get(WAIT_S)
+            assert seen == bus.Presence(keys.alive_uav("uav1"), True)
+            token.undeclare()
+            assert inbox.get(WAIT_S) == bus.Presence(keys.alive_uav("uav1"), False)
+        finally:
+            inbox.close()
+
+
+def test_arrays_cross_the_bus_bitwise(endpoint):
+    """A float64 array goes through msgpack and zenoh unchanged (NaN included)."""
+    from dataclasses import dataclass, field
+
+    @dataclass(frozen=True)
+    class Blob:
+        states: np.ndarray = field(metadata=wire.spec(shape=(None, 12)))
+
+    codec = wire.Codec(Blob)
+    arr = np.random.default_rng(1).normal(size=(11, 12))
+    arr[3, 4] = np.nan
+    received = []
+    done = threading.Event()
+    with hub_and_clients(endpoint, 1) as (hub, (client,)):
+        sub = hub.declare_subscriber(
+            "dcuav/t4/blob", lambda s: (received.append(s.payload.to_bytes()), done.set())
+        )
+        try:
+            pub = client.declare_publisher("dcuav/t4/blob")
+            assert bus.wait_until(lambda: pub.matching_status.matching, WAIT_S)
+            pub.put(codec.encode(Blob(arr)))
+            assert done.wait(WAIT_S)
+            assert codec.decode(received[0], Blob).states.tobytes() == arr.tobytes()
+        finally:
+            sub.undeclare()
+
+
+# ---------------------------------------------------------------------------------------------
+# The GCU and UAV nodes as objects here, each with its own session, against the in-process loop.
+JOIN_S = 30.0
+STEP_S = 60.0  # lockstep: a UAV silent this long is declared lost (never reached here)
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """Summaries of the single-process loop, computed once per scenario."""
+    from common.scenario import Scenario
+    from gcu.sim import run_scenario
+
+    cache = {}
+
+    def get(name):
+        if name not in cache:
+            cache[name] = run_scenario(Scenario.load(name)).summary
+        return cache[name]
+
+    return get
+
+
+class Fleet:
+    """A GcuNode and one UavNode per UAV, all clients of a hub session owned by the test (so
+    the bus outlives the GCU), each UAV answering in its own thread."""
+
+    def __init__(self, scenario_name: str, endpoint: str, *, run: str, orphan_timeout_s=None,
+                 gcu_status=None, rate_hz=None):  # fmt: skip
+        from common.scenario import Scenario
+        from gcu.node import GcuNode
+        from uav.node import UavNode
+
+        self.scenario = Scenario.load(scenario_name)
+        self.keys = wire.Keys(run)
+        self.hub_cfg, self.client_cfg = bus.hub_and_client(endpoint, lease_ms=500)
+        self.stack = contextlib.ExitStack()
+        self.hub = self.stack.enter_context(bus.open_session(self.hub_cfg))
+        self.gcu = GcuNode(
+            self.scenario, run=run, bus=self.client_cfg, join_timeout_s=JOIN_S,
+            step_timeout_s=STEP_S, on_status=gcu_status, rate_hz=rate_hz,
+        )  # fmt: skip
+        self.uavs = {
+            uid: UavNode(
+                self.scenario, uid, run=run, bus=self.client_cfg, orphan_timeout_s=orphan_timeout_s
+            )  # fmt: skip
+            for uid in self.scenario.uav_ids
+        }
+        self.stop = threading.Event()
+        self.ended: dict[str, bool] = {}
+        self.threads: list[threading.Thread] = []
+
+    def __enter__(self):
+        try:
+            for node in (self.gcu, *self.uavs.values()):
+                self.stack.callback(node.shutdown)
+                node.configure()
+                node.activate()
+            for uid, node in self.uavs.items():
+                th = threading.Thread(target=self._fly, args=(uid, node), name=f"uav-{uid}")
+                th.start()
+                self.threads.append(th)
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def _fly(self, uid, node):
+        self.ended[uid] = node.run(self.stop)
+
+    def join(self, timeout_s: float = WAIT_S) -> None:
+        for th in self.threads:
+            th.join(timeout_s)
+        assert not any(th.is_alive() for th in self.threads), "a UAV node did not end"
+
+    def __exit__(self, *exc):
+        self.stop.set()
+        for th in self.threads:
+            th.join(WAIT_S)
+        self.stack.close()  # nodes shut down (their sessions close), then the hub
+
+
+def _same_as_in_process(summary, reference_summary):
+    assert summary == reference_summary  # every number, bit for bit (same calls, same order)
+
+
+def test_case2_over_zenoh_matches_the_in_process_loop(endpoint, reference):
+    with Fleet("case2", endpoint, run="e2e-case2") as fleet:
+        summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
+        assert fleet.ended == {"uav1": True}  # every UAV ended on RunDone
+    assert summary["ok"]
+    _same_as_in_process(summary, reference("case2"))
+    assert fleet.gcu.drop_stats["dropped"] == 0
+
+
+def test_crossing_with_invalid_messages_injected(endpoint, reference):
+    """Four UAVs deconflicted over Zenoh; garbage and impostor messages injected mid-run on
+    every key the nodes read are dropped and counted, and the outcome does not change."""
+    injected = threading.Event()
+    keys = wire.Keys("e2e-cross")
+    garbage = [b"", b"\xc1\xc1", b"\x92\x01", wire.encode(wire.Tick(step=1, sim_time_s=1.0))[:-1]]
+    n_uavs = 4
+
+    with contextlib.ExitStack() as stack:
+        fleet = None
+
+        def on_status(event, **fields):
+            if event == "progress" and fields["step"] == 3 and not injected.is_set():
+                # From the GCU's own thread, so the injection happens in the middle of the run.
+                for key, payloads in inject_on.items():
+                    pub = bus.CountedPublisher(injector, key)
+                    for p in payloads:
+                        pub.put_raw(p)
+                    pub.undeclare()
+                injected.set()
+
+        fleet = stack.enter_context(Fleet("crossing", endpoint, run="e2e-cross",
+                                          gcu_status=on_status))  # fmt: skip
+        injector = stack.enter_context(bus.open_session(fleet.client_cfg))
+        east = keys.uav_state("east")
+        impostor = wire.encode(
+            messages.UavState(uav_id="west", sim_time_s=3.0, state=np.zeros(12))
+        )  # valid, but on east's key: the GCU must not take it as west's (or east's) state
+        wrong_type = wire.encode(wire.Tick(step=3, sim_time_s=3.0))  # a Tick on a UAV's key
+        far_tick = wire.encode(wire.Tick(step=10_000, sim_time_s=10_000.0))
+        inject_on = {
+            east: [*garbage, impostor, wrong_type],
+            keys.uav_plan("north"): garbage,
+            keys.clock: [*garbage, far_tick],
+            keys.uav_verdict("south"): garbage,
+        }
+        summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
+        assert injected.is_set()
+        gcu_stats = fleet.gcu.drop_stats
+        uav_stats = {u: n.drop_stats for u, n in fleet.uavs.items()}
+    assert summary["ok"]
+    _same_as_in_process(summary, reference("crossing"))
+    # The GCU: 2 x 4 garbage + the Tick on a state key dropped; the impostor ignored.
+    assert gcu_stats["dropped"] == 9, gcu_stats
+    assert gcu_stats["ignored"] == 1, gcu_stats
+    # Every UAV got the garbage on the clock (4) and ignored the far tick; south 4 more.
+    for uid, stats in uav_stats.items():
+        assert stats["dropped"] == 4 + (4 if uid == "south" else 0), (uid, stats)
+        assert stats["ignored_reasons"].get("tick out of sequence") == 1, (uid, stats)
+    assert len(uav_stats) == n_uavs
+
+
+def test_real_time_mode_paces_the_clock(endpoint):
+    """--rate: tick k never starts before k / rate wall seconds, and the flight succeeds."""
+    rate_hz = 10.0
+    started, ends = [], []
+
+    def on_status(event, **fields):
+        if event == "started":
+            started.append(time.monotonic())
+        elif event == "progress":
+            ends.append((fields["step"], time.monotonic()))
+
+    with Fleet("case2", endpoint, run="e2e-rt", rate_hz=rate_hz, gcu_status=on_status) as fleet:
+        summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
+    assert summary["ok"]
+    assert len(ends) >= fleet.scenario.steps  # at least one plan of N steps was flown
+    # The end of tick k comes after its start, which is not before started + k / rate_hz.
+    early = [(k, t - started[0]) for k, t in ends if t - started[0] < k / rate_hz]
+    assert not early, early
+    assert fleet.gcu.flight_time_s >= fleet.gcu.ticks / rate_hz
+
+
+def test_uav_holds_when_the_gcu_disappears(endpoint):
+    """The GCU dies mid-flight: the UAV notices (liveliness), holds, and flies nothing more,
+    not even a well-formed tick or turn sent afterwards."""
+    from common.messages import Verdict
+
+    reached_step = threading.Event()
+
+    def on_status(event, **fields):
+        if event == "progress" and fields["step"] >= 5:
+            reached_step.set()
+            gcu_stop.set()
+
+    gcu_stop = threading.Event()
+    with Fleet("case2", endpoint, run="e2e-gone", orphan_timeout_s=3.0,
+               gcu_status=on_status) as fleet:  # fmt: skip
+        uav = fleet.uavs["uav1"]
+        assert fleet.gcu.run(gcu_stop) is None  # stopped at step 5
+        assert reached_step.is_set()
+        fleet.gcu.shutdown()  # its session closes: the token disappears at once
+        assert bus.wait_until(lambda: uav.holding, WAIT_S), "the UAV did not notice"
+        held_state = uav.agent.state.copy()
+        held_t = uav.agent.t_s
+        assert held_t == uav.step * fleet.scenario.dt_s
+        with bus.open_session(fleet.client_cfg) as impostor:
+            clock = bus.CountedPublisher(impostor, fleet.keys.clock)
+            turn = bus.CountedPublisher(impostor, fleet.keys.uav_verdict("uav1"))
+            assert clock.wait_matched(WAIT_S) and turn.wait_matched(WAIT_S)
+            clock.put(wire.Tick(step=uav.step + 1, sim_time_s=held_t + fleet.scenario.dt_s))
+            approve = Verdict(uav_id="uav1", plan_id=0, sim_time_s=held_t, decision="approved")
+            turn.put(wire.Turn(uav_id="uav1", step=uav.step, round=5, verdict=approve))
+            ignored = lambda: uav.drop_stats["ignored_reasons"].get("while holding (no GCU)", 0)  # noqa: E731
+            assert bus.wait_until(lambda: ignored() == 2, WAIT_S), uav.drop_stats
+        fleet.join(timeout_s=WAIT_S)  # the orphan timeout ends the UAV node
+        assert fleet.ended == {"uav1": False}
+        assert uav.agent.t_s == held_t
+        assert np.array_equal(uav.agent.state, held_state)
+
+
+def test_gcu_goes_on_without_a_lost_uav(endpoint):
+    """A UAV process dies mid-run: the GCU declares it lost and finishes the run (not ok)."""
+    killed = threading.Event()
+    fleet_ref = []
+
+    def on_status(event, **fields):
+        if event == "progress" and fields["step"] == 2 and not killed.is_set():
+            fleet_ref[0].uavs["west"].shutdown()  # its session closes: its token disappears
+            killed.set()
+
+    with Fleet("crossing", endpoint, run="e2e-lost", gcu_status=on_status) as fleet:
+        fleet_ref.append(fleet)
+        summary = fleet.gcu.run(fleet.stop)
+    assert killed.is_set()
+    assert not summary["ok"]
+    assert not summary["uavs"]["west"]["reached"]
+    assert all(summary["uavs"][u]["reached"] for u in ("east", "north", "south"))
+
+
+def test_a_lost_sample_is_recovered_by_a_resend(endpoint, reference):
+    """A UAV that misses its first tick (as if the sample were lost) is asked again after
+    `gcu.node.RESEND_S`; the outcome is unchanged."""
+    from gcu import node as gcu_node
+
+    with Fleet("case2", endpoint, run="e2e-resend") as fleet:
+        uav = fleet.uavs["uav1"]
+        real_handle = uav.handle
+        lost = []
+
+        def lossy_handle(item):
+            if isinstance(item, bus.Inbound) and isinstance(item.msg, wire.Tick) and not lost:
+                lost.append(item.msg)  # dropped on the floor: no answer
+                return
+            real_handle(item)
+
+        uav.handle = lossy_handle
+        t0 = time.monotonic()
+        summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
+    assert lost and lost[0].step == 0
+    assert time.monotonic() - t0 >= gcu_node.RESEND_S
+    _same_as_in_process(summary, reference("case2"))
+
+
+class _Sink:
+    """Stands in for a publisher: keeps what was put."""
+
+    def __init__(self):
+        self.sent = []
+
+    def put(self, msg):
+        self.sent.append(msg)
+
+
+def test_uav_answers_repeated_requests_idempotently():
+    """No bus: a repeated tick or turn is answered with the same message, never acted on twice;
+    a tick out of sequence is ignored (the UAV never flies two steps at once)."""
+    from common.scenario import Scenario
+    from uav.node import UavNode
+
+    sc = Scenario.load("case2")
+    cfg = bus.BusConfig(mode="peer")
+    node = UavNode(sc, "uav1", run="idem", bus=cfg)
+    node.configure()
+    node._pub_state, node._pub_answer, node._pub_events = _Sink(), _Sink(), _Sink()
+    node._inbox = bus.Inbox()
+    keys = node.keys
+
+    def inbound(key, msg):
+        node.handle(bus.Inbound(key, msg))
+
+    inbound(keys.clock, wire.Tick(step=0, sim_time_s=0.0))
+    inbound(keys.clock, wire.Tick(step=0, sim_time_s=0.0))
+    assert len(node._pub_state.sent) == 2
+    assert wire.fields_equal(*node._pub_state.sent)
+    turn = wire.Turn(uav_id="uav1", step=0, round=0, verdict=None)
+    inbound(keys.uav_verdict("uav1"), turn)
+    inbound(keys.uav_verdict("uav1"), turn)
+    first, again = node._pub_answer.sent
+    assert first is again and first.proposal is not None  # planned once, answered twice
+    assert len(node.agent.solve_times_s) == 1  # one planner call
+    inbound(keys.clock, wire.Tick(step=2, sim_time_s=2.0))
+    assert node.agent.t_s == 0.0 and len(node._pub_state.sent) == 2
+    assert node.drop_stats["ignored_reasons"] == {"tick out of sequence": 1}

@@ -1,0 +1,226 @@
+"""`dcuav run` as real OS processes (tier 2 of the messaging tests): exit codes, summaries equal
+to the in-process loop's, determinism, 10+ UAVs, and no process left behind after Ctrl-C.
+
+Every subprocess has a timeout; readiness is waited on by reading the launcher's output with a
+deadline, never by sleeping.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from common.scenario import Scenario, shipped
+
+RUN_TIMEOUT_S = 300  # one whole `dcuav run`, generous for 2 shared cores
+DCUAV = [sys.executable, "-m", "common.cli"]
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DCUAV_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def dcuav(*args: str, timeout: float = RUN_TIMEOUT_S, env=None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*DCUAV, *args], cwd=ROOT, env=env or _env(), capture_output=True, text=True,
+        timeout=timeout,
+    )  # fmt: skip
+
+
+def in_process_summary(scenario: str) -> dict:
+    from gcu.sim import run_scenario
+
+    return run_scenario(Scenario.load(scenario)).summary
+
+
+def grid_toml(path: Path, per_side: int = 5) -> Path:
+    """A scene of 2 x per_side UAVs flying a crossing grid at one altitude (deconfliction)."""
+    from common.bench_runtime import grid_scenario_toml
+
+    path.write_text(grid_scenario_toml(per_side))
+    return path
+
+
+# ---------------------------------------------------------------------------------------------
+@pytest.mark.slow
+@pytest.mark.parametrize("name", shipped())
+def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path):
+    res = dcuav("run", name, "--out", str(tmp_path), "--no-record", "--quiet")
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    assert res.returncode == (0 if summary["ok"] else 1), res.stderr
+    assert summary == in_process_summary(name)
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["runtime"] == "zenoh-lockstep"
+    assert run["dropped_messages"]["dropped"] == 0
+    assert f"scenario {name}: " in res.stdout
+
+
+@pytest.mark.slow
+def test_ten_uavs(tmp_path):
+    scene = grid_toml(tmp_path / "grid10.toml")
+    res = dcuav("run", str(scene), "--out", str(tmp_path / "out"), "--no-record")
+    assert res.returncode == 0, res.stderr
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["ok"] and len(summary["uavs"]) == 10
+    assert summary == in_process_summary(str(scene))
+    assert sum(u["replans"] for u in summary["uavs"].values()) > 0  # they had to deconflict
+    assert "10 UAV process(es)" in res.stderr
+
+
+@pytest.mark.slow
+def test_two_lockstep_runs_give_identical_summaries(tmp_path):
+    for i in (1, 2):
+        res = dcuav("run", "crossing", "--out", str(tmp_path / f"run{i}"), "--no-record", "--quiet")
+        assert res.returncode == 0, res.stderr
+    first = (tmp_path / "run1" / "summary.json").read_bytes()
+    assert first == (tmp_path / "run2" / "summary.json").read_bytes()
+
+
+@pytest.mark.slow
+def test_run_with_the_logger(tmp_path):
+    pytest.importorskip("rerun")
+    res = dcuav("run", "case2", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert (tmp_path / "recording.rrd").stat().st_size > 0
+    assert json.loads((tmp_path / "summary.json").read_text())["ok"]
+
+
+# ---------------------------------------------------------------------------------------------
+# Stopping: Ctrl-C (SIGINT) or SIGTERM leaves no process behind.
+def _children_by_parent() -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+        except OSError:
+            continue
+        ppid = int(stat.rsplit(")", 1)[1].split()[1])
+        out.setdefault(ppid, []).append(int(entry))
+    return out
+
+
+def descendants(pid: int) -> set[int]:
+    tree, found, todo = _children_by_parent(), set(), [pid]
+    while todo:
+        for child in tree.get(todo.pop(), []):
+            found.add(child)
+            todo.append(child)
+    return found
+
+
+def alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_stopped_run_leaves_no_process_behind(sig, tmp_path):
+    # Real time at 4 steps/s: the run lasts ~9 s, long enough to be stopped in the middle.
+    proc = subprocess.Popen(
+        [*DCUAV, "run", "case2", "--out", str(tmp_path), "--rate", "4"],
+        cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True)
+    reader.start()
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # wait for the first progress line: every process is up and running
+            assert time.monotonic() < deadline, "no progress within 60 s"
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                assert proc.poll() is None, "dcuav run ended before it was stopped"
+                continue
+            seen |= descendants(proc.pid)
+            if "step" in line:
+                break
+        seen |= descendants(proc.pid)
+        assert len(seen) >= 3, seen  # GCU, UAV, logger
+        proc.send_signal(sig)
+        assert proc.wait(timeout=60) == 130
+        left = [pid for pid in seen if alive(pid)]
+        assert not left, f"processes left behind: {left}"
+        assert not (tmp_path / "summary.json").exists()  # stopped runs write no summary
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        for pid in seen:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+# ---------------------------------------------------------------------------------------------
+# The service commands for deployment, configured by environment variables over TCP loopback.
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.slow
+def test_services_from_environment_over_tcp(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    env = _env()
+    gcu_env = {**env, "DCUAV_ZENOH_MODE": "peer", "DCUAV_ZENOH_LISTEN": endpoint}
+    uav_env = {**env, "DCUAV_ZENOH_MODE": "client", "DCUAV_ZENOH_CONNECT": endpoint}
+    gcu = subprocess.Popen(
+        [*DCUAV, "gcu", "case2", "--run", "svc", "--out", str(tmp_path), "--status"],
+        cwd=ROOT, env=gcu_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    uav = None
+    try:
+        first = gcu.stdout.readline()  # the GCU says when it listens
+        assert first.startswith('@dcuav {"event": "ready"'), first + gcu.stderr.read()
+        uav = subprocess.Popen(
+            [*DCUAV, "uav", "case2", "--id", "uav1", "--run", "svc"],
+            cwd=ROOT, env=uav_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        out, err = gcu.communicate(timeout=RUN_TIMEOUT_S)
+        assert gcu.returncode == 0, err
+        assert '"event": "done"' in out
+        assert uav.wait(timeout=30) == 0
+        assert json.loads((tmp_path / "summary.json").read_text()) == in_process_summary("case2")
+    finally:
+        for p in (gcu, uav):
+            if p is not None and p.poll() is None:
+                p.kill()
+                p.wait(10)
+
+
+@pytest.mark.parametrize(
+    ("args", "words"),
+    [
+        (["gcu", "nosuch"], "no shipped scenario"),
+        (["uav", "case2", "--id", "nobody"], "is not a UAV of case2"),
+        (["uav", "case2", "--id", "uav1", "--connect", "tcp/10.1.2.3:7447"], "not a loopback"),
+        (["gcu", "case2", "--listen", "tcp/0.0.0.0:7447"], "not a loopback"),
+        (["gcu", "case2", "--rate", "0"], "--rate must be > 0"),
+        (["gcu", "case2", "--run", "a/b"], "--run"),
+    ],
+)
+def test_bad_service_arguments_exit_2(args, words):
+    res = dcuav(*args, timeout=60)
+    assert res.returncode == 2, res.stderr
+    assert words in res.stderr

@@ -1,0 +1,249 @@
+"""The UAV process role: `UavNode` runs one `UavAgent` over Zenoh.
+
+Lifecycle: ``configure()`` builds the agent (its planner is `uav.planner.plan`);
+``activate()`` opens the session, subscribes to the clock, its turns (``uav/<id>/verdict``),
+the end of the run and the GCU's liveliness, then declares its own token ``alive/uav/<id>``
+(last, so the GCU never talks to it before it listens); ``run(stop)`` answers the GCU until the
+run ends; ``shutdown()`` closes everything (always, in ``finally``).
+
+What it does with each message (the agent decides; the node only carries):
+
+- `wire.Tick` (step k): fly one step to t_k (`UavAgent.advance`; none at step 0) and report
+  `UavState`. A repeated tick is answered with the same report; a tick out of sequence is
+  dropped and counted (it never flies two steps at once).
+- `wire.Turn` (step k, round r): ``agent.on_verdict(verdict)``, or ``agent.propose()`` for a
+  round-0 turn without a verdict, answered by a `wire.Answer` carrying the proposal or None.
+  The agent flies only the plans the GCU approved.
+- `wire.RunDone`: the run is over; the UAV undeclares its token (the GCU, waiting for everyone
+  to leave before it closes, need not wait for it) and `run` returns True.
+- The GCU's token disappears: the UAV holds. It flies nothing more, not even its approved plan
+  (time stands still for it: its state stays the last one the GCU saw) and ignores every tick
+  and turn from then on; `run` returns False when stopped or after `orphan_timeout_s`.
+
+An exception in the agent (a malformed verdict the dataclass accepted but the agent refuses)
+is logged, published as a `RunEvent`, counted, and answered with no proposal: the process
+never dies of a message.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+from collections.abc import Callable
+
+from common import bus, wire
+from common.messages import UavState
+from common.scenario import Scenario
+
+log = logging.getLogger("dcuav.uav")
+
+
+class NodeError(RuntimeError):
+    """The node cannot go on (the bus is gone, a lifecycle call out of order)."""
+
+
+class UavNode:
+    """One UAV of a run (see the module docstring).
+
+    planner: passed to `UavAgent` (default `uav.planner.plan`); on_status: called as
+    ``on_status(event, **fields)`` (``holding``, ``done``).
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        uav_id: str,
+        *,
+        run: str,
+        bus: bus.BusConfig,
+        orphan_timeout_s: float | None = None,
+        planner: Callable | None = None,
+        on_status: Callable[..., None] | None = None,
+    ) -> None:
+        scenario.uav(uav_id)  # KeyError naming the known ids
+        self.scenario = scenario
+        self.uav_id = wire.check_name("uav_id", uav_id)
+        self.keys = wire.Keys(run)
+        self.bus_config = bus
+        self.orphan_timeout_s = orphan_timeout_s
+        self.planner = planner
+        self.on_status = on_status or (lambda event, **fields: None)
+        self.state = "unconfigured"
+        self.agent = None
+        self.holding = False  # the GCU disappeared: fly nothing more
+        self.gcu_seen = False
+        self.ended = False
+        self.step = -1  # the last tick flown to
+        self.agent_errors = 0
+        self._last_state: UavState | None = None
+        self._last_answer: wire.Answer | None = None
+        self._held_since: float | None = None
+        self._stack = contextlib.ExitStack()
+        self._session = None
+        self._inbox: bus.Inbox | None = None
+        self._token = None
+
+    # -- lifecycle -----------------------------------------------------------------------------
+    def configure(self) -> None:
+        from uav.agent import UavAgent
+
+        self._require("unconfigured")
+        self.agent = UavAgent(self.scenario, self.uav_id, planner=self.planner)
+        self.state = "configured"
+
+    def activate(self) -> None:
+        self._require("configured")
+        try:
+            self._session = self._stack.enter_context(bus.open_session(self.bus_config))
+            inbox = self._inbox = bus.Inbox()
+            self._stack.callback(inbox.close)
+            k = self.keys
+            self._pub_state = self._publisher(k.uav_state(self.uav_id))
+            self._pub_answer = self._publisher(k.uav_plan(self.uav_id))
+            self._pub_events = self._publisher(k.events)
+            inbox.subscribe(self._session, k.clock, wire.Tick)
+            inbox.subscribe(self._session, k.uav_verdict(self.uav_id), wire.Turn)
+            inbox.subscribe(self._session, k.done, wire.RunDone)
+            inbox.watch(self._session, k.alive_gcu)
+            self._token = self._session.liveliness().declare_token(k.alive_uav(self.uav_id))
+            self._stack.callback(self._leave)
+        except BaseException:
+            self._stack.close()
+            raise
+        self.state = "active"
+
+    def shutdown(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        self._stack.close()
+        self._session = None
+        self.state = "finalized"
+
+    def _require(self, state: str) -> None:
+        if self.state != state:
+            raise NodeError(f"UavNode {self.uav_id} is {self.state}, expected {state}")
+
+    def _leave(self) -> None:
+        """Undeclare the liveliness token (once)."""
+        token, self._token = self._token, None
+        if token is not None:
+            token.undeclare()
+
+    def _publisher(self, key: str) -> bus.CountedPublisher:
+        pub = bus.CountedPublisher(self._session, key)
+        self._stack.callback(pub.undeclare)
+        return pub
+
+    @property
+    def drop_stats(self) -> dict:
+        return self._inbox.stats.as_dict() if self._inbox is not None else {}
+
+    # -- the run -------------------------------------------------------------------------------
+    def run(self, stop=None) -> bool:
+        """Answer the GCU until the run ends (True), or `stop` is set / the orphan timeout
+        passes while holding (False)."""
+        self._require("active")
+        while not (stop is not None and stop.is_set()):
+            held = self._held_since is not None and self.orphan_timeout_s is not None
+            if held and time.monotonic() - self._held_since >= self.orphan_timeout_s:
+                return False
+            item = self._inbox.get(0.1)
+            if item is None:
+                continue
+            try:
+                self.handle(item)
+            except Exception as exc:  # a bug in handling one message must not kill the UAV
+                log.exception("%s: failed to handle %r", self.uav_id, item)
+                self._count_error(f"{type(exc).__name__}: {exc}")
+            if self.ended:
+                self._leave()  # out of the run: the GCU need not wait for this UAV any more
+                self.on_status("done", uav_id=self.uav_id)
+                return True
+        return False
+
+    def handle(self, item) -> None:
+        """One inbox item (`bus.Inbound` or `bus.Presence`)."""
+        if isinstance(item, bus.Presence):
+            if item.key == self.keys.alive_gcu:
+                if item.alive:
+                    self.gcu_seen = True
+                elif not self.ended:
+                    self._hold("the GCU's liveliness token disappeared")
+            return
+        msg = item.msg
+        if isinstance(msg, wire.RunDone):
+            self.ended = True
+            return
+        if self.holding:
+            self._inbox.stats.ignore("while holding (no GCU)")
+            return
+        if isinstance(msg, wire.Tick):
+            self._on_tick(msg)
+        elif isinstance(msg, wire.Turn):
+            self._on_turn(msg)
+
+    def _on_tick(self, tick: wire.Tick) -> None:
+        agent = self.agent
+        if tick.step == self.step and self._last_state is not None:
+            self._pub_state.put(self._last_state)  # a resend: the same answer again
+            return
+        if tick.step != self.step + 1:
+            self._inbox.stats.ignore("tick out of sequence")
+            log.warning("%s: tick %d out of sequence after %d", self.uav_id, tick.step, self.step)
+            return
+        if tick.step > 0:
+            agent.advance(tick.sim_time_s)
+        elif abs(tick.sim_time_s - agent.t_s) > 1e-9:
+            self._inbox.stats.ignore("tick 0 not at the start time")
+            return
+        self.step = tick.step
+        self._last_answer = None
+        self._last_state = agent.state_report(tick.sim_time_s)
+        self._pub_state.put(self._last_state)
+
+    def _on_turn(self, turn: wire.Turn) -> None:
+        last = self._last_answer
+        if last is not None and (last.step, last.round) == (turn.step, turn.round):
+            self._pub_answer.put(last)  # a resend
+            return
+        if turn.step != self.step:
+            self._inbox.stats.ignore("turn for another step")
+            return
+        proposal = None
+        try:
+            if turn.verdict is not None:
+                proposal = self.agent.on_verdict(turn.verdict)
+            elif turn.round == 0:
+                proposal = self.agent.propose()
+        except Exception as exc:  # the agent refused it: answer "nothing", keep running
+            log.error("%s: refused turn %d.%d: %s", self.uav_id, turn.step, turn.round, exc)
+            self._count_error(f"{type(exc).__name__}: {exc}")
+        self._last_answer = wire.Answer(
+            uav_id=self.uav_id, step=turn.step, round=turn.round, proposal=proposal
+        )
+        self._pub_answer.put(self._last_answer)
+
+    def _hold(self, why: str) -> None:
+        if self.holding:
+            return
+        self.holding = True
+        self._held_since = time.monotonic()
+        log.warning("%s holds at t = %g s: %s", self.uav_id, self.agent.t_s, why)
+        self.on_status("holding", uav_id=self.uav_id, sim_time_s=self.agent.t_s, reason=why)
+        self._event("holding", f"holds at t = {self.agent.t_s:g} s: {why}")
+
+    def _count_error(self, why: str) -> None:
+        self.agent_errors += 1
+        self._inbox.stats.ignore(f"refused by the agent: {why.split(':', 1)[0]}")
+        self._event("error", why)
+
+    def _event(self, kind: str, text: str) -> None:
+        with contextlib.suppress(Exception):
+            self._pub_events.put(
+                wire.RunEvent(
+                    sim_time_s=float(self.agent.t_s),
+                    source=self.uav_id,
+                    kind=kind,
+                    text=text[: wire.MAX_STR_LEN],
+                )
+            )
