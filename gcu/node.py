@@ -460,13 +460,15 @@ class GcuNode:
             ticks=self.ticks,
             wall_time_s=self.wall_time_s,
         )
-        write_outputs(result, self.out_dir)
-        run_json = self.out_dir / "run.json"
-        extra = json.loads(run_json.read_text())
-        extra["runtime"] = "zenoh-" + ("lockstep" if self.rate_hz is None else "realtime")
-        extra["rate_hz"] = self.rate_hz
-        extra["lost"] = {u: p.lost for u, p in self._peers.items() if p.lost}
-        extra["dropped_messages"] = self.drop_stats
-        extra["replan_latency_s"] = list(self.replan_latencies_s)
-        extra["flight_time_s"] = self.flight_time_s
-        run_json.write_text(json.dumps(extra, indent=1, allow_nan=False) + "\n")
+        write_outputs(
+            result,
+            self.out_dir,
+            runtime="zenoh-" + ("lockstep" if self.rate_hz is None else "realtime"),
+            extra={
+                "rate_hz": self.rate_hz,
+                "lost": {u: p.lost for u, p in self._peers.items() if p.lost},
+                "dropped_messages": self.drop_stats,
+                "replan_latency_s": list(self.replan_latencies_s),
+                "flight_time_s": self.flight_time_s,
+            },
+        )

@@ -144,9 +144,11 @@ def _fmt(p) -> str:
     return "[" + ", ".join(f"{x:.1f}" for x in p) + "]"
 
 
-def write_outputs(result: RunResult, out_dir: str | Path, *, runtime: str = "in-process") -> Path:
-    """Write ``summary.json`` and ``run.json`` (which says which `runtime` ran) into out_dir;
-    returns the summary's path."""
+def write_outputs(
+    result: RunResult, out_dir: str | Path, *, runtime: str = "in-process", extra=None
+) -> Path:
+    """Write ``summary.json`` and ``run.json`` (which says which `runtime` ran, plus the
+    runtime's own `extra` fields) into out_dir; returns the summary's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "summary.json"
@@ -160,6 +162,7 @@ def write_outputs(result: RunResult, out_dir: str | Path, *, runtime: str = "in-
         "failed_plans": result.failed_plans,
         "solve_times_s": result.solve_times_s,
         "events": result.events,
+        **(extra or {}),
     }
     (out / "run.json").write_text(json.dumps(run, indent=1, allow_nan=False) + "\n")
     return path
