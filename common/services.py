@@ -188,6 +188,9 @@ def stop_on_signals(stop: threading.Event, parent_watch: bool) -> Iterator[None]
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
+        # The outcome is decided: a late SIGTERM (compose stopping the stack after another
+        # service ended) must not turn exit code 0 into 143.
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def _status_printer(enabled: bool):
