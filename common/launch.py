@@ -259,6 +259,8 @@ def run_multiprocess(
     record: bool = True,
     rate_hz: float | None = None,
     progress: bool = True,
+    viewer: bool = False,
+    serve: bool = False,
     timeout_s: float | None = None,
     stall_timeout_s: float = 300.0,
     python: str = sys.executable,
@@ -266,7 +268,8 @@ def run_multiprocess(
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
 
     out_dir: where ``summary.json`` (and ``recording.rrd``) go; None keeps them in a temporary
-    directory that is removed afterwards. record: start the logger. rate_hz: real-time mode
+    directory that is removed afterwards. record: start the logger (viewer, serve: it also
+    opens a live Rerun viewer, or serves a web viewer on loopback). rate_hz: real-time mode
     (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
     time (None: none, but a GCU silent for `stall_timeout_s` aborts the run).
     """
@@ -276,6 +279,8 @@ def run_multiprocess(
         raise CliError(str(exc)) from None
     if rate_hz is not None and not rate_hz > 0:
         raise CliError(f"--rate must be > 0, got {rate_hz!r}")
+    if (viewer or serve) and not record:
+        raise CliError("--viewer and --serve show the recording: drop --no-record")
     tmp = Path(tempfile.mkdtemp(prefix="dcuav-"))
     out = Path(out_dir) if out_dir is not None else tmp / "out"
     out.mkdir(parents=True, exist_ok=True)
@@ -306,7 +311,8 @@ def run_multiprocess(
                 launcher.start(
                     "recorder",
                     [RECORDER_COMMAND, scenario, *client, "--out", str(out / "recording.rrd"),
-                     "--status", "--parent-watch"],
+                     "--status", "--parent-watch",
+                     *(["--viewer"] if viewer else []), *(["--serve"] if serve else [])],
                     module=RECORDER_MODULE,
                 )  # fmt: skip
             for uav_id in uav_ids:

@@ -3,13 +3,13 @@
 Two runtimes, one summary contract (issue 3):
 
 - ``--in-process``: `gcu.sim.run_scenario`, the GCU's `Supervisor` and one `UavAgent` per UAV
-  in this process, in deterministic lockstep;
+  in this process, in deterministic lockstep, recorded by a `common.recorder.Recorder` fed the
+  same messages;
 - the default, multiprocess: `common.launch.run_multiprocess` (issue 4: the GCU, one process per
   UAV and the logger as OS processes over Zenoh). It is called as
   ``run_multiprocess(SCENARIO, out_dir, record=..., rate_hz=..., progress=...) -> summary dict``
   (SCENARIO as given on the command line) and writes DIR/summary.json itself; it raises
-  `CliError` for bad arguments or a failed process. If that module cannot be imported, the
-  default path says so and asks for ``--in-process``.
+  `CliError` for bad arguments or a failed process.
 
 Both print a short report; the exit code is 0 only if the summary is ``ok`` (1 otherwise, 2 for
 bad arguments).
@@ -38,7 +38,11 @@ def register(sub) -> None:
     p.add_argument(
         "--no-gcu", action="store_true", help="approve every plan unchecked (a baseline)"
     )
-    p.add_argument("--no-record", action="store_true", help="multiprocess: start no recorder")
+    p.add_argument("--no-record", action="store_true", help="write no DIR/recording.rrd")
+    p.add_argument("--viewer", action="store_true", help="also show the run live in a Rerun viewer")
+    p.add_argument(
+        "--serve", action="store_true", help="also serve a Rerun web viewer on 127.0.0.1"
+    )
     p.add_argument("--rate", type=float, metavar="HZ", help="multiprocess: real time at HZ steps/s")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
@@ -57,6 +61,8 @@ def _cmd_run(args) -> int:
         raise CliError(f"--rate must be > 0, got {args.rate}")
     out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     progress = None if args.quiet else (lambda line: print(line, flush=True))
+    if args.no_record and (args.viewer or args.serve):
+        raise CliError("--viewer and --serve show the recording: drop --no-record")
     if args.no_gcu:
         if not args.in_process:
             raise CliError("--no-gcu is only for --in-process runs")
@@ -65,22 +71,32 @@ def _cmd_run(args) -> int:
     if args.in_process:
         if args.rate is not None:
             raise CliError("--rate applies to the multiprocess runtime, not --in-process")
-        result = run_scenario(scenario, progress=progress)
+        if args.no_record:
+            result = run_scenario(scenario, progress=progress)
+        else:
+            from common.logger import LoggerError, run_recording
+
+            try:
+                with run_recording(
+                    scenario, out_dir / "recording.rrd", viewer=args.viewer, serve=args.serve
+                ) as recorder:
+                    result = run_scenario(scenario, progress=progress, observer=recorder.record)
+                    recorder.log_summary(result.summary)
+            except LoggerError as exc:
+                raise CliError(str(exc)) from None
         path = write_outputs(result, out_dir)
         summary = result.summary
     else:
-        try:
-            from common.launch import run_multiprocess
-        except ImportError as exc:
-            raise CliError(
-                f"the multiprocess runtime is not available ({exc}); use --in-process"
-            ) from None
+        from common.launch import run_multiprocess
+
         summary = run_multiprocess(
             args.scenario,
             out_dir,
             record=not args.no_record,
             rate_hz=args.rate,
             progress=not args.quiet,
+            viewer=args.viewer,
+            serve=args.serve,
         )
         path = out_dir / "summary.json"
     print("\n".join(report_lines(summary)))

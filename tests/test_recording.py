@@ -1,0 +1,761 @@
+"""Recordings are checked by reading them back (`rerun.chunk.RrdReader`), in Rerun's strict mode.
+
+First tier: a synthetic flight fed straight into `Recorder`, whose ground truth the test knows.
+Second tier: the logger process role over real Zenoh sessions on loopback. Third tier (slow):
+the recording of a real `dcuav run`, compared with its `summary.json`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+import pytest
+import rerun as rr
+from rerun.chunk import RrdReader
+
+from common.bench_recording import file_growth, synthetic_flight
+from common.model import get_params, rotor_speeds
+from common.recorder import (
+    DC_ITERATION,
+    SIM_TIME,
+    Recorder,
+    RecordingError,
+    default_blueprint,
+    euler_to_quaternion_xyzw,
+)
+
+# Rerun stores positions as float32: 60 m carries a rounding error of ~4e-6 m.
+POS_ATOL_M = 1e-4
+
+
+@pytest.fixture(autouse=True)
+def strict_rerun():
+    """Rerun's strict mode (a wrong argument raises instead of warning), restored after."""
+    before = rr.strict_mode()
+    rr.set_strict_mode(True)
+    yield
+    rr.set_strict_mode(before)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading a recording back.
+def _seconds(value) -> float:
+    return value.total_seconds()
+
+
+def read_rows(path: Path) -> dict[str, list[dict]]:
+    """Every row of the recording store, by entity path: {"sim_time": s | None,
+    "dc_iteration": int | None, "static": bool, <component>: value}. Sorted by sim_time
+    (static rows first), then by dc_iteration."""
+    store = RrdReader(path).store()
+    rows: dict[str, list[dict]] = defaultdict(list)
+    for chunk in store.stream():
+        batch = chunk.to_record_batch()
+        names = [n for n in batch.schema.names if n != "rerun.controls.RowId"]
+        for row in batch.select(names).to_pylist():
+            out = {"static": chunk.is_static}
+            for name, value in row.items():
+                if name == SIM_TIME:
+                    out[SIM_TIME] = None if value is None else _seconds(value)
+                elif name in (DC_ITERATION, "log_time") or value is not None:
+                    out[name] = value
+            out.setdefault(SIM_TIME, None)
+            out.setdefault(DC_ITERATION, None)
+            rows[chunk.entity_path].append(out)
+    for entity_rows in rows.values():
+        entity_rows.sort(
+            key=lambda r: (
+                not r["static"],
+                -math.inf if r[SIM_TIME] is None else r[SIM_TIME],
+                r[DC_ITERATION] or 0,
+            )
+        )
+    return dict(rows)
+
+
+def with_component(rows: list[dict], component: str) -> list[dict]:
+    return [r for r in rows if component in r]
+
+
+def entries(rows: list[dict], component: str) -> list[dict]:
+    """Rows that draw something (an empty row ends what an earlier one showed)."""
+    return [r for r in rows if r.get(component)]
+
+
+def latest_at(rows: list[dict], component: str, t_s: float) -> dict:
+    """The row a viewer shows at time `t_s` (latest-at semantics; static wins)."""
+    candidates = with_component(rows, component)
+    static = [r for r in candidates if r["static"]]
+    if static:
+        return static[-1]
+    before = [r for r in candidates if r[SIM_TIME] is not None and r[SIM_TIME] <= t_s + 1e-9]
+    assert before, f"nothing logged for {component} at or before t={t_s}"
+    return before[-1]
+
+
+def record_synthetic(path: Path, **kwargs):
+    rec = rr.RecordingStream("dcuav", recording_id="test-synthetic")
+    n_uavs = kwargs.get("n_uavs", 2)
+    rec.save(path, default_blueprint=default_blueprint([f"uav{i + 1}" for i in range(n_uavs)]))
+    flight = synthetic_flight(Recorder(rec), **kwargs)
+    rec.flush()
+    rec.disconnect()
+    return flight
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    rr.set_strict_mode(True)  # module-scoped fixtures run before the function-scoped one
+    try:
+        path = tmp_path_factory.mktemp("rec") / "recording.rrd"
+        flight = record_synthetic(path, steps=25, n_uavs=2, n_obstacles=3, replan_every=10)
+    finally:
+        rr.set_strict_mode(False)
+    return path, flight, read_rows(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 1: a synthetic flight.
+def test_entity_paths(synthetic):
+    _, flight, rows = synthetic
+    expected = {"/world", "/world/bounds", "/events"}
+    for ob in flight.obstacles:
+        expected.add(f"/world/obstacles/{ob.id}")
+    for u in flight.starts:
+        for leaf in ("body", "body/safety", "flown", "plan", "rejected", "start", "goal",
+                     "intermediate_goals"):  # fmt: skip
+            expected.add(f"/world/uavs/{u}/{leaf}")
+        for entity in ("controls/u1_N", "controls/u2_u4_Nm", "rotors/w1_w4_radps"):
+            expected.add(f"/uavs/{u}/{entity}")
+        expected |= {
+            f"/uavs/{u}/convergence/log10_residual",
+            f"/uavs/{u}/convergence/lambda",
+            f"/uavs/{u}/planner/iterations",
+            f"/uavs/{u}/planner/log10_max_residual",
+        }
+    recorded = {p for p in rows if not p.startswith("/__")}
+    assert recorded == expected
+
+
+def test_flown_path_equals_flight(synthetic):
+    _, flight, rows = synthetic
+    for u, flown in flight.flown.items():
+        pts = with_component(rows[f"/world/uavs/{u}/flown"], "Points3D:positions")
+        got = np.array([[r[SIM_TIME], *r["Points3D:positions"][0]] for r in pts])
+        np.testing.assert_allclose(got, np.array(flown), atol=POS_ATOL_M)
+        # One segment per step after the first, joining consecutive points: the path is
+        # drawn from one small row per step, never re-logged whole.
+        segs = with_component(rows[f"/world/uavs/{u}/flown"], "LineStrips3D:strips")
+        assert len(segs) == len(flown) - 1
+        for r, (a, b) in zip(segs, zip(flown[:-1], flown[1:], strict=True), strict=True):
+            np.testing.assert_allclose(r["LineStrips3D:strips"][0], [a[1:], b[1:]], atol=POS_ATOL_M)
+
+
+def test_one_plan_entry_per_plan(synthetic):
+    _, flight, rows = synthetic
+    for u in flight.starts:
+        approved = entries(rows[f"/world/uavs/{u}/plan"], "LineStrips3D:strips")
+        rejected = entries(rows[f"/world/uavs/{u}/rejected"], "LineStrips3D:strips")
+        assert len(approved) == flight.approved[u] == 3  # t = 0, 10, 20 for 25 steps
+        assert len(rejected) == flight.rejected[u] == 1
+        assert all(len(r["LineStrips3D:strips"][0]) == 11 for r in approved)  # N + 1 states
+        goals = with_component(rows[f"/world/uavs/{u}/intermediate_goals"], "Points3D:positions")
+        np.testing.assert_allclose(
+            [r["Points3D:positions"][0] for r in goals], flight.intermediate_goals[u],
+            atol=POS_ATOL_M,
+        )  # fmt: skip
+
+
+def test_obstacles_at_their_positions(synthetic):
+    _, flight, rows = synthetic
+    for ob in flight.obstacles:
+        ob_rows = rows[f"/world/obstacles/{ob.id}"]
+        arch = "Ellipsoids3D" if ob.shape == "sphere" else "Boxes3D"
+        for t in (0.0, 3.0, 7.5, 25.0):  # 7.5 s: between steps the viewer shows step 7
+            row = latest_at(ob_rows, f"{arch}:centers", t)
+            shown_t = math.floor(t) if ob.moving else 0.0
+            np.testing.assert_allclose(
+                row[f"{arch}:centers"][0], ob.center_at(shown_t), atol=POS_ATOL_M
+            )
+            half = row[f"{arch}:half_sizes"][0]
+            if ob.shape == "sphere":
+                np.testing.assert_allclose(half, [ob.radius_m] * 3, atol=1e-6)
+            else:
+                np.testing.assert_allclose(half, ob.size_m / 2, atol=1e-6)
+                rot = row["Boxes3D:rotation_axis_angles"][0]
+                assert rot["axis"] == [0.0, 0.0, 1.0]
+                assert rot["angle"] == pytest.approx(ob.yaw_rad, abs=1e-6)
+        assert all(r["static"] for r in ob_rows) == (not ob.moving)
+
+
+def test_uav_pose_and_series(synthetic):
+    _, flight, rows = synthetic
+    steps = len(flight.flown["uav1"]) - 1
+    body = with_component(rows["/world/uavs/uav1/body"], "Transform3D:translation")
+    assert len(body) == steps + 1
+    np.testing.assert_allclose(
+        [r["Transform3D:translation"][0] for r in body],
+        [f[1:] for f in flight.flown["uav1"]], atol=POS_ATOL_M,
+    )  # fmt: skip
+    q = np.array(body[3]["Transform3D:quaternion"][0])
+    np.testing.assert_allclose(np.linalg.norm(q), 1.0, atol=1e-6)
+    for entity, width in (
+        ("controls/u1_N", 1),
+        ("controls/u2_u4_Nm", 3),
+        ("rotors/w1_w4_radps", 4),
+    ):
+        series = with_component(rows[f"/uavs/uav1/{entity}"], "Scalars:scalars")
+        assert [r[SIM_TIME] for r in series] == [float(k) for k in range(steps)]
+        assert all(len(r["Scalars:scalars"]) == width for r in series)
+        style = rows[f"/uavs/uav1/{entity}"][0]
+        assert style["static"] and len(style["SeriesLines:names"]) == width
+    for u, its in flight.iterations.items():
+        lam = with_component(rows[f"/uavs/{u}/convergence/lambda"], "Scalars:scalars")
+        res = with_component(rows[f"/uavs/{u}/convergence/log10_residual"], "Scalars:scalars")
+        assert len(lam) == sum(its) and len(res) == sum(n + 1 for n in its)
+        # The dc_iteration timeline continues from plan to plan, never overlapping.
+        idx = [r[DC_ITERATION] for r in res]
+        assert idx == list(range(len(idx)))
+        assert all(r[SIM_TIME] is None for r in lam)  # convergence never touches sim_time
+        assert res[0]["Scalars:scalars"] == [0.0]  # log10 of the initial residual 1.0
+        iters = with_component(rows[f"/uavs/{u}/planner/iterations"], "Scalars:scalars")
+        assert [r["Scalars:scalars"][0] for r in iters] == its
+
+
+def test_events_and_static_scene(synthetic):
+    _, flight, rows = synthetic
+    events = with_component(rows["/events"], "TextLog:text")
+    levels = [r["TextLog:level"][0] for r in events]
+    # flight.events plain events + one DEBUG line per plan on dc_iteration
+    assert len(events) == flight.events + sum(len(v) for v in flight.iterations.values())
+    assert "WARN" in levels and "INFO" in levels
+    bounds = rows["/world/bounds"][0]
+    assert bounds["static"]
+    np.testing.assert_allclose(bounds["Boxes3D:centers"][0], (flight.bounds_max_m) / 2)
+    start = rows["/world/uavs/uav1/start"][0]
+    np.testing.assert_allclose(start["Points3D:positions"][0], flight.starts["uav1"])
+
+
+def test_blueprint_is_in_the_file(synthetic):
+    path, _, _ = synthetic
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    summary = reader.store(store=bp).summary()
+    assert "TimePanelBlueprint:timeline" in summary
+    # The trails are history overrides on single entities of the 3D view.
+    for u in ("uav1", "uav2"):
+        assert f"ViewContents/overrides/world/uavs/{u}/flown/visualizers" in summary
+    assert summary.count("class_identifier") >= 6  # 3D + 4 plots + text log
+
+
+def test_quaternion_matches_rotation_matrix():
+    # Independent reference: R = Rz(psi) Ry(theta) Rx(phi) built from elementary rotations.
+    phi, theta, psi = 0.3, -0.2, 1.1
+    x, y, z, w = euler_to_quaternion_xyzw(phi, theta, psi)
+    r_q = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+    c, s = np.cos, np.sin
+    rx = np.array([[1, 0, 0], [0, c(phi), -s(phi)], [0, s(phi), c(phi)]])
+    ry = np.array([[c(theta), 0, s(theta)], [0, 1, 0], [-s(theta), 0, c(theta)]])
+    rz = np.array([[c(psi), -s(psi), 0], [s(psi), c(psi), 0], [0, 0, 1]])
+    np.testing.assert_allclose(r_q, rz @ ry @ rx, atol=1e-12)  # float64 round-off only
+
+
+def test_bad_input_is_refused(tmp_path):
+    rec = rr.RecordingStream("dcuav", recording_id="bad")
+    rec.save(tmp_path / "bad.rrd")
+    r = Recorder(rec)
+    r.add_uav("uav1", [0, 0, 0], [1, 1, 1])
+    with pytest.raises(RecordingError, match="unknown UAV"):
+        r.log_uav_state("uav9", 0.0, np.zeros(12))
+    with pytest.raises(RecordingError, match="shape"):
+        r.log_plan("uav1", 0.0, np.zeros((4, 5)), approved=True)
+    with pytest.raises(RecordingError, match="unknown shape"):
+        r.log_obstacle(0.0, "o", "cone", [0, 0, 0])
+    with pytest.raises(RecordingError, match="finite"):
+        r.log_uav_state("uav1", 0.0, np.full(12, np.nan))
+    rec.disconnect()
+
+
+def test_file_grows_linearly():
+    g = file_growth((40, 160), n_uavs=2, n_obstacles=3)
+    # A path re-logged whole each step would make bytes/step grow 4x between these lengths;
+    # compression and chunk boundaries leave some slack around 1.
+    assert 0.6 < g["per_step_ratio_last_first"] < 1.4, g
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 2: the run's messages, in process and over Zenoh.
+SCENARIO = {
+    "scenario": {"name": "rectest", "steps": 4, "dt_s": 1.0, "params": "paper",
+                 "duration_s": 20, "safety_radius_m": 0.5},
+    "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [30, 50, 60]},
+    "uav": [{"id": "uav1", "start_m": [5, 7, 2], "goal_m": [10, 33, 45]}],
+    "obstacle": [
+        {"id": "ball1", "shape": "sphere", "radius_m": 1.5, "position_m": [7, 15, 18],
+         "velocity_mps": [0, 0.5, 0]},
+        {"id": "box1", "shape": "box", "size_m": [2, 1, 3], "yaw_rad": 0.3,
+         "position_m": [20, 30, 30]},
+    ],
+}  # fmt: skip
+
+
+def scenario():
+    from common.scenario import Scenario
+
+    return Scenario.from_dict(SCENARIO, source="test_recording")
+
+
+def run_messages(sc, steps: int = 4):
+    """The messages of a small run, in the order the in-process loop produces them: plan 0 is
+    refused with an intermediate goal, plan 1 approved and flown; obstacles every tick."""
+    from common import wire
+    from common.messages import ObstacleStates, PlanProposal, UavState, Verdict
+
+    u = sc.uavs[0]
+    start = np.r_[u.start_m, np.zeros(9)]
+
+    def proposal(pid: int, t: float, x0: np.ndarray) -> PlanProposal:
+        states = np.linspace(x0, np.r_[u.goal_m, np.zeros(9)], steps + 1)
+        controls = np.tile([5.0, 1e-3, -1e-3, 0.0], (steps, 1)) + 0.1 * np.arange(steps)[:, None]
+        return PlanProposal(
+            uav_id=u.id, plan_id=pid, sim_time_s=t, dt_s=sc.dt_s, purpose="goal",
+            target_m=np.array(u.goal_m), intermediate_goals_m=np.zeros((0, 3)),
+            leg_ends=(steps,), states=states, controls=controls, max_residual=1e-7,
+        )  # fmt: skip
+
+    def obstacles(t: float) -> ObstacleStates:
+        return ObstacleStates(
+            sim_time_s=t, ids=("ball1", "box1"), shapes=("sphere", "box"),
+            positions_m=np.array([[7, 15 + 0.5 * t, 18], [20, 30, 30]], dtype=float),
+            velocities_mps=np.array([[0, 0.5, 0], [0, 0, 0]], dtype=float),
+            half_sizes_m=np.array([[1.5] * 3, [1.0, 0.5, 1.5]]), yaw_rad=np.array([0.0, 0.3]),
+        )  # fmt: skip
+
+    p0 = proposal(0, 0.0, start)
+    p1 = proposal(1, 0.0, start)
+    msgs = [
+        obstacles(0.0),
+        UavState(u.id, 0.0, start),
+        p0,
+        Verdict(
+            u.id,
+            0,
+            0.0,
+            "intermediate_goals",
+            intermediate_goals_m=np.array([[6, 13, 20.0]]),
+            safe=False,
+            reason="test conflict",
+        ),  # fmt: skip
+        p1,
+        p1,  # the same proposal seen twice (two keys): recorded once
+        Verdict(u.id, 1, 0.0, "approved", min_clearance_m=1.7),
+    ]
+    for k in range(1, steps + 1):
+        msgs += [obstacles(float(k)), UavState(u.id, float(k), p1.states[k], plan_id=1)]
+    msgs.insert(3, UavState(u.id, 0.0, start))  # a state reported twice in one tick
+    msgs += [
+        wire.RunEvent(float(steps), "gcu", "info", "uav1 reached its goal"),
+        wire.RunDone(float(steps), "all goals reached", True, "{}"),
+    ]
+    return msgs, p1
+
+
+def test_recorder_consumes_run_messages(tmp_path):
+    from common.recorder import Recorder, blueprint_for_scenario
+
+    sc = scenario()
+    msgs, flown_plan = run_messages(sc)
+    path = tmp_path / "recording.rrd"
+    rec = rr.RecordingStream("dcuav", recording_id="msgs")
+    rec.save(path, default_blueprint=blueprint_for_scenario(sc))
+    recorder = Recorder.for_scenario(rec, sc)
+    for msg in msgs:
+        recorder.record(msg)
+    rec.flush()
+    rec.disconnect()
+    check_message_recording(path, flown_plan)
+
+
+def check_message_recording(path: Path, flown_plan) -> None:
+    rows = read_rows(path)
+    flown = with_component(rows["/world/uavs/uav1/flown"], "Points3D:positions")
+    np.testing.assert_allclose(
+        [r["Points3D:positions"][0] for r in flown], flown_plan.states[:, 0:3], atol=POS_ATOL_M
+    )
+    assert [r[SIM_TIME] for r in flown] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    assert len(entries(rows["/world/uavs/uav1/plan"], "LineStrips3D:strips")) == 1
+    rejected = with_component(rows["/world/uavs/uav1/rejected"], "LineStrips3D:strips")
+    # Refused at t = 0, shown until the next state (t = 1 s), then an empty row.
+    assert [(r[SIM_TIME], len(r["LineStrips3D:strips"])) for r in rejected] == [(0.0, 1), (1.0, 0)]
+    ig = with_component(rows["/world/uavs/uav1/intermediate_goals"], "Points3D:positions")
+    np.testing.assert_allclose(ig[0]["Points3D:positions"][0], [6, 13, 20], atol=POS_ATOL_M)
+    # Controls of the approved plan at the instants it was flown from (t = 1..3; at t = 4 the
+    # plan has ended), rotor speeds from the model with the scenario's parameters.
+    u1 = with_component(rows["/uavs/uav1/controls/u1_N"], "Scalars:scalars")
+    assert [(r[SIM_TIME], r["Scalars:scalars"][0]) for r in u1] == [
+        (float(k), pytest.approx(flown_plan.controls[k, 0])) for k in (1, 2, 3)
+    ]
+    torques = with_component(rows["/uavs/uav1/controls/u2_u4_Nm"], "Scalars:scalars")
+    np.testing.assert_allclose(torques[0]["Scalars:scalars"], flown_plan.controls[1, 1:])
+    w = with_component(rows["/uavs/uav1/rotors/w1_w4_radps"], "Scalars:scalars")
+    p = get_params(SCENARIO["scenario"]["params"])
+    np.testing.assert_allclose(
+        w[0]["Scalars:scalars"], rotor_speeds(flown_plan.controls[1], p), rtol=1e-12
+    )  # float64 all the way: only round-off
+    assert len(w) == 3
+    # The sphere moves, the box is static: logged once, at the first tick.
+    ball = with_component(rows["/world/obstacles/ball1"], "Ellipsoids3D:centers")
+    assert len(ball) == 5
+    np.testing.assert_allclose(
+        latest_at(ball, "Ellipsoids3D:centers", 2.5)["Ellipsoids3D:centers"][0], [7, 16, 18]
+    )
+    box = with_component(rows["/world/obstacles/box1"], "Boxes3D:centers")
+    assert len(box) == 1
+    np.testing.assert_allclose(box[0]["Boxes3D:half_sizes"][0], [1.0, 0.5, 1.5])
+    texts = [r["TextLog:text"][0] for r in with_component(rows["/events"], "TextLog:text")]
+    assert any("intermediate goals" in t for t in texts)
+    assert any("approved" in t for t in texts)
+    assert any("run ended" in t for t in texts)
+    assert "/scenario" in rows
+
+
+def test_verdict_before_its_proposal(tmp_path):
+    """On the bus a verdict may overtake the copy of its proposal: it still counts once."""
+    from common.recorder import Recorder
+
+    sc = scenario()
+    msgs, _ = run_messages(sc)
+    path = tmp_path / "r.rrd"
+    rec = rr.RecordingStream("dcuav", recording_id="order")
+    rec.save(path)
+    recorder = Recorder.for_scenario(rec, sc)
+    approved = [m for m in msgs if type(m).__name__ == "Verdict" and m.decision == "approved"]
+    proposals = [m for m in msgs if type(m).__name__ == "PlanProposal" and m.plan_id == 1]
+    recorder.record(approved[0])
+    recorder.record(proposals[0])
+    recorder.record(approved[0])
+    rec.flush()
+    rec.disconnect()
+    assert recorder.counts() == {"uav1": {"plans": 1, "rejected": 0}}
+
+
+@pytest.fixture
+def endpoint():
+    import shutil
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="dcuav-r-"))
+    try:
+        yield f"unixsock-stream/{tmp}/hub.sock"
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def test_logger_node_over_zenoh(tmp_path, endpoint):
+    """The logger process role with real Zenoh sessions on loopback: it records every valid
+    message, drops and counts invalid ones, and ends on RunDone with the file complete."""
+    import threading
+
+    from common import bus, wire
+    from common.logger import run_logger
+
+    sc = scenario()
+    msgs, flown_plan = run_messages(sc)
+    keys = wire.Keys("t-logger")
+    path = tmp_path / "recording.rrd"
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    result: dict = {}
+    ready = threading.Event()
+    stop = threading.Event()
+    with bus.open_session(hub_cfg) as hub:
+        presence = bus.Inbox()
+        presence.watch(hub, keys.alive_recorder)
+
+        def logger():
+            try:
+                result["stats"] = run_logger(sc, run=keys.run, bus=client_cfg, out=path,
+                                             stop=stop, on_ready=ready.set)  # fmt: skip
+            except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+                result["error"] = exc
+
+        thread = threading.Thread(target=logger, daemon=True)
+        thread.start()
+        try:
+            item = presence.get(10.0)
+            assert item is not None and item.alive, "the logger never announced itself"
+            pubs = {
+                key: bus.CountedPublisher(hub, key)
+                for key in (keys.obstacles, keys.uav_state("uav1"), keys.uav_plan("uav1"),
+                            keys.uav_verdict("uav1"), keys.events, keys.done)
+            }  # fmt: skip
+            for pub in pubs.values():
+                assert pub.wait_matched(10.0)
+            route = {
+                "ObstacleStates": keys.obstacles, "UavState": keys.uav_state("uav1"),
+                "PlanProposal": keys.uav_plan("uav1"), "Verdict": keys.uav_verdict("uav1"),
+                "RunEvent": keys.events, "RunDone": keys.done,
+            }  # fmt: skip
+            bad = [b"\x00not msgpack", b"\x93\x01\x02\x03", wire.encode(msgs[0])[:-3]]
+            for i, msg in enumerate(msgs):
+                if i == 2:  # garbage in the middle of the run: dropped, counted, harmless
+                    for payload in bad:
+                        pubs[keys.uav_state("uav1")].put_raw(payload)
+                pubs[route[type(msg).__name__]].put(msg)
+            thread.join(30.0)
+            assert not thread.is_alive(), "the logger did not end on RunDone"
+        finally:
+            stop.set()
+            thread.join(10.0)
+            presence.close()
+    assert "error" not in result, result.get("error")
+    stats = result["stats"]
+    assert stats.done and stats.reason == "all goals reached"
+    assert stats.bus["dropped"] == len(bad)
+    assert stats.bus["accepted"] == len(msgs)
+    check_message_recording(path, flown_plan)
+
+
+def _toml(data: dict) -> str:
+    """The scenario dict as TOML (only what SCENARIO uses: tables, arrays of tables, scalars)."""
+
+    def value(v) -> str:
+        if isinstance(v, str):
+            return f'"{v}"'
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = []
+    for section, body in data.items():
+        for table in body if isinstance(body, list) else [body]:
+            lines.append(f"[[{section}]]" if isinstance(body, list) else f"[{section}]")
+            lines += [f"{k} = {value(v)}" for k, v in table.items()]
+    return "\n".join(lines) + "\n"
+
+
+def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
+    from common import bus
+
+    route = {
+        "ObstacleStates": keys.obstacles, "UavState": keys.uav_state("uav1"),
+        "PlanProposal": keys.uav_plan("uav1"), "Verdict": keys.uav_verdict("uav1"),
+        "RunEvent": keys.events, "RunDone": keys.done,
+    }  # fmt: skip
+    pubs = {key: bus.CountedPublisher(hub, key) for key in set(route.values())}
+    for pub in pubs.values():
+        assert pub.wait_matched(10.0)
+    for msg in msgs[:upto]:
+        pubs[route[type(msg).__name__]].put(msg)
+
+
+@pytest.mark.parametrize("ending", ["run_done", "sigterm"])
+def test_record_command_process(tmp_path, endpoint, ending):
+    """`dcuav record` as its own OS process: exit 0 on RunDone; flushed file and exit 130 on
+    SIGTERM."""
+    import signal
+    import subprocess
+    import sys
+
+    from common import bus, wire
+
+    sc_file = tmp_path / "rectest.toml"
+    sc_file.write_text(_toml(SCENARIO))
+    msgs, flown_plan = run_messages(scenario())
+    keys = wire.Keys("t-record")
+    path = tmp_path / "out" / "recording.rrd"
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    with bus.open_session(hub_cfg) as hub:
+        presence = bus.Inbox()
+        presence.watch(hub, keys.alive_recorder)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "common.logger", "record", str(sc_file), "--run", keys.run,
+             "--mode", "client", "--connect", endpoint, "--out", str(path), "--status"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            item = presence.get(30.0)
+            assert item is not None and item.alive, "the logger process never announced itself"
+            if ending == "run_done":
+                _publish_run(hub, keys, msgs)
+            else:
+                _publish_run(hub, keys, msgs, upto=6)
+                # No fixed sleep: the publishers are reliable and BLOCK; the logger records what
+                # arrived before the signal, or at least the set-up, and must flush either way.
+                proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=30)
+            out = proc.stdout.read()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            presence.close()
+    assert code == (0 if ending == "run_done" else 130), out
+    assert '"event": "ready"' in out and '"event": "done"' in out
+    if ending == "run_done":
+        check_message_recording(path, flown_plan)
+    else:
+        rows = read_rows(path)  # readable: the footer was written
+        assert "/world/bounds" in rows and "/world/uavs/uav1/start" in rows
+
+
+def _listening_addresses(pid: int) -> set[str]:
+    """Local addresses `pid` listens on (from /proc: no ss or netstat needed)."""
+    import os
+
+    inodes = set()
+    for fd in os.listdir(f"/proc/{pid}/fd"):
+        try:
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    found = set()
+    for table, width in (("/proc/net/tcp", 8), ("/proc/net/tcp6", 32)):
+        with open(table) as f:
+            next(f)
+            for line in f:
+                cols = line.split()
+                if cols[3] == "0A" and cols[9] in inodes:  # 0A = LISTEN
+                    host, port = cols[1].split(":")
+                    if width == 8:
+                        ip = ".".join(str(int(host[i : i + 2], 16)) for i in (6, 4, 2, 0))
+                    else:
+                        ip = host
+                    found.add(f"{ip}:{int(port, 16)}")
+    return found
+
+
+def test_serve_binds_loopback_only(tmp_path):
+    """`--serve` streams through a Rerun gRPC proxy on 127.0.0.1 (no viewer is started: the
+    proxy alone, which is what the web viewer connects to)."""
+    import socket
+
+    from common.logger import open_recording, start_web_server
+    from common.recorder import Recorder
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = start_web_server(grpc_port=port, web=False)
+    try:
+        assert _listening_addresses(server.proc.pid) == {f"127.0.0.1:{port}"}
+        path = tmp_path / "served.rrd"
+        with open_recording(path, None, recording_id="served", grpc_urls=(server.grpc_url,)) as rec:
+            Recorder(rec).log_world([0, 0, 0], [1, 1, 1])
+        assert "/world/bounds" in read_rows(path)  # the file sink works beside the stream
+    finally:
+        server.proc.terminate()
+        server.proc.wait(10)
+
+
+def test_batching_changes_nothing_but_the_chunks(tmp_path):
+    """Per-step rows sent in batches (Recorder.batch_s) read back exactly as rows sent one by
+    one: same entities, same rows, same values."""
+
+    def rows_of(batch_s: float) -> dict:
+        path = tmp_path / f"b{batch_s}.rrd"
+        rec = rr.RecordingStream("dcuav", recording_id="batch")
+        rec.save(path)
+        with Recorder(rec, batch_s=batch_s) as recorder:
+            synthetic_flight(recorder, steps=23, n_uavs=2, n_obstacles=3)
+        rec.flush()
+        rec.disconnect()
+        out = {}
+        for entity, entity_rows in read_rows(path).items():
+            if entity.startswith("/__"):
+                continue
+            out[entity] = [{k: v for k, v in r.items() if k != "log_time"} for r in entity_rows]
+        return out
+
+    assert rows_of(0.0) == rows_of(7.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# Tier 3: recordings of real runs, compared with their summary.
+def obstacle_center(spec, t_s: float) -> np.ndarray:
+    """Where the scenario puts an obstacle at `t_s` (independent of gcu.world): constant
+    velocity from position_m, or the piecewise-linear waypoints held outside their span."""
+    if spec.waypoints:
+        wp = np.array(spec.waypoints, dtype=float)
+        return np.array([np.interp(t_s, wp[:, 0], wp[:, i]) for i in (1, 2, 3)])
+    return np.asarray(spec.position_m, float) + np.asarray(spec.velocity_mps, float) * t_s
+
+
+def check_run_recording(path: Path, sc, summary: dict) -> None:
+    rows = read_rows(path)
+    t_end = float(summary["sim_time_s"])
+    for spec in sc.obstacles:
+        ob_rows = rows[f"/world/obstacles/{spec.id}"]
+        arch = "Ellipsoids3D" if spec.shape == "sphere" else "Boxes3D"
+        for t in sorted({spec.known_from_s, 0.5 * t_end, t_end}):
+            if t < spec.known_from_s:
+                continue
+            # The recording holds obstacles at the ticks; between two, the viewer shows the last.
+            tick = math.floor(t / sc.dt_s + 1e-9) * sc.dt_s
+            row = latest_at(ob_rows, f"{arch}:centers", t)
+            np.testing.assert_allclose(
+                row[f"{arch}:centers"][0], obstacle_center(spec, max(tick, spec.known_from_s)),
+                atol=POS_ATOL_M, err_msg=f"{spec.id} at t={t}",
+            )  # fmt: skip
+            half = row[f"{arch}:half_sizes"][0]
+            want = [spec.radius_m] * 3 if spec.shape == "sphere" else np.array(spec.size_m) / 2
+            np.testing.assert_allclose(half, want, atol=1e-6)
+    for uav, u in summary["uavs"].items():
+        flown = entries(rows[f"/world/uavs/{uav}/flown"], "Points3D:positions")
+        got = [[r[SIM_TIME], *r["Points3D:positions"][0]] for r in flown]
+        np.testing.assert_allclose(got, u["flown"], atol=POS_ATOL_M)
+        # One plan entry per plan: the first, and one per replan (intermediate goals or hold).
+        approved = entries(rows[f"/world/uavs/{uav}/plan"], "LineStrips3D:strips")
+        rejected = entries(rows[f"/world/uavs/{uav}/rejected"], "LineStrips3D:strips")
+        assert len(approved) + len(rejected) == 1 + u["replans"], uav
+        goals = entries(rows.get(f"/world/uavs/{uav}/intermediate_goals", []), "Points3D:positions")
+        recorded = [r["Points3D:positions"][0] for r in goals]
+        for g in u["intermediate_goals_m"]:  # every goal flown through was drawn
+            assert any(np.allclose(g, r, atol=POS_ATOL_M) for r in recorded), (uav, g)
+        # Fig. 15: the coordination residuals of every plan, on one increasing timeline.
+        res = entries(rows[f"/uavs/{uav}/convergence/log10_residual"], "Scalars:scalars")
+        lam = entries(rows[f"/uavs/{uav}/convergence/lambda"], "Scalars:scalars")
+        proposals = len(entries(rows[f"/uavs/{uav}/planner/iterations"], "Scalars:scalars"))
+        assert proposals >= len(approved) + len(rejected)
+        assert len(res) == len(lam) + proposals  # n + 1 residuals for n steps, per plan
+        assert [r[DC_ITERATION] for r in res] == list(range(len(res)))
+    texts = [r["TextLog:text"][0] for r in entries(rows["/events"], "TextLog:text")]
+    assert any(t.startswith("run ended") for t in texts)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["case2", "crossing"])
+def test_in_process_run_recording(tmp_path, name):
+    from common.logger import run_recording
+    from common.scenario import Scenario
+    from gcu.sim import run_scenario
+
+    sc = Scenario.load(name)
+    path = tmp_path / "recording.rrd"
+    with run_recording(sc, path) as recorder:
+        result = run_scenario(sc, observer=recorder.record)
+        recorder.log_summary(result.summary)
+    assert result.ok
+    check_run_recording(path, sc, result.summary)
+
+
+@pytest.mark.slow
+def test_dcuav_run_recording(tmp_path):
+    """The recording of a real multiprocess `dcuav run` (GCU, UAV and logger processes)."""
+    import json
+
+    from common.launch import run_multiprocess
+    from common.scenario import Scenario
+
+    out = tmp_path / "run"
+    summary = run_multiprocess("case2", out, progress=False, timeout_s=300)
+    assert summary == json.loads((out / "summary.json").read_text())
+    check_run_recording(out / "recording.rrd", Scenario.load("case2"), summary)
