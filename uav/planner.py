@@ -335,13 +335,12 @@ class _NewtonSolver:
         R = Huu + prob.cu * _EYE4
         # Lower level: each stage's Newton system for its own control, condensed into its
         # sensitivity to the coordination variables (all stages at once).
-        Rinv = np.linalg.inv(R)
-        RinvS = Rinv @ S
         BT = np.swapaxes(B, 1, 2)
+        local = np.linalg.solve(R, np.concatenate([S, BT, ru[:, :, None]], axis=2))
+        RinvS, RinvBT, Rru = local[:, :, :NX], local[:, :, NX : 2 * NX], local[:, :, 2 * NX]
         Ahat = A - B @ RinvS
         Qhat = Q - np.swapaxes(S, 1, 2) @ RinvS
-        P = B @ Rinv @ BT
-        Rru = (Rinv @ ru[:, :, None])[:, :, 0]
+        P = B @ RinvBT
         # Upper level: the block-tridiagonal system in (dlam, dx), in band storage.
         lay, ab = self.layout, self.ab_flat
         ab.fill(0.0)
@@ -368,7 +367,7 @@ class _NewtonSolver:
         dX = np.zeros_like(X)
         dX[1 : 1 + len(sol[1::2])] = sol[1::2]
         # Each stage back-substitutes its own control update.
-        dU = -(Rru + (RinvS @ dX[:-1, :, None])[:, :, 0] + (Rinv @ BT @ dLam[:, :, None])[:, :, 0])
+        dU = -(Rru + (RinvS @ dX[:-1, :, None])[:, :, 0] + (RinvBT @ dLam[:, :, None])[:, :, 0])
         return dX, dU, dLam
 
     def solve(self, X, U, Lam, settings: NewtonCoordinator):
