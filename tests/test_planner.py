@@ -184,3 +184,37 @@ def test_plan_command_bad_arguments_give_one_line_and_exit_2(args, names):
     assert out.returncode == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and names in lines[0], out.stderr
+
+
+@pytest.mark.parametrize("terminal_weight", [None, 0.3])
+def test_the_newton_coordination_step_solves_the_linearised_kkt_system(terminal_weight):
+    # The step the two levels compute together (stage condensation, banded upper level, back
+    # substitution) must satisfy J d = -r for the Jacobian J of the whole KKT residual map.
+    # J d is taken by central differences of the residual along d, at a generic point (random
+    # states, controls and multipliers, so no structural zero hides an assembly error, and
+    # nothing in the band storage may be dropped).
+    from uav.planner import _NewtonSolver, _Problem
+
+    rng = np.random.default_rng(3)
+    prob = _Problem(
+        np.r_[CASE1[0], np.zeros(9)], np.r_[CASE1[1], np.zeros(9)], 6, 0.8, P,
+        cu=0.7, cT=terminal_weight,
+    )  # fmt: skip
+    solver = _NewtonSolver(prob)
+    X, U = prob.straight_line()
+    X = X + rng.normal(size=X.shape) * 0.2
+    X[0], U = prob.x0, U + rng.normal(size=U.shape) * 1e-2
+    if not prob.soft:
+        X[-1] = prob.goal
+    Lam = rng.normal(size=(prob.steps, 12))
+    dX, dU, dLam = solver.step(X, U, Lam, solver.residual(X, U, Lam, 2))
+
+    def r(t):
+        D, ru, rx, rN, *_ = solver.residual(X + t * dX, U + t * dU, Lam + t * dLam, 1)
+        return np.concatenate([D.ravel(), ru.ravel(), rx.ravel(), [] if rN is None else rN])
+
+    h = 1e-6
+    jd = (r(h) - r(-h)) / (2 * h)
+    # Central differences: truncation ~h^2 |r'''|, round-off ~eps |r| / h: both far below
+    # 1e-6 of the residual's size here.
+    assert np.max(np.abs(jd + r(0.0))) <= 1e-6 * np.max(np.abs(r(0.0)))

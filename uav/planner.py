@@ -246,23 +246,50 @@ class _Problem:
         return euler_step(X[:-1], U, self.dt, self.p) - X[1:]
 
 
-_KL = _KU = 2 * NX - 1  # band widths of a block-tridiagonal matrix of 12 x 12 blocks
+def _coupling_reach() -> int:
+    """max(r - c) over the structural nonzeros (r, c) of Ahat = A - B R^-1 S.
+
+    The upper-level matrix is block-tridiagonal, and its off-diagonal blocks are Ahat (and its
+    transpose) beside -I, so its band half-width is 12 + this reach (at least 12 for the -I
+    blocks) rather than the 23 of dense blocks: 17 for this model, which almost halves the
+    banded LU's work. The pattern comes from the model's derivatives at generic (random)
+    arguments, so a change of the model cannot silently fall outside the band.
+    """
+    from common.model import PARAM_SETS
+
+    rng = np.random.default_rng(7)
+    x, lam = rng.uniform(-1, 1, (2, 3, NX))
+    u = np.array([5.0, 1e-3, -1e-3, 1e-4]) + rng.uniform(-1e-4, 1e-4, (3, 4))
+    A, B, (_, S, _) = discrete_derivatives(x, u, lam, 0.7, PARAM_SETS["paper"])
+    # R^-1 couples all four controls, so every row that a control moves meets every column
+    # that moves a control's stationarity.
+    pattern = (A != 0).any(0) | np.outer((B != 0).any(0).any(1), (S != 0).any(0).any(0))
+    r, c = np.nonzero(pattern)
+    return int(np.max(r - c))
+
+
+_KL = _KU = NX + max(0, _coupling_reach())  # band half-widths of the upper-level matrix
 _AB_ROWS = 2 * _KL + _KU + 1  # rows of LAPACK's band storage for dgbsv
 
 
-def _band_index(block_rows, block_cols, diagonal_only: bool = False) -> np.ndarray:
+def _band_index(block_rows, block_cols, diagonal_only: bool = False):
     """Flat indices, in Fortran-ordered band storage, of the entries of blocks (i, j).
 
-    Returns (K, 12, 12) (or (K, 12) for `diagonal_only`) for K blocks; the entry (r, c) of
-    block (i, j) is A[12 i + r, 12 j + c], stored at ab[KL + KU + row - col, col].
+    The entry (r, c) of block (i, j) is A[12 i + r, 12 j + c], stored at
+    ab[KL + KU + row - col, col]. Returns (flat indices (K, m), mask (12, 12) of the block
+    entries inside the band, None when all are), the same for every one of the K blocks (all
+    blocks of one kind sit at the same block offset j - i); `diagonal_only`: (K, 12), None.
     """
     i = np.asarray(block_rows)[:, None, None]
     j = np.asarray(block_cols)[:, None, None]
     r = np.arange(NX)[None, :, None]
-    c = r.transpose(0, 2, 1) if not diagonal_only else r
+    c = r if diagonal_only else r.transpose(0, 2, 1)
     row, col = NX * i + r, NX * j + c
     flat = col * _AB_ROWS + (_KL + _KU + row - col)
-    return flat[:, :, 0] if diagonal_only else flat
+    if diagonal_only:
+        return flat[:, :, 0], None
+    inside = np.abs(row - col)[0] <= _KL
+    return (flat, None) if inside.all() else (flat[:, inside], inside)
 
 
 @functools.lru_cache(maxsize=64)
@@ -289,8 +316,9 @@ def _band_layout(steps: int, soft: bool) -> dict[str, np.ndarray]:
         "terminal": _band_index([2 * steps - 1], [2 * steps - 1], True) if soft else None,
     }
     for value in layout.values():
-        if value is not None:
-            value.setflags(write=False)
+        for arr in value or ():
+            if arr is not None:
+                arr.setflags(write=False)
     return layout
 
 
@@ -343,19 +371,24 @@ class _NewtonSolver:
         P = B @ RinvBT
         # Upper level: the block-tridiagonal system in (dlam, dx), in band storage.
         lay, ab = self.layout, self.ab_flat
+
+        def put(kind: str, blocks) -> None:
+            index, inside = lay[kind]
+            ab[index] = blocks if inside is None else blocks[:, inside]
+
         ab.fill(0.0)
-        ab[lay["P"]] = -P
-        ab[lay["minus_eye"]] = -1.0
+        put("P", -P)
+        ab[lay["minus_eye"][0]] = -1.0
         rhs = np.empty((self.nb, NX))
         e = 2 * N  # defect rows 0, 2, .., 2N-2; costate rows 1, 3, .., 2N-3 (2N-1: soft)
         rhs[0:e:2] = -D + (B @ Rru[:, :, None])[:, :, 0]
         if N > 1:
-            ab[lay["Ahat"]] = Ahat[1:]
-            ab[lay["AhatT"]] = np.swapaxes(Ahat[1:], 1, 2)
-            ab[lay["Qhat"]] = Qhat[1:]
+            put("Ahat", Ahat[1:])
+            put("AhatT", np.swapaxes(Ahat[1:], 1, 2))
+            put("Qhat", Qhat[1:])
             rhs[1 : e - 1 : 2] = -rx + (np.swapaxes(S[1:], 1, 2) @ Rru[1:, :, None])[:, :, 0]
         if prob.soft:
-            ab[lay["terminal"]] = prob.cT
+            ab[lay["terminal"][0]] = prob.cT
             rhs[e - 1] = -rN
         _, _, sol, info = lapack.dgbsv(
             _KL, _KU, self.ab, rhs.reshape(-1), overwrite_ab=True, overwrite_b=True
