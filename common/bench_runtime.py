@@ -109,7 +109,7 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         "in_process_wall_s": statistics.median(base),
         "multiprocess_wall_s": statistics.median(total),
         "multiprocess_flight_s": statistics.median(flight),
-        "replans": len(latencies),
+        "replans": len(latencies) / repeats,  # per run (latencies pool every run's replans)
         "replan_latency_median_s": _percentile(latencies, 50),
         "replan_latency_p95_s": _percentile(latencies, 95),
     }
@@ -124,8 +124,11 @@ def run_bench(args) -> int:
         raise CliError(f"--grid must be >= 2, got {args.grid}")
     rows = []
     with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
-        grid = Path(tmp) / f"grid{2 * args.grid}.toml"
-        grid.write_text(grid_scenario_toml(args.grid))
+        if args.grid == 5:
+            grid = "grid10"  # the shipped scene (scenarios/grid10.toml is this generator's)
+        else:
+            grid = Path(tmp) / f"grid{2 * args.grid}.toml"
+            grid.write_text(grid_scenario_toml(args.grid))
         for scenario in (args.scenario, str(grid)):
             rows.append(bench_scene(scenario, args.repeats))
     if args.json:
@@ -141,7 +144,7 @@ def run_bench(args) -> int:
         print(
             f"{r['scenario']:<10} {r['uavs']:>4} {r['sim_time_s']:>6.0f} "
             f"{r['in_process_wall_s']:>9.2f} {r['multiprocess_wall_s']:>11.2f} "
-            f"{r['multiprocess_flight_s']:>8.2f} {r['replans']:>7} "
+            f"{r['multiprocess_flight_s']:>8.2f} {r['replans']:>7g} "
             f"{1e3 * r['replan_latency_median_s']:>14.1f} {1e3 * r['replan_latency_p95_s']:>7.1f}"
         )
     print(

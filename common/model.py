@@ -44,6 +44,9 @@ POS = slice(0, 3)
 VEL = slice(3, 6)
 ANG = slice(6, 9)
 RATE = slice(9, 12)
+PHI, THETA, PSI = 6, 7, 8  # single components where a formula needs one
+DPHI, DTHETA, DPSI = 9, 10, 11
+VZ = 5
 
 
 @dataclass(frozen=True)

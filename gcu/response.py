@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.model import NX, Params, get_params, jacobians
+from common.model import NX, PHI, POS, THETA, Params, get_params, jacobians
 
 
 class ResponseModel:
@@ -44,7 +44,7 @@ class ResponseModel:
             G[k + 1] = A @ G[k]
             G[k + 1][:, nu * k : nu * (k + 1)] += B
         tilt = np.zeros(NX)
-        tilt[6] = tilt[7] = (p.m * p.g) ** 2
+        tilt[PHI] = tilt[THETA] = (p.m * p.g) ** 2
         W = np.diag(tilt)
         H = np.eye(nu * n) + sum(G[k].T @ W @ G[k] for k in range(n))
         F = sum(G[k].T @ W @ Phi[k] for k in range(n))  # gradient term per unit x0
@@ -67,7 +67,7 @@ class ResponseModel:
         (..., 3) at rest."""
         start = np.asarray(start, dtype=float)
         goal = np.zeros(np.broadcast_shapes(start.shape[:-1], np.shape(goal_m)[:-1]) + (NX,))
-        goal[..., 0:3] = goal_m
+        goal[..., POS] = goal_m
         return (
             np.einsum("kij,...j->...ki", self._Sx, start)
             + np.einsum("kij,...j->...ki", self._Sg, goal)
@@ -87,7 +87,7 @@ class ResponseModel:
         parts = []
         for j in range(k + 1):
             states = self.leg(x0, ends[:, j])
-            parts.append(states[:, (0 if j == 0 else 1) :, 0:3])
+            parts.append(states[:, (0 if j == 0 else 1) :, POS])
             x0 = np.zeros((b, NX))
-            x0[:, 0:3] = ends[:, j]
+            x0[:, POS] = ends[:, j]
         return np.concatenate(parts, axis=1)

@@ -43,7 +43,11 @@ import numpy as np
 from scipy.linalg import lapack
 
 from common.model import (
+    ANG,
+    DPSI,
     NX,
+    PSI,
+    VZ,
     Params,
     discrete_derivatives,
     euler_step,
@@ -238,7 +242,7 @@ class _Problem:
         u1 = m g, and a constant mu_vz satisfies the costate coupling (mu_z = 0). Starting
         from them instead of zeros saves about one Newton iteration."""
         Lam = np.zeros((self.steps, NX))
-        Lam[:, 5] = -self.cu * self.p.m**2 * self.p.g / self.dt
+        Lam[:, VZ] = -self.cu * self.p.m**2 * self.p.g / self.dt
         return Lam
 
     def defects(self, X, U) -> np.ndarray:
@@ -408,7 +412,7 @@ class _NewtonSolver:
         phi, rmax = self.merit(*res[:4])
         residuals, lambdas, merits = [rmax], [], [phi]
         reason = "converged" if rmax <= settings.tol else "max_iterations"
-        yaw = [8, 11]  # psi, dpsi (common.model layout)
+        yaw = [PSI, DPSI]
         for _ in range(settings.max_iter if reason != "converged" else 0):
             if not np.isfinite(phi):
                 reason = "nonfinite"
@@ -422,7 +426,7 @@ class _NewtonSolver:
                 reason = "singular_coordination"
                 break
             dX, dU, dLam = step
-            dang = np.max(np.abs(dX[:, 6:9]))
+            dang = np.max(np.abs(dX[:, ANG]))
             alpha = min(1.0, settings.max_angle_step_rad / dang) if dang > 0 else 1.0
             reference = max(merits[-settings.nonmonotone :])
             rejected_nonfinite = False
