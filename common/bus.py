@@ -27,6 +27,7 @@ import json
 import logging
 import os
 import queue
+import re
 import threading
 import time
 from collections import Counter
@@ -257,11 +258,35 @@ class Presence:
     alive: bool
 
 
+MAX_REASONS = 32  # distinct reasons kept by `DropStats`; any further one counts as "other"
+OTHER_REASON = "other"
+_SUBSCRIPT = re.compile(r"\[[^\]]*\]")
+_DIGITS = re.compile(r"\d+")
+
+
+def drop_reason(exc: BaseException) -> str:
+    """The class of problem of an invalid sample, free of the values it carried.
+
+    ``UavState.state: must have shape`` for a `wire.WireError` (the field path without indices
+    or map keys, the problem without the value and with every number as ``N``), the exception
+    type for anything else. A flood of distinct garbage so maps to few reasons; the full text
+    goes to the log.
+    """
+    if not isinstance(exc, wire.WireError):
+        return type(exc).__name__
+    where = _SUBSCRIPT.sub("[]", exc.field)[:80]
+    problem = exc.problem
+    for cut in (" (", ": ", " ["):
+        problem = problem.split(cut, 1)[0]
+    return f"{where}: {_DIGITS.sub('N', problem)[:80]}"  # N: sizes, counts, ext codes
+
+
 @dataclass
 class DropStats:
     """What a node received (thread-safe): `accepted` valid messages, `dropped` invalid ones
     (by reason), and `ignored` valid messages the node set aside (stale, duplicate, while
-    holding; by reason)."""
+    holding; by reason). At most `MAX_REASONS` distinct reasons of each kind are kept apart;
+    the rest are counted under `OTHER_REASON`, so the table stays small whatever arrives."""
 
     received: int = 0
     accepted: int = 0
@@ -279,14 +304,14 @@ class DropStats:
                 self.accepted += 1
             else:
                 self.dropped += 1
-                self.reasons[reason] += 1
+                _bump(self.reasons, reason)
             return self.dropped
 
     def ignore(self, reason: str) -> None:
         """A valid message the node did not act on."""
         with self._lock:
             self.ignored += 1
-            self.ignored_reasons[reason] += 1
+            _bump(self.ignored_reasons, reason)
 
     def as_dict(self) -> dict[str, Any]:
         with self._lock:
@@ -298,6 +323,12 @@ class DropStats:
                 "ignored": self.ignored,
                 "ignored_reasons": dict(self.ignored_reasons),
             }
+
+
+def _bump(table: Counter, reason: str) -> None:
+    if reason not in table and len(table) >= MAX_REASONS:
+        reason = OTHER_REASON
+    table[reason] += 1
 
 
 class Inbox:
@@ -334,11 +365,8 @@ class Inbox:
                 key = str(sample.key_expr)
                 payload = sample.payload.to_bytes()
                 msg = wire.decode(payload, expected)
-            except wire.WireError as exc:
-                self._drop(name, str(exc))
-                return
-            except Exception as exc:  # never let a sample kill the receiver
-                self._drop(name, f"{type(exc).__name__}: {exc}")
+            except Exception as exc:  # noqa: BLE001 - never let a sample kill the receiver
+                self._drop(name, exc)
                 return
             self.stats.count(True)
             self._q.put(Inbound(key, msg))
@@ -358,10 +386,11 @@ class Inbox:
 
         self._subs.append(session.liveliness().declare_subscriber(key_expr, on_token, history=True))
 
-    def _drop(self, where: str, reason: str) -> None:
-        n = self.stats.count(False, reason.split(" (got", 1)[0])
+    def _drop(self, where: str, exc: Exception) -> None:
+        n = self.stats.count(False, drop_reason(exc))
         if n <= 20 or n % 1000 == 0:
-            log.warning("dropped invalid message on %s (#%d): %s", where, n, reason)
+            text = str(exc) if isinstance(exc, wire.WireError) else f"{type(exc).__name__}: {exc}"
+            log.warning("dropped invalid message on %s (#%d): %s", where, n, text)
 
     def close(self) -> None:
         """Undeclare every subscriber (before the session closes)."""
@@ -376,6 +405,7 @@ __all__ = [
     "BusError",
     "CountedPublisher",
     "DropStats",
+    "drop_reason",
     "Inbound",
     "Inbox",
     "Presence",

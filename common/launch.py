@@ -14,7 +14,9 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
 3. UAVs: all at once; the GCU reports ``started`` when every UAV's token is up.
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
 5. End: the GCU writes ``summary.json``, reports ``done`` and exits; UAVs and the logger exit
-   on the run's `RunDone`. Anything still alive after a grace period is terminated.
+   on the run's `RunDone`. Anything still alive after a grace period is terminated. A logger
+   that did not exit 0 fails the run (`LaunchError`: the recording is missing or incomplete;
+   the summary stays where the GCU wrote it).
 
 Ctrl-C or SIGTERM: every child gets SIGTERM (then SIGKILL after a grace period), is reaped,
 the temporary directory is removed, and `KeyboardInterrupt` propagates (exit code 130). The
@@ -252,6 +254,22 @@ def _scenario_uav_ids(scenario: str) -> tuple[str, list[str], float]:
     return sc.name, [u.id for u in sc.uavs], float(sc.duration_s)
 
 
+def _recorder_failed(code: int | None, out: Path, *, kept: bool) -> None:
+    """A run whose logger failed is a failed run: its recording is missing or incomplete."""
+    how = "did not end after the run" if code is None else f"exited with code {code}"
+    summary = out / "summary.json"
+    where = (
+        f"the GCU's summary is at {summary}"
+        if kept and summary.is_file()
+        else "the GCU wrote no summary"
+        if kept
+        else "pass --out to keep the GCU's summary"
+    )
+    raise LaunchError(
+        f"the logger (recorder) {how}: {out / 'recording.rrd'} is missing or incomplete; {where}"
+    )
+
+
 def run_multiprocess(
     scenario: str,
     out_dir: str | Path | None = None,
@@ -284,7 +302,9 @@ def run_multiprocess(
     tmp = Path(tempfile.mkdtemp(prefix="dcuav-"))
     out = Path(out_dir) if out_dir is not None else tmp / "out"
     out.mkdir(parents=True, exist_ok=True)
-    run_id = f"{name[:40]}-{os.getpid()}-{secrets.token_hex(3)}".replace("_", "-")
+    # Kept as it is (``_`` included: `common.wire.check_name` allows it), as every service
+    # derives it, so all the processes of a run agree on one id.
+    run_id = f"{name[:40]}-{os.getpid()}-{secrets.token_hex(3)}"
     endpoint = f"unixsock-stream/{tmp}/gcu.sock"
     launcher = Launcher(python)
     bar = _Progress(name, progress)
@@ -357,9 +377,13 @@ def run_multiprocess(
             if late:
                 print(f"[{name}] still running after the end, stopped: {', '.join(late)}",
                       file=sys.stderr)  # fmt: skip
-            failed = [f"{n} ({c})" for n, c in codes.items() if c not in (None, 0, 1)]
+            failed = [
+                f"{n} ({c})" for n, c in codes.items() if n != "recorder" and c not in (None, 0, 1)
+            ]
             if failed:
                 print(f"[{name}] exited abnormally: {', '.join(failed)}", file=sys.stderr)
+            if record and codes.get("recorder") != 0:
+                _recorder_failed(codes.get("recorder"), out, kept=out_dir is not None)
         summary_path = out / "summary.json"
         try:
             return json.loads(summary_path.read_text())

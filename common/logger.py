@@ -6,8 +6,12 @@ invalid message is dropped, counted and logged with its reason; the node keeps r
 feeds what arrived, on its own thread, to a `common.recorder.Recorder`. Its liveliness token
 ``dcuav/<run>/alive/recorder`` is declared once the subscriber is and before rerun is even
 imported, so a GCU that waits for it before starting the clock loses nothing and waits for
-nobody's start-up but the bus's. The node ends on the run's `RunDone`, on SIGINT or SIGTERM, or
-after `idle_timeout_s` without traffic; the file is flushed in every case.
+nobody's start-up but the bus's. The node ends on the run's `RunDone`, on SIGINT or SIGTERM,
+after `idle_timeout_s` without traffic, when no GCU has appeared (its liveliness token
+``dcuav/<run>/alive/gcu``) within `join_timeout_s`, or `gone_timeout_s` after the GCU's token
+disappeared with no `RunDone` (``dcuav record`` bounds both by default: `JOIN_TIMEOUT_S`,
+`GONE_TIMEOUT_S`, so it never waits forever for a run that is not coming); the file is flushed in
+every case.
 
 Run it as ``python -m common.logger record ...`` (what `common.launch` starts) or, once
 registered in `common.cli`, as ``dcuav record ...``.
@@ -53,6 +57,8 @@ DEFAULT_GRPC_PORT = 9877
 DEFAULT_WEB_PORT = 9090
 SERVER_START_TIMEOUT_S = 15.0
 FIFO_CAPACITY = 1 << 16  # samples zenoh holds for the logger while it is busy
+JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the recording
+GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
 
 
 class LoggerError(RuntimeError):
@@ -75,17 +81,95 @@ def _rerun_cli() -> list[str]:
     return [str(binary)]
 
 
+def _port_in_use(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.settimeout(0.2)
+        return s.connect_ex(("127.0.0.1", port)) == 0
+
+
+def _check_ports_free(*ports: int) -> None:
+    """Refuse ports something already listens on (an old viewer left running): whatever
+    answered there would not be the viewer this run starts."""
+    for port in ports:
+        if _port_in_use(port):
+            raise LoggerError(
+                f"127.0.0.1:{port} is already in use (a viewer left running?): stop it or pick "
+                "another port (--viewer-port, --grpc-port, --web-port)"
+            )
+
+
+def _listening_inodes(port: int) -> set[str]:
+    """Socket inodes listening on `port` (Linux /proc; empty where there is none)."""
+    found = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        with contextlib.suppress(OSError), open(table) as f:
+            next(f, None)
+            for line in f:
+                cols = line.split()
+                if len(cols) > 9 and cols[3] == "0A" and int(cols[1].rsplit(":", 1)[1], 16) == port:
+                    found.add(cols[9])
+    return found
+
+
+def _owns_port(pid: int, port: int) -> bool:
+    """Whether process `pid` holds a socket listening on `port` (True where /proc cannot say)."""
+    inodes = _listening_inodes(port)
+    try:
+        fds = os.listdir(f"/proc/{pid}/fd")
+    except OSError:
+        return not os.path.isdir("/proc/self/fd")  # no /proc: the liveness check must do
+    for fd in fds:
+        with contextlib.suppress(OSError):
+            target = os.readlink(f"/proc/{pid}/fd/{fd}")
+            if target.startswith("socket:[") and target[8:-1] in inodes:
+                return True
+    return False
+
+
 def _wait_listening(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
+    """Until `proc` itself listens on 127.0.0.1:`port` (alive, owning the socket)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise LoggerError(f"rerun exited with code {proc.returncode} before listening")
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-            s.settimeout(0.2)
-            if s.connect_ex(("127.0.0.1", port)) == 0:
-                return
+        if _port_in_use(port) and proc.poll() is None and _owns_port(proc.pid, port):
+            return
         time.sleep(0.05)
     raise LoggerError(f"rerun did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
+
+
+def _start_detached(cmd: list[str], *ports: int) -> subprocess.Popen:
+    """`cmd` in its own session, once it listens on every one of `ports`; stopped if not."""
+    _check_ports_free(*ports)
+    proc = subprocess.Popen(
+        cmd,
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    try:
+        for port in ports:
+            _wait_listening(port, SERVER_START_TIMEOUT_S, proc)
+    except BaseException:
+        stop_viewers([proc])
+        raise
+    return proc
+
+
+def stop_viewers(procs) -> None:
+    """Terminate (then kill) viewer processes this process started, and reap them."""
+    for proc in procs:
+        if proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            with contextlib.suppress(ProcessLookupError):
+                proc.kill()
+            proc.wait(timeout=5.0)
 
 
 @dataclass
@@ -98,15 +182,13 @@ class ViewerProcess:
 
 
 def start_viewer(*, port: int = DEFAULT_VIEWER_PORT) -> ViewerProcess:
-    """A native viewer listening on 127.0.0.1:`port` (detached: it outlives the run)."""
-    proc = subprocess.Popen(
-        [*_rerun_cli(), "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"],
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
+    """A native viewer listening on 127.0.0.1:`port` (detached: it outlives the run).
+
+    `LoggerError` when the port is taken already, or the viewer does not listen on it itself.
+    """
+    proc = _start_detached(
+        [*_rerun_cli(), "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"], port
     )
-    _wait_listening(port, SERVER_START_TIMEOUT_S, proc)
     url = f"rerun+http://127.0.0.1:{port}/proxy"
     return ViewerProcess(proc, url, url)
 
@@ -120,17 +202,9 @@ def start_web_server(
     """
     cmd = [*_rerun_cli(), "--bind", "127.0.0.1", "--port", str(grpc_port)]
     cmd += ["--serve-web", "--web-viewer-port", str(web_port)] if web else ["--serve-grpc"]
-    proc = subprocess.Popen(
-        cmd,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    _wait_listening(grpc_port, SERVER_START_TIMEOUT_S, proc)
+    proc = _start_detached(cmd, *((grpc_port, web_port) if web else (grpc_port,)))
     grpc_url = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
     if web:
-        _wait_listening(web_port, SERVER_START_TIMEOUT_S, proc)
         address = f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(grpc_url, safe='')}"
     else:
         address = grpc_url
@@ -151,13 +225,17 @@ def open_recording(
     import rerun as rr
 
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    sinks = []
-    if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(rr.FileSink(str(path)))
-    sinks += [rr.GrpcSink(url) for url in grpc_urls]
-    if sinks:
-        rec.set_sinks(*sinks, default_blueprint=blueprint)
+    try:
+        sinks = []
+        if path is not None:
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(path)))
+        sinks += [rr.GrpcSink(url) for url in grpc_urls]
+        if sinks:
+            rec.set_sinks(*sinks, default_blueprint=blueprint)
+    except (OSError, RuntimeError) as exc:  # rerun reports a file it cannot create so
+        rec.disconnect()
+        raise LoggerError(f"cannot write the recording {path}: {exc}") from None
     try:
         yield rec
     finally:
@@ -165,20 +243,44 @@ def open_recording(
         rec.disconnect()
 
 
-def _viewer_urls(viewer: bool, serve: bool, ports: dict, announce) -> list[str]:
-    urls = []
-    if viewer:
-        v = start_viewer(port=ports.get("viewer_port", DEFAULT_VIEWER_PORT))
-        announce(f"dcuav: Rerun viewer (pid {v.proc.pid}) at {v.address}")
-        urls.append(v.grpc_url)
-    if serve:
-        w = start_web_server(
-            grpc_port=ports.get("grpc_port", DEFAULT_GRPC_PORT),
-            web_port=ports.get("web_port", DEFAULT_WEB_PORT),
+def _start_viewers(viewer: bool, serve: bool, ports: dict) -> list[ViewerProcess]:
+    """The viewers asked for, all started or none (one that fails stops the others)."""
+    started: list[ViewerProcess] = []
+    try:
+        if viewer:
+            started.append(start_viewer(port=ports.get("viewer_port", DEFAULT_VIEWER_PORT)))
+        if serve:
+            started.append(
+                start_web_server(
+                    grpc_port=ports.get("grpc_port", DEFAULT_GRPC_PORT),
+                    web_port=ports.get("web_port", DEFAULT_WEB_PORT),
+                )
+            )
+    except BaseException:
+        stop_viewers([v.proc for v in started])
+        raise
+    return started
+
+
+@contextlib.contextmanager
+def _viewers_kept_on_success(viewer: bool, serve: bool, ports: dict, announce) -> Iterator[list]:
+    """The gRPC urls of the viewers asked for, announced; the viewers outlive a recording that
+    ends normally (they hold its data), and are stopped if the recording fails (a bus or a
+    file that cannot be opened, ...), so a failure leaves none behind."""
+    viewers = _start_viewers(viewer, serve, ports)
+    for v in viewers:
+        announce(
+            f"dcuav: Rerun viewer (pid {v.proc.pid}) at {v.address}  (stop: kill {v.proc.pid})"
         )
-        announce(f"dcuav: web viewer (pid {w.proc.pid}) at {w.address}  (stop: kill {w.proc.pid})")
-        urls.append(w.grpc_url)
-    return urls
+    try:
+        yield [v.grpc_url for v in viewers]
+    except Exception:
+        if viewers:
+            stop_viewers([v.proc for v in viewers])
+            announce(
+                f"dcuav: stopped the viewer(s) (pid {', '.join(str(v.proc.pid) for v in viewers)})"
+            )
+        raise
 
 
 def _announce(text: str) -> None:
@@ -208,8 +310,8 @@ def run_recording(
     """
     from common.recorder import Recorder, blueprint_for_scenario
 
-    urls = _viewer_urls(viewer, serve, ports, announce)
     with (
+        _viewers_kept_on_success(viewer, serve, ports, announce) as urls,
         open_recording(
             path,
             blueprint_for_scenario(scenario),
@@ -263,36 +365,72 @@ class LoggerNode:
         self.recorder = None
         self.drops = bus.DropStats()
         self.stats = LoggerStats()
-        self._expected = tuple(wire.message_types().values())
         self._sub = None
+        self._gcu = None
         self._token = None
+        self.gcu_seen = False
+        self.gcu_alive = False
+        self._gcu_gone_at: float | None = None
 
     def configure(self) -> None:
-        """Subscribe to the run's whole key space, then declare the liveliness token."""
+        """Subscribe to the run's whole key space (and the GCU's liveliness), then declare the
+        liveliness token."""
         import zenoh
 
         self._sub = self.session.declare_subscriber(
             self.keys.all, zenoh.handlers.FifoChannel(FIFO_CAPACITY)
         )
+        self._gcu = self.session.liveliness().declare_subscriber(
+            self.keys.alive_gcu, zenoh.handlers.FifoChannel(64), history=True
+        )
         self._token = self.session.liveliness().declare_token(self.keys.alive_recorder)
 
     def _next(self) -> Any | None:
-        """The next decoded message, None when nothing is waiting; invalid samples dropped."""
-        from common import wire
+        """The next decoded message, None when nothing is waiting; invalid samples dropped.
+
+        A sample is valid only as one of the classes its key carries (`wire.Keys.expected_for`)
+        and, on a UAV's key, only as that UAV's message: a `RunDone` elsewhere than on ``done``
+        does not end the recording, a `UavState` on another UAV's key is not drawn as it.
+        """
+        from common import bus, wire
 
         while (sample := self._sub.try_recv()) is not None:
             try:
-                return wire.decode(sample.payload.to_bytes(), self._expected)
-            except wire.WireError as exc:
-                reason = str(exc)
+                spec = self.keys.expected_for(str(sample.key_expr))
+                msg = wire.decode(sample.payload.to_bytes(), spec.types)
+                return spec.check_sender(msg)
             except Exception as exc:  # noqa: BLE001 - no sample may stop the logger
-                reason = f"{type(exc).__name__}: {exc}"
-            n = self.drops.count(False, reason.split(" (got", 1)[0])
-            if n <= 20 or n % 1000 == 0:
-                log.warning(
-                    "dropped an invalid message on %s (#%d): %s", sample.key_expr, n, reason
-                )
+                n = self.drops.count(False, bus.drop_reason(exc))
+                if n <= 20 or n % 1000 == 0:
+                    text = exc if isinstance(exc, wire.WireError) else repr(exc)
+                    log.warning(
+                        "dropped an invalid message on %s (#%d): %s", sample.key_expr, n, text
+                    )
         return None
+
+    def _poll_gcu(self) -> None:
+        """Follow the GCU's liveliness token (PUT: up, DELETE: gone)."""
+        import zenoh
+
+        while (sample := self._gcu.try_recv()) is not None:
+            alive = sample.kind == zenoh.SampleKind.PUT
+            self.gcu_seen |= alive
+            if self.gcu_alive and not alive:
+                self._gcu_gone_at = time.monotonic()
+            self.gcu_alive = alive
+
+    def _give_up(
+        self, started: float, last: float, join_s: float | None, gone_s: float | None
+    ) -> str:
+        """Why to stop waiting for the run ("" to go on)."""
+        self._poll_gcu()
+        now = time.monotonic()
+        if join_s is not None and not self.gcu_seen and now - started > join_s:
+            return f"no GCU joined within {join_s:g} s"
+        gone_at = None if self.gcu_alive else self._gcu_gone_at
+        if gone_s is not None and gone_at is not None and now - max(gone_at, last) > gone_s:
+            return f"the GCU left without RunDone ({gone_s:g} s ago)"
+        return ""
 
     def handle(self, msg: Any) -> None:
         """Record one decoded message; a message the recorder refuses is counted, not fatal."""
@@ -319,15 +457,19 @@ class LoggerNode:
         stop: threading.Event,
         *,
         idle_timeout_s: float | None = None,
+        join_timeout_s: float | None = None,
+        gone_timeout_s: float | None = None,
         poll_s: float = 0.005,
     ) -> LoggerStats:
-        """Record until `RunDone`, `stop`, or `idle_timeout_s` without any message.
+        """Record until `RunDone`, `stop`, `idle_timeout_s` without any message, no GCU token
+        within `join_timeout_s`, or `gone_timeout_s` (without traffic) after the GCU's token
+        disappeared. None: no such bound.
 
         The FIFO is polled (`poll_s` while it is empty): a blocking receive would not let this
         thread see `stop` or a signal.
         """
         self.recorder = recorder
-        last = time.monotonic()
+        started = last = time.monotonic()
         flushed = True
         while not stop.is_set():
             msg = self._next()
@@ -337,6 +479,10 @@ class LoggerNode:
                     flushed = True
                 if idle_timeout_s is not None and time.monotonic() - last > idle_timeout_s:
                     self.stats.reason = f"no traffic for {idle_timeout_s:g} s"
+                    break
+                why = self._give_up(started, last, join_timeout_s, gone_timeout_s)
+                if why:
+                    self.stats.reason = why
                     break
                 stop.wait(poll_s)
                 continue
@@ -356,11 +502,11 @@ class LoggerNode:
 
     def shutdown(self) -> None:
         """Undeclare the token and the subscriber (before the caller closes the session)."""
-        for entity in (self._token, self._sub):
+        for entity in (self._token, self._gcu, self._sub):
             if entity is not None:
                 with contextlib.suppress(Exception):
                     entity.undeclare()
-        self._token = self._sub = None
+        self._token = self._gcu = self._sub = None
 
 
 def run_logger(
@@ -376,6 +522,8 @@ def run_logger(
     web_port: int = DEFAULT_WEB_PORT,
     stop: threading.Event | None = None,
     idle_timeout_s: float | None = None,
+    join_timeout_s: float | None = None,
+    gone_timeout_s: float | None = None,
     on_ready: Callable[[], None] | None = None,
     announce: Callable[[str], None] = _announce,
 ) -> LoggerStats:
@@ -383,14 +531,24 @@ def run_logger(
 
     bus: the `common.bus.BusConfig` to join with. viewer / serve: also stream to a native
     viewer / a loopback web viewer (see the module docstring). on_ready: called once the
-    subscriber and the liveliness token are declared.
+    subscriber and the liveliness token are declared. idle_timeout_s, join_timeout_s,
+    gone_timeout_s: the bounds of `LoggerNode.run` (None: none).
     """
-    from common import bus as bus_mod
-
     stop = stop or threading.Event()
+    bounds = {
+        "idle_timeout_s": idle_timeout_s,
+        "join_timeout_s": join_timeout_s,
+        "gone_timeout_s": gone_timeout_s,
+    }
     # Viewers first: one that cannot start fails the logger before it joins the run.
     ports = {"viewer_port": viewer_port, "grpc_port": grpc_port, "web_port": web_port}
-    urls = _viewer_urls(viewer, serve, ports, announce)
+    with _viewers_kept_on_success(viewer, serve, ports, announce) as urls:
+        return _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds)
+
+
+def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> LoggerStats:
+    from common import bus as bus_mod
+
     with bus_mod.open_session(bus) as session:
         node = LoggerNode(session, run)
         try:
@@ -403,7 +561,7 @@ def run_logger(
             recorder_cls, blueprint = _start_rerun(scenario)
             with open_recording(out, blueprint, recording_id=run, grpc_urls=tuple(urls)) as rec:
                 recorder = recorder_cls.for_scenario(rec, scenario)
-                return node.run(recorder, stop, idle_timeout_s=idle_timeout_s)
+                return node.run(recorder, stop, **bounds)
         finally:
             node.shutdown()
 
@@ -425,7 +583,7 @@ def _start_rerun(scenario):
 # ---------------------------------------------------------------------------------------------
 # `dcuav record`
 def register(sub) -> None:
-    from common.services import _add_bus_flags
+    from common.services import add_bus_flags
 
     p = sub.add_parser(
         "record",
@@ -445,25 +603,41 @@ def register(sub) -> None:
         type=float,
         default=None,
         metavar="S",
-        help="stop after this long without any message (default: wait for RunDone)",
+        help="stop after this long without any message (default: no such bound)",
     )
-    _add_bus_flags(p)
+    p.add_argument(
+        "--join-timeout",
+        type=float,
+        default=JOIN_TIMEOUT_S,
+        metavar="S",
+        help=f"stop if no GCU has appeared within S seconds (default {JOIN_TIMEOUT_S:g}; 0: wait "
+        "forever)",
+    )
+    p.add_argument(
+        "--gone-timeout",
+        type=float,
+        default=GONE_TIMEOUT_S,
+        metavar="S",
+        help="stop S seconds after the GCU left without RunDone, once the bus is quiet "
+        f"(default {GONE_TIMEOUT_S:g}; 0: wait forever)",
+    )
+    add_bus_flags(p)
     p.set_defaults(func=cmd_record)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
     from common.bus import BusError
     from common.services import (
-        _load_scenario,
-        _run_id,
-        _status_printer,
         bus_config,
+        load_scenario,
+        run_id,
+        status_printer,
         stop_on_signals,
     )
 
-    scenario = _load_scenario(args.scenario)
-    run = _run_id(args, scenario)
-    emit = _status_printer(args.status)
+    scenario = load_scenario(args.scenario)
+    run = run_id(args, scenario)
+    emit = status_printer(args.status)
 
     stop = threading.Event()
     with stop_on_signals(stop, args.parent_watch):
@@ -480,6 +654,8 @@ def cmd_record(args: argparse.Namespace) -> int:
                 web_port=args.web_port,
                 stop=stop,
                 idle_timeout_s=args.idle_timeout,
+                join_timeout_s=args.join_timeout or None,
+                gone_timeout_s=args.gone_timeout or None,
                 on_ready=lambda: emit("ready", run=run),
             )
         except (BusError, LoggerError) as exc:

@@ -50,6 +50,10 @@ from typing import Any, Literal
 import numpy as np
 
 SCHEMA_VERSION = 1
+# What "reached" and "at rest" mean, the same for the UAV (`uav.agent`) and the GCU
+# (`gcu.supervisor`): at rest within GOAL_TOLERANCE_M of the goal.
+GOAL_TOLERANCE_M = 0.1  # a UAV within this of its goal (at rest) has reached it
+REST_SPEED_MPS = 1e-6  # a UAV at most this fast is at rest (the planner ends legs at 0 m/s)
 DECISIONS = ("approved", "intermediate_goals", "hold", "continue")
 PURPOSES = ("goal", "hold")
 

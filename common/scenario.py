@@ -56,6 +56,7 @@ Every problem raises `ScenarioError` naming the file, the key and what is wrong,
 from __future__ import annotations
 
 import math
+import os
 import re
 import tomllib
 from dataclasses import dataclass, field, fields
@@ -65,7 +66,8 @@ from typing import Any
 from common.model import PARAM_SETS
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
-_NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
+NAME_PATTERN = "[A-Za-z0-9_-]{1,64}"  # scenario, UAV and run names: one Zenoh key chunk each
+NAME_RE = re.compile(NAME_PATTERN)
 Vec3 = tuple[float, float, float]
 
 
@@ -153,18 +155,28 @@ class Scenario:
                 data = tomllib.load(fh)
         except FileNotFoundError:
             raise ScenarioError(source, "file", "no such file") from None
+        except IsADirectoryError:
+            raise ScenarioError(source, "file", "is a directory, not a TOML file") from None
+        except OSError as exc:
+            raise ScenarioError(source, "file", f"cannot read ({exc.strerror or exc})") from None
         except tomllib.TOMLDecodeError as exc:
             raise ScenarioError(source, "toml", f"not valid TOML ({exc})") from None
         return cls.from_dict(data, source=source)
 
     @classmethod
     def load(cls, name_or_path: str | Path) -> Scenario:
-        """A shipped scenario by name (``case2``) or a TOML file by path."""
+        """A shipped scenario by name (``case2``) or a TOML file by path.
+
+        The argument is a path when it ends in ``.toml`` or contains a path separator; a bare
+        name is always a shipped scenario, so a file or folder ``case2`` in the working
+        directory does not hide ``case2`` (use ``./case2`` to mean the file).
+        """
         text = str(name_or_path)
         path = Path(text)
-        if path.suffix == ".toml" or path.exists() or "/" in text:
+        separators = {"/", os.sep} | ({os.altsep} if os.altsep else set())
+        if isinstance(name_or_path, Path) or path.suffix == ".toml" or separators & set(text):
             return cls.from_file(path)
-        if not _NAME_RE.fullmatch(text):
+        if not NAME_RE.fullmatch(text):
             raise ScenarioError(text, "name", "not a scenario name or a .toml path")
         candidate = SCENARIO_DIR / f"{text}.toml"
         if not candidate.is_file():
@@ -268,7 +280,7 @@ _OBSTACLE_KEYS = {
 def _item_key(section: str, index: int, item: Any) -> str:
     """``obstacle[2] ("ball1")``: the index, and the id when it is a usable name."""
     uid = item.get("id") if isinstance(item, dict) else None
-    if isinstance(uid, str) and _NAME_RE.fullmatch(uid):
+    if isinstance(uid, str) and NAME_RE.fullmatch(uid):
         return f'{section}[{index}] ("{uid}")'
     return f"{section}[{index}]"
 
@@ -323,8 +335,8 @@ class _Reader:
 
     def name(self, value: Any, key: str) -> str:
         value = self.string(value, key)
-        if not _NAME_RE.fullmatch(value):
-            self.fail(key, f"must match [A-Za-z0-9_-]{{1,64}}, got {value!r}")
+        if not NAME_RE.fullmatch(value):
+            self.fail(key, f"must match {NAME_PATTERN}, got {value!r}")
         return value
 
     def vector(self, value: Any, key: str, n: int = 3, *, gt=None) -> tuple[float, ...]:

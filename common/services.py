@@ -7,9 +7,26 @@ else these defaults: the GCU is a peer listening on ``tcp/127.0.0.1:7447``, a UA
 connecting to it. Endpoints must be loopback unless ``--allow-remote``.
 
 ``--status`` prints machine-readable ``@dcuav {json}`` lines for `common.launch`;
-``--parent-watch`` stops the node when its stdin closes (the launcher died). Exit codes: GCU 0
-if the summary is ``ok``, 1 if not; UAV 0 when the run ended normally; 130 on a signal; 2 on a
-bad argument; 3 when the bus or a peer failed.
+``--parent-watch`` stops the node when its stdin closes (the launcher died).
+
+The run id (``--run``, else ``$DCUAV_RUN``, else the scenario name) is used as given, from
+every source alike, so the GCU and the UAVs of one run always share one key space; it must
+match `common.wire`'s name pattern (letters, digits, ``_``, ``-``).
+
+A UAV waits at most ``--join-timeout`` (default 120 s, like the GCU) for the GCU to appear,
+and, once the GCU has gone, holds at most ``--orphan-timeout`` (default: until stopped).
+
+Exit codes:
+
+- 0: GCU: the summary is ``ok``; UAV: the run ended normally (the GCU's RunDone);
+- 1: GCU: the run ended, the summary is not ``ok`` (summary.json is written);
+- 2: a bad argument (`common.cli.CliError`);
+- 3: the bus or a peer failed (`common.bus.BusError`, the node's ``NodeError``: the UAVs never
+  joined, no GCU within ``--join-timeout``, a negotiation without end);
+- 4: the node crashed (any other exception: a bug); a status ``error`` line and the
+  traceback summary go to stderr;
+- 130: stopped by SIGINT/SIGTERM (or stdin closing with ``--parent-watch``); UAV: also when
+  it held longer than ``--orphan-timeout`` without a GCU.
 """
 
 from __future__ import annotations
@@ -25,9 +42,19 @@ from pathlib import Path
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV_RUN = "DCUAV_RUN"
+EXIT_OK, EXIT_NOT_OK, EXIT_BAD_ARGUMENT, EXIT_FAILED, EXIT_CRASHED, EXIT_STOPPED = (
+    0,
+    1,
+    2,
+    3,
+    4,
+    130,
+)
 
 
-def _add_bus_flags(p: argparse.ArgumentParser) -> None:
+def add_bus_flags(p: argparse.ArgumentParser) -> None:
+    """Add the flags every service shares: the run id, Zenoh settings, --status and
+    --parent-watch (read back by `bus_config`, `run_id`, `status_printer`)."""
     g = p.add_argument_group("zenoh (flags override DCUAV_ZENOH_* environment variables)")
     g.add_argument(
         "--run",
@@ -99,7 +126,7 @@ def register(sub) -> None:
         metavar="S",
         help="how long to wait for a UAV's report before declaring it lost (s)",
     )
-    _add_bus_flags(gcu)
+    add_bus_flags(gcu)
     gcu.set_defaults(func=cmd_gcu)
 
     uav = sub.add_parser(
@@ -117,7 +144,14 @@ def register(sub) -> None:
         metavar="S",
         help="exit after holding this long without a GCU (s; default: hold until stopped)",
     )
-    _add_bus_flags(uav)
+    uav.add_argument(
+        "--join-timeout",
+        type=float,
+        default=120.0,
+        metavar="S",
+        help="how long to wait for the GCU to appear before giving up, exit code 3 (s)",
+    )
+    add_bus_flags(uav)
     uav.set_defaults(func=cmd_uav)
 
 
@@ -140,7 +174,8 @@ def bus_config(args: argparse.Namespace, *, default_mode: str):
         raise CliError(str(exc)) from None
 
 
-def _load_scenario(name: str):
+def load_scenario(name: str):
+    """`Scenario.load(name)` (a shipped name or a TOML file); CliError naming the problem."""
     from common.cli import CliError
     from common.scenario import Scenario
 
@@ -150,13 +185,15 @@ def _load_scenario(name: str):
         raise CliError(str(exc)) from None
 
 
-def _run_id(args: argparse.Namespace, scenario) -> str:
+def run_id(args: argparse.Namespace, scenario) -> str:
+    """The run id: ``--run``, else ``$DCUAV_RUN``, else the scenario name, used as given
+    (one rule for every source, so every process of a run agrees); CliError if invalid."""
     from common import wire
     from common.cli import CliError
 
     run = args.run or os.environ.get(ENV_RUN) or scenario.name
     try:
-        return wire.check_name("run", run.replace("_", "-") if args.run is None else run)
+        return wire.check_name("run", run)
     except wire.WireError as exc:
         raise CliError(f"--run: {exc}") from None
 
@@ -193,7 +230,9 @@ def stop_on_signals(stop: threading.Event, parent_watch: bool) -> Iterator[None]
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
-def _status_printer(enabled: bool):
+def status_printer(enabled: bool):
+    """``emit(event, **fields)``: prints one ``@dcuav {json}`` status line (thread-safe) when
+    `enabled`, else does nothing."""
     from common.launch import status_line
 
     lock = threading.Lock()
@@ -206,19 +245,29 @@ def _status_printer(enabled: bool):
     return emit
 
 
+def _crashed(emit, who: str, exc: BaseException) -> int:
+    """Report an unexpected exception (status ``error`` line, traceback summary on stderr)."""
+    import traceback
+
+    emit("error", message=f"{type(exc).__name__}: {exc}", crashed=True)
+    print(f"{who}: crashed: {type(exc).__name__}: {exc}", file=sys.stderr)
+    print("".join(traceback.format_exception(exc, limit=-8)), file=sys.stderr, end="")
+    return EXIT_CRASHED
+
+
 def cmd_gcu(args: argparse.Namespace) -> int:
     from common.bus import BusError
     from common.cli import CliError
     from gcu.node import GcuNode, NodeError
 
-    scenario = _load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario)
     if args.rate is not None and not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
-    emit = _status_printer(args.status)
+    emit = status_printer(args.status)
     stop = threading.Event()
     node = GcuNode(
         scenario,
-        run=_run_id(args, scenario),
+        run=run_id(args, scenario),
         bus=bus_config(args, default_mode="peer"),
         out_dir=args.out,
         rate_hz=args.rate,
@@ -236,12 +285,14 @@ def cmd_gcu(args: argparse.Namespace) -> int:
         except (BusError, NodeError) as exc:
             emit("error", message=str(exc))
             print(f"dcuav gcu: {exc}", file=sys.stderr)
-            return 3
+            return EXIT_FAILED
+        except Exception as exc:  # a bug: say so, and never exit 1 ("summary not ok")
+            return _crashed(emit, "dcuav gcu", exc)
         finally:
             node.shutdown()
     if summary is None:
-        return 130
-    return 0 if summary.get("ok") else 1
+        return EXIT_STOPPED
+    return EXIT_OK if summary.get("ok") else EXIT_NOT_OK
 
 
 def cmd_uav(args: argparse.Namespace) -> int:
@@ -249,18 +300,21 @@ def cmd_uav(args: argparse.Namespace) -> int:
     from common.cli import CliError
     from uav.node import NodeError, UavNode
 
-    scenario = _load_scenario(args.scenario)
+    scenario = load_scenario(args.scenario)
     if args.uav_id not in [u.id for u in scenario.uavs]:
         known = ", ".join(u.id for u in scenario.uavs)
         raise CliError(f"--id {args.uav_id!r} is not a UAV of {scenario.name} (known: {known})")
-    emit = _status_printer(args.status)
+    if not args.join_timeout > 0:
+        raise CliError(f"--join-timeout must be > 0, got {args.join_timeout}")
+    emit = status_printer(args.status)
     stop = threading.Event()
     node = UavNode(
         scenario,
         args.uav_id,
-        run=_run_id(args, scenario),
+        run=run_id(args, scenario),
         bus=bus_config(args, default_mode="client"),
         orphan_timeout_s=args.orphan_timeout,
+        join_timeout_s=args.join_timeout,
         on_status=emit,
     )
     with stop_on_signals(stop, args.parent_watch):
@@ -272,7 +326,9 @@ def cmd_uav(args: argparse.Namespace) -> int:
         except (BusError, NodeError) as exc:
             emit("error", message=str(exc))
             print(f"dcuav uav {args.uav_id}: {exc}", file=sys.stderr)
-            return 3
+            return EXIT_FAILED
+        except Exception as exc:  # a bug: say so with a code of its own
+            return _crashed(emit, f"dcuav uav {args.uav_id}", exc)
         finally:
             node.shutdown()
-    return 0 if ended else 130
+    return EXIT_OK if ended else EXIT_STOPPED

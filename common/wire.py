@@ -49,8 +49,9 @@ A numpy array travels as msgpack ext type `ARRAY_EXT` whose data is a msgpack he
 ``[dtype, shape]`` followed by the raw little-endian bytes (C order). Decoding accepts only the
 dtypes in `ALLOWED_DTYPES`, at most `MAX_NDIM` dimensions, non-negative dimensions, and requires
 ``prod(shape) * itemsize == len(raw)``. No pickle anywhere: an object dtype cannot even be
-named. Decoded arrays are owned copies (writeable), exactly like the arrays of the in-process
-loop.
+named. Decoded arrays are owned copies, made read-only by the message classes' own checks
+(``messages._validate`` clears ``writeable``), exactly like the arrays of the in-process loop.
+Nesting deeper than the stack allows (a list 900 deep in any field) is a `WireError` too.
 """
 
 from __future__ import annotations
@@ -58,7 +59,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-import re
 import types
 import typing
 from collections.abc import Mapping
@@ -70,6 +70,7 @@ import msgpack
 import numpy as np
 
 from common import messages
+from common.scenario import NAME_PATTERN, NAME_RE
 
 SCHEMA_VERSION = messages.SCHEMA_VERSION  # one version for the domain and protocol messages
 ARRAY_EXT = 1
@@ -77,8 +78,6 @@ ALLOWED_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "|u1", "|b1"})
 MAX_NDIM = 4
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 MAX_STR_LEN = 4096
-_RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
-_ID_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 
 
 class WireError(ValueError):
@@ -127,18 +126,29 @@ def spec(
     return {"wire": out}
 
 
-# Shapes of arrays in messages whose classes are not annotated with `spec`: (class, field).
-ARRAY_SHAPES: dict[tuple[str, str], tuple[int | None, ...]] = {}
-
-
 # ---------------------------------------------------------------------------------------------
 # Key space
 def check_name(kind: str, value: str) -> str:
-    """A run or UAV id usable as one key chunk: ``[A-Za-z0-9_-]{1,64}``."""
-    pattern = _RUN_RE if kind == "run" else _ID_RE
-    if not isinstance(value, str) or not pattern.fullmatch(value):
-        raise WireError(kind, "must match [A-Za-z0-9_-]{1,64}", value)
+    """A run or UAV id usable as one key chunk: `common.scenario.NAME_PATTERN`."""
+    if not isinstance(value, str) or not NAME_RE.fullmatch(value):
+        raise WireError(kind, f"must match {NAME_PATTERN}", value)
     return value
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    """What one message key may carry: the message classes, and the UAV id the key names
+    (None for a key of the whole run). See `Keys.expected_for`."""
+
+    types: tuple[type, ...]
+    uav_id: str | None = None
+
+    def check_sender(self, msg: Any) -> Any:
+        """`msg` if it may travel on this key: a UAV key carries only that UAV's messages."""
+        sender = getattr(msg, "uav_id", None)
+        if self.uav_id is not None and sender != self.uav_id:
+            raise WireError("uav_id", "is not the UAV its key names", sender)
+        return msg
 
 
 @dataclass(frozen=True)
@@ -215,6 +225,29 @@ class Keys:
             if parts[2:4] == ["alive", "uav"] and len(parts) == 5:
                 return check_name("uav_id", parts[4])
         raise WireError("key", f"not a UAV key of run {self.run!r}", str(key))
+
+    def expected_for(self, key: str) -> KeySpec:
+        """The message classes allowed on `key` (the table in the module docstring) and the UAV
+        id it names; `WireError` for a key that carries no messages of this run."""
+        key = str(key)
+        run_keys = {
+            self.clock: (Tick,),
+            self.obstacles: (messages.ObstacleStates,),
+            self.events: (RunEvent,),
+            self.done: (RunDone,),
+        }
+        if key in run_keys:
+            return KeySpec(run_keys[key])
+        parts = key.split("/")
+        per_uav = {"state": (messages.UavState,), "verdict": (Turn,), "plan": (Answer,)}
+        if (
+            len(parts) == 5
+            and parts[:3] == ["dcuav", self.run, "uav"]
+            and parts[4] in per_uav
+            and NAME_RE.fullmatch(parts[3])
+        ):
+            return KeySpec(per_uav[parts[4]], parts[3])
+        raise WireError("key", f"not a message key of run {self.run!r}", key)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,21 +412,23 @@ def _ext_hook(code: int, data: bytes) -> Any:
 # ---------------------------------------------------------------------------------------------
 # The codec: a registry of message classes by name, type-directed encoding and decoding.
 class Codec:
-    """Encodes and decodes the message dataclasses registered with it (names must be unique)."""
+    """Encodes and decodes the message dataclasses given to it (names must be unique).
+
+    The registry is fixed at construction (read-only afterwards): a codec of other classes is
+    a new `Codec`, never a change to the shared `CODEC`.
+    """
 
     def __init__(self, *classes: type) -> None:
-        self._types: dict[str, type] = {}
-        self.register(*classes)
-
-    def register(self, *classes: type) -> None:
+        found: dict[str, type] = {}
         for cls in classes:
             if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
                 raise TypeError(f"{cls!r} is not a dataclass type")
-            known = self._types.get(cls.__name__)
+            known = found.get(cls.__name__)
             if known is not None and known is not cls:
                 raise TypeError(f"two message classes named {cls.__name__}: {known!r}, {cls!r}")
-            _hints(cls)  # resolve the annotations now: a bad one fails at registration
-            self._types[cls.__name__] = cls
+            _hints(cls)  # resolve the annotations now: a bad one fails at construction
+            found[cls.__name__] = cls
+        self._types: Mapping[str, type] = types.MappingProxyType(found)
 
     @property
     def types(self) -> dict[str, type]:
@@ -496,6 +531,17 @@ class Codec:
             raise
         except (ValueError, TypeError, msgpack.UnpackException) as exc:
             raise WireError("payload", f"not msgpack ({type(exc).__name__}: {exc})") from None
+        try:
+            msg = self._decode_envelope(obj)
+        except RecursionError:  # a value nested deeper than the stack (any field, ~1 KB)
+            raise WireError("payload", "nested too deeply") from None
+        if expected is not None and not isinstance(msg, expected):
+            wanted = expected if isinstance(expected, tuple) else (expected,)
+            names = " or ".join(c.__name__ for c in wanted)
+            raise WireError("type", f"expected {names} on this key", type(msg).__name__)
+        return msg
+
+    def _decode_envelope(self, obj: Any) -> Any:
         if not isinstance(obj, dict):
             raise WireError("payload", "must be a map", obj)
         if set(obj) != {"v", "type", "body"}:
@@ -505,12 +551,7 @@ class Codec:
             raise WireError(
                 "v", f"unsupported schema version (this end speaks {SCHEMA_VERSION})", version
             )
-        msg = self._decode_body({"type": obj["type"], "body": obj["body"]}, None, "")
-        if expected is not None and not isinstance(msg, expected):
-            wanted = expected if isinstance(expected, tuple) else (expected,)
-            names = " or ".join(c.__name__ for c in wanted)
-            raise WireError("type", f"expected {names} on this key", type(msg).__name__)
-        return msg
+        return self._decode_body({"type": obj["type"], "body": obj["body"]}, None, "")
 
     def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
         if not isinstance(obj, dict) or set(obj) != {"type", "body"}:
@@ -535,9 +576,7 @@ class Codec:
         hints = _hints(found)
         kwargs = {}
         for fname, f in fields.items():
-            meta = dict(f.metadata.get("wire", {}))
-            if (name, fname) in ARRAY_SHAPES:
-                meta.setdefault("shape", ARRAY_SHAPES[(name, fname)])
+            meta = f.metadata.get("wire", {})
             kwargs[fname] = self._from_wire(body[fname], hints[fname], f"{path}.{fname}", meta)
         try:
             msg = found(**{k: v for k, v in kwargs.items() if fields[k].init})

@@ -16,8 +16,14 @@ centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a tick s
 UAV keeps flying its approved plan, or hovers), so that mode is not deterministic.
 
 A UAV whose liveliness token disappears, or that does not answer within `step_timeout_s`, is
-declared lost: the run goes on without it (its last state and approved plan stay in the
-supervisor, as traffic for the others) and its summary entry says it did not reach its goal.
+declared lost: the run goes on without it (`Supervisor.retire`: it is no longer monitored;
+its last state and approved plan stay in the supervisor, as traffic for the others) and its
+summary entry says it did not reach its goal.
+
+A well-formed message the supervisor refuses (a ValueError from `on_state` or `review`: an
+implausible state, a proposal it cannot check) is logged and counted in `drop_stats` (as
+ignored, by reason); a refused proposal is answered "continue". The GCU never dies of what a
+UAV sent.
 """
 
 from __future__ import annotations
@@ -262,7 +268,10 @@ class GcuNode:
                 return None
             for uid in self._ids:
                 if uid in states:
-                    sup.on_state(states[uid])
+                    try:
+                        sup.on_state(states[uid])
+                    except ValueError as exc:  # implausible: set aside, the run goes on
+                        self._refused(uid, "state", exc)
             if sup.done(t):
                 self._publish_events()
                 return "every goal reached" if t < sc.duration_s - 1e-9 else "duration spent"
@@ -279,7 +288,11 @@ class GcuNode:
                     if msg is None:
                         break
                     self._note_proposal(uid, msg)
-                    verdict = sup.review(msg)
+                    try:
+                        verdict = sup.review(msg)
+                    except ValueError as exc:  # never die of what a UAV sent: refuse it
+                        self._refused(uid, "proposal", exc)
+                        verdict = sup.refuse(uid, f"plan {msg.plan_id} refused: {exc}")
                     if _asks_replan(verdict):
                         detected.setdefault(uid, time.perf_counter())
                     reply = self._turns(k, r, {uid: verdict}, deadline)
@@ -404,9 +417,17 @@ class GcuNode:
         if not peer.lost:
             peer.lost = why
             log.warning("UAV %s lost: %s", uid, why)
+            if self.supervisor is not None:
+                self.supervisor.retire(uid)  # not monitored any more; still traffic
             t = float(self.supervisor.t_s) if self.supervisor is not None else 0.0
             self._pub_events.put(wire.RunEvent(sim_time_s=t, source="gcu", kind="lost",
                                                text=f"{uid} lost: {why}"))  # fmt: skip
+
+    def _refused(self, uid: str, what: str, exc: Exception) -> None:
+        """A well-formed message from `uid` the supervisor refused: counted (as ignored, by
+        reason; the inbox counted it as received and valid), logged, and the run goes on."""
+        log.warning("%s: %s refused: %s", uid, what, exc)
+        self._inbox.stats.ignore(f"{what} refused by the supervisor: {type(exc).__name__}")
 
     def _live(self) -> list[str]:
         return [u for u in self._ids if not self._peers[u].lost]

@@ -46,12 +46,24 @@ at v:
 5. Bounded attempts: the UAV plans the routes in that order, each checked exactly, at most
    `max_attempts`; the first safe one is approved.
 
+What is refused. A `UavState` (ValueError from `on_state`) or a proposal (rejected by
+`review`, the reason naming the field) whose positions lie further than the world's diagonal
+outside its bounds, whose speed exceeds the diagonal per step, or whose attitude or rates
+exceed `MAX_ATTITUDE`; a proposal that is stale, has another dt_s, does not start at the
+reported state, is not `steps` long per leg (`leg_ends` = steps, 2 steps, ...), has more than
+`max_intermediate_goals` goals (a hold: none), does not end at rest, did not converge or is
+not feasible. A refused hold is never approved, not even as the best unsafe one.
+
 Fallback. When no route is safe: if the flight already approved stays safe for more than
 `reaction_s` (or the UAV hovers safely), the verdict is "continue" and it is tried again at the
 next tick. Otherwise hold: the UAV plans to a hold point (stop where it is, stop further on,
 retreat away from the obstacle or to its last rest point, ranked by the same prediction), each
 checked, at most `max_hold_attempts`; the first safe one is approved, and if none is, the one
-whose first conflict is latest (then with the largest clearance) is approved with safe=false.
+whose first conflict is latest (then with the largest clearance) is approved with safe=false
+(only among the holds that passed the checks above; none: "continue").
+
+A retired UAV (`retire`: its process was lost) is no longer monitored or negotiated with; its
+last state and approved plan stay as traffic for the others.
 """
 
 from __future__ import annotations
@@ -61,15 +73,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import Conflict, PlanProposal, UavState, Verdict
+from common.messages import (
+    GOAL_TOLERANCE_M,
+    REST_SPEED_MPS,
+    Conflict,
+    PlanProposal,
+    UavState,
+    Verdict,
+)
+from common.model import ANG, POS, RATE, VEL
 from common.scenario import Scenario
 from gcu.response import ResponseModel
 from gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
 
 CHECK_EPS_M = 1e-9  # approvals demand clearance >= safety radius + this (float round-off)
 MIN_CROSSING_SPEED_MPS = 0.2  # below this an obstacle counts as not crossing the path
-GOAL_TOLERANCE_M = 0.1  # a UAV within this of its goal (at rest) has reached it
-REST_SPEED_MPS = 1e-6
+# Plausibility of what a UAV reports or proposes (module doc, "What is refused"): a state
+# further than the world's diagonal outside the bounds, faster than the diagonal per step, or
+# with an attitude or rate beyond this, is refused before any arithmetic (it would overflow).
+MAX_ATTITUDE = 1e3  # rad for the angles, rad/s for the rates
 _FAN_DEG = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 _BEAM = 3  # routes carried to the next depth of the intermediate-goal search
 _UNSAFE_TRIES = 2  # routes predicted unsafe that are still tried (the furthest-reaching)
@@ -303,6 +325,7 @@ class _Uav:
     intermediate_goals: list = field(default_factory=list)
     negotiation: _Negotiation | None = None
     last_rest_m: np.ndarray | None = None
+    retired: bool = False  # lost: not monitored any more, still traffic for the others
 
 
 class Supervisor:
@@ -315,6 +338,11 @@ class Supervisor:
         self.scenario = scenario
         self.settings = SupervisorSettings.from_scenario(scenario, enabled=enabled)
         self.world = World.from_scenario(scenario)
+        lo, hi = self.world.bounds_min_m, self.world.bounds_max_m
+        diagonal = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
+        self._plausible_lo = np.asarray(lo, float) - diagonal
+        self._plausible_hi = np.asarray(hi, float) + diagonal
+        self._max_speed_mps = diagonal / scenario.dt_s
         self.response = ResponseModel(scenario.steps, scenario.dt_s, scenario.params)
         self.t_s = 0.0
         self.events: list[dict] = []
@@ -332,8 +360,12 @@ class Supervisor:
 
     # -- inputs ------------------------------------------------------------------------------
     def on_state(self, msg: UavState) -> None:
-        """Record a UAV's state at a tick."""
+        """Record a UAV's state at a tick; ValueError for an unknown UAV or an implausible
+        state (module doc, "What is refused"), and nothing is recorded."""
         u = self._uav(msg.uav_id)
+        problem = self._implausible(np.asarray(msg.state, float)[None], "UavState.state")
+        if problem is not None:
+            raise ValueError(f"{msg.uav_id}: {problem}")
         u.state = np.array(msg.state, dtype=float)
         u.t_s = float(msg.sim_time_s)
         self.t_s = max(self.t_s, u.t_s)
@@ -350,6 +382,20 @@ class Supervisor:
             u.reached = True
             self._event(u, "reached", f"reached its goal at t = {u.t_s:g} s")
 
+    def retire(self, uav_id: str) -> None:
+        """The UAV's process is lost: stop monitoring and negotiating with it. Its last state
+        and approved plan stay, as traffic for the others; its summary entry stays too."""
+        u = self._uav(uav_id)
+        if not u.retired:
+            u.retired = True
+            u.negotiation = None
+            self._event(u, "retired", "lost: no longer monitored (still traffic for the others)")
+
+    @property
+    def retired(self) -> list[str]:
+        """The ids of the retired UAVs, sorted."""
+        return [u.uav_id for u in self._uavs.values() if u.retired]
+
     def done(self, t_s: float) -> bool:
         """The run is over: every UAV reached its goal, or the duration is spent."""
         return all(u.reached for u in self._uavs.values()) or t_s >= self.settings.duration_s - 1e-9
@@ -362,7 +408,7 @@ class Supervisor:
         if not self.settings.enabled:
             return out
         for u in self._uavs.values():
-            if u.approved is None:
+            if u.approved is None or u.retired:
                 continue
             times, pos, offset = self._remaining(u)
             check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
@@ -401,9 +447,9 @@ class Supervisor:
             problem = self._describe(check.conflict)
         if proposal.purpose == "hold":
             neg.hold_attempts += 1
-            first = check.conflict.sim_time_s if check is not None else -math.inf
-            clear = check.min_clearance_m if check is not None else -math.inf
-            neg.holds.append((first, clear, proposal.plan_id, proposal))
+            if check is not None:  # flyable, only unsafe: a candidate for the best hold
+                first, clear = check.conflict.sim_time_s, check.min_clearance_m
+                neg.holds.append((first, clear, proposal.plan_id, proposal))
         else:
             neg.attempts += 1
             if neg.attempts == 1 and not neg.from_monitor:
@@ -420,6 +466,21 @@ class Supervisor:
         ):
             return self._next_goal_verdict(u, neg, proposal.plan_id, conflict, check)
         return self._fallback(u, neg, proposal.plan_id, conflict, check)
+
+    def refuse(self, uav_id: str, reason: str) -> Verdict:
+        """The answer to a proposal that could not be reviewed (`review` raised): end the
+        negotiation and keep the current plan ("continue", not safe)."""
+        u = self._uav(uav_id)
+        u.negotiation = None
+        self._event(u, "rejected", reason)
+        return Verdict(
+            uav_id=u.uav_id,
+            plan_id=u.approved.plan_id if u.approved is not None else -1,
+            sim_time_s=u.t_s,
+            decision="continue",
+            safe=False,
+            reason=reason[:1000],
+        )
 
     def _can_continue(self, u: _Uav) -> bool:
         if u.approved is None:
@@ -443,9 +504,12 @@ class Supervisor:
         its goal and kept min_clearance_m >= safety_radius_m.
         """
         s = self.settings.safety_radius_m
+        samples = {  # a UAV lost before its first report: at its start at t = 0
+            u.uav_id: u.flown or [[0.0, *map(float, u.start_m)]] for u in self._uavs.values()
+        }
         paths = {}
         for u in self._uavs.values():
-            flown = np.asarray(u.flown, dtype=float).reshape(-1, 4)
+            flown = np.asarray(samples[u.uav_id], dtype=float).reshape(-1, 4)
             if len(flown) == 1:  # one sample: the point over one step
                 flown = np.vstack([flown, flown + [self.settings.dt_s, 0, 0, 0]])
             paths[u.uav_id] = flown
@@ -461,7 +525,7 @@ class Supervisor:
             check = world.check(flown[:, 0], flown[:, 1:4], s)
             below = check.step_clearance_m < s  # (S, M)
             episodes = int(np.sum(below[0]) + np.sum(below[1:] & ~below[:-1]))
-            final = np.asarray(u.flown[-1][1:4])
+            final = np.asarray(samples[u.uav_id][-1][1:4])
             uavs[u.uav_id] = {
                 "reached": bool(u.reached),
                 "final_error_m": float(np.linalg.norm(final - u.goal_m)),
@@ -469,7 +533,7 @@ class Supervisor:
                 "min_clearance_m": float(check.min_clearance_m),
                 "replans": int(u.replans),
                 "intermediate_goals_m": [list(map(float, g)) for g in u.intermediate_goals],
-                "flown": [list(map(float, row)) for row in u.flown],
+                "flown": [list(map(float, row)) for row in samples[u.uav_id]],
             }
         ok = all(v["reached"] and v["min_clearance_m"] >= s for v in uavs.values())
         return {
@@ -502,17 +566,58 @@ class Supervisor:
             f"(step {conflict.step}), clearance {conflict.clearance_m:.2f} m"
         )
 
+    def _implausible(self, states: np.ndarray, name: str) -> str | None:
+        """Why `states` ((S+1, 12) array) cannot be a real flight, or None (module doc)."""
+        pos = states[:, POS]
+        out = np.any((pos < self._plausible_lo) | (pos > self._plausible_hi), axis=1)
+        if np.any(out):
+            k = int(np.argmax(out))
+            return (
+                f"{name}[{k}] position {pos[k].tolist()} m is more than the world's diagonal "
+                "outside its bounds"
+            )
+        vel = states[:, VEL]
+        # The largest component first: squaring a huge one would overflow.
+        speed = np.max(np.abs(vel), axis=1)
+        if np.all(speed <= self._max_speed_mps):
+            speed = np.linalg.norm(vel, axis=1)
+        if np.any(speed > self._max_speed_mps):
+            k = int(np.argmax(speed))
+            return (
+                f"{name}[{k}] speed {speed[k]:.3g} m/s exceeds {self._max_speed_mps:.3g} m/s "
+                "(the world's diagonal per step)"
+            )
+        att = np.abs(states[:, np.r_[ANG, RATE]])
+        if np.any(att > MAX_ATTITUDE):
+            k = int(np.argmax(np.max(att, axis=1)))
+            return f"{name}[{k}] attitude or rate beyond {MAX_ATTITUDE:g} rad (rad/s)"
+        return None
+
     def _invalid(self, u: _Uav, p: PlanProposal) -> str | None:
+        st = self.settings
         if abs(p.sim_time_s - u.t_s) > 1e-9:
             return f"stale: starts at t = {p.sim_time_s} s, the UAV reported t = {u.t_s} s"
-        if abs(p.dt_s - self.settings.dt_s) > 1e-12:
-            return f"dt_s {p.dt_s} differs from the scenario's {self.settings.dt_s}"
+        if abs(p.dt_s - st.dt_s) > 1e-12:
+            return f"dt_s {p.dt_s} differs from the scenario's {st.dt_s}"
+        k = len(p.intermediate_goals_m)
+        k_max = st.max_intermediate_goals if p.purpose == "goal" else 0
+        if k > k_max:
+            return f"intermediate_goals_m: {k} goals, a {p.purpose} plan may have {k_max}"
+        legs = tuple(st.steps * (j + 1) for j in range(k + 1))
+        if p.leg_ends != legs:
+            return f"leg_ends {list(p.leg_ends)}: every leg must be {st.steps} steps, {list(legs)}"
+        problem = self._implausible(p.states, "states")
+        if problem is not None:
+            return problem
         if np.max(np.abs(p.states[0] - u.state)) > 1e-9:
             return "does not start at the state the UAV reported"
         if not p.converged:
             return "the planner did not converge"
         if not p.feasible:
             return "a command the rotors cannot produce"
+        end_speed = float(np.linalg.norm(p.states[-1, VEL]))
+        if end_speed > REST_SPEED_MPS:
+            return f"states[-1] speed {end_speed:.3g} m/s: the plan must end at rest"
         return None
 
     def _path_with_tail(self, times: np.ndarray, pos: np.ndarray):

@@ -8,6 +8,7 @@ is closed in ``finally`` (a callback subscriber alive at exit would hang the int
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import shutil
 import tempfile
 import threading
@@ -238,7 +239,10 @@ def reference():
 
 class Fleet:
     """A GcuNode and one UavNode per UAV, all clients of a hub session owned by the test (so
-    the bus outlives the GCU), each UAV answering in its own thread."""
+    the bus outlives the GCU), each UAV answering in its own thread.
+
+    Each UAV has its own stop event; `kill(uid)` sets it and that UAV's own thread shuts its
+    node down (a node's session is only ever used from one thread)."""
 
     def __init__(self, scenario_name: str, endpoint: str, *, run: str, orphan_timeout_s=None,
                  gcu_status=None, rate_hz=None):  # fmt: skip
@@ -262,6 +266,8 @@ class Fleet:
             for uid in self.scenario.uav_ids
         }
         self.stop = threading.Event()
+        self.uav_stops = {uid: threading.Event() for uid in self.uavs}
+        self.killed: set[str] = set()
         self.ended: dict[str, bool] = {}
         self.threads: list[threading.Thread] = []
 
@@ -281,7 +287,14 @@ class Fleet:
         return self
 
     def _fly(self, uid, node):
-        self.ended[uid] = node.run(self.stop)
+        self.ended[uid] = node.run(self.uav_stops[uid])
+        if uid in self.killed:
+            node.shutdown()  # its session closes: its token disappears
+
+    def kill(self, uid: str) -> None:
+        """Make UAV `uid` die: its thread stops running it and shuts it down."""
+        self.killed.add(uid)
+        self.uav_stops[uid].set()
 
     def join(self, timeout_s: float = WAIT_S) -> None:
         for th in self.threads:
@@ -290,6 +303,8 @@ class Fleet:
 
     def __exit__(self, *exc):
         self.stop.set()
+        for ev in self.uav_stops.values():
+            ev.set()
         for th in self.threads:
             th.join(WAIT_S)
         self.stack.close()  # nodes shut down (their sessions close), then the hub
@@ -363,7 +378,11 @@ def test_crossing_with_invalid_messages_injected(endpoint, reference):
 
 
 def test_real_time_mode_paces_the_clock(endpoint):
-    """--rate: tick k never starts before k / rate wall seconds, and the flight succeeds."""
+    """--rate: tick k never starts before k / rate wall seconds.
+
+    Only the pacing is asserted, not that the flight succeeds: at 10 Hz a negotiation that
+    overruns its 100 ms tick on a loaded machine is skipped (by design: real time is not
+    deterministic), so `ok` would flake; lockstep runs check the outcome."""
     rate_hz = 10.0
     started, ends = [], []
 
@@ -376,12 +395,14 @@ def test_real_time_mode_paces_the_clock(endpoint):
     with Fleet("case2", endpoint, run="e2e-rt", rate_hz=rate_hz, gcu_status=on_status) as fleet:
         summary = fleet.gcu.run(fleet.stop)
         fleet.join()
-    assert summary["ok"]
-    assert len(ends) >= fleet.scenario.steps  # at least one plan of N steps was flown
+    assert summary is not None and fleet.gcu.ticks >= 1
+    assert len(ends) == fleet.gcu.ticks  # every tick but the last (it ends the run) reported
     # The end of tick k comes after its start, which is not before started + k / rate_hz.
     early = [(k, t - started[0]) for k, t in ends if t - started[0] < k / rate_hz]
     assert not early, early
     assert fleet.gcu.flight_time_s >= fleet.gcu.ticks / rate_hz
+    # Bounded: the clock keeps up with the rate (slack for the first plan and a loaded host).
+    assert fleet.gcu.flight_time_s <= fleet.gcu.ticks / rate_hz + 10.0
 
 
 def test_uav_holds_when_the_gcu_disappears(endpoint):
@@ -429,13 +450,20 @@ def test_gcu_goes_on_without_a_lost_uav(endpoint):
 
     def on_status(event, **fields):
         if event == "progress" and fields["step"] == 2 and not killed.is_set():
-            fleet_ref[0].uavs["west"].shutdown()  # its session closes: its token disappears
+            fleet_ref[0].kill("west")  # west's own thread shuts it down: its token goes
             killed.set()
 
     with Fleet("crossing", endpoint, run="e2e-lost", gcu_status=on_status) as fleet:
         fleet_ref.append(fleet)
         summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
     assert killed.is_set()
+    assert fleet.ended["west"] is False
+    assert fleet.gcu.supervisor.retired == ["west"]  # no longer monitored (still traffic)
+    events = fleet.gcu.supervisor.events
+    kinds = [e["kind"] for e in events if e["uav"] == "west"]
+    after = kinds[kinds.index("retired") + 1 :]
+    assert not set(after) & {"conflict", "intermediate_goals", "hold"}, after
     assert not summary["ok"]
     assert not summary["uavs"]["west"]["reached"]
     assert all(summary["uavs"][u]["reached"] for u in ("east", "north", "south"))
@@ -506,3 +534,112 @@ def test_uav_answers_repeated_requests_idempotently():
     inbound(keys.clock, wire.Tick(step=2, sim_time_s=2.0))
     assert node.agent.t_s == 0.0 and len(node._pub_state.sent) == 2
     assert node.drop_stats["ignored_reasons"] == {"tick out of sequence": 1}
+
+
+# ---------------------------------------------------------------------------------------------
+# A process never dies of what another sent it; the service commands' exit codes.
+def test_the_gcu_survives_messages_its_supervisor_refuses(endpoint):
+    """The supervisor raises ValueError on the first state and the first proposal it gets
+    (as for a message it cannot handle): the GCU counts each, refuses the proposal
+    ("continue") and finishes the run, which still succeeds (the UAV proposes again)."""
+    with Fleet("case2", endpoint, run="e2e-refuse") as fleet:
+        sup = fleet.gcu.supervisor
+        real_on_state, real_review = sup.on_state, sup.review
+        calls = {"on_state": 0, "review": 0}
+
+        def once(name, real):
+            def call(msg):
+                calls[name] += 1
+                if calls[name] == 1:
+                    raise ValueError(f"{name}: refused for the test")
+                return real(msg)
+
+            return call
+
+        sup.on_state = once("on_state", real_on_state)
+        sup.review = once("review", real_review)
+        summary = fleet.gcu.run(fleet.stop)
+        fleet.join()
+    assert summary["ok"]
+    ignored = fleet.gcu.drop_stats["ignored_reasons"]
+    assert ignored["state refused by the supervisor: ValueError"] == 1, ignored
+    assert ignored["proposal refused by the supervisor: ValueError"] == 1, ignored
+    assert any("refused for the test" in e["text"] for e in sup.events if e["kind"] == "rejected")
+
+
+def test_a_uav_without_a_gcu_gives_up_after_its_join_timeout(endpoint):
+    from common.scenario import Scenario
+    from uav.node import NodeError, UavNode
+
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint, lease_ms=500)
+    with bus.open_session(hub_cfg):
+        node = UavNode(Scenario.load("case2"), "uav1", run="e2e-nogcu", bus=client_cfg,
+                       join_timeout_s=0.5)  # fmt: skip
+        try:
+            node.configure()
+            node.activate()
+            t0 = time.monotonic()
+            with pytest.raises(NodeError, match="no GCU after 0.5 s"):
+                node.run(threading.Event())
+            assert time.monotonic() - t0 < WAIT_S
+        finally:
+            node.shutdown()
+    assert UavNode(Scenario.load("case2"), "uav1", run="x", bus=client_cfg).join_timeout_s == 120
+
+
+@pytest.fixture
+def keep_signals():
+    """`stop_on_signals` leaves SIGTERM ignored on exit (by design): restore it for pytest."""
+    import signal
+
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, h in saved.items():
+        signal.signal(s, h)
+
+
+@pytest.mark.parametrize(
+    ("argv", "node"),
+    [
+        (["gcu", "case2"], "gcu.node.GcuNode"),
+        (["uav", "case2", "--id", "uav1"], "uav.node.UavNode"),
+    ],
+)
+def test_a_crashing_service_exits_4_with_an_error_status(argv, node, monkeypatch, capsys,
+                                                          keep_signals):  # fmt: skip
+    """An unexpected exception (a bug) is reported (status line, traceback on stderr) with an
+    exit code of its own, never 1 ("summary not ok") or a traceback-only death."""
+    from common import launch
+    from common.cli import main
+    from common.services import EXIT_CRASHED
+
+    def broken(self):
+        raise RuntimeError("a bug in configure")
+
+    monkeypatch.setattr(f"{node}.configure", broken)
+    monkeypatch.delenv("DCUAV_RUN", raising=False)
+    assert main([*argv, "--status"]) == EXIT_CRASHED == 4
+    out, err = capsys.readouterr()
+    statuses = [launch.parse_status(line) for line in out.splitlines()]
+    (error,) = [s for s in statuses if s and s["event"] == "error"]
+    assert error["message"] == "RuntimeError: a bug in configure" and error["crashed"]
+    assert "crashed: RuntimeError: a bug in configure" in err
+    assert "Traceback" in err and "in broken" in err
+
+
+def test_the_run_id_is_the_same_from_every_source(monkeypatch):
+    """--run, $DCUAV_RUN and the scenario name give the same id for the same text (the GCU
+    and a UAV told the same run in different ways meet on one key space)."""
+    import argparse
+
+    from common.scenario import Scenario
+    from common.services import run_id
+
+    sc = Scenario.load("case2")
+    monkeypatch.setenv("DCUAV_RUN", "my_run-1")
+    from_env = run_id(argparse.Namespace(run=None), sc)
+    from_flag = run_id(argparse.Namespace(run="my_run-1"), sc)
+    assert from_env == from_flag == "my_run-1"
+    monkeypatch.delenv("DCUAV_RUN")
+    named = dataclasses.replace(sc, name="case_2")
+    assert run_id(argparse.Namespace(run=None), named) == "case_2"

@@ -98,6 +98,17 @@ def test_run_with_the_logger(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["ok"]
 
 
+@pytest.mark.slow
+def test_a_failed_logger_fails_the_run(tmp_path):
+    """A recorder that cannot write its file exits non-zero: `dcuav run` must fail (exit 2,
+    naming the logger), not exit 0 with no recording."""
+    pytest.importorskip("rerun")
+    (tmp_path / "recording.rrd").mkdir()  # the logger's --out is a folder: rerun cannot write it
+    res = dcuav("run", "case2", "--out", str(tmp_path), "--quiet")
+    assert res.returncode == 2, res.stderr
+    assert "recorder" in res.stderr and "recording" in res.stderr, res.stderr
+
+
 # ---------------------------------------------------------------------------------------------
 # Stopping: Ctrl-C (SIGINT) or SIGTERM leaves no process behind.
 def _children_by_parent() -> dict[int, list[int]]:
@@ -173,32 +184,81 @@ def test_a_stopped_run_leaves_no_process_behind(sig, tmp_path):
 
 # ---------------------------------------------------------------------------------------------
 # The service commands for deployment, configured by environment variables over TCP loopback.
+READY_TIMEOUT_S = 60.0  # a GCU's start-up to its "ready" line, on 2 shared cores
+
+
 def _free_port() -> int:
+    """A port free a moment ago: another process may take it before the GCU binds it, so
+    `_start_listening_gcu` retries on a bind failure."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
+def _line_reader(stream) -> queue.Queue:
+    """Lines of `stream` on a queue (None at EOF), read by a thread: `get(timeout=...)`."""
+    lines: queue.Queue = queue.Queue()
+
+    def read():
+        for line in stream:
+            lines.put(line)
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def _start_listening_gcu(tmp_path: Path, env: dict[str, str], attempts: int = 3):
+    """A `dcuav gcu` on a free TCP loopback port, once its "ready" line arrived (within
+    `READY_TIMEOUT_S`): (process, its stdout lines, endpoint). A port taken between the probe
+    and the bind is retried with another one."""
+    for attempt in range(attempts):
+        endpoint = f"tcp/127.0.0.1:{_free_port()}"
+        err_path = tmp_path / f"gcu-{attempt}.err"
+        with err_path.open("w") as err:
+            gcu = subprocess.Popen(
+                [*DCUAV, "gcu", "case2", "--run", "svc", "--out", str(tmp_path), "--status"],
+                cwd=ROOT, env={**env, "DCUAV_ZENOH_MODE": "peer", "DCUAV_ZENOH_LISTEN": endpoint},
+                stdout=subprocess.PIPE, stderr=err, text=True,
+            )  # fmt: skip
+        lines = _line_reader(gcu.stdout)
+        try:
+            first = lines.get(timeout=READY_TIMEOUT_S)
+        except queue.Empty:
+            gcu.kill()
+            gcu.wait(10)
+            pytest.fail(f"the GCU did not say ready within {READY_TIMEOUT_S:g} s")
+        if first is not None and first.startswith('@dcuav {"event": "ready"'):
+            return gcu, lines, endpoint
+        gcu.wait(30)
+        text = err_path.read_text()
+        if "in use" not in text.lower() and "bind" not in text.lower():
+            pytest.fail(f"the GCU did not start: {first!r}\n{text}")
+    pytest.fail(f"no free port after {attempts} attempts")
+
+
+def _rest(lines: queue.Queue, timeout_s: float) -> str:
+    out = []
+    deadline = time.monotonic() + timeout_s
+    while (line := lines.get(timeout=max(0.0, deadline - time.monotonic()))) is not None:
+        out.append(line)
+    return "".join(out)
+
+
 @pytest.mark.slow
 def test_services_from_environment_over_tcp(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
     env = _env()
-    gcu_env = {**env, "DCUAV_ZENOH_MODE": "peer", "DCUAV_ZENOH_LISTEN": endpoint}
+    gcu, lines, endpoint = _start_listening_gcu(tmp_path, env)
     uav_env = {**env, "DCUAV_ZENOH_MODE": "client", "DCUAV_ZENOH_CONNECT": endpoint}
-    gcu = subprocess.Popen(
-        [*DCUAV, "gcu", "case2", "--run", "svc", "--out", str(tmp_path), "--status"],
-        cwd=ROOT, env=gcu_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
     uav = None
     try:
-        first = gcu.stdout.readline()  # the GCU says when it listens
-        assert first.startswith('@dcuav {"event": "ready"'), first + gcu.stderr.read()
         uav = subprocess.Popen(
             [*DCUAV, "uav", "case2", "--id", "uav1", "--run", "svc"],
-            cwd=ROOT, env=uav_env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=ROOT, env=uav_env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )  # fmt: skip
-        out, err = gcu.communicate(timeout=RUN_TIMEOUT_S)
-        assert gcu.returncode == 0, err
+        code = gcu.wait(timeout=RUN_TIMEOUT_S)
+        out = _rest(lines, 30.0)
+        assert code == 0, out + "".join(p.read_text() for p in tmp_path.glob("gcu-*.err"))
         assert '"event": "done"' in out
         assert uav.wait(timeout=30) == 0
         assert json.loads((tmp_path / "summary.json").read_text()) == in_process_summary("case2")
@@ -207,6 +267,21 @@ def test_services_from_environment_over_tcp(tmp_path):
             if p is not None and p.poll() is None:
                 p.kill()
                 p.wait(10)
+
+
+def test_line_reader_has_a_deadline():
+    """A child that says nothing (a GCU hanging before "ready") cannot hang the suite."""
+    proc = subprocess.Popen(
+        [sys.executable, "-c", "import time; time.sleep(30)"], stdout=subprocess.PIPE, text=True
+    )
+    try:
+        started = time.monotonic()
+        with pytest.raises(queue.Empty):
+            _line_reader(proc.stdout).get(timeout=0.5)
+        assert time.monotonic() - started < 5.0
+    finally:
+        proc.kill()
+        proc.wait(10)
 
 
 @pytest.mark.parametrize(

@@ -108,12 +108,13 @@ def record_synthetic(path: Path, **kwargs):
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
+    before = rr.strict_mode()
     rr.set_strict_mode(True)  # module-scoped fixtures run before the function-scoped one
     try:
         path = tmp_path_factory.mktemp("rec") / "recording.rrd"
         flight = record_synthetic(path, steps=25, n_uavs=2, n_obstacles=3, replan_every=10)
     finally:
-        rr.set_strict_mode(False)
+        rr.set_strict_mode(before)
     return path, flight, read_rows(path)
 
 
@@ -458,17 +459,32 @@ def endpoint():
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def test_logger_node_over_zenoh(tmp_path, endpoint):
-    """The logger process role with real Zenoh sessions on loopback: it records every valid
-    message, drops and counts invalid ones, and ends on RunDone with the file complete."""
+def _on_wire(keys, msg, *, step: int = 0, round_: int = 0):
+    """(key, message) as the runtime carries `msg`: a proposal inside the UAV's `Answer` on
+    ``uav/<id>/plan``, a verdict inside the GCU's `Turn` on ``uav/<id>/verdict``."""
+    from common import wire
+
+    name = type(msg).__name__
+    if name == "PlanProposal":
+        return keys.uav_plan(msg.uav_id), wire.Answer(msg.uav_id, step, round_, msg)
+    if name == "Verdict":
+        return keys.uav_verdict(msg.uav_id), wire.Turn(msg.uav_id, step, round_, msg)
+    key = {
+        "ObstacleStates": keys.obstacles, "RunEvent": keys.events, "RunDone": keys.done,
+    }.get(name) or keys.uav_state(msg.uav_id)  # fmt: skip
+    return key, msg
+
+
+def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes]]):
+    """Run `run_logger` in a thread, publish the raw `sent` payloads from a hub session, each
+    on its key, and wait for the logger to end; its stats and the recording's path."""
     import threading
 
     from common import bus, wire
     from common.logger import run_logger
 
     sc = scenario()
-    msgs, flown_plan = run_messages(sc)
-    keys = wire.Keys("t-logger")
+    keys = wire.Keys(run)
     path = tmp_path / "recording.rrd"
     hub_cfg, client_cfg = bus.hub_and_client(endpoint)
     result: dict = {}
@@ -490,24 +506,11 @@ def test_logger_node_over_zenoh(tmp_path, endpoint):
         try:
             item = presence.get(10.0)
             assert item is not None and item.alive, "the logger never announced itself"
-            pubs = {
-                key: bus.CountedPublisher(hub, key)
-                for key in (keys.obstacles, keys.uav_state("uav1"), keys.uav_plan("uav1"),
-                            keys.uav_verdict("uav1"), keys.events, keys.done)
-            }  # fmt: skip
+            pubs = {key: bus.CountedPublisher(hub, key) for key in dict(sent)}
             for pub in pubs.values():
                 assert pub.wait_matched(10.0)
-            route = {
-                "ObstacleStates": keys.obstacles, "UavState": keys.uav_state("uav1"),
-                "PlanProposal": keys.uav_plan("uav1"), "Verdict": keys.uav_verdict("uav1"),
-                "RunEvent": keys.events, "RunDone": keys.done,
-            }  # fmt: skip
-            bad = [b"\x00not msgpack", b"\x93\x01\x02\x03", wire.encode(msgs[0])[:-3]]
-            for i, msg in enumerate(msgs):
-                if i == 2:  # garbage in the middle of the run: dropped, counted, harmless
-                    for payload in bad:
-                        pubs[keys.uav_state("uav1")].put_raw(payload)
-                pubs[route[type(msg).__name__]].put(msg)
+            for key, payload in sent:
+                pubs[key].put_raw(payload)
             thread.join(30.0)
             assert not thread.is_alive(), "the logger did not end on RunDone"
         finally:
@@ -515,11 +518,61 @@ def test_logger_node_over_zenoh(tmp_path, endpoint):
             thread.join(10.0)
             presence.close()
     assert "error" not in result, result.get("error")
-    stats = result["stats"]
+    return result["stats"], path
+
+
+def test_logger_node_over_zenoh(tmp_path, endpoint):
+    """The logger process role with real Zenoh sessions on loopback: it records every valid
+    message, drops and counts invalid ones, and ends on RunDone with the file complete."""
+    from common import wire
+
+    msgs, flown_plan = run_messages(scenario())
+    keys = wire.Keys("t-logger")
+    bad = [b"\x00not msgpack", b"\x93\x01\x02\x03", wire.encode(msgs[0])[:-3]]
+    sent = []
+    for i, msg in enumerate(msgs):
+        if i == 2:  # garbage in the middle of the run: dropped, counted, harmless
+            sent += [(keys.uav_state("uav1"), payload) for payload in bad]
+        key, carried = _on_wire(keys, msg)
+        sent.append((key, wire.encode(carried)))
+    stats, path = _logger_over_zenoh(tmp_path, endpoint, keys.run, sent)
     assert stats.done and stats.reason == "all goals reached"
     assert stats.bus["dropped"] == len(bad)
     assert stats.bus["accepted"] == len(msgs)
     check_message_recording(path, flown_plan)
+
+
+def test_logger_drops_messages_on_the_wrong_key(tmp_path, endpoint):
+    """Each key carries only its message classes, and a UAV's key only that UAV's messages
+    (`wire.Keys.expected_for`): a `RunDone` on another key does not end the recording, a
+    `UavState` on another UAV's key is not drawn; each is dropped and counted."""
+    from common import wire
+    from common.messages import UavState
+
+    msgs, flown_plan = run_messages(scenario())
+    keys = wire.Keys("t-impostor")
+    done = msgs[-1]
+    far = UavState("uav1", 0.5, np.r_[[29.0, 49.0, 59.0], np.zeros(9)])
+    impostors = [
+        (keys.events, done),  # a RunDone on the event log
+        (keys.uav_state("uav1"), done),  # ... and on a UAV's key
+        (keys.uav_state("uav2"), far),  # uav1's state on uav2's key
+        (keys.uav_state("uav1"), UavState("uav2", 0.5, far.state)),  # uav2's on uav1's key
+        (keys.uav_plan("uav1"), msgs[2]),  # a bare proposal where an Answer belongs
+        (keys.clock, msgs[0]),  # obstacles on the clock
+        (f"{keys.root}/uav/uav1/other", far),  # a key that carries nothing
+    ]
+    sent = [(key, wire.encode(msg)) for key, msg in impostors]
+    for msg in msgs:
+        key, carried = _on_wire(keys, msg)
+        sent.append((key, wire.encode(carried)))
+    stats, path = _logger_over_zenoh(tmp_path, endpoint, keys.run, sent)
+    assert stats.done and stats.reason == "all goals reached"
+    assert stats.bus["dropped"] == len(impostors), stats.bus
+    assert stats.bus["accepted"] == len(msgs)
+    assert stats.recorded["RunDone"] == 1
+    check_message_recording(path, flown_plan)  # uav1 flown exactly as planned: no impostor
+    assert not any(e.startswith("/world/uavs/uav2") for e in read_rows(path))
 
 
 def _toml(data: dict) -> str:
@@ -543,16 +596,12 @@ def _toml(data: dict) -> str:
 def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
     from common import bus
 
-    route = {
-        "ObstacleStates": keys.obstacles, "UavState": keys.uav_state("uav1"),
-        "PlanProposal": keys.uav_plan("uav1"), "Verdict": keys.uav_verdict("uav1"),
-        "RunEvent": keys.events, "RunDone": keys.done,
-    }  # fmt: skip
-    pubs = {key: bus.CountedPublisher(hub, key) for key in set(route.values())}
+    sent = [_on_wire(keys, msg) for msg in msgs[:upto]]
+    pubs = {key: bus.CountedPublisher(hub, key) for key, _ in sent}
     for pub in pubs.values():
         assert pub.wait_matched(10.0)
-    for msg in msgs[:upto]:
-        pubs[route[type(msg).__name__]].put(msg)
+    for key, msg in sent:
+        pubs[key].put(msg)
 
 
 @pytest.mark.parametrize("ending", ["run_done", "sigterm"])
@@ -654,6 +703,125 @@ def test_serve_binds_loopback_only(tmp_path):
     finally:
         server.proc.terminate()
         server.proc.wait(10)
+
+
+def _free_tcp_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_viewer_port_taken_already_is_refused():
+    """Something already listening on the port (an old viewer left running) is not taken for
+    the new viewer: `start_*` fails and starts nothing."""
+    import socket
+
+    from common.logger import LoggerError, start_viewer, start_web_server
+
+    with socket.socket() as old:
+        old.bind(("127.0.0.1", 0))
+        old.listen()
+        port = old.getsockname()[1]
+        with pytest.raises(LoggerError, match="already in use"):
+            start_viewer(port=port)
+        with pytest.raises(LoggerError, match="already in use"):
+            start_web_server(grpc_port=port, web=False)
+        with pytest.raises(LoggerError, match="already in use"):
+            start_web_server(grpc_port=_free_tcp_port(), web_port=port, web=True)
+
+
+def test_wait_listening_wants_the_new_process_itself():
+    """A port answered by another process while ours is alive but not listening: not ready."""
+    import socket
+    import subprocess
+    import sys
+
+    from common.logger import LoggerError, _wait_listening
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        with socket.socket() as other:
+            other.bind(("127.0.0.1", 0))
+            other.listen()
+            with pytest.raises(LoggerError, match="did not listen"):
+                _wait_listening(other.getsockname()[1], 1.0, proc)
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def test_a_failed_logger_leaves_no_viewer_behind(tmp_path):
+    """`--serve` starts a loopback server first; when joining the bus then fails, the server
+    is stopped (not left running with a pid announced for a run that never happened)."""
+    import os
+
+    from common import bus
+    from common.bus import BusError
+    from common.logger import run_logger
+
+    said: list[str] = []
+    unreachable = bus.BusConfig(
+        mode="client",
+        connect=(f"unixsock-stream/{tmp_path}/nobody.sock",),
+        connect_timeout_ms=300,
+    )
+    grpc_port, web_port = _free_tcp_port(), _free_tcp_port()
+    with pytest.raises(BusError):
+        run_logger(scenario(), run="t-leak", bus=unreachable, out=tmp_path / "r.rrd", serve=True,
+                   grpc_port=grpc_port, web_port=web_port, announce=said.append)  # fmt: skip
+    pids = [int(w.split("pid ", 1)[1].split(")")[0]) for w in said if "(pid " in w]
+    assert pids, said
+    for pid in pids:  # reaped by the logger: no such process any more
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert any("stopped" in w for w in said)
+
+
+@pytest.mark.parametrize("gcu", ["never", "leaves"])
+def test_record_gives_up_on_a_run_that_is_not_coming(tmp_path, endpoint, gcu):
+    """Bounded waits (the defaults of `dcuav record`): no GCU token within `join_timeout_s`,
+    or the GCU's token gone for `gone_timeout_s` without RunDone, end the recording, flushed."""
+    import threading
+    import time
+
+    from common import bus, wire
+    from common.logger import run_logger
+
+    keys = wire.Keys(f"t-gone-{gcu}")
+    path = tmp_path / "recording.rrd"
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    with bus.open_session(hub_cfg) as hub:
+        presence = bus.Inbox()
+        presence.watch(hub, keys.alive_recorder)
+        box: dict = {}
+
+        def logger():
+            box["stats"] = run_logger(scenario(), run=keys.run, bus=client_cfg, out=path,
+                                      join_timeout_s=1.0 if gcu == "never" else 30.0,
+                                      gone_timeout_s=0.5)  # fmt: skip
+
+        thread = threading.Thread(target=logger, daemon=True)
+        started = time.monotonic()
+        thread.start()
+        try:
+            item = presence.get(20.0)
+            assert item is not None and item.alive, "the logger never announced itself"
+            if gcu == "leaves":
+                # The hub knows the logger's liveliness subscriber (declared before its token,
+                # on the same link): the GCU's token going up then down reaches it in order.
+                hub.liveliness().declare_token(keys.alive_gcu).undeclare()
+            thread.join(30.0)
+            assert not thread.is_alive(), "the logger waited on"
+        finally:
+            presence.close()
+    stats = box["stats"]
+    assert not stats.done
+    want = "no GCU joined within 1 s" if gcu == "never" else "the GCU left without RunDone"
+    assert stats.reason.startswith(want), stats.reason
+    assert time.monotonic() - started < 25.0
+    assert "/world/bounds" in read_rows(path)  # flushed and readable
 
 
 def test_batching_changes_nothing_but_the_chunks(tmp_path):

@@ -69,6 +69,38 @@ def test_load_by_path_and_unknown_name(tmp_path):
         Scenario.load(tmp_path / "missing.toml")
 
 
+@pytest.mark.parametrize("kind", ["folder", "file"])
+def test_a_name_in_the_working_directory_does_not_hide_a_shipped_scenario(
+    tmp_path, monkeypatch, kind
+):
+    """`load("case2")` is the shipped case2 even with a ``case2`` folder or file in the cwd;
+    ``./case2`` names that path (and a folder there is a `ScenarioError`, not an OSError)."""
+    monkeypatch.chdir(tmp_path)
+    if kind == "folder":
+        (tmp_path / "case2").mkdir()
+    else:
+        (tmp_path / "case2").write_text("not toml [")
+    assert Scenario.load("case2") == Scenario.from_file(SCENARIO_DIR / "case2.toml")
+    want = "is a directory" if kind == "folder" else "not valid TOML"
+    with pytest.raises(ScenarioError, match=r"^case2: (file|toml): ") as info:
+        Scenario.load("./case2")
+    assert want in str(info.value)
+
+
+def test_unreadable_files_are_scenario_errors(tmp_path):
+    """Any OSError reading the file (a folder named .toml, no permission) names the file."""
+    folder = tmp_path / "dir.toml"
+    folder.mkdir()
+    with pytest.raises(ScenarioError, match=rf"^{folder}: file: is a directory"):
+        Scenario.from_file(folder)
+    with pytest.raises(ScenarioError, match="is a directory"):
+        Scenario.load(str(folder))
+    looped = tmp_path / "loop.toml"
+    looped.symlink_to(looped)  # ELOOP: an OSError that is neither missing nor a folder
+    with pytest.raises(ScenarioError, match=rf"^{looped}: file: cannot read"):
+        Scenario.from_file(looped)
+
+
 BASE = Scenario.load("case2").to_dict()
 
 

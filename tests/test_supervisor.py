@@ -290,12 +290,141 @@ def test_runs_are_deterministic():
 
 
 def test_response_model_predicts_the_planner():
-    """The GCU's LQ prediction of the DC planner (rest to rest): within centimetres."""
+    """The GCU's LQ prediction of the DC planner (rest to rest) matches its states.
+
+    Measured max position error on these two legs: 7.8e-7 m and 5.3e-7 m (the planner stops
+    at its residual tolerance, the model is the planner's own LQ problem solved exactly). The
+    bound 1e-5 m is that with a margin of more than 10x for BLAS and solver round-off; a
+    model drifting from the planner (e.g. other params) is off by metres and fails it.
+    """
     rm = ResponseModel(10, 1.0, "paper")
     for start, goal in (([5, 7, 2], [10, 33, 45]), ([20, 5, 10], [3, 30, 4])):
         predicted = rm.leg(np.r_[start, np.zeros(9)], np.array(goal, float))[:, 0:3]
         actual = plan(start, goal).states[:, 0:3]
-        assert np.max(np.abs(predicted - actual)) < 0.05
+        assert np.max(np.abs(predicted - actual)) < 1e-5
+
+
+# ---------------------------------------------------------------------------------------------
+# What is refused (module doc of gcu.supervisor)
+def test_a_hold_refused_as_invalid_is_never_approved():
+    """The goal is blocked, so the GCU asks for holds; every hold proposed is a real plan
+    marked not converged. None may be approved (not even as "the best unsafe hold"): the
+    negotiation ends in "continue"."""
+    sc = scene([sphere("blocker", [25, 25, 10], r=3.0)], duration_s=6.0)
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    msg, verdicts, holds = a.propose(), [], 0
+    for _ in range(40):
+        if msg is None:
+            break
+        if msg.purpose == "hold":
+            holds += 1
+            msg = dataclasses.replace(msg, converged=False)
+        v = sup.review(msg)
+        verdicts.append(v)
+        msg = a.on_verdict(v)
+    assert holds >= 1
+    assert verdicts[-1].decision == "continue"
+    assert not any(v.decision == "approved" for v in verdicts), [v.reason for v in verdicts]
+    assert a.approved is None
+
+
+def _straight(sc=None):
+    sup, agents = tick0(sc or scene())
+    return sup, agents["uav1"].propose()
+
+
+def _edit_states(p, row, cols, value):
+    states = np.array(p.states)
+    states[row, cols] = value
+    return dataclasses.replace(p, states=states)
+
+
+def _two_legs(p, ends):
+    return dataclasses.replace(p, intermediate_goals_m=p.states[ends[0], None, 0:3], leg_ends=ends)
+
+
+@pytest.mark.parametrize(
+    ("edit", "words"),
+    [
+        (lambda p: _edit_states(p, 5, 0, 1e308), "states[5] position"),
+        (lambda p: _edit_states(p, 5, 1, -1e308), "states[5] position"),
+        (lambda p: _edit_states(p, 4, slice(3, 6), 1e300), "states[4] speed"),
+        (lambda p: _edit_states(p, 3, 11, 1e200), "states[3] attitude or rate"),
+        (lambda p: _edit_states(p, -1, 3, 0.5), "must end at rest"),
+        (lambda p: _two_legs(p, (3, 10)), "every leg must be 10 steps"),
+        (lambda p: dataclasses.replace(_two_legs(p, (3, 10)), purpose="hold"), "may have 0"),
+    ],
+)
+def test_implausible_or_malformed_proposals_are_rejected_naming_the_field(edit, words):
+    """Well-formed messages (they pass `PlanProposal`'s checks) that cannot be a real plan of
+    this scenario: rejected with a reason naming the field; nothing overflows or raises."""
+    sup, p = _straight()
+    v = sup.review(edit(p))
+    assert v.decision != "approved"
+    rejected = [e["text"] for e in sup.events if e["kind"] == "rejected"]
+    assert any(words in text for text in rejected), rejected
+
+
+def test_too_many_intermediate_goals_are_rejected():
+    sc = scene(max_intermediate_goals=1)
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    p = a._plan_route(np.array([[10.0, 10, 6], [15, 15, 8]]), a.goal_m, "goal")
+    assert p.leg_ends == (10, 20, 30)
+    sup.review(p)
+    rejected = [e["text"] for e in sup.events if e["kind"] == "rejected"]
+    assert "intermediate_goals_m: 2 goals, a goal plan may have 1" in rejected[0]
+
+
+def test_an_implausible_state_is_refused_and_not_recorded():
+    sup, agents = tick0(scene())
+    far = np.zeros(12)
+    far[0:3] = [1e308, 5, 5]
+    with pytest.raises(ValueError, match=r"UavState.state\[0\] position"):
+        sup.on_state(UavState("uav1", 1.0, far))
+    assert sup.t_s == 0.0
+    assert np.array_equal(sup.summary()["uavs"]["uav1"]["flown"], [[0.0, 5.0, 5.0, 5.0]])
+
+
+def test_summary_of_a_uav_that_never_reported():
+    """Lost before tick 0: its entry says it stayed at its start and did not reach its goal."""
+    uavs = [
+        {"id": "a", "start_m": [5, 5, 5], "goal_m": [25, 25, 10]},
+        {"id": "b", "start_m": [35, 35, 5], "goal_m": [20, 30, 10]},
+    ]
+    sc = scene(uavs=uavs)
+    sup = Supervisor(sc)
+    sup.on_state(UavAgent(sc, "a").state_report(0.0))
+    summary = sup.summary()
+    b = summary["uavs"]["b"]
+    assert b["flown"] == [[0.0, 35.0, 35.0, 5.0]]
+    assert not b["reached"] and not summary["ok"]
+    assert math.isclose(b["final_error_m"], float(np.linalg.norm([15, 5, -5])))
+
+
+def test_a_retired_uav_is_not_monitored_but_stays_traffic():
+    """case2: monitoring would intervene at t = 4 s (ball2 becomes known; see
+    test_monitoring_reacts_to_an_obstacle_the_gcu_learns_of_later). Retired at t = 3 s, the
+    UAV gets no verdict and no intervention, and its approved plan is still an obstacle."""
+    sc = Scenario.load("case2")
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    msg = a.propose()
+    while msg is not None:
+        msg = a.on_verdict(sup.review(msg))
+    before = sup.interventions()["uav1"]
+    for k in range(1, 4):
+        a.advance(float(k))
+        sup.on_state(a.state_report(float(k)))
+        assert sup.monitor(float(k)) == []
+    sup.retire("uav1")
+    assert sup.retired == ["uav1"]
+    a.advance(4.0)
+    sup.on_state(a.state_report(4.0))
+    assert sup.monitor(4.0) == []
+    assert sup.interventions()["uav1"] == before
+    assert "uav:uav1" in sup._world_for("someone else").ids
 
 
 # ---------------------------------------------------------------------------------------------

@@ -56,7 +56,7 @@ def sample_message(cls, rng=None):
     kwargs = {}
     for f in dataclasses.fields(cls):
         meta = dict(f.metadata.get("wire", {}))
-        meta.setdefault("shape", wire.ARRAY_SHAPES.get((cls.__name__, f.name), (3, 12)))
+        meta.setdefault("shape", (3, 12))
         kwargs[f.name] = _sample_value(hints[f.name], f.name, rng, meta)
     return cls(**kwargs)
 
@@ -199,6 +199,22 @@ def test_decoded_arrays_are_owned_float64():
     back = PROBE.decode(PROBE.encode(_Probe(arr)), _Probe)
     assert back.states.flags.writeable and back.states.dtype == np.float64
     assert np.array_equal(back.states, arr)
+
+
+def test_message_arrays_arrive_read_only():
+    """The codec hands over owned copies; the message classes then make them read-only, as in
+    the in-process loop (what the module docstring says)."""
+    state = messages.UavState("uav1", 0.0, np.arange(12.0))
+    back = wire.round_trip(state)
+    assert not back.state.flags.writeable
+    assert np.array_equal(back.state, state.state)
+
+
+def test_the_runtime_codec_cannot_be_changed():
+    assert not hasattr(wire.CODEC, "register")
+    with pytest.raises(TypeError):
+        wire.CODEC._types["Extra"] = _Probe  # type: ignore[index]
+    assert "_Probe" not in wire.message_types() and "_Probe" in PROBE.types
 
 
 def test_non_native_byte_order_and_float32_arrive_as_float64():
@@ -366,6 +382,29 @@ def test_deep_nesting_is_rejected():
         wire.decode(b"\x91" * 100_000 + b"\x00")
 
 
+_HOLE = msgpack.packb("HOLE")
+
+
+@pytest.mark.parametrize(
+    ("type_name", "body"),
+    [
+        ("Tick", {"step": 1, "sim_time_s": "HOLE"}),
+        ("RunEvent", {"sim_time_s": 0.0, "source": "gcu", "kind": "k", "text": "HOLE"}),
+        ("ObstacleStates", {"sim_time_s": 0.0, "ids": "HOLE", "shapes": [], "positions_m": None,
+                            "velocities_mps": None, "half_sizes_m": None, "yaw_rad": None}),
+    ],
+)  # fmt: skip
+def test_a_deeply_nested_field_is_a_wire_error(type_name, body):
+    """~1 KB: a list 900 deep in one field, within msgpack's own limit but deeper than the
+    Python stack the type-directed decoder (and the error's repr) would need."""
+    envelope = msgpack.packb({"v": wire.SCHEMA_VERSION, "type": type_name, "body": body})
+    payload = envelope.replace(_HOLE, b"\x91" * 900 + b"\x00")
+    assert len(payload) < 1100
+    with pytest.raises(wire.WireError, match="nested too deeply") as info:
+        wire.decode(payload)
+    assert info.value.field == "payload"
+
+
 def test_not_bytes():
     with pytest.raises(wire.WireError, match="must be bytes"):
         wire.decode("a string")  # type: ignore[arg-type]
@@ -388,6 +427,75 @@ def test_keys():
             wire.Keys(bad)
         with pytest.raises(wire.WireError):
             keys.uav_state(bad)
+
+
+def test_keys_name_what_they_carry():
+    """`Keys.expected_for`: the message classes of each key (the module docstring's table) and
+    the UAV a per-UAV key names; a key that carries no messages is refused."""
+    keys = wire.Keys("run_1")  # "_" is allowed in a run id (common.launch keeps it)
+    assert keys.expected_for(keys.clock) == wire.KeySpec((wire.Tick,))
+    assert keys.expected_for(keys.obstacles) == wire.KeySpec((messages.ObstacleStates,))
+    assert keys.expected_for(keys.events) == wire.KeySpec((wire.RunEvent,))
+    assert keys.expected_for(keys.done) == wire.KeySpec((wire.RunDone,))
+    assert keys.expected_for(keys.uav_state("u_2")) == wire.KeySpec((messages.UavState,), "u_2")
+    assert keys.expected_for(keys.uav_verdict("u2")) == wire.KeySpec((wire.Turn,), "u2")
+    assert keys.expected_for(keys.uav_plan("u2")) == wire.KeySpec((wire.Answer,), "u2")
+    refused = [keys.alive_gcu, keys.alive_uav("u2"), keys.root, f"{keys.root}/uav/u2/other",
+               "dcuav/other/clock", f"{keys.root}/uav/*/state", f"{keys.root}/clock/x"]  # fmt: skip
+    for bad in refused:
+        with pytest.raises(wire.WireError, match="not a message key"):
+            keys.expected_for(bad)
+    spec = keys.expected_for(keys.uav_state("u2"))
+    mine = messages.UavState("u2", 0.0, np.zeros(12))
+    assert spec.check_sender(mine) is mine
+    with pytest.raises(wire.WireError, match="is not the UAV its key names"):
+        spec.check_sender(messages.UavState("u1", 0.0, np.zeros(12)))
+    done = wire.RunDone(0.0, "x", True, "{}")
+    assert keys.expected_for(keys.done).check_sender(done) is done
+
+
+def test_drop_reasons_stay_few_whatever_arrives():
+    """`bus.DropStats` is keyed by field and class of problem (`bus.drop_reason`), never by the
+    values or exception text a payload carries, and keeps at most `MAX_REASONS` of them: a
+    flood of distinct garbage cannot grow it (nor run.json's dropped_messages)."""
+    from common import bus
+
+    stats = bus.DropStats()
+    rng = np.random.default_rng(3)
+    for i in range(2000):
+        payloads = [
+            rng.bytes(int(rng.integers(1, 64))),
+            msgpack.packb({"v": wire.SCHEMA_VERSION, "type": f"T{i}", "body": {}}),
+            _body(**{f"extra{i}": i}),
+            _body(label="x" * (4097 + i)),
+            msgpack.packb(
+                {"v": wire.SCHEMA_VERSION, "type": "_Probe", "body": {"states": {f"k{i}": 1}}}
+            ),  # fmt: skip
+            b"\x00" * (wire.MAX_PAYLOAD_BYTES + 1 + i) if i < 2 else b"\xc1",
+        ]
+        for payload in payloads:
+            try:
+                PROBE.decode(payload)
+            except wire.WireError as exc:
+                stats.count(False, bus.drop_reason(exc))
+    table = stats.as_dict()["reasons"]
+    assert stats.dropped == 6 * 2000 == sum(table.values())
+    assert len(table) <= bus.MAX_REASONS + 1
+    assert not any(str(n) in r for r in table for n in (1999, 4097 + 1999))
+    assert "_Probe: unknown fields" in table and "type: unknown message type" in table
+    for i in range(3 * bus.MAX_REASONS):  # a cap even for reasons nobody anticipated
+        stats.count(False, f"novel {i}")
+        stats.ignore(f"novel {i}")
+    assert len(stats.reasons) == bus.MAX_REASONS + 1  # 32 kept apart, plus "other"
+    assert len(stats.ignored_reasons) == bus.MAX_REASONS + 1
+    assert stats.reasons[bus.OTHER_REASON] > 0 and stats.ignored_reasons[bus.OTHER_REASON] > 0
+    assert bus.drop_reason(KeyError("secret 123")) == "KeyError"
+
+
+def test_names_share_one_pattern():
+    from common import scenario
+
+    assert wire.NAME_RE is scenario.NAME_RE
 
 
 # ---------------------------------------------------------------------------------------------

@@ -23,12 +23,9 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.messages import PlanProposal, UavState, Verdict
+from common.messages import GOAL_TOLERANCE_M, REST_SPEED_MPS, PlanProposal, UavState, Verdict
 from common.model import NX, euler_step, get_params
 from common.scenario import Scenario
-
-GOAL_TOLERANCE_M = 0.1
-REST_SPEED_MPS = 1e-6
 
 
 class UavAgent:

@@ -169,9 +169,13 @@ def run(
     seed: int = 0,
     gradient_iter: int = 1000,
     gradient_count: int = 5,
-    progress=sys.stderr,
+    progress=True,
 ) -> dict:
-    """Run the benchmark; returns a JSON-ready dict with `records` and `summary`."""
+    """Run the benchmark; returns a JSON-ready dict with `records` and `summary`.
+
+    progress: True for lines on the current sys.stderr, False for none, or a text stream."""
+    if progress is True:
+        progress = sys.stderr  # looked up now: a default bound at import outlives a redirect
     import casadi
 
     from common.model import get_params

@@ -19,6 +19,8 @@ What it does with each message (the agent decides; the node only carries):
 - The GCU's token disappears: the UAV holds. It flies nothing more, not even its approved plan
   (time stands still for it: its state stays the last one the GCU saw) and ignores every tick
   and turn from then on; `run` returns False when stopped or after `orphan_timeout_s`.
+- No GCU at all: `run` raises `NodeError` once `join_timeout_s` (default 120 s, as the GCU
+  waits for its UAVs; None: wait until stopped) has passed without the GCU's token.
 
 An exception in the agent (a malformed verdict the dataclass accepted but the agent refuses)
 is logged, published as a `RunEvent`, counted, and answered with no proposal: the process
@@ -58,6 +60,7 @@ class UavNode:
         run: str,
         bus: bus.BusConfig,
         orphan_timeout_s: float | None = None,
+        join_timeout_s: float | None = 120.0,
         planner: Callable | None = None,
         on_status: Callable[..., None] | None = None,
     ) -> None:
@@ -67,6 +70,9 @@ class UavNode:
         self.keys = wire.Keys(run)
         self.bus_config = bus
         self.orphan_timeout_s = orphan_timeout_s
+        if join_timeout_s is not None and not join_timeout_s > 0:
+            raise ValueError(f"join_timeout_s must be > 0 or None, got {join_timeout_s!r}")
+        self.join_timeout_s = join_timeout_s
         self.planner = planner
         self.on_status = on_status or (lambda event, **fields: None)
         self.state = "unconfigured"
@@ -141,9 +147,12 @@ class UavNode:
     # -- the run -------------------------------------------------------------------------------
     def run(self, stop=None) -> bool:
         """Answer the GCU until the run ends (True), or `stop` is set / the orphan timeout
-        passes while holding (False)."""
+        passes while holding (False); NodeError when no GCU appeared within `join_timeout_s`."""
         self._require("active")
+        join_by = None if self.join_timeout_s is None else time.monotonic() + self.join_timeout_s
         while not (stop is not None and stop.is_set()):
+            if not self.gcu_seen and join_by is not None and time.monotonic() > join_by:
+                raise NodeError(f"{self.uav_id}: no GCU after {self.join_timeout_s:g} s")
             held = self._held_since is not None and self.orphan_timeout_s is not None
             if held and time.monotonic() - self._held_since >= self.orphan_timeout_s:
                 return False
