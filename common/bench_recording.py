@@ -218,24 +218,6 @@ def swarm_scenario(n_uavs: int = 10) -> dict:
     }  # fmt: skip
 
 
-def scenario_toml(data: dict) -> str:
-    """Scenario data as TOML (tables, arrays of tables, numbers, strings, lists)."""
-
-    def value(v) -> str:
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = []
-    for section, body in data.items():
-        for table in body if isinstance(body, list) else [body]:
-            lines.append(f"[[{section}]]" if isinstance(body, list) else f"[{section}]")
-            lines += [f"{k} = {value(v)}" for k, v in table.items()]
-    return "\n".join(lines) + "\n"
-
-
 def _synthetic_recording(path: Path | None, steps: int, n_uavs: int, n_obstacles: int, work):
     """One synthetic flight, recorded to `path` (or not recorded when None); wall time."""
     import rerun as rr
@@ -319,12 +301,12 @@ def _overhead_row(name: str, without: list[float], with_rec: list[float]) -> dic
 
 def _load(name: str, tmp: Path):
     """A scenario by name: shipped, or ``swarmN`` (generated); with a TOML path for `dcuav`."""
-    from common.scenario import Scenario
+    from common.scenario import Scenario, to_toml
 
     if name.startswith("swarm") and name[5:].isdigit():
         data = swarm_scenario(int(name[5:]))
         path = tmp / f"{name}.toml"
-        path.write_text(scenario_toml(data))
+        path.write_text(to_toml(data))
         return Scenario.from_dict(data, source=str(path)), str(path)
     return Scenario.load(name), name
 

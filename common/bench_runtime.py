@@ -58,20 +58,9 @@ def grid_scenario_dict(per_side: int = 5) -> dict:
 
 def grid_scenario_toml(per_side: int = 5) -> str:
     """`grid_scenario_dict` as a TOML file's text (what the UAV processes load)."""
-    d = grid_scenario_dict(per_side)
+    from common.scenario import to_toml
 
-    def value(v) -> str:
-        if isinstance(v, str):
-            return json.dumps(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = ["[scenario]", *(f"{k} = {value(v)}" for k, v in d["scenario"].items()), ""]
-    lines += ["[world]", *(f"{k} = {value(v)}" for k, v in d["world"].items())]
-    for u in d["uav"]:
-        lines += ["", "[[uav]]", *(f"{k} = {value(v)}" for k, v in u.items())]
-    return "\n".join(lines) + "\n"
+    return to_toml(grid_scenario_dict(per_side))
 
 
 def _percentile(samples: list[float], q: float) -> float:

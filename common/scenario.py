@@ -55,6 +55,7 @@ Every problem raises `ScenarioError` naming the file, the key and what is wrong,
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -519,3 +520,25 @@ class _Reader:
                     f"times must increase strictly, got {rows[i][0]} after {rows[i - 1][0]}",
                 )
         return rows
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """Scenario data (the layout of `Scenario.to_dict`: tables, arrays of tables, numbers,
+    strings, booleans and lists) as the text of a TOML file `Scenario.from_file` reads."""
+
+    def value(v) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return json.dumps(v)  # a JSON string is a valid TOML basic string
+        if isinstance(v, list | tuple):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return repr(v)
+
+    lines = []
+    for section, body in data.items():
+        for table in body if isinstance(body, list) else [body]:
+            lines.append(f"[[{section}]]" if isinstance(body, list) else f"[{section}]")
+            lines += [f"{k} = {value(v)}" for k, v in table.items() if v is not None]
+            lines.append("")
+    return "\n".join(lines)

@@ -26,6 +26,7 @@ from common.recorder import (
     default_blueprint,
     euler_to_quaternion_xyzw,
 )
+from common.scenario import to_toml
 
 # Rerun stores positions as float32: 60 m carries a rounding error of ~4e-6 m.
 POS_ATOL_M = 1e-4
@@ -575,24 +576,6 @@ def test_logger_drops_messages_on_the_wrong_key(tmp_path, endpoint):
     assert not any(e.startswith("/world/uavs/uav2") for e in read_rows(path))
 
 
-def _toml(data: dict) -> str:
-    """The scenario dict as TOML (only what SCENARIO uses: tables, arrays of tables, scalars)."""
-
-    def value(v) -> str:
-        if isinstance(v, str):
-            return f'"{v}"'
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return repr(v)
-
-    lines = []
-    for section, body in data.items():
-        for table in body if isinstance(body, list) else [body]:
-            lines.append(f"[[{section}]]" if isinstance(body, list) else f"[{section}]")
-            lines += [f"{k} = {value(v)}" for k, v in table.items()]
-    return "\n".join(lines) + "\n"
-
-
 def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
     from common import bus
 
@@ -615,7 +598,7 @@ def test_record_command_process(tmp_path, endpoint, ending):
     from common import bus, wire
 
     sc_file = tmp_path / "rectest.toml"
-    sc_file.write_text(_toml(SCENARIO))
+    sc_file.write_text(to_toml(SCENARIO))
     msgs, flown_plan = run_messages(scenario())
     keys = wire.Keys("t-record")
     path = tmp_path / "out" / "recording.rrd"
