@@ -413,3 +413,41 @@ __all__ = [
     "open_session",
     "wait_until",
 ]
+
+
+class NodeError(RuntimeError):
+    """A node cannot go on: names the step and the cause (bus gone, peers never joined, a
+    lifecycle call out of order)."""
+
+
+class Node:
+    """What the GCU and UAV nodes share: the lifecycle states (unconfigured -> configured ->
+    active -> ... -> finalized), one ExitStack that owns every Zenoh resource, counted
+    publishers registered on it, and the drop statistics of the node's `Inbox`."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.state = "unconfigured"
+        self._stack = contextlib.ExitStack()
+        self._session = None
+        self._inbox: Inbox | None = None
+
+    def shutdown(self) -> None:
+        """Undeclare everything and close the session (idempotent)."""
+        self._stack.close()
+        self._session = None
+        self.state = "finalized"
+
+    def _require(self, state: str) -> None:
+        if self.state != state:
+            raise NodeError(f"{self.name} is {self.state}, expected {state}")
+
+    def _publisher(self, key: str) -> CountedPublisher:
+        pub = CountedPublisher(self._session, key)
+        self._stack.callback(pub.undeclare)
+        return pub
+
+    @property
+    def drop_stats(self) -> dict:
+        """What the node's receivers dropped and ignored, by reason."""
+        return self._inbox.stats.as_dict() if self._inbox is not None else {}

@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 from common import bus, wire
+from common.bus import NodeError
 from common.messages import UavState, Verdict
 from common.scenario import Scenario
 
@@ -53,10 +54,6 @@ def _asks_replan(verdict: Verdict) -> bool:
     return verdict.decision in ("intermediate_goals", "hold")
 
 
-class NodeError(RuntimeError):
-    """The node cannot go on: names the step and the cause (bus gone, UAVs never joined)."""
-
-
 @dataclass
 class _Peer:
     """What the GCU knows of one UAV process."""
@@ -69,7 +66,7 @@ class _Peer:
     failed_plans: int = 0
 
 
-class GcuNode:
+class GcuNode(bus.Node):
     """The GCU of one run (see the module docstring for the lifecycle and the clock).
 
     on_status: called as ``on_status(event, **fields)`` at ``started``, each ``progress``
@@ -89,6 +86,7 @@ class GcuNode:
         step_timeout_s: float = 600.0,
         on_status: Callable[..., None] | None = None,
     ) -> None:
+        super().__init__("GcuNode")
         if rate_hz is not None and not (math.isfinite(rate_hz) and rate_hz > 0):
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         self.scenario = scenario
@@ -101,7 +99,6 @@ class GcuNode:
         self.join_timeout_s = join_timeout_s
         self.step_timeout_s = step_timeout_s
         self.on_status = on_status or (lambda event, **fields: None)
-        self.state = "unconfigured"
         self.supervisor = None
         self.summary: dict | None = None
         self.ticks = 0
@@ -110,9 +107,6 @@ class GcuNode:
         # Wall time from the GCU detecting a conflict (a verdict asking for another plan) to
         # the UAV acknowledging the approval of its new plan, one entry per negotiation.
         self.replan_latencies_s: list[float] = []
-        self._stack = contextlib.ExitStack()
-        self._session = None
-        self._inbox: bus.Inbox | None = None
         self._peers: dict[str, _Peer] = {}
         self._recorder_alive = False
         self._events_sent = 0
@@ -153,26 +147,6 @@ class GcuNode:
             self._stack.close()
             raise
         self.state = "active"
-
-    def shutdown(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
-        self._stack.close()
-        self._session = None
-        self.state = "finalized"
-
-    def _require(self, state: str) -> None:
-        if self.state != state:
-            raise NodeError(f"GcuNode is {self.state}, expected {state}")
-
-    def _publisher(self, key: str) -> bus.CountedPublisher:
-        pub = bus.CountedPublisher(self._session, key)
-        self._stack.callback(pub.undeclare)
-        return pub
-
-    @property
-    def drop_stats(self) -> dict:
-        """What the GCU's receivers dropped, by reason."""
-        return self._inbox.stats.as_dict() if self._inbox is not None else {}
 
     # -- the run -------------------------------------------------------------------------------
     def run(self, stop=None) -> dict | None:

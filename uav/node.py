@@ -35,17 +35,14 @@ import time
 from collections.abc import Callable
 
 from common import bus, wire
+from common.bus import NodeError
 from common.messages import UavState
 from common.scenario import Scenario
 
 log = logging.getLogger("dcuav.uav")
 
 
-class NodeError(RuntimeError):
-    """The node cannot go on (the bus is gone, a lifecycle call out of order)."""
-
-
-class UavNode:
+class UavNode(bus.Node):
     """One UAV of a run (see the module docstring).
 
     planner: passed to `UavAgent` (default `uav.planner.plan`); on_status: called as
@@ -64,6 +61,7 @@ class UavNode:
         planner: Callable | None = None,
         on_status: Callable[..., None] | None = None,
     ) -> None:
+        super().__init__(f"UavNode {uav_id}")
         scenario.uav(uav_id)  # KeyError naming the known ids
         self.scenario = scenario
         self.uav_id = wire.check_name("uav_id", uav_id)
@@ -75,7 +73,6 @@ class UavNode:
         self.join_timeout_s = join_timeout_s
         self.planner = planner
         self.on_status = on_status or (lambda event, **fields: None)
-        self.state = "unconfigured"
         self.agent = None
         self.holding = False  # the GCU disappeared: fly nothing more
         self.gcu_seen = False
@@ -85,9 +82,6 @@ class UavNode:
         self._last_state: UavState | None = None
         self._last_answer: wire.Answer | None = None
         self._held_since: float | None = None
-        self._stack = contextlib.ExitStack()
-        self._session = None
-        self._inbox: bus.Inbox | None = None
         self._token = None
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -119,30 +113,11 @@ class UavNode:
             raise
         self.state = "active"
 
-    def shutdown(self) -> None:
-        """Undeclare everything and close the session (idempotent)."""
-        self._stack.close()
-        self._session = None
-        self.state = "finalized"
-
-    def _require(self, state: str) -> None:
-        if self.state != state:
-            raise NodeError(f"UavNode {self.uav_id} is {self.state}, expected {state}")
-
     def _leave(self) -> None:
         """Undeclare the liveliness token (once)."""
         token, self._token = self._token, None
         if token is not None:
             token.undeclare()
-
-    def _publisher(self, key: str) -> bus.CountedPublisher:
-        pub = bus.CountedPublisher(self._session, key)
-        self._stack.callback(pub.undeclare)
-        return pub
-
-    @property
-    def drop_stats(self) -> dict:
-        return self._inbox.stats.as_dict() if self._inbox is not None else {}
 
     # -- the run -------------------------------------------------------------------------------
     def run(self, stop=None) -> bool:
