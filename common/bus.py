@@ -158,6 +158,13 @@ class BusConfig:
             cfg["listen"] = {"endpoints": list(self.listen)}
         if self.connect:
             cfg["connect"]["timeout_ms"] = self.connect_timeout_ms
+            # Retry a connection that failed (the hub not listening yet) every 50 ms at first,
+            # not zenoh's 1 s, so processes started together join as soon as the hub is up.
+            cfg["connect"]["retry"] = {
+                "period_init_ms": 50,
+                "period_max_ms": 1000,
+                "period_increase_factor": 2,
+            }
         return cfg
 
     def to_zenoh(self):

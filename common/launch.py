@@ -319,13 +319,9 @@ def run_multiprocess(
                 gcu_args.append("--expect-recorder")
             if rate_hz is not None:
                 gcu_args += ["--rate", str(rate_hz)]
+            # Every process starts at once: the clients retry their connection every 50 ms
+            # until the GCU listens (`BusConfig`), so their start-up (imports) overlaps its.
             launcher.start("gcu", gcu_args)
-            launcher.wait_for(
-                lambda n, s: n == "gcu" and s["event"] == "ready",
-                READY_TIMEOUT_S,
-                "the GCU to listen",
-                watch=["gcu"],
-            )
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
             if record:
                 launcher.start(
@@ -339,6 +335,12 @@ def run_multiprocess(
                 launcher.start(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
                                         "--parent-watch"])  # fmt: skip
             everyone = ["gcu", *uav_ids] + (["recorder"] if record else [])
+            launcher.wait_for(
+                lambda n, s: n == "gcu" and s["event"] == "ready",
+                READY_TIMEOUT_S,
+                "the GCU to listen",
+                watch=everyone,
+            )
             launcher.wait_for(
                 lambda n, s: n == "gcu" and s["event"] == "started",
                 READY_TIMEOUT_S + 2.0 * len(uav_ids),
