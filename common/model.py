@@ -343,13 +343,42 @@ def _fit_thrust_basis() -> np.ndarray:
 _THRUST_BASIS = _fit_thrust_basis()
 
 
+@functools.lru_cache(maxsize=32)
+def _rotation_constants(p: Params):
+    """Constants of the rotational rows, per parameter set (read-only arrays).
+
+    c: (Iy-Iz)/Ix, (Iz-Ix)/Iy, (Ix-Iy)/Iz; inv_inertia: 1/Ix, 1/Iy, 1/Iz; gyro: the factors
+    of Omega, (-Ir/Ix, Ir/Iy, 0), which multiply (dtheta, dphi, -); K (4, 9): the rotational
+    Jacobian block d(rate_dot)/d(rates), row-major, is [dphi, dtheta, dpsi, Omega] @ K.
+    """
+    c = np.array([(p.Iy - p.Iz) / p.Ix, (p.Iz - p.Ix) / p.Iy, (p.Ix - p.Iy) / p.Iz])
+    inv_inertia = np.array([1 / p.Ix, 1 / p.Iy, 1 / p.Iz])
+    gyro = np.array([-p.Ir / p.Ix, p.Ir / p.Iy, 0.0])
+    K = np.zeros((4, 3, 3))
+    K[2, 0, 1], K[3, 0, 1] = c[0], gyro[0]  # d(phi_ddot)/d(dtheta) = c1 dpsi - Ir/Ix Omega
+    K[1, 0, 2] = c[0]  # d(phi_ddot)/d(dpsi) = c1 dtheta
+    K[2, 1, 0], K[3, 1, 0] = c[1], gyro[1]  # d(theta_ddot)/d(dphi) = c2 dpsi + Ir/Iy Omega
+    K[0, 1, 2] = c[1]  # d(theta_ddot)/d(dpsi) = c2 dphi
+    K[1, 2, 0] = c[2]  # d(psi_ddot)/d(dphi) = c3 dtheta
+    K[0, 2, 1] = c[2]  # d(psi_ddot)/d(dtheta) = c3 dphi
+    out = (c, inv_inertia, gyro, K.reshape(4, 9))
+    for arr in out:
+        arr.setflags(write=False)
+    return out
+
+
+_PAIR_A, _PAIR_B = [1, 0, 0], [2, 2, 1]  # rate products (dtheta dpsi, dphi dpsi, dphi dtheta)
+_GYRO_RATE = [1, 0, 0]  # the rate Omega multiplies in each row (dtheta, dphi, -)
+_HXX_RATE_FLAT = np.array([NX * 10 + 11, NX * 9 + 11, NX * 9 + 10,
+                           NX * 11 + 10, NX * 11 + 9, NX * 10 + 9])  # fmt: skip
+
+
 def _terms(x, u, p: Params, lam, order: int):
     """(x_dot, df/dx, df/du, Hessian blocks of lam . f) up to `order` (None beyond it)."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
     batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
     ang = x[..., ANG]
-    dph, dth, dps = x[..., 9], x[..., 10], x[..., 11]
     u1m = u[..., 0] / p.m
     omega, domega, ddomega = _omega_terms(u, p, order)
     # Thrust direction t (3), its angle Jacobian (3 x 3) and second derivatives (3 x 6).
@@ -361,9 +390,15 @@ def _terms(x, u, p: Params, lam, order: int):
     xd[..., VEL] = u1m[..., None] * terms[..., 0:3]
     xd[..., 5] -= p.g
     xd[..., ANG] = x[..., RATE]
-    xd[..., 9] = ((p.Iy - p.Iz) * dth * dps - p.Ir * dth * omega + u[..., 1]) / p.Ix
-    xd[..., 10] = ((p.Iz - p.Ix) * dph * dps + p.Ir * dph * omega + u[..., 2]) / p.Iy
-    xd[..., 11] = ((p.Ix - p.Iy) * dph * dth + u[..., 3]) / p.Iz
+    # Rotational rows: c_i (rate products) + gyro_i (rate) Omega + torque_i / I_i.
+    c_rot, inv_inertia, gyro, K_rot = _rotation_constants(p)
+    rates = x[..., RATE]
+    gyro_rate = rates[..., _GYRO_RATE] * gyro  # (-Ir/Ix dtheta, Ir/Iy dphi, 0)
+    xd[..., RATE] = (
+        c_rot * rates[..., _PAIR_A] * rates[..., _PAIR_B]
+        + gyro_rate * omega[..., None]
+        + u[..., 1:] * inv_inertia
+    )
     if order < 1:
         return xd, None, None, None
     dirs = terms[..., 3:12].reshape(batch + (3, 3))
@@ -372,40 +407,30 @@ def _terms(x, u, p: Params, lam, order: int):
     fx[..., VEL, ANG] = u1m[..., None, None] * dirs
     fu[..., VEL, 0] = terms[..., 0:3] / p.m
     # Rotational rows.
-    fx[..., 9, 10] = ((p.Iy - p.Iz) * dps - p.Ir * omega) / p.Ix
-    fx[..., 9, 11] = (p.Iy - p.Iz) * dth / p.Ix
-    fx[..., 10, 9] = ((p.Iz - p.Ix) * dps + p.Ir * omega) / p.Iy
-    fx[..., 10, 11] = (p.Iz - p.Ix) * dph / p.Iy
-    fx[..., 11, 9] = (p.Ix - p.Iy) * dth / p.Iz
-    fx[..., 11, 10] = (p.Ix - p.Iy) * dph / p.Iz
-    fu[..., 9, :] = (-p.Ir / p.Ix * dth)[..., None] * domega
-    fu[..., 10, :] = (p.Ir / p.Iy * dph)[..., None] * domega
-    fu[..., 9, 1] += 1.0 / p.Ix
-    fu[..., 10, 2] += 1.0 / p.Iy
-    fu[..., 11, 3] = 1.0 / p.Iz
+    v = np.concatenate([rates, omega[..., None]], axis=-1)
+    fx[..., RATE, RATE] = (v @ K_rot).reshape(batch + (3, 3))
+    fu[..., RATE, :] = gyro_rate[..., :, None] * domega[..., None, :]
+    fu[..., RATE, 1:] += np.diag(inv_inertia)
     if order < 2:
         return xd, fx, fu, None
 
     lam = np.asarray(lam, dtype=float)
     lv = lam[..., VEL] / p.m
-    l9, l10, l11 = lam[..., 9], lam[..., 10], lam[..., 11]
+    lr = lam[..., RATE]
     # lam_v . u1 t(angles) / m: angle-angle block, and the u1-angle cross terms.
     second = terms[..., 12:30].reshape(batch + (3, 6))
     w = (lv[..., None, :] @ second)[..., 0, :] * u[..., 0, None]
     hxx = np.zeros(batch + (NX * NX,))
     hxx[..., _HXX_FLAT] = w[..., _HXX_SRC]
     hxx = hxx.reshape(batch + (NX, NX))
-    # Bilinear rate terms of the rotational rows.
-    for (i, j), wij in (
-        ((10, 11), l9 * (p.Iy - p.Iz) / p.Ix),
-        ((9, 11), l10 * (p.Iz - p.Ix) / p.Iy),
-        ((9, 10), l11 * (p.Ix - p.Iy) / p.Iz),
-    ):
-        hxx[..., i, j] = wij
-        hxx[..., j, i] = wij
+    # Bilinear rate terms of the rotational rows: lam_i c_i at (dtheta, dpsi), (dphi, dpsi),
+    # (dphi, dtheta) and their mirrors.
+    w_rate = lr * c_rot
+    hxx.reshape(batch + (NX * NX,))[..., _HXX_RATE_FLAT] = w_rate[..., [0, 1, 2, 0, 1, 2]]
     hux = np.zeros(batch + (NU, NX))
     hux[..., 0, ANG] = (lv[..., None, :] @ dirs)[..., 0, :]
-    hux[..., :, 10] = (-l9 * p.Ir / p.Ix)[..., None] * domega
-    hux[..., :, 9] = (l10 * p.Ir / p.Iy)[..., None] * domega
-    huu = (-l9 * p.Ir * dth / p.Ix + l10 * p.Ir * dph / p.Iy)[..., None, None] * ddomega
+    # Gyroscopic terms: lam . gyro_rate Omega(u), gyro_rate linear in (dphi, dtheta).
+    hux[..., :, 10] = (lr[..., 0] * gyro[0])[..., None] * domega
+    hux[..., :, 9] = (lr[..., 1] * gyro[1])[..., None] * domega
+    huu = np.sum(lr * gyro_rate, axis=-1)[..., None, None] * ddomega
     return xd, fx, fu, (hxx, hux, huu)

@@ -59,6 +59,7 @@ from common.model import (
 
 TERMINAL_MODES = ("hard", "soft")
 _EYE4 = np.eye(4)
+_GYRO_NEGLIGIBLE = 1e-8  # |Huu| / cu below which a stage's R is taken as cu I
 
 
 @dataclass(frozen=True)
@@ -368,8 +369,14 @@ class _NewtonSolver:
         # Lower level: each stage's Newton system for its own control, condensed into its
         # sensitivity to the coordination variables (all stages at once).
         BT = np.swapaxes(B, 1, 2)
-        local = np.linalg.solve(R, np.concatenate([S, BT, ru[:, :, None]], axis=2))
-        RinvS, RinvBT, Rru = local[:, :, :NX], local[:, :, NX : 2 * NX], local[:, :, 2 * NX]
+        if np.max(np.abs(Huu)) <= _GYRO_NEGLIGIBLE * prob.cu:
+            # R = cu I + (gyroscopic curvature ~1e-10 cu near hover): R^-1 = I / cu to a
+            # relative 1e-8, an inexact Newton step that leaves the fixed point (the residual
+            # is exact) and in practice the iteration count unchanged, at a third of the cost.
+            RinvS, RinvBT, Rru = S / prob.cu, BT / prob.cu, ru / prob.cu
+        else:
+            local = np.linalg.solve(R, np.concatenate([S, BT, ru[:, :, None]], axis=2))
+            RinvS, RinvBT, Rru = local[:, :, :NX], local[:, :, NX : 2 * NX], local[:, :, 2 * NX]
         Ahat = A - B @ RinvS
         Qhat = Q - np.swapaxes(S, 1, 2) @ RinvS
         P = B @ RinvBT
