@@ -256,9 +256,8 @@ def _crashed(emit, who: str, exc: BaseException) -> int:
 
 
 def cmd_gcu(args: argparse.Namespace) -> int:
-    from common.bus import BusError
     from common.cli import CliError
-    from gcu.node import GcuNode, NodeError
+    from gcu.node import GcuNode
 
     scenario = load_scenario(args.scenario)
     if args.rate is not None and not args.rate > 0:
@@ -276,29 +275,17 @@ def cmd_gcu(args: argparse.Namespace) -> int:
         step_timeout_s=args.step_timeout,
         on_status=emit,
     )
-    with stop_on_signals(stop, args.parent_watch):
-        try:
-            node.configure()
-            node.activate()
-            emit("ready", run=node.run_id)
-            summary = node.run(stop)
-        except (BusError, NodeError) as exc:
-            emit("error", message=str(exc))
-            print(f"dcuav gcu: {exc}", file=sys.stderr)
-            return EXIT_FAILED
-        except Exception as exc:  # a bug: say so, and never exit 1 ("summary not ok")
-            return _crashed(emit, "dcuav gcu", exc)
-        finally:
-            node.shutdown()
+    failed, summary = _serve(node, "dcuav gcu", emit, stop, args.parent_watch, run=node.run_id)
+    if failed is not None:
+        return failed
     if summary is None:
         return EXIT_STOPPED
     return EXIT_OK if summary.get("ok") else EXIT_NOT_OK
 
 
 def cmd_uav(args: argparse.Namespace) -> int:
-    from common.bus import BusError
     from common.cli import CliError
-    from uav.node import NodeError, UavNode
+    from uav.node import UavNode
 
     scenario = load_scenario(args.scenario)
     if args.uav_id not in [u.id for u in scenario.uavs]:
@@ -317,18 +304,31 @@ def cmd_uav(args: argparse.Namespace) -> int:
         join_timeout_s=args.join_timeout,
         on_status=emit,
     )
-    with stop_on_signals(stop, args.parent_watch):
+    failed, ended = _serve(
+        node, f"dcuav uav {args.uav_id}", emit, stop, args.parent_watch, uav_id=args.uav_id
+    )
+    if failed is not None:
+        return failed
+    return EXIT_OK if ended else EXIT_STOPPED
+
+
+def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **ready):
+    """A node's whole lifecycle under the signal handlers: (None, what `run` returned), or
+    (an exit code, None) when it failed: EXIT_FAILED for the bus or a peer, the crash code
+    for a bug (never 1, which means "summary not ok")."""
+    from common.bus import BusError, NodeError
+
+    with stop_on_signals(stop, parent_watch):
         try:
             node.configure()
             node.activate()
-            emit("ready", uav_id=args.uav_id)
-            ended = node.run(stop)
+            emit("ready", **ready)
+            return None, node.run(stop)
         except (BusError, NodeError) as exc:
             emit("error", message=str(exc))
-            print(f"dcuav uav {args.uav_id}: {exc}", file=sys.stderr)
-            return EXIT_FAILED
+            print(f"{name}: {exc}", file=sys.stderr)
+            return EXIT_FAILED, None
         except Exception as exc:  # a bug: say so with a code of its own
-            return _crashed(emit, f"dcuav uav {args.uav_id}", exc)
+            return _crashed(emit, name, exc), None
         finally:
             node.shutdown()
-    return EXIT_OK if ended else EXIT_STOPPED
