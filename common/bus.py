@@ -449,6 +449,13 @@ class Node:
         if self.state != state:
             raise NodeError(f"{self.name} is {self.state}, expected {state}")
 
+    def _open(self, config: BusConfig) -> Inbox:
+        """Open the session and the node's inbox, both closed by `shutdown`."""
+        self._session = self._stack.enter_context(open_session(config))
+        self._inbox = Inbox()
+        self._stack.callback(self._inbox.close)
+        return self._inbox
+
     def _publisher(self, key: str) -> CountedPublisher:
         pub = CountedPublisher(self._session, key)
         self._stack.callback(pub.undeclare)

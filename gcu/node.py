@@ -128,9 +128,7 @@ class GcuNode(bus.Node):
     def activate(self) -> None:
         self._require("configured")
         try:
-            self._session = self._stack.enter_context(bus.open_session(self.bus_config))
-            inbox = self._inbox = bus.Inbox()
-            self._stack.callback(inbox.close)
+            inbox = self._open(self.bus_config)
             k = self.keys
             inbox.subscribe(self._session, k.uav_states, UavState)
             inbox.subscribe(self._session, k.uav_plans, wire.Answer)

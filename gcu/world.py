@@ -198,16 +198,23 @@ def _segment_index(pk: _Packed, t: np.ndarray):
     return j.reshape((len(pk.times),) + t.shape)
 
 
-def _positions(pk: _Packed, t: np.ndarray) -> np.ndarray:
-    """Positions (M, ..., 3) of every motion at times t (...)."""
+def _segments(pk: _Packed, t: np.ndarray):
+    """For times t (...): (j, rows, last, jc, jn), each (M, ...): the waypoint index at or
+    before t (-1 before the first), the motion index, the last waypoint, and the segment's
+    two ends clipped to the waypoints."""
     m = len(pk.times)
-    if m == 0:
-        return np.zeros((0,) + t.shape + (3,))
     j = _segment_index(pk, t)
     rows = np.arange(m).reshape((m,) + (1,) * t.ndim)
     last = (pk.count - 1).reshape((m,) + (1,) * t.ndim)
     jc = np.clip(j, 0, last)
-    jn = np.minimum(jc + 1, last)
+    return j, rows, last, jc, np.minimum(jc + 1, last)
+
+
+def _positions(pk: _Packed, t: np.ndarray) -> np.ndarray:
+    """Positions (M, ..., 3) of every motion at times t (...)."""
+    if len(pk.times) == 0:
+        return np.zeros((0,) + t.shape + (3,))
+    j, rows, last, jc, jn = _segments(pk, t)
     t0 = pk.times[rows, jc]
     t1 = pk.times[rows, jn]
     p0 = pk.pos[rows, jc]
@@ -224,14 +231,9 @@ def _positions(pk: _Packed, t: np.ndarray) -> np.ndarray:
 
 def _velocities(pk: _Packed, t: np.ndarray) -> np.ndarray:
     """Right-derivative velocities (M, ..., 3) at times t (...)."""
-    m = len(pk.times)
-    if m == 0:
+    if len(pk.times) == 0:
         return np.zeros((0,) + t.shape + (3,))
-    j = _segment_index(pk, t)
-    rows = np.arange(m).reshape((m,) + (1,) * t.ndim)
-    last = (pk.count - 1).reshape((m,) + (1,) * t.ndim)
-    jc = np.clip(j, 0, last)
-    jn = np.minimum(jc + 1, last)
+    j, rows, last, jc, jn = _segments(pk, t)
     dt = pk.times[rows, jn] - pk.times[rows, jc]
     with np.errstate(invalid="ignore", divide="ignore"):
         inside = (pk.pos[rows, jn] - pk.pos[rows, jc]) / np.where(jn > jc, dt, 1.0)[..., None]

@@ -95,9 +95,7 @@ class UavNode(bus.Node):
     def activate(self) -> None:
         self._require("configured")
         try:
-            self._session = self._stack.enter_context(bus.open_session(self.bus_config))
-            inbox = self._inbox = bus.Inbox()
-            self._stack.callback(inbox.close)
+            inbox = self._open(self.bus_config)
             k = self.keys
             self._pub_state = self._publisher(k.uav_state(self.uav_id))
             self._pub_answer = self._publisher(k.uav_plan(self.uav_id))
