@@ -11,7 +11,8 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    PIP_ROOT_USER_ACTION=ignore
+    PIP_ROOT_USER_ACTION=ignore \
+    NUMBA_CACHE_DIR=/var/cache/dcuav/numba
 
 # The services run as this user; compose may run them under the host's uid to own ./runs.
 RUN groupadd --gid 1000 dcuav \
@@ -25,9 +26,14 @@ COPY common/ common/
 COPY gcu/ gcu/
 COPY uav/ uav/
 COPY scenarios/ scenarios/
+# The model and planner kernels (numba) are compiled here, once, into NUMBA_CACHE_DIR
+# (site-packages is not writable at run time, and without a writable cache every process
+# would compile them again, ~10 s each); the cache stays writable for any uid compose uses.
 RUN pip install . \
     && cd / \
-    && rm -rf /src
+    && rm -rf /src \
+    && python -m uav.planner_kernel \
+    && chmod -R a+rwX /var/cache/dcuav
 
 USER dcuav
 WORKDIR /home/dcuav

@@ -1,7 +1,9 @@
 """The quadrotor model of the paper (SPEC section 1), written once for every user.
 
 The planner (`uav.planner`), the simulator and the GCU all import this module. Everything is
-vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`.
+vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`. The equations below are
+evaluated by compiled code, one stage at a time (`common.model_kernel`, numba, loaded on first
+use so that processes which only need the layout or the parameters never import numba).
 
 State layout (earth frame, SI units, angles in rad)::
 
@@ -135,8 +137,7 @@ def _rotor_matrix(p: Params) -> np.ndarray:
 
 
 ROTOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # rotors 1, 3 counter-clockwise (positive)
-# Omega = w2 + w3 - w1 - w4 with signed speeds = sum_i OMEGA_SIGNS_i * |w_i|
-_OMEGA_SIGNS = np.array([-1.0, -1.0, 1.0, 1.0])
+# Omega = w2 + w3 - w1 - w4 over these signed speeds (`common.model_kernel.OMEGA_SIGNS`).
 
 
 class InfeasibleCommand(ValueError):
@@ -176,42 +177,6 @@ def controls_from_rotor_speeds(w: np.ndarray, p: Params) -> np.ndarray:
     u3 = p.l * p.k * (s[..., 2] - s[..., 0])
     u4 = p.d * (s[..., 3] + s[..., 1] - s[..., 2] - s[..., 0])
     return np.stack([u1, u2, u3, u4], axis=-1)
-
-
-def _omega_terms(u: np.ndarray, p: Params, order: int):
-    """Omega(u) and, up to `order`, its gradient (..., 4) and Hessian (..., 4, 4).
-
-    Omega = sum_i s_i sqrt(a_i), a = G u. Where a_i < 0 the command is infeasible and Omega
-    is NaN (the planner treats a NaN as a rejected step; nothing is clipped).
-    """
-    G = _rotor_matrix(p)
-    a = u @ G.T
-    if np.any(a <= 0):  # rare: infeasible (NaN) or zero-speed (infinite slope) rotors
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return _omega_from(np.where(a < 0, np.nan, a), G, p, order)
-    return _omega_from(a, G, p, order)
-
-
-def _omega_from(a, G, p: Params, order: int):
-    r = np.sqrt(a)
-    omega = r @ _OMEGA_SIGNS
-    if order == 0:
-        return omega, None, None
-    grad = (_OMEGA_SIGNS / (2.0 * r)) @ G  # d sqrt(a_i)/d a_i = 1 / (2 sqrt(a_i))
-    if order == 1:
-        return omega, grad, None
-    c2 = -_OMEGA_SIGNS / (4.0 * r**3)
-    hess = (c2 @ _rotor_outer(p)).reshape(c2.shape[:-1] + (4, 4))
-    return omega, grad, hess
-
-
-@functools.lru_cache(maxsize=32)
-def _rotor_outer(p: Params) -> np.ndarray:
-    """(4, 16): row i is G_i G_i^T flattened."""
-    G = _rotor_matrix(p)
-    out = (G[:, :, None] * G[:, None, :]).reshape(4, 16)
-    out.setflags(write=False)
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -254,183 +219,57 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
 def euler_terms(x, u, lam, dt: float, p: Params, order: int = 2):
     """The Euler step F(x, u) (..., 12) and its derivatives (see `discrete_derivatives`),
     from one evaluation of the trigonometric terms: what a Newton iteration needs."""
-    xd, fx, fu, hess = _terms(x, u, p, lam, order)
-    xd *= dt
-    xd += x
-    fx *= dt
-    fx += _EYE12
-    fu *= dt
-    if hess is not None:
-        hess = tuple(h * dt for h in hess)
-    return xd, fx, fu, hess
-
-
-_EYE12 = np.eye(NX)
-_FX_BASE = np.zeros((NX, NX))
-_FX_BASE[POS, VEL] = np.eye(3)
-_FX_BASE[ANG, RATE] = np.eye(3)
-# (i, j) angle pairs of the second derivatives, and where each goes in the 12 x 12 Hessian.
-_HXX_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-_HXX_FLAT = np.array([NX * (6 + i) + 6 + j for i, j in _HXX_PAIRS]
-                     + [NX * (6 + j) + 6 + i for i, j in _HXX_PAIRS[3:]])  # fmt: skip
-_HXX_SRC = np.array([0, 1, 2, 3, 4, 5, 3, 4, 5])
-
-
-def _thrust_direction_terms(s: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """The unit thrust direction t = R(phi, theta, psi) e3 and its angle derivatives.
-
-    s, c: (..., 3) sines and cosines of (phi, theta, psi). Returns (..., 30): t (3), then
-    dt_r/d(phi, theta, psi) for r = x, y, z (9, row-major), then the second derivatives of
-    each t_r in the order of _HXX_PAIRS (18, r-major). These are the formulas; `_terms`
-    evaluates them through `_THRUST_BASIS` (below), an exact re-expression.
-    """
-    sph, sth, sps = s[..., 0], s[..., 1], s[..., 2]
-    cph, cth, cps = c[..., 0], c[..., 1], c[..., 2]
-    a = sth * cph * cps + sph * sps
-    b = sth * cph * sps - sph * cps
-    cc = cth * cph
-    zero = np.zeros_like(a)
-    return np.stack(
-        [
-            a, b, cc,
-            -sth * sph * cps + cph * sps, cth * cph * cps, -sth * cph * sps + sph * cps,
-            -sth * sph * sps - cph * cps, cth * cph * sps, sth * cph * cps + sph * sps,
-            -cth * sph, -sth * cph, zero,
-            # d2a: pp, tt, ss, pt, ps, ts
-            -a, -sth * cph * cps, -a, -cth * sph * cps, sth * sph * sps + cph * cps,
-            -cth * cph * sps,
-            # d2b
-            -b, -sth * cph * sps, -b, -cth * sph * sps, -sth * sph * cps + cph * sps,
-            cth * cph * cps,
-            # d2c
-            -cc, -cc, zero, sth * sph, zero, zero,
-        ],
-        axis=-1,
-    )  # fmt: skip
-
-
-def _trig_monomials(s: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """(..., 27): every product f(phi) g(theta) h(psi) with f, g, h in {1, sin, cos}."""
-    t = np.stack([np.ones_like(s), s, c], axis=-1)  # (..., 3 angles, 3)
-    m = t[..., 0, :, None, None] * t[..., 1, None, :, None] * t[..., 2, None, None, :]
-    return m.reshape(m.shape[:-3] + (27,))
-
-
-def _thrust_terms_at(angles: np.ndarray) -> np.ndarray:
-    return _thrust_direction_terms(np.sin(angles), np.cos(angles))
-
-
-def _fit_thrust_basis() -> np.ndarray:
-    """Coefficients C (27, 30) with _thrust_direction_terms = _trig_monomials @ C.
-
-    Every term is a signed sum of trigonometric monomials, so the least-squares fit on a few
-    random angles is exact (checked to 1e-12 on fresh angles): one matrix product then
-    evaluates all 30 terms for all stages at once.
-    """
-    rng = np.random.default_rng(12345)
-    fit, check = rng.uniform(-np.pi, np.pi, (2, 200, 3))
-    basis, target = _trig_monomials(np.sin(fit), np.cos(fit)), _thrust_terms_at(fit)
-    C = np.linalg.lstsq(basis, target, rcond=None)[0]
-    C[np.abs(C) < 1e-12] = 0.0
-    C = np.round(C)  # the coefficients are integers (0, +-1): make them exactly so
-    err = np.abs(_trig_monomials(np.sin(check), np.cos(check)) @ C - _thrust_terms_at(check)).max()
-    if err > 1e-12:
-        raise AssertionError(f"thrust-direction basis is not exact (error {err:.1e})")
-    C.setflags(write=False)
-    return C
-
-
-_THRUST_BASIS = _fit_thrust_basis()
+    return _terms(x, u, p, lam, order, dt)
 
 
 @functools.lru_cache(maxsize=32)
-def _rotation_constants(p: Params):
-    """Constants of the rotational rows, per parameter set (read-only arrays).
+def model_constants(p: Params) -> np.ndarray:
+    """The float64 constants vector the compiled equations read (`common.model_kernel`):
+    m, g, the inertia ratios c1..c3, 1/Ix, 1/Iy, 1/Iz, the gyroscopic factors -Ir/Ix and
+    Ir/Iy (of dtheta Omega and dphi Omega), then the rotor matrix G (row-major). Read-only."""
+    from common import model_kernel as mk
 
-    c: (Iy-Iz)/Ix, (Iz-Ix)/Iy, (Ix-Iy)/Iz; inv_inertia: 1/Ix, 1/Iy, 1/Iz; gyro: the factors
-    of Omega, (-Ir/Ix, Ir/Iy, 0), which multiply (dtheta, dphi, -); K (4, 9): the rotational
-    Jacobian block d(rate_dot)/d(rates), row-major, is [dphi, dtheta, dpsi, Omega] @ K.
-    """
-    c = np.array([(p.Iy - p.Iz) / p.Ix, (p.Iz - p.Ix) / p.Iy, (p.Ix - p.Iy) / p.Iz])
-    inv_inertia = np.array([1 / p.Ix, 1 / p.Iy, 1 / p.Iz])
-    gyro = np.array([-p.Ir / p.Ix, p.Ir / p.Iy, 0.0])
-    K = np.zeros((4, 3, 3))
-    K[2, 0, 1], K[3, 0, 1] = c[0], gyro[0]  # d(phi_ddot)/d(dtheta) = c1 dpsi - Ir/Ix Omega
-    K[1, 0, 2] = c[0]  # d(phi_ddot)/d(dpsi) = c1 dtheta
-    K[2, 1, 0], K[3, 1, 0] = c[1], gyro[1]  # d(theta_ddot)/d(dphi) = c2 dpsi + Ir/Iy Omega
-    K[0, 1, 2] = c[1]  # d(theta_ddot)/d(dpsi) = c2 dphi
-    K[1, 2, 0] = c[2]  # d(psi_ddot)/d(dphi) = c3 dtheta
-    K[0, 2, 1] = c[2]  # d(psi_ddot)/d(dtheta) = c3 dphi
-    out = (c, inv_inertia, gyro, K.reshape(4, 9))
-    for arr in out:
-        arr.setflags(write=False)
-    return out
+    c = np.empty(mk.N_CONSTS)
+    c[mk.C_M], c[mk.C_G] = p.m, p.g
+    c[mk.C_C1] = (p.Iy - p.Iz) / p.Ix
+    c[mk.C_C2] = (p.Iz - p.Ix) / p.Iy
+    c[mk.C_C3] = (p.Ix - p.Iy) / p.Iz
+    c[mk.C_IIX], c[mk.C_IIY], c[mk.C_IIZ] = 1 / p.Ix, 1 / p.Iy, 1 / p.Iz
+    c[mk.C_GYRO_X], c[mk.C_GYRO_Y] = -p.Ir / p.Ix, p.Ir / p.Iy
+    c[mk.C_ROTOR :] = _rotor_matrix(p).ravel()
+    c.setflags(write=False)
+    return c
 
 
-_PAIR_A, _PAIR_B = [1, 0, 0], [2, 2, 1]  # rate products (dtheta dpsi, dphi dpsi, dphi dtheta)
-_GYRO_RATE = [1, 0, 0]  # the rate Omega multiplies in each row (dtheta, dphi, -)
-_HXX_RATE_FLAT = np.array([NX * 10 + 11, NX * 9 + 11, NX * 9 + 10,
-                           NX * 11 + 10, NX * 11 + 9, NX * 10 + 9])  # fmt: skip
+def _terms(x, u, p: Params, lam, order: int, dt: float | None = None):
+    """(x_dot, df/dx, df/du, Hessian blocks of lam . f) up to `order` (None beyond it), of
+    the continuous dynamics, or of the Euler step F = x + dt f when `dt` is given. Inputs
+    broadcast over leading axes; the compiled kernel sees them flattened to (n, 12)."""
+    from common.model_kernel import batch_terms  # numba: loaded on first use only
 
-
-def _terms(x, u, p: Params, lam, order: int):
-    """(x_dot, df/dx, df/du, Hessian blocks of lam . f) up to `order` (None beyond it)."""
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
-    batch = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
-    ang = x[..., ANG]
-    u1m = u[..., 0] / p.m
-    omega, domega, ddomega = _omega_terms(u, p, order)
-    # Thrust direction t (3), its angle Jacobian (3 x 3) and second derivatives (3 x 6).
-    basis = _THRUST_BASIS if order >= 2 else _THRUST_BASIS[:, : 3 if order == 0 else 12]
-    terms = _trig_monomials(np.sin(ang), np.cos(ang)) @ basis
+    shapes = [x.shape[:-1], u.shape[:-1]]
+    if order >= 2:
+        lam = np.asarray(lam, dtype=float)
+        shapes.append(lam.shape[:-1])
+    batch = np.broadcast_shapes(*shapes)
+    n = int(np.prod(batch, dtype=int))
 
-    xd = np.empty(batch + (NX,))
-    xd[..., POS] = x[..., VEL]
-    xd[..., VEL] = u1m[..., None] * terms[..., 0:3]
-    xd[..., 5] -= p.g
-    xd[..., ANG] = x[..., RATE]
-    # Rotational rows: c_i (rate products) + gyro_i (rate) Omega + torque_i / I_i.
-    c_rot, inv_inertia, gyro, K_rot = _rotation_constants(p)
-    rates = x[..., RATE]
-    gyro_rate = rates[..., _GYRO_RATE] * gyro  # (-Ir/Ix dtheta, Ir/Iy dphi, 0)
-    xd[..., RATE] = (
-        c_rot * rates[..., _PAIR_A] * rates[..., _PAIR_B]
-        + gyro_rate * omega[..., None]
-        + u[..., 1:] * inv_inertia
-    )
+    def flat(a, width):
+        return np.ascontiguousarray(np.broadcast_to(a, batch + (width,)).reshape(n, width))
+
+    xf, uf = flat(x, NX), flat(u, NU)
+    lf = flat(lam, NX) if order >= 2 else xf
+    euler = dt is not None
+    out = batch_terms(xf, uf, lf, float(dt) if euler else 1.0, euler, order, model_constants(p))
+    xd, fx, fu, hxx, hux, huu = out
+    xd = xd.reshape(batch + (NX,))
     if order < 1:
         return xd, None, None, None
-    dirs = terms[..., 3:12].reshape(batch + (3, 3))
-    fx = np.broadcast_to(_FX_BASE, batch + (NX, NX)).copy()
-    fu = np.zeros(batch + (NX, NU))
-    fx[..., VEL, ANG] = u1m[..., None, None] * dirs
-    fu[..., VEL, 0] = terms[..., 0:3] / p.m
-    # Rotational rows.
-    v = np.concatenate([rates, omega[..., None]], axis=-1)
-    fx[..., RATE, RATE] = (v @ K_rot).reshape(batch + (3, 3))
-    fu[..., RATE, :] = gyro_rate[..., :, None] * domega[..., None, :]
-    fu[..., RATE, 1:] += np.diag(inv_inertia)
+    fx, fu = fx.reshape(batch + (NX, NX)), fu.reshape(batch + (NX, NU))
     if order < 2:
         return xd, fx, fu, None
-
-    lam = np.asarray(lam, dtype=float)
-    lv = lam[..., VEL] / p.m
-    lr = lam[..., RATE]
-    # lam_v . u1 t(angles) / m: angle-angle block, and the u1-angle cross terms.
-    second = terms[..., 12:30].reshape(batch + (3, 6))
-    w = (lv[..., None, :] @ second)[..., 0, :] * u[..., 0, None]
-    hxx = np.zeros(batch + (NX * NX,))
-    hxx[..., _HXX_FLAT] = w[..., _HXX_SRC]
-    hxx = hxx.reshape(batch + (NX, NX))
-    # Bilinear rate terms of the rotational rows: lam_i c_i at (dtheta, dpsi), (dphi, dpsi),
-    # (dphi, dtheta) and their mirrors.
-    w_rate = lr * c_rot
-    hxx.reshape(batch + (NX * NX,))[..., _HXX_RATE_FLAT] = w_rate[..., [0, 1, 2, 0, 1, 2]]
-    hux = np.zeros(batch + (NU, NX))
-    hux[..., 0, ANG] = (lv[..., None, :] @ dirs)[..., 0, :]
-    # Gyroscopic terms: lam . gyro_rate Omega(u), gyro_rate linear in (dphi, dtheta).
-    hux[..., :, 10] = (lr[..., 0] * gyro[0])[..., None] * domega
-    hux[..., :, 9] = (lr[..., 1] * gyro[1])[..., None] * domega
-    huu = np.sum(lr * gyro_rate, axis=-1)[..., None, None] * ddomega
-    return xd, fx, fu, (hxx, hux, huu)
+    hess = (hxx.reshape(batch + (NX, NX)), hux.reshape(batch + (NU, NX)),
+            huu.reshape(batch + (NU, NU)))  # fmt: skip
+    return xd, fx, fu, hess

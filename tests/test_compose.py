@@ -673,7 +673,9 @@ def run_stack(env: dict[str, str], tmp_path: Path) -> StackRun:
     logs_dir = tmp_path / "logs"
     logs_dir.mkdir()
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("DCUAV_")}
-    base_env.update(df.env())
+    # NUMBA_CACHE_DIR names a directory of the image; here the kernels' in-tree cache (made
+    # ready by conftest.py) serves instead.
+    base_env.update({k: v for k, v in df.env().items() if k != "NUMBA_CACHE_DIR"})
     procs: dict[str, subprocess.Popen] = {}
     logs: dict[str, Path] = {}
     exits: queue.Queue = queue.Queue()

@@ -207,10 +207,10 @@ def test_the_newton_coordination_step_solves_the_linearised_kkt_system(terminal_
     if not prob.soft:
         X[-1] = prob.goal
     Lam = rng.normal(size=(prob.steps, 12))
-    dX, dU, dLam = solver.step(X, U, Lam, solver.residual(X, U, Lam, 2))
+    dX, dU, dLam = solver.step(solver.residual(X, U, Lam))
 
     def r(t):
-        D, ru, rx, rN, *_ = solver.residual(X + t * dX, U + t * dU, Lam + t * dLam, 1)
+        D, ru, rx, rN, *_ = solver.residual(X + t * dX, U + t * dU, Lam + t * dLam)
         return np.concatenate([D.ravel(), ru.ravel(), rx.ravel(), [] if rN is None else rN])
 
     h = 1e-6

@@ -9,6 +9,9 @@ random set of start/goal pairs (`uav.reference.random_pair`, a 50 m box) with
 - the reference: CasADi SX + IPOPT (`uav.reference`), the solver built once per N (its build
   time is reported apart and not counted), cold start from the straight-line guess.
 
+The DC planner's compiled kernels are likewise made ready (loaded from numba's cache, or
+compiled) before anything is timed, and that time is reported apart.
+
 Matched tolerances: IPOPT's ``tol`` (its scaled NLP error; also its constraint, dual and
 complementarity tolerances) is set to the Newton coordinator's own ``tol`` (max-abs KKT
 residual), whatever that is; both are printed. Methods are interleaved problem by
@@ -180,7 +183,10 @@ def run(
 
     from common.model import get_params
     from uav.planner import GradientCoordinator, NewtonCoordinator
+    from uav.planner_kernel import compile_kernels
     from uav.reference import box_side_m, reference_solver
+
+    kernels_s = compile_kernels()  # the DC side of "solver built once": not timed below
 
     coordinators = {
         "newton": NewtonCoordinator(),
@@ -227,6 +233,7 @@ def run(
             "processor": platform.processor(),
         },
         "ipopt_build_s": {str(k): v for k, v in builds.items()},
+        "dc_kernels_s": kernels_s,
         "summary": summary,
         "records": records,
     }
@@ -301,7 +308,8 @@ def format_report(report: dict) -> str:
         "the set; ratio = median / IPOPT's median on the same problems. Tolerances: newton KKT "
         "max-abs "
         f"{s['newton_tol']:g}, IPOPT tol {s['ipopt_tol']:g}. IPOPT solver build (not timed "
-        "above): " + builds + "."
+        "above): " + builds + f"; DC kernels ready (numba, not timed above): "
+        f"{1e3 * report['dc_kernels_s']:.0f} ms (~10 s when they must first be compiled)."
     )
     for row in report["summary"]:
         if row["method"] == "newton" and row["steps"] in TARGET_STEPS:

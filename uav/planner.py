@@ -11,16 +11,18 @@ sub-problems are independent: stage k owns its control u_k (and, in the paper's 
 form, its own copies p_k, mu_k). The two coordinators differ in how the levels are solved:
 
 * ``NewtonCoordinator`` (the default). Lower level: every stage takes a Newton step on its
-  own stationarity condition dL/du_k = 0 for the current coordination values, all stages at
-  once (batched 4 x 4 solves), and condenses its local Newton system into its sensitivity to
-  the coordination variables. Upper level: one Newton step on the coordination conditions
-  (state coupling p_{k+1} = f(p_k, u_k), costate coupling beta_k = -A_k^T mu_k and the
-  terminal condition), whose Jacobian is block-tridiagonal in (z, beta) and is solved by
-  LAPACK's banded LU (`scipy.linalg.lapack.dgbsv`), then each stage back-substitutes its own
-  control update. A backtracking line search on the squared KKT residual makes it converge
-  from the straight-line guess; near the solution full steps give quadratic convergence. The
-  fixed point is the KKT point of the whole problem, so it is the optimum an independent
-  solver finds (tests compare with CasADi + IPOPT).
+  own stationarity condition dL/du_k = 0 for the current coordination values (a 4 x 4 solve
+  per stage) and condenses its local Newton system into its sensitivity to the coordination
+  variables; the stages are independent and run in one compiled loop (`uav.planner_kernel`,
+  numba: at N = 10 numpy's per-call overhead was most of the time). Upper level: one Newton
+  step on the coordination conditions (state coupling p_{k+1} = f(p_k, u_k), costate
+  coupling beta_k = -A_k^T mu_k and the terminal condition), whose Jacobian is
+  block-tridiagonal in (z, beta) and is solved by LAPACK's banded LU
+  (`scipy.linalg.lapack.dgbsv`); then each stage back-substitutes its own control update.
+  A backtracking line search on the squared KKT residual makes it converge from the
+  straight-line guess; near the solution full steps give quadratic convergence. The fixed
+  point is the KKT point of the whole problem, so it is the optimum an independent solver
+  finds (tests compare with CasADi + IPOPT).
 * ``GradientCoordinator``: the paper's gradient flows (eqs. 36-43) with the adaptive
   coefficient lambda bounded by the Lyapunov condition 0 < lambda < |B/A|. B needs the unknown
   solution; it is estimated from the change of the coordination-gradient energy observed over
@@ -35,7 +37,6 @@ objectives lies where they are equal on the Pareto front).
 
 from __future__ import annotations
 
-import functools
 import time
 from dataclasses import dataclass, field
 
@@ -44,22 +45,19 @@ from scipy.linalg import lapack
 
 from common.model import (
     ANG,
-    DPSI,
     NX,
-    PSI,
     VZ,
     Params,
     discrete_derivatives,
     euler_step,
-    euler_terms,
     get_params,
+    model_constants,
     rotor_speeds,
     rotor_speeds_squared,
 )
+from uav.planner_kernel import back_substitute, condense, kkt_residual
 
 TERMINAL_MODES = ("hard", "soft")
-_EYE4 = np.eye(4)
-_GYRO_NEGLIGIBLE = 1e-8  # |Huu| / cu below which a stage's R is taken as cu I
 
 
 @dataclass(frozen=True)
@@ -274,161 +272,54 @@ def _coupling_reach() -> int:
 
 
 _KL = _KU = NX + max(0, _coupling_reach())  # band half-widths of the upper-level matrix
-_AB_ROWS = 2 * _KL + _KU + 1  # rows of LAPACK's band storage for dgbsv
-
-
-def _band_index(block_rows, block_cols, diagonal_only: bool = False):
-    """Flat indices, in Fortran-ordered band storage, of the entries of blocks (i, j).
-
-    The entry (r, c) of block (i, j) is A[12 i + r, 12 j + c], stored at
-    ab[KL + KU + row - col, col]. Returns (flat indices (K, m), mask (12, 12) of the block
-    entries inside the band, None when all are), the same for every one of the K blocks (all
-    blocks of one kind sit at the same block offset j - i); `diagonal_only`: (K, 12), None.
-    """
-    i = np.asarray(block_rows)[:, None, None]
-    j = np.asarray(block_cols)[:, None, None]
-    r = np.arange(NX)[None, :, None]
-    c = r if diagonal_only else r.transpose(0, 2, 1)
-    row, col = NX * i + r, NX * j + c
-    flat = col * _AB_ROWS + (_KL + _KU + row - col)
-    if diagonal_only:
-        return flat[:, :, 0], None
-    inside = np.abs(row - col)[0] <= _KL
-    return (flat, None) if inside.all() else (flat[:, inside], inside)
-
-
-@functools.lru_cache(maxsize=64)
-def _band_layout(steps: int, soft: bool) -> dict[str, np.ndarray]:
-    """Where each stage block goes in the band matrix of the upper-level system.
-
-    Unknown blocks: dlam_j at 2j-2 (j = 1..N), dx_j at 2j-1 (j = 1..N-1, and N when the
-    terminal is soft). Equation blocks: defect_k at 2k, costate_k at 2k-1. The matrix:
-    defect_k = [Ahat_k (x_k) | -P_k (lam_{k+1}) | -I (x_{k+1})] and
-    costate_k = [-I (lam_k) | Qhat_k (x_k) | Ahat_k^T (lam_{k+1})].
-    """
-    k0, k1 = np.arange(steps), np.arange(1, steps)
-    eye_rows = [2 * k1 - 1, 2 * k1 - 2]  # costate_k at lam_k; defect_{k-1} at x_k
-    eye_cols = [2 * k1 - 2, 2 * k1 - 1]
-    if soft:
-        eye_rows += [[2 * steps - 1], [2 * steps - 2]]
-        eye_cols += [[2 * steps - 2], [2 * steps - 1]]
-    layout = {
-        "P": _band_index(2 * k0, 2 * k0),
-        "Ahat": _band_index(2 * k1, 2 * k1 - 1),
-        "Qhat": _band_index(2 * k1 - 1, 2 * k1 - 1),
-        "AhatT": _band_index(2 * k1 - 1, 2 * k1),
-        "minus_eye": _band_index(np.concatenate(eye_rows), np.concatenate(eye_cols), True),
-        "terminal": _band_index([2 * steps - 1], [2 * steps - 1], True) if soft else None,
-    }
-    for value in layout.values():
-        for arr in value or ():
-            if arr is not None:
-                arr.setflags(write=False)
-    return layout
 
 
 class _NewtonSolver:
-    """Newton coordination; the block-tridiagonal upper-level system in banded storage."""
+    """Newton coordination: the compiled stage kernels (`uav.planner_kernel`) and LAPACK's
+    banded LU for the block-tridiagonal upper-level system."""
 
     def __init__(self, prob: _Problem):
         self.prob = prob
-        # Unknown blocks (12 each): dlam_j at 2j-2 (j = 1..N), dx_j at 2j-1 (j = 1..N-1, and N
-        # when the terminal is soft). Equation blocks: defect_k at 2k, costate_k at 2k-1.
-        self.nb = 2 * prob.steps if prob.soft else 2 * prob.steps - 1
-        self.n = NX * self.nb
-        self.layout = _band_layout(prob.steps, prob.soft)
-        self.ab_flat = np.zeros(_AB_ROWS * self.n)  # reused every step
-        self.ab = self.ab_flat.reshape(self.n, _AB_ROWS).T  # its Fortran-ordered band view
+        self.consts = model_constants(prob.p)
+        self.cT = float(prob.cT) if prob.soft else 0.0
 
-    # -- the KKT residual of the whole problem ----------------------------------------------
-    def residual(self, X, U, Lam, order: int):
-        """Residual blocks and, on request, derivatives. Lam (N, 12): lam_{k+1} = mu_k."""
+    def residual(self, X, U, Lam):
+        """The KKT residual of the whole problem and its derivatives at (X, U, Lam):
+        (D, ru, rx, rN, Fx, Fu, Hxx, Hux, Huu, phi, rmax), see `kkt_residual`; rN is None for
+        the hard terminal. Lam (N, 12): lam_{k+1} = mu_k."""
         prob = self.prob
-        F, Fx, Fu, H = euler_terms(X[:-1], U, Lam, prob.dt, prob.p, order)
-        D = F - X[1:]
-        ru = prob.cu * U + (Lam[:, None, :] @ Fu)[:, 0, :]
-        rx = (Lam[1:, None, :] @ Fx[1:])[:, 0, :] - Lam[:-1]
-        rN = prob.cT * (X[-1] - prob.goal) - Lam[-1] if prob.soft else None
-        return D, ru, rx, rN, Fx, Fu, H
+        out = kkt_residual(X, U, Lam, prob.goal, prob.dt, self.consts, prob.cu, self.cT, prob.soft)
+        return out if prob.soft else out[:3] + (None,) + out[4:]
 
-    @staticmethod
-    def merit(D, ru, rx, rN) -> tuple[float, float]:
-        """(squared 2-norm, max-abs) of the KKT residual; inf when anything is not finite."""
-        parts = [D.ravel(), ru.ravel(), rx.ravel()] + ([rN] if rN is not None else [])
-        r = np.concatenate(parts)
-        if not np.all(np.isfinite(r)):
-            return np.inf, np.inf
-        return float(r @ r), float(np.max(np.abs(r), initial=0.0))
-
-    # -- one Newton step: lower level (stages, batched), then upper level (banded) -----------
-    def step(self, X, U, Lam, res):
+    def step(self, res, yaw_shift: float = 0.0):
+        """One Newton step (dX, dU, dLam) from the residual `res` at the current point, None if
+        the coordination system is singular. Lower level: every stage condenses its own Newton
+        system into its sensitivities; upper level: the banded system in (dlam, dx); then
+        every stage back-substitutes its control update."""
         prob = self.prob
-        N = prob.steps
-        D, ru, rx, rN, A, B, (Q, S, Huu) = res
-        R = Huu + prob.cu * _EYE4
-        # Lower level: each stage's Newton system for its own control, condensed into its
-        # sensitivity to the coordination variables (all stages at once).
-        BT = np.swapaxes(B, 1, 2)
-        if np.max(np.abs(Huu)) <= _GYRO_NEGLIGIBLE * prob.cu:
-            # R = cu I + (gyroscopic curvature ~1e-10 cu near hover): R^-1 = I / cu to a
-            # relative 1e-8, an inexact Newton step that leaves the fixed point (the residual
-            # is exact) and in practice the iteration count unchanged, at a third of the cost.
-            RinvS, RinvBT, Rru = S / prob.cu, BT / prob.cu, ru / prob.cu
-        else:
-            local = np.linalg.solve(R, np.concatenate([S, BT, ru[:, :, None]], axis=2))
-            RinvS, RinvBT, Rru = local[:, :, :NX], local[:, :, NX : 2 * NX], local[:, :, 2 * NX]
-        Ahat = A - B @ RinvS
-        Qhat = Q - np.swapaxes(S, 1, 2) @ RinvS
-        P = B @ RinvBT
-        # Upper level: the block-tridiagonal system in (dlam, dx), in band storage.
-        lay, ab = self.layout, self.ab_flat
-
-        def put(kind: str, blocks) -> None:
-            index, inside = lay[kind]
-            ab[index] = blocks if inside is None else blocks[:, inside]
-
-        ab.fill(0.0)
-        put("P", -P)
-        ab[lay["minus_eye"][0]] = -1.0
-        rhs = np.empty((self.nb, NX))
-        e = 2 * N  # defect rows 0, 2, .., 2N-2; costate rows 1, 3, .., 2N-3 (2N-1: soft)
-        rhs[0:e:2] = -D + (B @ Rru[:, :, None])[:, :, 0]
-        if N > 1:
-            put("Ahat", Ahat[1:])
-            put("AhatT", np.swapaxes(Ahat[1:], 1, 2))
-            put("Qhat", Qhat[1:])
-            rhs[1 : e - 1 : 2] = -rx + (np.swapaxes(S[1:], 1, 2) @ Rru[1:, :, None])[:, :, 0]
-        if prob.soft:
-            ab[lay["terminal"][0]] = prob.cT
-            rhs[e - 1] = -rN
-        _, _, sol, info = lapack.dgbsv(
-            _KL, _KU, self.ab, rhs.reshape(-1), overwrite_ab=True, overwrite_b=True
+        D, ru, rx, rN, A, B, Q, S, Huu = res[:9]
+        if rN is None:
+            rN = np.zeros(NX)
+        ab, rhs, RinvS, RinvBT, Rru, ok = condense(
+            D, ru, rx, rN, A, B, Q, S, Huu, prob.cu, self.cT, prob.soft, yaw_shift, _KL
         )
+        if not ok:
+            return None
+        _, _, sol, info = lapack.dgbsv(_KL, _KU, ab, rhs, overwrite_ab=True, overwrite_b=True)
         if info != 0:
             return None
-        sol = sol.reshape(self.nb, NX)
-        dLam = sol[0::2]
-        dX = np.zeros_like(X)
-        dX[1 : 1 + len(sol[1::2])] = sol[1::2]
-        # Each stage back-substitutes its own control update.
-        dU = -(Rru + (RinvS @ dX[:-1, :, None])[:, :, 0] + (RinvBT @ dLam[:, :, None])[:, :, 0])
-        return dX, dU, dLam
+        return back_substitute(sol, RinvS, RinvBT, Rru)
 
     def solve(self, X, U, Lam, settings: NewtonCoordinator):
-        res = self.residual(X, U, Lam, 2)
-        phi, rmax = self.merit(*res[:4])
+        res = self.residual(X, U, Lam)
+        phi, rmax = res[9], res[10]
         residuals, lambdas, merits = [rmax], [], [phi]
         reason = "converged" if rmax <= settings.tol else "max_iterations"
-        yaw = [PSI, DPSI]
         for _ in range(settings.max_iter if reason != "converged" else 0):
             if not np.isfinite(phi):
                 reason = "nonfinite"
                 break
-            Q, S, Huu = res[6]
-            if settings.yaw_regularisation > 0:
-                Q = Q.copy()
-                Q[:, yaw, yaw] += settings.yaw_regularisation * min(rmax, 1.0)
-            step = self.step(X, U, Lam, (*res[:6], (Q, S, Huu)))
+            step = self.step(res, settings.yaw_regularisation * min(rmax, 1.0))
             if step is None:
                 reason = "singular_coordination"
                 break
@@ -439,8 +330,8 @@ class _NewtonSolver:
             rejected_nonfinite = False
             while alpha >= settings.min_step:
                 Xt, Ut, Lt = X + alpha * dX, U + alpha * dU, Lam + alpha * dLam
-                trial = self.residual(Xt, Ut, Lt, 2)
-                phi_t, rmax_t = self.merit(*trial[:4])
+                trial = self.residual(Xt, Ut, Lt)
+                phi_t, rmax_t = trial[9], trial[10]
                 if phi_t <= (1.0 - 1e-4 * alpha) * reference:
                     break
                 rejected_nonfinite = not np.isfinite(phi_t)
@@ -528,7 +419,7 @@ class _GradientSolver:
             lam = float(np.clip(settings.safety * abs(B_hat / A_coef), 1e-12, settings.lam_max))
             energy = new_energy
         X = np.vstack([P, prob.goal[None, :]])
-        kkt = _NewtonSolver(prob).residual(X, U, Mu, 1)[:3]
+        kkt = _NewtonSolver(prob).residual(X, U, Mu)[:3]
         return X, U, Mu, reason, np.array(residuals), np.array(lambdas), kkt
 
 
