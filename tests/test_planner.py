@@ -218,3 +218,25 @@ def test_the_newton_coordination_step_solves_the_linearised_kkt_system(terminal_
     # Central differences: truncation ~h^2 |r'''|, round-off ~eps |r| / h: both far below
     # 1e-6 of the residual's size here.
     assert np.max(np.abs(jd + r(0.0))) <= 1e-6 * np.max(np.abs(r(0.0)))
+
+
+def test_stage_solve_pivots_and_reports_singular_systems():
+    # The per-stage 4 x 4 solve of the compiled lower level against LAPACK (numpy): random
+    # systems, systems whose leading entry is zero (only partial pivoting solves them), and a
+    # singular one, which must be reported, not divided through. Tolerance: a backward-stable
+    # LU on well-conditioned 4 x 4 systems agrees with LAPACK to ~1e-14 relative.
+    from uav.planner_kernel import _solve4
+
+    rng = np.random.default_rng(11)
+    for i in range(50):
+        R = rng.normal(size=(4, 4)) + 4 * np.eye(4)
+        if i % 2:
+            R[0, 0] = 0.0
+            R[[0, 3]] = R[[3, 0]] if i % 4 == 1 else R[[0, 3]]
+        rhs = rng.normal(size=(4, 25))
+        out = rhs.copy()
+        assert _solve4(R, out)
+        expected = np.linalg.solve(R, rhs)
+        assert np.max(np.abs(out - expected)) <= 1e-12 * max(1.0, np.max(np.abs(expected)))
+    singular = np.ones((4, 4))
+    assert not _solve4(singular, np.ones((4, 3)))
