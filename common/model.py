@@ -213,13 +213,7 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
     the Hessian of ``lam . F`` as the blocks ``(Hxx (..., 12, 12), Hux (..., 4, 12),
     Huu (..., 4, 4))``; lam is (..., 12). This is what the planner's Newton steps need.
     """
-    return euler_terms(x, u, lam, dt, p, order)[1:]
-
-
-def euler_terms(x, u, lam, dt: float, p: Params, order: int = 2):
-    """The Euler step F(x, u) (..., 12) and its derivatives (see `discrete_derivatives`),
-    from one evaluation of the trigonometric terms: what a Newton iteration needs."""
-    return _terms(x, u, p, lam, order, dt)
+    return _terms(x, u, p, lam, order, dt)[1:]
 
 
 @functools.lru_cache(maxsize=32)

@@ -35,6 +35,9 @@ class UavAgent:
         spec = scenario.uav(uav_id)
         if planner is None:
             from uav.planner import plan as planner
+            from uav.planner_kernel import compile_kernels
+
+            compile_kernels()  # now, at start-up, rather than inside the first plan
         self.uav_id = uav_id
         self.goal_m = np.array(spec.goal_m, dtype=float)
         self.steps = scenario.steps

@@ -53,6 +53,7 @@ def parse_vector(text: str, name: str) -> np.ndarray:
 
 def run_plan(args) -> int:
     from uav.planner import COORDINATORS, plan
+    from uav.planner_kernel import compile_kernels
 
     start = parse_vector(args.start, "start")
     goal = parse_vector(args.goal, "goal")
@@ -65,14 +66,16 @@ def run_plan(args) -> int:
     if args.coordinator is not None and args.coordinator not in COORDINATORS:
         known = ", ".join(COORDINATORS)
         raise CliError(f"--coordinator: unknown {args.coordinator!r} (known: {known})")
+    kernels_s = compile_kernels()  # loaded (or compiled) apart, so solve_time_s is the solve's
     result = plan(
         start, goal, steps=args.steps, dt=args.dt, params=args.params,
         coordinator=args.coordinator, terminal=args.terminal,
     )  # fmt: skip
     if args.json:
-        print(json.dumps(result_to_json(result)))
+        print(json.dumps(result_to_json(result) | {"kernels_load_s": kernels_s}))
     else:
         print(format_table(result))
+        print(f"(compiled kernels made ready first in {kernels_s * 1e3:.0f} ms)")
     return 0 if result.converged else 1
 
 
