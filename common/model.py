@@ -250,8 +250,8 @@ def _terms(x, u, p: Params, lam, order: int, dt: float | None = None):
     batch = np.broadcast_shapes(*shapes)
     n = int(np.prod(batch, dtype=int))
 
-    def flat(a, width):
-        return np.ascontiguousarray(np.broadcast_to(a, batch + (width,)).reshape(n, width))
+    def flat(a, width):  # always a fresh writable C array: one compiled signature for all
+        return np.array(np.broadcast_to(a, batch + (width,)).reshape(n, width), order="C")
 
     xf, uf = flat(x, NX), flat(u, NU)
     lf = flat(lam, NX) if order >= 2 else xf

@@ -240,3 +240,67 @@ def test_stage_solve_pivots_and_reports_singular_systems():
         assert np.max(np.abs(out - expected)) <= 1e-12 * max(1.0, np.max(np.abs(expected)))
     singular = np.ones((4, 4))
     assert not _solve4(singular, np.ones((4, 3)))
+
+
+def test_every_kernel_is_compiled_for_one_signature_only():
+    # Inputs of every kind (read-only, non-contiguous, integer, single states, batches, soft and
+    # hard terminals) must reach the compiled kernels as one type each: a second signature
+    # would mean a ~seconds compilation in the middle of some caller's run.
+    from common import model, model_kernel
+    from uav import planner_kernel
+
+    p = PARAM_SETS["paper"]
+    x = np.zeros((3, 12))
+    x.setflags(write=False)
+    u = np.tile([5, 0, 0, 0], (3, 1))  # integers
+    model.dynamics(x, u, p)
+    model.dynamics(x[0], u[0].astype(float), p)
+    model.jacobians(np.zeros((12, 3)).T, u, p)  # non-contiguous
+    model.discrete_derivatives(x, u, x, 0.5, p)
+    model.euler_step(x[:, :], u, 1, p)
+    start = np.array([5.0, 7.0, 2.0])
+    start.setflags(write=False)
+    plan(start, (10, 33, 45), steps=3)
+    plan(list(start) + [0] * 9, np.array([1, 2, 3]), steps=3, terminal="soft")
+    plan(start, (10, 33, 45), steps=3, coordinator=GradientCoordinator(max_iter=5))
+    kernels = [model_kernel.batch_terms, planner_kernel.kkt_residual, planner_kernel.newton_step]
+    for kernel in kernels:
+        assert len(kernel.signatures) == 1, (kernel.__name__, kernel.signatures)
+
+
+@pytest.mark.parametrize("n, kl, ku", [(1, 0, 0), (7, 2, 1), (60, 5, 5), (228, 17, 17)])
+def test_band_solve_matches_a_dense_solve(n, kl, ku):
+    # The compiled banded elimination against numpy's dense LAPACK solve of the same matrix,
+    # with zero diagonals that only row pivoting gets past. Tolerance: both are backward
+    # stable, so each is within ~cond(A) eps of the exact solution; 100 cond(A) eps bounds
+    # their difference with room for the growth factor of partial pivoting.
+    from uav.planner_kernel import band_solve
+
+    rng = np.random.default_rng(n)
+    for trial in range(5):
+        dense = np.zeros((n, n))
+        for i in range(n):
+            lo, hi = max(0, i - kl), min(n, i + ku + 1)
+            dense[i, lo:hi] = rng.normal(size=hi - lo)
+        dense += 3 * np.eye(n) * (trial % 2)  # every other matrix without a dominant diagonal
+        if trial == 4 and n > 1:
+            dense[0, 0] = dense[1, 1] = 0.0
+        ab = np.zeros((2 * kl + ku + 1, n), order="F")
+        for i in range(n):
+            for j in range(max(0, i - kl), min(n, i + ku + 1)):
+                ab[kl + ku + i - j, j] = dense[i, j]
+        b = rng.normal(size=n)
+        x = b.copy()
+        assert band_solve(ab, x, kl, ku)
+        expected = np.linalg.solve(dense, b)
+        scale = np.linalg.cond(dense) * np.finfo(float).eps * 100
+        assert np.max(np.abs(x - expected)) <= scale * max(1.0, np.max(np.abs(expected)))
+
+
+def test_band_solve_reports_a_singular_matrix():
+    from uav.planner_kernel import band_solve
+
+    ab = np.zeros((4, 5), order="F")  # kl = ku = 1: the diagonal is row kl + ku = 2
+    ab[2, :] = 1.0
+    ab[2, 2] = 0.0  # A = diag(1, 1, 0, 1, 1)
+    assert not band_solve(ab, np.ones(5), 1, 1)

@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize_scalar
 
 from gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
 
@@ -64,23 +63,43 @@ def test_box_interval_minimum_matches_dense_sampling(q0, dq, half, zero_axis):
     assert np.isclose(box_distance_reference(q0 + s * dq, half), c, atol=1e-12)
 
 
+def golden_section_min(f, lo: float, hi: float, xtol: float = 1e-10) -> float:
+    """Minimum of a unimodal f on [lo, hi] by golden-section search (an independent
+    minimiser: it only compares values, so it shares nothing with the closed form)."""
+    inv_phi = (np.sqrt(5.0) - 1.0) / 2.0
+    a, b = lo, hi
+    c, d = b - inv_phi * (b - a), a + inv_phi * (b - a)
+    fc, fd = f(c), f(d)
+    for _ in range(200):  # the bracket shrinks by 0.618 a step: 1e-10 takes ~48 steps
+        if b - a <= xtol:
+            break
+        if fc <= fd:
+            b, d, fd = d, c, fc
+            c = b - inv_phi * (b - a)
+            fc = f(c)
+        else:
+            a, c, fc = c, d, fd
+            d = a + inv_phi * (b - a)
+            fd = f(d)
+    return min(fc, fd, f(lo), f(hi))
+
+
 def test_box_minimum_agrees_with_an_independent_minimiser():
-    """Bounded scalar minimisation (scipy) of the convex distance along the segment."""
+    """Golden-section search of the convex distance along the segment."""
     rng = np.random.default_rng(7)
     for _ in range(200):
         q0, dq = rng.normal(size=3) * 4, rng.normal(size=3) * 6
         half = rng.uniform(0.1, 3.0, size=3)
         c, _ = _box_min(q0, dq, half)
-        ref = minimize_scalar(
+        ref = golden_section_min(
             lambda s, q0=q0, dq=dq, half=half: float(box_distance_reference(q0 + s * dq, half)),
-            bounds=(0.0, 1.0),
-            method="bounded",
-            options={"xatol": 1e-10},
+            0.0,
+            1.0,
         )
-        ends = min(box_distance_reference(q0, half), box_distance_reference(q0 + dq, half))
-        # The minimiser converges to 1e-10 in s; the closed form must be at least as low.
-        assert c <= min(ref.fun, ends) + 1e-9
-        assert min(ref.fun, ends) - c <= np.linalg.norm(dq) * 1e-8 + 1e-9
+        # The search brackets the minimiser to 1e-10 in s, and the distance is Lipschitz in s
+        # with constant |dq|: the closed form must be at least as low, and not much lower.
+        assert c <= ref + 1e-9
+        assert ref - c <= np.linalg.norm(dq) * 1e-8 + 1e-9
 
 
 # ---------------------------------------------------------------------------------------------

@@ -17,8 +17,9 @@ form, its own copies p_k, mu_k). The two coordinators differ in how the levels a
   numba: at N = 10 numpy's per-call overhead was most of the time). Upper level: one Newton
   step on the coordination conditions (state coupling p_{k+1} = f(p_k, u_k), costate
   coupling beta_k = -A_k^T mu_k and the terminal condition), whose Jacobian is
-  block-tridiagonal in (z, beta) and is solved by LAPACK's banded LU
-  (`scipy.linalg.lapack.dgbsv`); then each stage back-substitutes its own control update.
+  block-tridiagonal in (z, beta) and is solved in band storage by Gaussian elimination with
+  partial pivoting (LAPACK's banded algorithm, compiled with the stages); then each stage
+  back-substitutes its own control update.
   A backtracking line search on the squared KKT residual makes it converge from the
   straight-line guess; near the solution full steps give quadratic convergence. The fixed
   point is the KKT point of the whole problem, so it is the optimum an independent solver
@@ -41,7 +42,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import lapack
 
 from common.model import (
     ANG,
@@ -55,7 +55,7 @@ from common.model import (
     rotor_speeds,
     rotor_speeds_squared,
 )
-from uav.planner_kernel import back_substitute, condense, kkt_residual
+from uav.planner_kernel import kkt_residual, newton_step
 
 TERMINAL_MODES = ("hard", "soft")
 
@@ -198,7 +198,7 @@ def get_coordinator(coordinator=None):
 def as_state(value, name: str) -> np.ndarray:
     """A 3-vector (position at rest) or a 12-vector (full state) -> (12,) state."""
     try:
-        arr = np.asarray(value, dtype=float).reshape(-1)
+        arr = np.array(value, dtype=float).reshape(-1)  # a copy: writable, the kernels' type
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a vector of 3 or 12 numbers, got {value!r}") from None
     if arr.size not in (3, NX):
@@ -271,12 +271,12 @@ def _coupling_reach() -> int:
     return int(np.max(r - c))
 
 
-_KL = _KU = NX + max(0, _coupling_reach())  # band half-widths of the upper-level matrix
+_KL = NX + max(0, _coupling_reach())  # band half-width of the upper-level matrix (kl = ku)
 
 
 class _NewtonSolver:
-    """Newton coordination: the compiled stage kernels (`uav.planner_kernel`) and LAPACK's
-    banded LU for the block-tridiagonal upper-level system."""
+    """Newton coordination: the iteration and its line search, around the compiled stage and
+    band kernels of `uav.planner_kernel`."""
 
     def __init__(self, prob: _Problem):
         self.prob = prob
@@ -300,15 +300,10 @@ class _NewtonSolver:
         D, ru, rx, rN, A, B, Q, S, Huu = res[:9]
         if rN is None:
             rN = np.zeros(NX)
-        ab, rhs, RinvS, RinvBT, Rru, ok = condense(
+        dX, dU, dLam, ok = newton_step(
             D, ru, rx, rN, A, B, Q, S, Huu, prob.cu, self.cT, prob.soft, yaw_shift, _KL
         )
-        if not ok:
-            return None
-        _, _, sol, info = lapack.dgbsv(_KL, _KU, ab, rhs, overwrite_ab=True, overwrite_b=True)
-        if info != 0:
-            return None
-        return back_substitute(sol, RinvS, RinvBT, Rru)
+        return (dX, dU, dLam) if ok else None
 
     def solve(self, X, U, Lam, settings: NewtonCoordinator):
         res = self.residual(X, U, Lam)

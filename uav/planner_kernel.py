@@ -1,8 +1,7 @@
 """The compiled inner loops of the Newton coordination (`uav.planner`), per stage.
 
-Three kernels, called once per Newton iteration (or line-search trial) from
-`uav.planner._NewtonSolver`, which keeps the iteration logic, the line search and LAPACK's
-banded solve in Python:
+Two entry points, each called once per Newton iteration (or line-search trial) from
+`uav.planner._NewtonSolver`, which keeps the iteration logic and the line search in Python:
 
 * `kkt_residual`: every stage's Euler step and derivatives (`common.model_kernel`), the
   residual blocks of the KKT conditions and the merit values.
@@ -10,7 +9,11 @@ banded solve in Python:
   (R_k du_k = -(ru_k + S_k dx_k + B_k^T dlam_k), R_k = Huu_k + cu I, a 4 x 4 LU with partial
   pivoting) and hands its sensitivities up as the blocks of the upper-level matrix, written
   straight into LAPACK's band storage with the right-hand side.
+* `band_solve`: the upper level, the block-tridiagonal system in band storage, by banded
+  Gaussian elimination with partial pivoting (LAPACK's dgbtf2 + dgbtrs algorithm).
 * `back_substitute`: each stage recovers its control update from the coordination update.
+
+`kkt_residual` is one entry point; `newton_step` (the other three in a row) the second.
 
 The stages are independent in `condense` and `back_substitute` (the decomposition of the
 method); they run one after another here because, compiled, a stage takes well under a
@@ -213,6 +216,72 @@ def condense(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
         for r in range(NX):
             rhs[NX * e + r] = -rN[r]
     return ab, rhs, RinvS, RinvBT, Rru, True
+
+
+@njit(**_JIT)
+def band_solve(ab, b, kl, ku):
+    """Solve A x = b in place (b becomes x) for the band matrix A in LAPACK's band storage
+    `ab` (2 kl + ku + 1, n), A[i, j] at ab[kl + ku + i - j, j], the top kl rows free for the
+    fill-in: Gaussian elimination with partial pivoting, the algorithm of LAPACK's
+    dgbtf2 + dgbtrs (here because, compiled in the same pass as the stages, it saves both a
+    call into LAPACK and importing scipy in every planning process). `ab` is overwritten by
+    the factors. Returns False if A is singular (an exactly zero pivot), as dgbsv's info > 0.
+    """
+    n = ab.shape[1]
+    kv = kl + ku
+    ipiv = np.empty(n, np.int64)
+    col = np.empty(kl + 1)
+    ju = 0  # the last column the factorisation has reached so far
+    for j in range(n):
+        km = min(kl, n - 1 - j)
+        jp, best = 0, abs(ab[kv, j])
+        for t in range(1, km + 1):
+            if abs(ab[kv + t, j]) > best:
+                jp, best = t, abs(ab[kv + t, j])
+        ipiv[j] = j + jp
+        if best == 0.0:
+            return False
+        ju = max(ju, min(j + ku + jp, n - 1))
+        if jp != 0:  # swap rows j and j + jp over columns j..ju
+            for c in range(j, ju + 1):
+                i1, i2 = kv + j + jp - c, kv + j - c
+                ab[i1, c], ab[i2, c] = ab[i2, c], ab[i1, c]
+        inv = 1.0 / ab[kv, j]
+        for t in range(1, km + 1):
+            ab[kv + t, j] *= inv
+            col[t] = ab[kv + t, j]  # a separate copy of the multipliers lets the loop vectorise
+        for c in range(j + 1, ju + 1):  # rank-1 update of the trailing block
+            u = ab[kv + j - c, c]
+            if u != 0.0:
+                base = kv + j - c
+                for t in range(1, km + 1):
+                    ab[base + t, c] -= col[t] * u
+    for j in range(n - 1):  # L^-1 P b
+        lm = min(kl, n - 1 - j)
+        piv = ipiv[j]
+        if piv != j:
+            b[piv], b[j] = b[j], b[piv]
+        for t in range(1, lm + 1):
+            b[j + t] -= ab[kv + t, j] * b[j]
+    for j in range(n - 1, -1, -1):  # U^-1, U with kl + ku superdiagonals
+        b[j] /= ab[kv, j]
+        for i in range(max(0, j - kv), j):
+            b[i] -= ab[kv + i - j, j] * b[j]
+    return True
+
+
+@njit(**_JIT)
+def newton_step(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
+    """The whole Newton step: `condense`, `band_solve`, `back_substitute`. Returns
+    (dX (N+1, 12), dU (N, 4), dLam (N, 12), ok); ok is False when a stage's R_k or the
+    upper-level matrix is singular."""
+    ab, rhs, RinvS, RinvBT, Rru, ok = condense(
+        D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl
+    )
+    if ok:
+        ok = band_solve(ab, rhs, kl, kl)
+    dX, dU, dLam = back_substitute(rhs, RinvS, RinvBT, Rru)
+    return dX, dU, dLam, ok
 
 
 @njit(**_JIT)
