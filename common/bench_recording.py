@@ -30,8 +30,6 @@ import numpy as np
 
 from common.model import rotor_speeds
 
-BATCH_STEPS = 10  # the default of Recorder.for_scenario (dt = 1 s here)
-
 
 @dataclass
 class SyntheticObstacle:
@@ -222,7 +220,7 @@ def _synthetic_recording(path: Path | None, steps: int, n_uavs: int, n_obstacles
     """One synthetic flight, recorded to `path` (or not recorded when None); wall time."""
     import rerun as rr
 
-    from common.recorder import Recorder, default_blueprint
+    from common.recorder import FLUSH_EVERY_S, Recorder, default_blueprint
 
     t0 = time.perf_counter()
     if path is None:
@@ -231,7 +229,7 @@ def _synthetic_recording(path: Path | None, steps: int, n_uavs: int, n_obstacles
     rec = rr.RecordingStream("dcuav", recording_id=f"bench-{steps}")
     uav_ids = [f"uav{i + 1}" for i in range(n_uavs)]
     rec.save(path, default_blueprint=default_blueprint(uav_ids))
-    with Recorder(rec, batch_s=BATCH_STEPS) as recorder:  # as Recorder.for_scenario does
+    with Recorder(rec, flush_every_s=FLUSH_EVERY_S) as recorder:  # as Recorder.for_scenario does
         synthetic_flight(recorder, steps=steps, n_uavs=n_uavs, n_obstacles=n_obstacles, work=work)
     rec.flush()
     rec.disconnect()

@@ -4,14 +4,16 @@
 `common.wire`) into a FIFO held by zenoh, decodes every sample at the edge (`common.wire`: an
 invalid message is dropped, counted and logged with its reason; the node keeps running) and
 feeds what arrived, on its own thread, to a `common.recorder.Recorder`. Its liveliness token
-``dcuav/<run>/alive/recorder`` is declared once the subscriber is and before rerun is even
-imported, so a GCU that waits for it before starting the clock loses nothing and waits for
-nobody's start-up but the bus's. The node ends on the run's `RunDone`, on SIGINT or SIGTERM,
-after `idle_timeout_s` without traffic, when no GCU has appeared (its liveliness token
-``dcuav/<run>/alive/gcu``) within `join_timeout_s`, or `gone_timeout_s` after the GCU's token
-disappeared with no `RunDone` (``dcuav record`` bounds both by default: `JOIN_TIMEOUT_S`,
-`GONE_TIMEOUT_S`, so it never waits forever for a run that is not coming); the file is flushed in
-every case.
+``dcuav/<run>/alive/recorder`` is declared once the subscriber is, while rerun is still being
+imported on a thread of its own, so a GCU that waits for it before starting the clock loses
+nothing and waits for nobody's start-up but the bus's. The run ends on its `RunDone`, on SIGINT
+or SIGTERM, after `idle_timeout_s` without traffic, when no GCU has appeared (its liveliness
+token ``dcuav/<run>/alive/gcu``) within `join_timeout_s`, or `gone_timeout_s` after the GCU's
+token disappeared with no `RunDone` (``dcuav record`` bounds both by default: `JOIN_TIMEOUT_S`,
+`GONE_TIMEOUT_S`, so it never waits forever for a run that is not coming). Then the node leaves
+the bus at once (the GCU, which waits for its token to go, is not held up by the recording),
+records what it has received and flushes the file, in every case; the process exits once the
+file is complete, which is what `common.launch` waits for.
 
 Run it as ``python -m common.logger record ...`` (what `common.launch` starts) or, once
 registered in `common.cli`, as ``dcuav record ...``.
@@ -34,7 +36,9 @@ command line only.
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
+import dataclasses
 import logging
 import os
 import socket
@@ -57,6 +61,8 @@ DEFAULT_GRPC_PORT = 9877
 DEFAULT_WEB_PORT = 9090
 SERVER_START_TIMEOUT_S = 15.0
 FIFO_CAPACITY = 1 << 16  # samples zenoh holds for the logger while it is busy
+CONNECT_RETRY_MS = 50  # period of the connection attempts while the GCU is not listening yet
+FLUSH_EVERY_S = 0.25  # wall time between flushes of the recorder while the bus is quiet
 JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the recording
 GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
 
@@ -333,6 +339,9 @@ class LoggerStats:
     bus: dict[str, Any] = field(default_factory=dict)
     done: bool = False
     reason: str = ""
+    # Seconds from the start of the recording (`_record_from_bus`) to: rerun_ready, left_bus,
+    # first_recorded, run_done_recorded, closed (the file complete).
+    timings_s: dict[str, float] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -341,20 +350,27 @@ class LoggerStats:
             "bus": self.bus,
             "done": self.done,
             "reason": self.reason,
+            "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
         }
 
 
 class LoggerNode:
-    """The logger role of one run: configure (subscribe, then announce), run, shutdown.
+    """The logger role of one run: configure (subscribe, then announce), receive and run,
+    shutdown.
 
     session: an open zenoh session (the caller owns it). Samples wait in a FIFO on zenoh's side
     (`FIFO_CAPACITY`), not in a Python callback: a callback needs the GIL for every sample,
     and while this process is busy (rerun's start-up, a burst of recording) zenoh's receive
     thread would wait for it and, with the BLOCK congestion control of the runtime, hold back
-    the GCU and the UAVs. So the `Recorder` can be attached after `configure`
-    (`run(recorder, ...)`): the logger announces itself first, and what arrives meanwhile
-    waits. The thread calling `run` decodes (`common.wire`, at the edge: an invalid sample is
-    dropped, counted and logged) and owns the recorder's stream.
+    the GCU and the UAVs. The thread that calls `receive` and `run` moves them to a backlog,
+    decoded (`common.wire`, at the edge: an invalid sample is dropped, counted and logged), and
+    owns the recorder's stream.
+
+    Reception and recording are apart: `receive` queues what arrives while the recorder
+    cannot be made yet (rerun's start-up), `run(recorder, ...)` records the backlog and what
+    follows. Once the run has ended (its `RunDone`, `stop`, a bound) and what arrived before
+    the end is in the backlog, the node leaves the bus (`shutdown`): the GCU, which waits for
+    this node's token to go, then ends while the backlog is recorded and the file written.
     """
 
     def __init__(self, session: Any, run: str) -> None:
@@ -371,6 +387,15 @@ class LoggerNode:
         self.gcu_seen = False
         self.gcu_alive = False
         self._gcu_gone_at: float | None = None
+        self._backlog: collections.deque = collections.deque()
+        self._ended = False
+        self._started = self._last = time.monotonic()
+        # Monotonic times: the bus left, the first message and the RunDone recorded.
+        self.marks: dict[str, float | None] = {
+            "left_bus": None,
+            "first_recorded": None,
+            "run_done_recorded": None,
+        }
 
     def configure(self) -> None:
         """Subscribe to the run's whole key space (and the GCU's liveliness), then declare the
@@ -384,6 +409,7 @@ class LoggerNode:
             self.keys.alive_gcu, zenoh.handlers.FifoChannel(64), history=True
         )
         self._token = self.session.liveliness().declare_token(self.keys.alive_recorder)
+        self._started = self._last = time.monotonic()
 
     def _next(self) -> Any | None:
         """The next decoded message, None when nothing is waiting; invalid samples dropped.
@@ -408,6 +434,20 @@ class LoggerNode:
                     )
         return None
 
+    def _pull(self, limit: int | None = FIFO_CAPACITY) -> bool:
+        """Move what waits in zenoh's FIFO to the backlog (until `limit` messages are queued:
+        then the FIFO holds the rest; None: all); True if anything came. A `RunDone` (valid
+        only on the run's ``done`` key) ends the reception."""
+        came = False
+        while (limit is None or len(self._backlog) < limit) and (msg := self._next()) is not None:
+            self._backlog.append(msg)
+            came = True
+            if type(msg).__name__ == "RunDone":
+                self._ended = True
+        if came:
+            self._last = time.monotonic()
+        return came
+
     def _poll_gcu(self) -> None:
         """Follow the GCU's liveliness token (PUT: up, DELETE: gone)."""
         import zenoh
@@ -419,18 +459,68 @@ class LoggerNode:
                 self._gcu_gone_at = time.monotonic()
             self.gcu_alive = alive
 
-    def _give_up(
-        self, started: float, last: float, join_s: float | None, gone_s: float | None
-    ) -> str:
+    def _give_up(self, join_s: float | None, gone_s: float | None) -> str:
         """Why to stop waiting for the run ("" to go on)."""
         self._poll_gcu()
         now = time.monotonic()
-        if join_s is not None and not self.gcu_seen and now - started > join_s:
+        if join_s is not None and not self.gcu_seen and now - self._started > join_s:
             return f"no GCU joined within {join_s:g} s"
         gone_at = None if self.gcu_alive else self._gcu_gone_at
-        if gone_s is not None and gone_at is not None and now - max(gone_at, last) > gone_s:
+        if gone_s is not None and gone_at is not None and now - max(gone_at, self._last) > gone_s:
             return f"the GCU left without RunDone ({gone_s:g} s ago)"
         return ""
+
+    def _receive_step(
+        self,
+        stop: threading.Event,
+        idle_timeout_s: float | None,
+        join_timeout_s: float | None,
+        gone_timeout_s: float | None,
+    ) -> bool:
+        """Pull once; end the reception if the run has ended (its `RunDone`, `stop`, a bound):
+        then whatever is still waiting (it arrived before the end) is pulled too and the node
+        leaves the bus. True if anything came."""
+        if self._ended and self._token is None:
+            return False
+        came = self._pull()
+        if not self._ended:
+            why = ""
+            if stop.is_set():
+                why = "stopped"
+            elif not came:
+                idle = time.monotonic() - self._last
+                if idle_timeout_s is not None and idle > idle_timeout_s:
+                    why = f"no traffic for {idle_timeout_s:g} s"
+                else:
+                    why = self._give_up(join_timeout_s, gone_timeout_s)
+            if why:
+                self.stats.reason = why
+                self._ended = True
+        if self._ended:
+            self._pull(limit=None)
+            self.shutdown()
+            self.marks["left_bus"] = time.monotonic()
+        return came
+
+    def receive(
+        self,
+        ready: Callable[[], bool],
+        stop: threading.Event,
+        *,
+        idle_timeout_s: float | None = None,
+        join_timeout_s: float | None = None,
+        gone_timeout_s: float | None = None,
+        poll_s: float = 0.005,
+    ) -> None:
+        """Queue what arrives until `ready()` (the recorder can be made) or the run ends
+        (bounds as in `run`)."""
+        bounds = (idle_timeout_s, join_timeout_s, gone_timeout_s)
+        while not ready():
+            came = self._receive_step(stop, *bounds)
+            if self._ended:
+                return
+            if not came:
+                stop.wait(poll_s)
 
     def handle(self, msg: Any) -> None:
         """Record one decoded message; a message the recorder refuses is counted, not fatal."""
@@ -447,7 +537,10 @@ class LoggerNode:
                 log.warning("could not record a %s (#%d): %s", name, n, exc)
             return
         self.stats.recorded[name] += 1
+        if self.marks["first_recorded"] is None:
+            self.marks["first_recorded"] = time.monotonic()
         if name == "RunDone":
+            self.marks["run_done_recorded"] = time.monotonic()
             self.stats.done = True
             self.stats.reason = msg.reason
 
@@ -460,42 +553,36 @@ class LoggerNode:
         join_timeout_s: float | None = None,
         gone_timeout_s: float | None = None,
         poll_s: float = 0.005,
+        flush_every_s: float = FLUSH_EVERY_S,
     ) -> LoggerStats:
-        """Record until `RunDone`, `stop`, `idle_timeout_s` without any message, no GCU token
-        within `join_timeout_s`, or `gone_timeout_s` (without traffic) after the GCU's token
-        disappeared. None: no such bound.
+        """Record the backlog and what follows until the run has ended: its `RunDone`, `stop`,
+        `idle_timeout_s` without any message, no GCU token within `join_timeout_s`, or
+        `gone_timeout_s` (without traffic) after the GCU's token disappeared (None: no such
+        bound); then the rest of the backlog.
 
         The FIFO is polled (`poll_s` while it is empty): a blocking receive would not let this
-        thread see `stop` or a signal.
+        thread see `stop` or a signal. When nothing waits, what the recorder holds back goes
+        out if the last flush is `flush_every_s` old (a live viewer lags by that much at most;
+        flushing at every lull of a lockstep run would cost one `send_columns` per entity and
+        step); everything goes out at the end.
         """
         self.recorder = recorder
-        started = last = time.monotonic()
+        bounds = (idle_timeout_s, join_timeout_s, gone_timeout_s)
+        last_flush = time.monotonic()
         flushed = True
-        while not stop.is_set():
-            msg = self._next()
-            if msg is None:
-                if not flushed:
-                    self.recorder.flush()  # the bus is quiet: let a live viewer catch up
-                    flushed = True
-                if idle_timeout_s is not None and time.monotonic() - last > idle_timeout_s:
-                    self.stats.reason = f"no traffic for {idle_timeout_s:g} s"
-                    break
-                why = self._give_up(started, last, join_timeout_s, gone_timeout_s)
-                if why:
-                    self.stats.reason = why
-                    break
-                stop.wait(poll_s)
+        while True:
+            self._receive_step(stop, *bounds)
+            if self._backlog:
+                self.handle(self._backlog.popleft())
+                flushed = False
                 continue
-            last = time.monotonic()
-            flushed = False
-            self.handle(msg)
-            if self.stats.done:
+            if self._ended:
                 break
-        else:
-            self.stats.reason = self.stats.reason or "stopped"
-        # Whatever is still waiting arrived before the end: record it too.
-        while (msg := self._next()) is not None:
-            self.handle(msg)
+            now = time.monotonic()
+            if not flushed and now - last_flush >= flush_every_s:
+                self.recorder.flush()  # the bus is quiet: let a live viewer catch up
+                flushed, last_flush = True, now
+            stop.wait(poll_s)
         self.recorder.flush()
         self.stats.bus = self.drops.as_dict()
         return self.stats
@@ -549,35 +636,108 @@ def run_logger(
 def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> LoggerStats:
     from common import bus as bus_mod
 
-    with bus_mod.open_session(bus) as session:
+    # rerun's start-up (~0.4 s of CPU, measured) overlaps joining the bus and the run itself:
+    # the token goes up first, what arrives meanwhile is queued (`LoggerNode.receive`), and a
+    # run that ends before rerun is ready is not held up by it (the node leaves the bus).
+    started = time.monotonic()
+    loader = _RerunLoader()
+    with bus_mod.open_session(_retrying_often(bus)) as session:
         node = LoggerNode(session, run)
         try:
-            # The token goes up before rerun's start-up (~1 s of CPU: rerun, then pyarrow's
-            # lazy pandas import on the first array): the GCU waits for the token before
-            # tick 0, and whatever arrives in the meantime waits in zenoh's FIFO.
             node.configure()
             if on_ready is not None:
                 on_ready()
-            recorder_cls, blueprint = _start_rerun(scenario)
+            node.receive(loader.ready, stop, **bounds)
+            recorder_cls, blueprint = loader.result(scenario)
+            rerun_ready = time.monotonic()
             with open_recording(out, blueprint, recording_id=run, grpc_urls=tuple(urls)) as rec:
                 recorder = recorder_cls.for_scenario(rec, scenario)
-                return node.run(recorder, stop, **bounds)
+                stats = node.run(recorder, stop, **bounds)
+            marks = {"rerun_ready": rerun_ready, **node.marks, "closed": time.monotonic()}
+            stats.timings_s = {k: t - started for k, t in marks.items() if t is not None}
+            return stats
         finally:
             node.shutdown()
 
 
-def _start_rerun(scenario):
-    """Import rerun; the `Recorder` class and the default layout of `scenario`."""
-    try:
-        import numpy as np
-        import rerun as rr
+def _retrying_often(bus):
+    """`bus` (a `common.bus.BusConfig`) retrying a failed connection every `CONNECT_RETRY_MS`.
 
-        from common.recorder import Recorder, blueprint_for_scenario
-    except ImportError as exc:
-        raise LoggerError(f"cannot start rerun: {exc}") from None
-    # The first array conversion imports pandas inside pyarrow when installed: pay it now.
-    rr.Points3D(np.zeros((1, 3)))
-    return Recorder, blueprint_for_scenario(scenario)
+    BusConfig's retry period doubles from 50 ms up to 1 s: the logger, up long before the GCU
+    listens (the GCU imports more), then joined 0.16-0.2 s after the GCU was listening
+    (measured, case 2), and the GCU waits for its token before the first tick. A connection
+    attempt on loopback costs next to nothing.
+    """
+    from common.bus import BusConfig
+
+    @dataclass(frozen=True)
+    class RetryingOften(BusConfig):
+        def to_json(self) -> dict[str, Any]:
+            cfg = super().to_json()
+            retry = cfg.get("connect", {}).get("retry")
+            if retry is not None:
+                retry.update(period_init_ms=CONNECT_RETRY_MS, period_max_ms=CONNECT_RETRY_MS)
+            return cfg
+
+    return RetryingOften(**{f.name: getattr(bus, f.name) for f in dataclasses.fields(bus)})
+
+
+class _RerunLoader:
+    """Imports rerun (and pyarrow's first array conversion) on a thread of its own, started at
+    once; `result` waits for it. Only third-party modules are imported there, so the main
+    thread's own imports can never wait on it in a cycle."""
+
+    def __init__(self) -> None:
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._load, name="rerun-import", daemon=True)
+        self._thread.start()
+
+    def _load(self) -> None:
+        try:
+            import numpy as np
+            import rerun as rr
+
+            rr.Points3D(np.zeros((1, 3)))  # pyarrow's lazy set-up on the first array
+        except Exception as exc:  # noqa: BLE001 - reported by `result`, in the caller's thread
+            self._error = exc
+
+    def ready(self) -> bool:
+        """Whether the import has ended (well or not)."""
+        return not self._thread.is_alive()
+
+    def result(self, scenario):
+        """The `Recorder` class and the default layout of `scenario` (LoggerError if rerun
+        cannot be imported)."""
+        self._thread.join()
+        if self._error is not None:
+            raise LoggerError(f"cannot start rerun: {self._error}") from None
+        try:
+            from common.recorder import Recorder, blueprint_for_scenario
+        except ImportError as exc:
+            raise LoggerError(f"cannot start rerun: {exc}") from None
+        return Recorder, blueprint_for_scenario(scenario)
+
+
+class _NoPandas:
+    """A meta path finder that refuses pandas (see `refuse_pandas`)."""
+
+    @staticmethod
+    def find_spec(name, path=None, target=None):
+        if name == "pandas" or name.startswith("pandas."):
+            raise ModuleNotFoundError(f"the logger process does not load {name}", name=name)
+        return None
+
+
+def refuse_pandas() -> None:
+    """Keep pandas out of this process (the logger process only: call it from its entry).
+
+    pyarrow imports pandas, when it is installed, at its first array conversion only to test
+    whether the input is a pandas object (~0.23 s of CPU, measured); rerun's logging never
+    passes one. pandas comes with the test extra (``rerun-sdk[catalog]``), not with the
+    runtime's dependencies, so this makes a development install behave as a deployed one.
+    """
+    if "pandas" not in sys.modules and _NoPandas not in sys.meta_path:
+        sys.meta_path.insert(0, _NoPandas)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -690,6 +850,7 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
+    refuse_pandas()  # this process is the logger and nothing else
     code = main()
     # Everything is written and closed by now (the recording's footer, the zenoh session):
     # skip the interpreter's teardown, which with rerun loaded takes ~0.2-0.3 s (measured)

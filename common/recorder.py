@@ -48,6 +48,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -81,9 +82,25 @@ _OBSTACLE_COLOR = (200, 60, 60, 150)
 _REJECTED_COLOR = (230, 40, 40)
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 
+# Per-step rows held back (see `Recorder`): `for_scenario` sends them every this much wall
+# time, a live viewer lagging by as much at most, and at the latest once this many are held.
+FLUSH_EVERY_S = 0.5
+MAX_PENDING_ROWS = 4096
+
 
 class RecordingError(ValueError):
     """Data the recorder cannot draw (a wrong shape, an unknown obstacle shape)."""
+
+
+def _rgba(*colors: tuple[int, ...]) -> np.ndarray:
+    """Colours (r, g, b[, a]) 0-255 packed as rerun stores them (0xRRGGBBAA, alpha 255 by
+    default): rerun takes these as they are, while it converts tuples one call at a time
+    (~0.07 ms each, measured)."""
+    out = np.empty(len(colors), dtype=np.uint32)
+    for i, c in enumerate(colors):
+        r, g, b, a = (*c, 255) if len(c) == 3 else c
+        out[i] = (r << 24) | (g << 16) | (b << 8) | a
+    return out
 
 
 def _part(name: str) -> str:
@@ -141,7 +158,10 @@ class _Columns:
     """Rows of one archetype on one entity, waiting to go out in one `send_columns` call.
 
     Per-step data (poses, flown points, controls, obstacle motion) is most of a recording;
-    sending it a few steps at a time costs one call per entity instead of one per row.
+    sending it a few steps at a time costs one call per entity instead of one per row
+    (a call costs 0.2-0.4 ms of Python, a row 3-25 us, measured). Values of a field that
+    are arrays (or lists of numbers) of one shape go to rerun as one stacked array, which it
+    converts at once (a list of strips is converted strip by strip).
     """
 
     __slots__ = ("archetype", "times", "fields", "widths")
@@ -165,14 +185,23 @@ class _Columns:
         for name, values in self.fields.items():
             if len(values) != n:
                 raise RecordingError(f"{entity}: {name} has {len(values)} rows for {n} times")
-            kwargs[name] = np.concatenate(values) if name in self.widths else values
+            if name in self.widths:
+                kwargs[name] = np.concatenate(values)
+            elif isinstance(values[0], (np.ndarray, list)):
+                try:
+                    kwargs[name] = np.asarray(values, dtype=np.float64)
+                except ValueError:  # of several shapes: as they are
+                    kwargs[name] = values
+            else:
+                kwargs[name] = values
         columns = self.archetype.columns(**kwargs)
         if self.widths:
             (width,) = set(self.widths.values())
             columns = columns.partition([width] * n)
-        rec.send_columns(
-            entity, indexes=[rr.TimeColumn(SIM_TIME, duration=self.times)], columns=columns
-        )
+        # Nanoseconds rounded as `set_time` rounds them (rerun truncates float arrays), given
+        # as one array rather than converted one time at a time.
+        ns = np.round(np.asarray(self.times) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+        rec.send_columns(entity, indexes=[rr.TimeColumn(SIM_TIME, duration=ns)], columns=columns)
         self.times = []
         self.fields = {}
 
@@ -186,22 +215,38 @@ class Recorder:
     `log_intermediate_goal` and `log_event` as they happen. Times are simulated seconds.
     Not thread-safe: one thread owns a recorder (and its stream) for its whole life.
 
-    Per-step data is sent in batches covering `batch_s` seconds of simulated time (0: at once);
-    call `flush` at the end (or use the recorder as a context manager), and whenever a live
-    viewer should catch up (the logger does when the bus goes quiet). Events, plans and
-    goals are sent at once.
+    Per-step data is held back and sent in batches: covering `batch_s` seconds of simulated
+    time, or `flush_every_s` seconds of wall time, and at the latest at `max_rows` rows held
+    (with neither `batch_s` nor `flush_every_s`: at once). Call `flush` at the end (or use
+    the recorder as a context manager), and whenever a live viewer should catch up (the logger
+    does when the bus goes quiet). Events, plans and goals are sent at once. How rows are
+    batched changes the chunks of the file, not what it holds.
     """
 
     def __init__(
-        self, rec: rr.RecordingStream, *, params: Params | None = None, batch_s: float = 0.0
+        self,
+        rec: rr.RecordingStream,
+        *,
+        params: Params | None = None,
+        batch_s: float = 0.0,
+        flush_every_s: float | None = None,
+        max_rows: int = MAX_PENDING_ROWS,
     ) -> None:
         if not (math.isfinite(batch_s) and batch_s >= 0):
             raise RecordingError(f"batch_s must be finite and >= 0, got {batch_s!r}")
+        if flush_every_s is not None and not (math.isfinite(flush_every_s) and flush_every_s > 0):
+            raise RecordingError(f"flush_every_s must be finite and > 0, got {flush_every_s!r}")
+        if not (isinstance(max_rows, int) and max_rows >= 1):
+            raise RecordingError(f"max_rows must be an int >= 1, got {max_rows!r}")
         self.rec = rec
         self.params = params  # for rotor speeds of the controls in messages (None: not drawn)
         self.batch_s = float(batch_s)
+        self.flush_every_s = flush_every_s
+        self.max_rows = max_rows if (batch_s > 0 or flush_every_s is not None) else 1
         self._pending: dict[tuple[str, str], _Columns] = {}
         self._batch_start_s: float | None = None
+        self._rows = 0  # rows held back
+        self._flushed_at = time.monotonic()
         self._uavs: dict[str, _UavTrack] = {}
         self._obstacle_kind: dict[str, type] = {}
         self._styled_obstacles: set[str] = set()
@@ -228,7 +273,7 @@ class Recorder:
             rr.Boxes3D(
                 mins=[lo],
                 sizes=[hi - lo],
-                colors=[(160, 160, 160)],
+                colors=_rgba((160, 160, 160)),
                 radii=[0.05],
                 fill_mode="MajorWireframe",
             ),
@@ -239,16 +284,17 @@ class Recorder:
         """Register a UAV: its colour, start, goal, body drawing and the series styles."""
         color = _PALETTE[len(self._uavs) % len(_PALETTE)]
         self._uavs[uav_id] = _UavTrack(color=color)
+        rgba = _rgba(color)
         start, goal = _vec3(start_m, "start_m"), _vec3(goal_m, "goal_m")
         log = self.rec.log
         log(
             world_path("uavs", uav_id, "start"),
-            rr.Points3D([start], radii=[0.4], colors=[color], labels=[f"{uav_id} start"]),
+            rr.Points3D([start], radii=[0.4], colors=rgba, labels=[f"{uav_id} start"]),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "goal"),
-            rr.Points3D([goal], radii=[0.6], colors=[color], labels=[f"{uav_id} goal"]),
+            rr.Points3D([goal], radii=[0.6], colors=rgba, labels=[f"{uav_id} goal"]),
             static=True,
         )
         arm = BODY_ARM_DRAWN_M
@@ -256,10 +302,10 @@ class Recorder:
             world_path("uavs", uav_id, "body"),
             rr.LineStrips3D(
                 [[[-arm, 0, 0], [arm, 0, 0]], [[0, -arm, 0], [0, arm, 0]]],
-                colors=[color],
+                colors=rgba,
                 radii=[0.08],
             ),
-            rr.Arrows3D(vectors=[[0, 0, arm]], colors=[color]),
+            rr.Arrows3D(vectors=[[0, 0, arm]], colors=rgba),
             static=True,
         )
         if safety_radius_m > 0:
@@ -267,50 +313,50 @@ class Recorder:
                 world_path("uavs", uav_id, "body", "safety"),
                 rr.Ellipsoids3D(
                     half_sizes=[[safety_radius_m] * 3],
-                    colors=[(*color, 60)],
+                    colors=_rgba((*color, 60)),
                     fill_mode="MajorWireframe",
                 ),
                 static=True,
             )
         log(
             world_path("uavs", uav_id, "flown"),
-            rr.Points3D.from_fields(radii=[0.12], colors=[color]),
-            rr.LineStrips3D.from_fields(radii=[0.08], colors=[color]),
+            rr.Points3D.from_fields(radii=[0.12], colors=rgba),
+            rr.LineStrips3D.from_fields(radii=[0.08], colors=rgba),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "plan"),
-            rr.LineStrips3D.from_fields(colors=[color], radii=[0.06]),
+            rr.LineStrips3D.from_fields(colors=rgba, radii=[0.06]),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "rejected"),
-            rr.LineStrips3D.from_fields(colors=[_REJECTED_COLOR], radii=[0.05]),
+            rr.LineStrips3D.from_fields(colors=_rgba(_REJECTED_COLOR), radii=[0.05]),
             static=True,
         )
         for entity, names in SERIES.items():
             log(
                 uav_path(uav_id, *entity),
-                rr.SeriesLines(colors=[color] * len(names), names=[f"{uav_id} {n}" for n in names]),
+                rr.SeriesLines(
+                    colors=_rgba(*[color] * len(names)), names=[f"{uav_id} {n}" for n in names]
+                ),
                 static=True,
             )
         for name in ("log10_residual", "lambda"):
             log(
                 uav_path(uav_id, "convergence", name),
-                rr.SeriesLines(colors=[color], names=[f"{uav_id} {name}"]),
-                rr.SeriesPoints(colors=[color], marker_sizes=[2.0]),
+                rr.SeriesLines(colors=rgba, names=[f"{uav_id} {name}"]),
+                rr.SeriesPoints(colors=rgba, marker_sizes=[2.0]),
                 static=True,
             )
         log(
             uav_path(uav_id, "planner", "iterations"),
-            rr.SeriesPoints(colors=[color], names=[f"{uav_id} iterations"]),
+            rr.SeriesPoints(colors=rgba, names=[f"{uav_id} iterations"]),
             static=True,
         )
         log(
             uav_path(uav_id, "planner", "log10_max_residual"),
-            rr.SeriesPoints(
-                colors=[color], names=[f"{uav_id} log10 max residual"], markers=["cross"]
-            ),
+            rr.SeriesPoints(colors=rgba, names=[f"{uav_id} log10 max residual"], markers=["cross"]),
             static=True,
         )
 
@@ -338,7 +384,11 @@ class Recorder:
         if pending is None:
             pending = self._pending[key] = _Columns(archetype, widths)
         pending.add(float(t_s), **values)
-        if self.batch_s == 0:
+        self._rows += 1
+        if self._rows >= self.max_rows or (
+            self.flush_every_s is not None
+            and time.monotonic() - self._flushed_at >= self.flush_every_s
+        ):
             self.flush()
 
     def flush(self) -> None:
@@ -346,6 +396,8 @@ class Recorder:
         for (entity, _), pending in self._pending.items():
             pending.send(self.rec, entity)
         self._batch_start_s = None
+        self._rows = 0
+        self._flushed_at = time.monotonic()
 
     def __enter__(self) -> Recorder:
         return self
@@ -387,7 +439,7 @@ class Recorder:
             self.rec.log(
                 path,
                 kind.from_fields(
-                    centers=[center], colors=[_OBSTACLE_COLOR], fill_mode="Solid",
+                    centers=[center], colors=_rgba(_OBSTACLE_COLOR), fill_mode="Solid",
                     labels=[obstacle_id], **geometry,
                 ),
                 static=True,
@@ -398,7 +450,9 @@ class Recorder:
             self._styled_obstacles.add(obstacle_id)
             self.rec.log(
                 path,
-                kind.from_fields(colors=[_OBSTACLE_COLOR], fill_mode="Solid", labels=[obstacle_id]),
+                kind.from_fields(
+                    colors=_rgba(_OBSTACLE_COLOR), fill_mode="Solid", labels=[obstacle_id]
+                ),
                 static=True,
             )
         self._row(path, kind, t_s, centers=center, **{k: v[0] for k, v in geometry.items()})
@@ -458,7 +512,7 @@ class Recorder:
             self.rec.log(
                 world_path("uavs", uav_id, "plan"),
                 rr.LineStrips3D([xyz], labels=[label] if label else None),
-                rr.Points3D(xyz, radii=[0.1], colors=[track.color]),
+                rr.Points3D(xyz, radii=[0.1], colors=_rgba(track.color)),
             )
         else:
             track.rejected += 1
@@ -475,7 +529,7 @@ class Recorder:
         self._at(t_s)
         self.rec.log(
             world_path("uavs", uav_id, "intermediate_goals"),
-            rr.Points3D([p], radii=[0.5], colors=[(*track.color, 160)]),
+            rr.Points3D([p], radii=[0.5], colors=_rgba((*track.color, 160))),
         )
 
     def log_event(self, t_s: float, text: str, *, level: str = "INFO") -> None:
@@ -541,13 +595,15 @@ class Recorder:
 
     # -- the run's messages --------------------------------------------------------------------
     @classmethod
-    def for_scenario(cls, rec: rr.RecordingStream, scenario, *, batch_steps: int = 10) -> Recorder:
+    def for_scenario(
+        cls, rec: rr.RecordingStream, scenario, *, flush_every_s: float = FLUSH_EVERY_S
+    ) -> Recorder:
         """A recorder with the world, the UAVs and the rotor model of a `common.scenario.Scenario`
         already logged (what both the in-process run and the logger process start with);
-        per-step data goes out every `batch_steps` steps (and on `flush`)."""
+        per-step data goes out every `flush_every_s` of wall time (and on `flush`)."""
         from common.model import get_params
 
-        recorder = cls(rec, params=get_params(scenario.params), batch_s=batch_steps * scenario.dt_s)
+        recorder = cls(rec, params=get_params(scenario.params), flush_every_s=flush_every_s)
         recorder.log_world(scenario.bounds_min_m, scenario.bounds_max_m)
         for uav in scenario.uavs:
             recorder.add_uav(

@@ -576,6 +576,51 @@ def test_logger_drops_messages_on_the_wrong_key(tmp_path, endpoint):
     assert not any(e.startswith("/world/uavs/uav2") for e in read_rows(path))
 
 
+def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
+    """Reception and recording are apart (`LoggerNode.receive`, then `run`): what arrives
+    while no recorder can be made (rerun still starting) is queued, and once the run's
+    RunDone has arrived the node leaves the bus, its token gone (the GCU waits for that),
+    although nothing is recorded yet; `run` then records all of it."""
+    import threading
+    import time
+
+    from common import bus, wire
+    from common.logger import LoggerNode
+
+    sc = scenario()
+    msgs, flown_plan = run_messages(sc)
+    keys = wire.Keys("t-apart")
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    path = tmp_path / "recording.rrd"
+    stop = threading.Event()
+    with bus.open_session(hub_cfg) as hub, bus.open_session(client_cfg) as client:
+        presence = bus.Inbox()
+        presence.watch(hub, keys.alive_recorder)
+        node = LoggerNode(client, keys.run)
+        try:
+            node.configure()
+            item = presence.get(10.0)
+            assert item is not None and item.alive, "the node never announced itself"
+            _publish_run(hub, keys, msgs)
+            deadline = time.monotonic() + 20.0
+            node.receive(lambda: time.monotonic() > deadline, stop)  # never ready in time
+            assert time.monotonic() < deadline, "receive did not end on RunDone"
+            gone = presence.get(10.0)
+            assert gone is not None and not gone.alive, "the token stayed up after RunDone"
+            assert sum(node.stats.recorded.values()) == 0  # nothing recorded so far
+            rec = rr.RecordingStream("dcuav", recording_id="apart")
+            rec.save(path)
+            stats = node.run(Recorder.for_scenario(rec, sc), stop)
+            rec.flush()
+            rec.disconnect()
+        finally:
+            node.shutdown()
+            presence.close()
+    assert stats.done and stats.reason == "all goals reached"
+    assert stats.bus["accepted"] == len(msgs) and stats.bus["dropped"] == 0
+    check_message_recording(path, flown_plan)
+
+
 def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
     from common import bus
 
@@ -827,6 +872,64 @@ def test_batching_changes_nothing_but_the_chunks(tmp_path):
         return out
 
     assert rows_of(0.0) == rows_of(7.0)
+
+
+def _raw_rows(path: Path, entity: str, component: str) -> list[tuple[int, list]]:
+    """(sim_time in integer nanoseconds, value) of each row of `entity` holding `component`,
+    sorted (read raw: `read_rows` goes through `timedelta`, which keeps microseconds)."""
+    import pyarrow as pa
+
+    out = []
+    for chunk in RrdReader(path).store().stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path != entity or component not in batch.schema.names:
+            continue
+        times = batch.column(SIM_TIME).cast(pa.int64()).to_pylist()
+        values = batch.column(component).to_pylist()
+        out += [(t, v) for t, v in zip(times, values, strict=True) if v]
+    return sorted(out)
+
+
+def test_batched_rows_equal_rows_logged_one_by_one(tmp_path):
+    """Per-step rows the recorder holds back and sends with `send_columns` (here in batches cut
+    by `max_rows`) read back as the same rows logged one at a time with `rr.log` at
+    `set_time`: the same times to the nanosecond, the same values. The times are multiples of
+    1/30 s, whose nanoseconds truncate and round differently (set_time rounds)."""
+    from common.recorder import THRUST, uav_path, world_path
+
+    rng = np.random.default_rng(7)
+    times = [k / 30 for k in range(40)]
+    positions = 20 * rng.random((len(times), 3))
+    controls = rng.random((len(times), 4))
+    assert any(int(t * 1e9) != round(t * 1e9) for t in times)  # the case that must round
+
+    batched = tmp_path / "batched.rrd"
+    rec = rr.RecordingStream("dcuav", recording_id="batched")
+    rec.save(batched)
+    with Recorder(rec, flush_every_s=60.0, max_rows=7) as recorder:
+        recorder.add_uav("uav1", positions[0], positions[-1])
+        for t, p, u in zip(times, positions, controls, strict=True):
+            recorder.log_uav_state("uav1", t, p)
+            recorder.log_controls("uav1", t, u)
+    rec.flush()
+    rec.disconnect()
+
+    one_by_one = tmp_path / "one_by_one.rrd"
+    ref = rr.RecordingStream("dcuav", recording_id="one_by_one")
+    ref.save(one_by_one)
+    flown, thrust = world_path("uavs", "uav1", "flown"), uav_path("uav1", *THRUST)
+    for t, p, u in zip(times, positions, controls, strict=True):
+        ref.set_time(SIM_TIME, duration=t)
+        ref.log(flown, rr.Points3D([p]))
+        ref.log(thrust, rr.Scalars(u[:1]))
+    ref.flush()
+    ref.disconnect()
+
+    for entity, component in ((flown, "Points3D:positions"), (thrust, "Scalars:scalars")):
+        got = _raw_rows(batched, entity, component)
+        want = _raw_rows(one_by_one, entity, component)
+        assert len(got) == len(times), (entity, len(got))
+        assert got == want, entity
 
 
 # ---------------------------------------------------------------------------------------------
