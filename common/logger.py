@@ -62,7 +62,7 @@ DEFAULT_WEB_PORT = 9090
 SERVER_START_TIMEOUT_S = 15.0
 FIFO_CAPACITY = 1 << 16  # samples zenoh holds for the logger while it is busy
 CONNECT_RETRY_MS = 50  # period of the connection attempts while the GCU is not listening yet
-FLUSH_EVERY_S = 0.25  # wall time between flushes of the recorder while the bus is quiet
+QUIET_FLUSH_S = 0.25  # wall time between flushes of the recorder while the bus is quiet
 JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the recording
 GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
 
@@ -444,6 +444,8 @@ class LoggerNode:
             came = True
             if type(msg).__name__ == "RunDone":
                 self._ended = True
+        if limit is not None and len(self._backlog) >= limit:
+            came = True  # stopped by the limit, not by a quiet bus: traffic is still waiting
         if came:
             self._last = time.monotonic()
         return came
@@ -553,7 +555,7 @@ class LoggerNode:
         join_timeout_s: float | None = None,
         gone_timeout_s: float | None = None,
         poll_s: float = 0.005,
-        flush_every_s: float = FLUSH_EVERY_S,
+        flush_every_s: float = QUIET_FLUSH_S,
     ) -> LoggerStats:
         """Record the backlog and what follows until the run has ended: its `RunDone`, `stop`,
         `idle_timeout_s` without any message, no GCU token within `join_timeout_s`, or
@@ -786,6 +788,7 @@ def register(sub) -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    refuse_pandas()  # this process is the logger (`dcuav record`)
     from common.bus import BusError
     from common.services import (
         bus_config,

@@ -137,7 +137,6 @@ def _rotor_matrix(p: Params) -> np.ndarray:
 
 
 ROTOR_SIGNS = np.array([1.0, -1.0, 1.0, -1.0])  # rotors 1, 3 counter-clockwise (positive)
-# Omega = w2 + w3 - w1 - w4 over these signed speeds (`common.model_kernel.OMEGA_SIGNS`).
 
 
 class InfeasibleCommand(ValueError):
@@ -245,6 +244,8 @@ def _terms(x, u, p: Params, lam, order: int, dt: float | None = None):
     u = np.asarray(u, dtype=float)
     shapes = [x.shape[:-1], u.shape[:-1]]
     if order >= 2:
+        if lam is None:
+            raise ValueError("second derivatives need the multipliers lam (..., 12), got None")
         lam = np.asarray(lam, dtype=float)
         shapes.append(lam.shape[:-1])
     batch = np.broadcast_shapes(*shapes)
@@ -254,7 +255,7 @@ def _terms(x, u, p: Params, lam, order: int, dt: float | None = None):
         return np.array(np.broadcast_to(a, batch + (width,)).reshape(n, width), order="C")
 
     xf, uf = flat(x, NX), flat(u, NU)
-    lf = flat(lam, NX) if order >= 2 else xf
+    lf = flat(lam, NX) if order >= 2 else xf  # lam is checked above (None -> ValueError)
     euler = dt is not None
     out = batch_terms(xf, uf, lf, float(dt) if euler else 1.0, euler, order, model_constants(p))
     xd, fx, fu, hxx, hux, huu = out

@@ -9,8 +9,9 @@ each per evaluation, whatever the stage count; compiled scalar code does one sta
 under a microsecond. Compiled functions are cached on disk (numba ``cache=True``) so a new
 process loads them instead of compiling them again.
 
-Semantics kept from numpy: a negative squared rotor speed gives NaN (never clipped), a zero
-one an infinite slope (``error_model="numpy"``: no exception on division by zero).
+A negative squared rotor speed gives NaN in Omega and in every term that involves it (never
+clipped), a zero one an infinite slope (``error_model="numpy"``: no exception on division by
+zero); the planner rejects such a step.
 
 `consts` is the float64 vector of `model_constants` (below); the formulas are those of the
 `common.model` docstring, with c1 = (Iy - Iz)/Ix, c2 = (Iz - Ix)/Iy, c3 = (Ix - Iy)/Iz.

@@ -215,12 +215,11 @@ class Recorder:
     `log_intermediate_goal` and `log_event` as they happen. Times are simulated seconds.
     Not thread-safe: one thread owns a recorder (and its stream) for its whole life.
 
-    Per-step data is held back and sent in batches: covering `batch_s` seconds of simulated
-    time, or `flush_every_s` seconds of wall time, and at the latest at `max_rows` rows held
-    (with neither `batch_s` nor `flush_every_s`: at once). Call `flush` at the end (or use
-    the recorder as a context manager), and whenever a live viewer should catch up (the logger
-    does when the bus goes quiet). Events, plans and goals are sent at once. How rows are
-    batched changes the chunks of the file, not what it holds.
+    Per-step data is held back and sent in batches: every `flush_every_s` seconds of wall
+    time, and at the latest at `max_rows` rows held (without `flush_every_s`: at once). Call
+    `flush` at the end (or use the recorder as a context manager), and whenever a live viewer
+    should catch up (the logger does when the bus goes quiet). Events, plans and goals are
+    sent at once. How rows are batched changes the chunks of the file, not what it holds.
     """
 
     def __init__(
@@ -228,23 +227,18 @@ class Recorder:
         rec: rr.RecordingStream,
         *,
         params: Params | None = None,
-        batch_s: float = 0.0,
         flush_every_s: float | None = None,
         max_rows: int = MAX_PENDING_ROWS,
     ) -> None:
-        if not (math.isfinite(batch_s) and batch_s >= 0):
-            raise RecordingError(f"batch_s must be finite and >= 0, got {batch_s!r}")
         if flush_every_s is not None and not (math.isfinite(flush_every_s) and flush_every_s > 0):
             raise RecordingError(f"flush_every_s must be finite and > 0, got {flush_every_s!r}")
         if not (isinstance(max_rows, int) and max_rows >= 1):
             raise RecordingError(f"max_rows must be an int >= 1, got {max_rows!r}")
         self.rec = rec
         self.params = params  # for rotor speeds of the controls in messages (None: not drawn)
-        self.batch_s = float(batch_s)
         self.flush_every_s = flush_every_s
-        self.max_rows = max_rows if (batch_s > 0 or flush_every_s is not None) else 1
+        self.max_rows = max_rows if flush_every_s is not None else 1
         self._pending: dict[tuple[str, str], _Columns] = {}
-        self._batch_start_s: float | None = None
         self._rows = 0  # rows held back
         self._flushed_at = time.monotonic()
         self._uavs: dict[str, _UavTrack] = {}
@@ -371,14 +365,10 @@ class Recorder:
         self.rec.set_time(SIM_TIME, duration=float(t_s))
 
     def _row(self, entity: str, archetype: type, t_s: float, widths=None, **values) -> None:
-        """Queue one per-step row (sent by `flush`, at the latest `batch_s` later)."""
+        """Queue one per-step row: sent by `flush`, which runs when `max_rows` rows are held or
+        `flush_every_s` has passed since the last one."""
         if not math.isfinite(t_s):
             raise RecordingError(f"sim time must be finite, got {t_s!r}")
-        if self._batch_start_s is None:
-            self._batch_start_s = t_s
-        elif self.batch_s > 0 and t_s >= self._batch_start_s + self.batch_s:
-            self.flush()
-            self._batch_start_s = t_s
         key = (entity, archetype.__name__)
         pending = self._pending.get(key)
         if pending is None:
@@ -395,7 +385,6 @@ class Recorder:
         """Send every queued per-step row now."""
         for (entity, _), pending in self._pending.items():
             pending.send(self.rec, entity)
-        self._batch_start_s = None
         self._rows = 0
         self._flushed_at = time.monotonic()
 

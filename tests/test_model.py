@@ -315,6 +315,8 @@ def test_first_order_request_returns_no_hessian():
     x = np.zeros(NX)
     u = np.array([p.hover_thrust_N, 0, 0, 0])
     assert discrete_derivatives(x, u, None, 1.0, p, order=1)[2] is None
+    with pytest.raises(ValueError, match="multipliers lam"):  # not NaN Hessians
+        discrete_derivatives(x, u, None, 1.0, p, order=2)
 
 
 # ---------------------------------------------------------------------------------------------

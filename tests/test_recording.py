@@ -853,14 +853,15 @@ def test_record_gives_up_on_a_run_that_is_not_coming(tmp_path, endpoint, gcu):
 
 
 def test_batching_changes_nothing_but_the_chunks(tmp_path):
-    """Per-step rows sent in batches (Recorder.batch_s) read back exactly as rows sent one by
-    one: same entities, same rows, same values."""
+    """Per-step rows sent in batches (`max_rows` at a time; the wall-time cut set too long to
+    act) read back exactly as rows sent one by one: same entities, same rows, same values."""
 
-    def rows_of(batch_s: float) -> dict:
-        path = tmp_path / f"b{batch_s}.rrd"
+    def rows_of(max_rows: int | None) -> dict:
+        path = tmp_path / f"b{max_rows}.rrd"
         rec = rr.RecordingStream("dcuav", recording_id="batch")
         rec.save(path)
-        with Recorder(rec, batch_s=batch_s) as recorder:
+        batching = {} if max_rows is None else {"flush_every_s": 3600.0, "max_rows": max_rows}
+        with Recorder(rec, **batching) as recorder:
             synthetic_flight(recorder, steps=23, n_uavs=2, n_obstacles=3)
         rec.flush()
         rec.disconnect()
@@ -871,7 +872,7 @@ def test_batching_changes_nothing_but_the_chunks(tmp_path):
             out[entity] = [{k: v for k, v in r.items() if k != "log_time"} for r in entity_rows]
         return out
 
-    assert rows_of(0.0) == rows_of(7.0)
+    assert rows_of(None) == rows_of(7) == rows_of(1000)
 
 
 def _raw_rows(path: Path, entity: str, component: str) -> list[tuple[int, list]]:

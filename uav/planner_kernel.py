@@ -1,7 +1,7 @@
 """The compiled inner loops of the Newton coordination (`uav.planner`), per stage.
 
-Two entry points, each called once per Newton iteration (or line-search trial) from
-`uav.planner._NewtonSolver`, which keeps the iteration logic and the line search in Python:
+The kernels below, called from `uav.planner._NewtonSolver`, which keeps the iteration logic
+and the line search in Python:
 
 * `kkt_residual`: every stage's Euler step and derivatives (`common.model_kernel`), the
   residual blocks of the KKT conditions and the merit values.
@@ -13,7 +13,8 @@ Two entry points, each called once per Newton iteration (or line-search trial) f
   Gaussian elimination with partial pivoting (LAPACK's dgbtf2 + dgbtrs algorithm).
 * `back_substitute`: each stage recovers its control update from the coordination update.
 
-`kkt_residual` is one entry point; `newton_step` (the other three in a row) the second.
+Python calls two of them per iteration: `kkt_residual` (also per line-search trial) and
+`newton_step`, which runs the other three in a row.
 
 The stages are independent in `condense` and `back_substitute` (the decomposition of the
 method); they run one after another here because, compiled, a stage takes well under a
@@ -131,7 +132,7 @@ def _put_eye(ab, kl, i0, j0, value):
 
 @njit(**_JIT)
 def condense(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
-    """Stage condensation and the upper-level band system (see `uav.planner._band_layout`).
+    """Stage condensation and the upper-level band system.
 
     Unknown blocks: dlam_j at 2j-2 (j = 1..N), dx_j at 2j-1 (j = 1..N-1, and N when soft).
     Equation blocks: defect_k at 2k = [Ahat_k (x_k) | -P_k (lam_{k+1}) | -I (x_{k+1})],
@@ -280,8 +281,11 @@ def newton_step(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
     )
     if ok:
         ok = band_solve(ab, rhs, kl, kl)
+    if not ok:  # nothing to back-substitute from: zeros, flagged
+        N = ru.shape[0]
+        return np.zeros((N + 1, NX)), np.zeros((N, NU)), np.zeros((N, NX)), False
     dX, dU, dLam = back_substitute(rhs, RinvS, RinvBT, Rru)
-    return dX, dU, dLam, ok
+    return dX, dU, dLam, True
 
 
 @njit(**_JIT)
