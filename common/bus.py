@@ -158,11 +158,13 @@ class BusConfig:
             cfg["listen"] = {"endpoints": list(self.listen)}
         if self.connect:
             cfg["connect"]["timeout_ms"] = self.connect_timeout_ms
-            # Retry a connection that failed (the hub not listening yet) every 50 ms at first,
-            # not zenoh's 1 s, so processes started together join as soon as the hub is up.
+            # Retry a connection that failed (the hub not listening yet) every 50-100 ms, not
+            # zenoh's 1 s: processes started together join as soon as the hub is up (with a
+            # back-off to 1 s the logger and the UAVs, up before the GCU listened, joined up
+            # to 0.2 s late, measured on case 2). An attempt on loopback costs next to nothing.
             cfg["connect"]["retry"] = {
                 "period_init_ms": 50,
-                "period_max_ms": 1000,
+                "period_max_ms": 100,
                 "period_increase_factor": 2,
             }
         return cfg

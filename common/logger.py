@@ -38,7 +38,6 @@ from __future__ import annotations
 import argparse
 import collections
 import contextlib
-import dataclasses
 import logging
 import os
 import socket
@@ -61,7 +60,6 @@ DEFAULT_GRPC_PORT = 9877
 DEFAULT_WEB_PORT = 9090
 SERVER_START_TIMEOUT_S = 15.0
 FIFO_CAPACITY = 1 << 16  # samples zenoh holds for the logger while it is busy
-CONNECT_RETRY_MS = 50  # period of the connection attempts while the GCU is not listening yet
 QUIET_FLUSH_S = 0.25  # wall time between flushes of the recorder while the bus is quiet
 JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the recording
 GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
@@ -643,7 +641,7 @@ def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> L
     # run that ends before rerun is ready is not held up by it (the node leaves the bus).
     started = time.monotonic()
     loader = _RerunLoader()
-    with bus_mod.open_session(_retrying_often(bus)) as session:
+    with bus_mod.open_session(bus) as session:
         node = LoggerNode(session, run)
         try:
             node.configure()
@@ -660,28 +658,6 @@ def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> L
             return stats
         finally:
             node.shutdown()
-
-
-def _retrying_often(bus):
-    """`bus` (a `common.bus.BusConfig`) retrying a failed connection every `CONNECT_RETRY_MS`.
-
-    BusConfig's retry period doubles from 50 ms up to 1 s: the logger, up long before the GCU
-    listens (the GCU imports more), then joined 0.16-0.2 s after the GCU was listening
-    (measured, case 2), and the GCU waits for its token before the first tick. A connection
-    attempt on loopback costs next to nothing.
-    """
-    from common.bus import BusConfig
-
-    @dataclass(frozen=True)
-    class RetryingOften(BusConfig):
-        def to_json(self) -> dict[str, Any]:
-            cfg = super().to_json()
-            retry = cfg.get("connect", {}).get("retry")
-            if retry is not None:
-                retry.update(period_init_ms=CONNECT_RETRY_MS, period_max_ms=CONNECT_RETRY_MS)
-            return cfg
-
-    return RetryingOften(**{f.name: getattr(bus, f.name) for f in dataclasses.fields(bus)})
 
 
 class _RerunLoader:
