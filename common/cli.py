@@ -32,19 +32,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(modules=_COMMAND_MODULES) -> argparse.ArgumentParser:
     parser = _Parser(
         prog="dcuav",
         description="Safe UAV trajectory planning with the decomposition-coordination method.",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name in _COMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: list[str] | None = None, modules=_COMMAND_MODULES) -> int:
+    """Parse `argv` with the commands of `modules` (default: all of dcuav's), run the one
+    chosen and return its exit code (2 for a bad argument, 130 when interrupted)."""
+    parser = build_parser(modules)
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)

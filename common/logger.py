@@ -812,20 +812,11 @@ def cmd_record(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m common.logger record ...``: the `record` command without the rest of dcuav."""
-    from common.cli import CliError
+    """``python -m common.logger record ...``: the `record` command without the rest of dcuav
+    (none of the other command modules is imported)."""
+    from common import cli
 
-    parser = argparse.ArgumentParser(prog="dcuav")
-    register(parser.add_subparsers(dest="command", required=True, metavar="COMMAND"))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except CliError as exc:
-        print(f"dcuav record: error: {exc}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("dcuav record: interrupted", file=sys.stderr)
-        return 130
+    return cli.main(argv, modules=("common.logger",))
 
 
 if __name__ == "__main__":

@@ -607,7 +607,7 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
             assert time.monotonic() < deadline, "receive did not end on RunDone"
             gone = presence.get(10.0)
             assert gone is not None and not gone.alive, "the token stayed up after RunDone"
-            assert sum(node.stats.recorded.values()) == 0  # nothing recorded so far
+            assert len(node._backlog) == len(msgs)  # every message queued, none recorded yet
             rec = rr.RecordingStream("dcuav", recording_id="apart")
             rec.save(path)
             stats = node.run(Recorder.for_scenario(rec, sc), stop)
