@@ -1,24 +1,30 @@
 """The `dcuav` command: a thin argparse shell over callable entry points.
 
-Each command lives with the code it drives; a module listed in `_COMMAND_MODULES` exposes
+Each command lives with the code it drives; the module `_COMMANDS` names for it exposes
 ``register(subparsers)`` that adds its sub-commands with ``set_defaults(func=...)``. `func`
 takes the parsed namespace and returns the exit code. Heavy imports (rerun, casadi, zenoh)
-stay inside the command functions, so `dcuav uav` never pays for rerun.
+stay inside the command functions, so `dcuav uav` never pays for rerun, and `main` imports
+only the module of the command it is given (every module only for ``--help`` or an unknown
+command): building the whole parser imports the benchmarks, the simulator and numpy, ~0.25 s
+of CPU that every process of a run would pay at start.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
-_COMMAND_MODULES = (
-    "uav.cli",  # plan
-    "gcu.cli",  # run
-    "common.services",  # gcu, uav (the Zenoh services)
-    "common.logger",  # record (the Rerun logger service)
-    "common.bench",  # bench planner | avoidance | runtime | recording
-)
+_COMMANDS = {
+    "plan": "uav.cli",
+    "run": "gcu.cli",
+    "gcu": "common.services",  # the Zenoh services
+    "uav": "common.services",
+    "record": "common.logger",  # the Rerun logger service
+    "bench": "common.bench",  # bench planner | avoidance | runtime | recording
+}
+_COMMAND_MODULES = tuple(dict.fromkeys(_COMMANDS.values()))
 
 
 class CliError(Exception):
@@ -43,9 +49,17 @@ def build_parser(modules=_COMMAND_MODULES) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None, modules=_COMMAND_MODULES) -> int:
-    """Parse `argv` with the commands of `modules` (default: all of dcuav's), run the one
-    chosen and return its exit code (2 for a bad argument, 130 when interrupted)."""
+def main(argv: list[str] | None = None, modules=None) -> int:
+    """Parse `argv` with the commands of `modules` (default: the module of the command named
+    in `argv`, or all of dcuav's), run the one chosen and return its exit code (2 for a bad
+    argument, 130 when interrupted)."""
+    # One BLAS thread (unless the user chose): dcuav's matrices are far too small to share,
+    # and OpenBLAS starting a thread per core costs ~0.06 s of CPU at numpy's import.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+    if modules is None:
+        args = sys.argv[1:] if argv is None else argv
+        command = next((a for a in args if not a.startswith("-")), None)
+        modules = (_COMMANDS[command],) if command in _COMMANDS else _COMMAND_MODULES
     parser = build_parser(modules)
     args = parser.parse_args(argv)
     try:
@@ -59,6 +73,16 @@ def main(argv: list[str] | None = None, modules=_COMMAND_MODULES) -> int:
     except KeyboardInterrupt:
         print(f"dcuav {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def exit_without_teardown(code: int):
+    """End a service process (`python -m common.services|common.logger`) once its command has
+    returned: everything it wrote is closed by then (summary, recording, zenoh session), so
+    skip the interpreter's teardown, which with numba or rerun loaded takes 0.1-0.3 s
+    (measured) that the launcher of a run would wait for."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
 
 
 if __name__ == "__main__":  # `python -m common.cli`: run the imported module, whose CliError

@@ -1,8 +1,9 @@
 """`dcuav run` over Zenoh: the GCU, one process per UAV and the logger as separate OS processes.
 
 `run_multiprocess` starts each as a fresh interpreter running a service command
-(``python -m common.cli gcu|uav ...``, ``python -m common.logger record ...``; nothing is
-forked after a session is open). They talk over loopback without a router: the GCU is the hub
+(``python -m common.services gcu|uav ...``, ``python -m common.logger record ...``: the
+`dcuav gcu|uav|record` commands, ending without the interpreter's teardown; nothing is forked
+after a session is open). They talk over loopback without a router: the GCU is the hub
 listening on a unix socket in a private temporary directory, everybody else a client of it
 (`common.bus`). Multicast scouting is off everywhere.
 
@@ -52,6 +53,7 @@ from common.cli import CliError
 STATUS_PREFIX = "@dcuav "
 READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
+SERVICE_MODULE = "common.services"  # dcuav gcu | uav
 RECORDER_MODULE, RECORDER_COMMAND = "common.logger", "record"  # issue 5's logger process
 
 
@@ -115,9 +117,13 @@ class Launcher:
         for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
             del env[key]  # the launcher passes explicit flags; stray settings must not leak in
         env["PYTHONUNBUFFERED"] = "1"
+        # numpy's OpenBLAS starts a thread per core at import (~0.06 s of CPU per process,
+        # measured) for matrices far too small to share; the processes of a run share the
+        # cores already. A setting of the user's is kept.
+        env.setdefault("OPENBLAS_NUM_THREADS", "1")
         self.env = env
 
-    def start(self, name: str, args: Sequence[str], module: str = "common.cli") -> Child:
+    def start(self, name: str, args: Sequence[str], module: str = SERVICE_MODULE) -> Child:
         cmd = [self.python, "-m", module, *args]
         proc = subprocess.Popen(
             cmd,

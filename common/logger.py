@@ -821,10 +821,6 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     refuse_pandas()  # this process is the logger and nothing else
-    code = main()
-    # Everything is written and closed by now (the recording's footer, the zenoh session):
-    # skip the interpreter's teardown, which with rerun loaded takes ~0.2-0.3 s (measured)
-    # that the launcher of a run would wait for.
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
+    from common import cli
+
+    cli.exit_without_teardown(main())

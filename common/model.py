@@ -3,7 +3,8 @@
 The planner (`uav.planner`), the simulator and the GCU all import this module. Everything is
 vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`. The equations below are
 evaluated by compiled code, one stage at a time (`common.model_kernel`, numba, loaded on first
-use so that processes which only need the layout or the parameters never import numba).
+use so that processes which only need the layout, the parameters or the hover linearisation
+never import numba).
 
 State layout (earth frame, SI units, angles in rad)::
 
@@ -202,6 +203,25 @@ def rollout(x0: np.ndarray, controls: np.ndarray, dt: float, p: Params) -> np.nd
 def jacobians(x: np.ndarray, u: np.ndarray, p: Params) -> tuple[np.ndarray, np.ndarray]:
     """Analytic Jacobians of the continuous dynamics: df/dx (..., 12, 12), df/du (..., 12, 4)."""
     _, fx, fu, _ = _terms(x, u, p, None, 1)
+    return fx, fu
+
+
+def hover_jacobians(p: Params) -> tuple[np.ndarray, np.ndarray]:
+    """`jacobians` at hover (x = 0, u = [m g, 0, 0, 0]) in closed form, without the compiled
+    equations (the GCU's `gcu.response` needs only these, and so never loads numba).
+
+    At hover the rotor speeds are equal, so Omega = 0 and every gyroscopic and inertia-coupling
+    term vanishes with the rates: the position and angle rows integrate the velocities and the
+    rates, tilting by theta (phi) accelerates along +x (-y) by g, u1 moves z by 1/m and u2..u4
+    the rates by 1/Ix, 1/Iy, 1/Iz.
+    """
+    fx = np.zeros((NX, NX))
+    fx[POS, VEL] = fx[ANG, RATE] = np.eye(3)
+    fx[VEL.start, THETA] = p.g
+    fx[VEL.start + 1, PHI] = -p.g
+    fu = np.zeros((NX, NU))
+    fu[VZ, 0] = 1.0 / p.m
+    fu[DPHI, 1], fu[DTHETA, 2], fu[DPSI, 3] = 1.0 / p.Ix, 1.0 / p.Iy, 1.0 / p.Iz
     return fx, fu
 
 

@@ -332,3 +332,9 @@ def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **r
             return _crashed(emit, name, exc), None
         finally:
             node.shutdown()
+
+
+if __name__ == "__main__":  # the launcher's ``python -m common.services gcu|uav ...``
+    from common import cli
+
+    cli.exit_without_teardown(cli.main())

@@ -7,11 +7,12 @@ linear-quadratic approximation of the same problem at hover:
     min  sum_k 1/2 ||u_k||^2  (= 1/2 ||u_h + du_k||^2)  +  sum_k 1/2 (m g)^2 (phi_k^2 + theta_k^2)
     s.t. x_{k+1} = A x_k + B du_k,   x_0 = start,   x_N = goal at rest,
 
-A = I + dt df/dx, B = dt df/du at hover (u_h = [m g, 0, 0, 0]). The tilt term is the
-second-order part of the Lagrangian at hover: tilting by theta needs thrust m g / cos(theta),
-so it costs about 1/2 (m g)^2 theta^2 more; without it horizontal motion would look free. The
-solution is affine in (start, goal), so it is precomputed once and evaluated for a whole batch
-of candidates with a matrix product. It is only used to rank candidates: every plan the UAV
+A = I + dt df/dx, B = dt df/du at hover (u_h = [m g, 0, 0, 0]; `hover_jacobians`, closed
+form, so the GCU never loads the compiled model). The tilt term is the second-order part of
+the Lagrangian at hover: tilting by theta needs thrust m g / cos(theta), so it costs about
+1/2 (m g)^2 theta^2 more; without it horizontal motion would look free. The solution is affine
+in (start, goal), so it is precomputed once and evaluated for a whole batch of candidates with
+a matrix product. It is only used to rank candidates: every plan the UAV
 proposes is checked exactly (`gcu.world`).
 """
 
@@ -19,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from common.model import NX, PHI, POS, THETA, Params, get_params, jacobians
+from common.model import NX, PHI, POS, THETA, Params, get_params, hover_jacobians
 
 
 class ResponseModel:
@@ -30,9 +31,8 @@ class ResponseModel:
         self.steps = int(steps)
         self.dt_s = float(dt_s)
         n, nu = self.steps, 4
-        x_h = np.zeros(NX)
         u_h = np.array([p.m * p.g, 0.0, 0.0, 0.0])
-        fx, fu = jacobians(x_h, u_h, p)
+        fx, fu = hover_jacobians(p)
         A = np.eye(NX) + self.dt_s * fx
         B = self.dt_s * fu
         # x_k = Phi_k x0 + G_k du, du = (du_0, ..., du_{N-1}) stacked (4N,).

@@ -29,6 +29,7 @@ from common.model import (
     dynamics,
     euler_step,
     get_params,
+    hover_jacobians,
     jacobians,
     rollout,
     rotor_speeds,
@@ -235,6 +236,21 @@ def test_discrete_second_derivatives_match_casadi(point, dt):
     np.testing.assert_allclose(hxx, out[3], rtol=1e-11, atol=1e-12)
     np.testing.assert_allclose(hux, out[4], rtol=1e-11, atol=1e-12)
     np.testing.assert_allclose(huu, out[5], rtol=1e-11, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", PARAM_NAMES)
+def test_hover_jacobians_are_the_jacobians_at_hover(name):
+    p = get_params(name)
+    x, u = np.zeros(NX), np.array([p.m * p.g, 0.0, 0.0, 0.0])
+    _, fx_ca, fu_ca, *_ = (np.asarray(v) for v in casadi_model(p.name)(x, u, np.zeros(NX), 1.0))
+    hx, hu = hover_jacobians(p)
+    fx, fu = jacobians(x, u, p)
+    # Closed form vs AD vs the compiled form at the same point: rounding only (see above);
+    # the gyroscopic entries are zero in the closed form and Ir * (sum of equal rotor speeds
+    # with signs) ~ 1e-16 in the others.
+    for ref_x, ref_u in ((fx_ca, fu_ca), (fx, fu)):
+        np.testing.assert_allclose(hx, ref_x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(hu, ref_u, rtol=1e-12, atol=1e-12)
 
 
 def test_gyroscopic_term_is_present_and_signed_as_spec():

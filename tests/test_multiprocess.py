@@ -98,6 +98,26 @@ def test_run_with_the_logger(tmp_path):
     assert json.loads((tmp_path / "summary.json").read_text())["ok"]
 
 
+def test_the_gcu_process_never_loads_the_compiled_model():
+    # Importing numba and loading the kernels costs ~0.6 s of CPU at start; the GCU needs only
+    # the hover linearisation (closed form), so on 2 cores the UAV and the logger keep a core each.
+    code = (
+        "import sys\n"
+        "from common.services import load_scenario\n"
+        "from gcu.node import GcuNode\n"
+        "from gcu.supervisor import Supervisor\n"
+        "sup = Supervisor(load_scenario('case2'))\n"
+        "assert sup.response.leg([0.0] * 12, [1.0, 0.0, 2.0]).shape[-1] == 12\n"
+        "print(sorted(m for m in ('numba', 'llvmlite') if m in sys.modules))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+        timeout=60,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"
+
+
 @pytest.mark.slow
 def test_a_failed_logger_fails_the_run(tmp_path):
     """A recorder that cannot write its file exits non-zero: `dcuav run` must fail (exit 2,
@@ -295,7 +315,13 @@ def test_line_reader_has_a_deadline():
         (["gcu", "case2", "--run", "a/b"], "--run"),
     ],
 )
-def test_bad_service_arguments_exit_2(args, words):
-    res = dcuav(*args, timeout=60)
+@pytest.mark.parametrize("entry", ["common.cli", "common.services"])
+def test_bad_service_arguments_exit_2(args, words, entry):
+    # `python -m common.services` is what the launcher starts: it ends without the
+    # interpreter's teardown, so its error must still be flushed out before the exit.
+    res = subprocess.run(
+        [sys.executable, "-m", entry, *args], cwd=ROOT, env=_env(), capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
     assert res.returncode == 2, res.stderr
     assert words in res.stderr

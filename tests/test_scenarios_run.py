@@ -98,3 +98,42 @@ def test_dcuav_run_in_process_exit_codes(tmp_path, capsys):
     )
     assert main(["run", "no_such_scene", "--in-process"]) == 2
     assert "no shipped scenario" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------------------------------
+# The command line: each command imports only its own module.
+def test_the_command_table_matches_what_each_module_registers():
+    from common import cli
+
+    for module in cli._COMMAND_MODULES:
+        parser = cli.build_parser((module,))
+        registered = set(parser._subparsers._group_actions[0].choices)
+        assert registered == {c for c, m in cli._COMMANDS.items() if m == module}, module
+
+
+@pytest.mark.parametrize(
+    ("argv", "absent"),
+    [
+        (["uav", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.logger", "numpy")),
+        (["run", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.services", "numpy")),
+        (["--help"], ()),
+    ],
+)
+def test_a_command_imports_only_its_own_module(argv, absent):
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from common.cli import main\n"
+        "try:\n"
+        f"    main({argv!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        f"print(sorted(m for m in {list(absent) + ['common.cli']!r} if m in sys.modules))\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
+    )
+    assert proc.stdout.strip().splitlines()[-1] == "['common.cli']"
+    assert "usage: dcuav" in proc.stdout
