@@ -3,9 +3,10 @@
 Two measurements, each against a baseline timed in the same process:
 
 - overhead: the wall time of a run with and without recording (target: <= 10 % slower), for
-  Case 2 and a 10-UAV scene (``swarm10``, generated): ``multiprocess`` times `dcuav run` with
-  and without the logger process, ``in-process`` times `gcu.sim.run_scenario` with and without
-  a recording of it; ``synthetic`` a synthetic flight with a fixed CPU load per step.
+  Case 2 and a 10-UAV scene (``swarm10``, generated): ``multiprocess`` times the command
+  ``dcuav run`` with and without the logger process (``--no-record``), start to exit;
+  ``in-process`` times `gcu.sim.run_scenario` with and without a recording of it;
+  ``synthetic`` a synthetic flight with a fixed CPU load per step.
 - growth: the `.rrd` size of synthetic flights of increasing length; the bytes per step must
   stay flat (linear growth), not grow with the length (quadratic growth, the cost of
   re-logging a whole path each step).
@@ -339,28 +340,40 @@ def overhead_in_process(name: str, repeats: int) -> dict:
 def overhead_multiprocess(
     name: str, repeats: int, python: str = sys.executable, rate_hz: float | None = None
 ) -> dict:
-    """Median wall time of `dcuav run` (GCU, UAV processes; plus the logger process or not),
-    in lockstep or at `rate_hz` steps per second."""
-    from common.launch import run_multiprocess
+    """Median wall time of the command ``dcuav run`` (GCU, UAV processes; plus the logger
+    process or not, ``--no-record``), in lockstep or at `rate_hz` steps per second: what a
+    user waits for, from the command's start to its exit; and the median of its flight alone
+    (the GCU's ticks, ``run.json`` ``flight_time_s``), which leaves out the processes'
+    start-up."""
+    import subprocess
 
     with tempfile.TemporaryDirectory() as tmp:
         _, arg = _load(name, Path(tmp))
         with_rec, without = [], []
+        flight = {False: [], True: []}
         for i in range(repeats):
             for record, samples in ((False, without), (True, with_rec)):
                 out = Path(tmp) / f"{i}-{int(record)}"
+                cmd = [python, "-m", "common.cli", "run", arg, "--out", str(out), "--quiet"]
+                cmd += ([] if record else ["--no-record"]) + (
+                    ["--rate", str(rate_hz)] if rate_hz else []
+                )
                 t0 = time.perf_counter()
-                summary = run_multiprocess(
-                    arg, out, record=record, rate_hz=rate_hz, progress=False, timeout_s=600,
-                    python=python,
-                )  # fmt: skip
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
                 samples.append(time.perf_counter() - t0)
+                if proc.returncode not in (0, 1):
+                    raise RuntimeError(f"{name}: `dcuav run` failed: {proc.stderr.strip()}")
                 if record and not (out / "recording.rrd").exists():
                     raise RuntimeError(f"{name}: the logger wrote no recording")
-                if not summary.get("ok"):
+                if proc.returncode == 1:
                     print(f"  note: {name} run {i} not ok", file=sys.stderr)
+                run = json.loads((out / "run.json").read_text())
+                flight[record].append(float(run["flight_time_s"]))
     pace = f" {rate_hz:g} Hz" if rate_hz else ""
-    return _overhead_row(f"{name} multiprocess{pace}", without, with_rec)
+    return [
+        _overhead_row(f"{name} multiprocess{pace}", without, with_rec),
+        _overhead_row("  its flight (GCU's ticks)", flight[False], flight[True]),
+    ]
 
 
 def run_bench(args) -> int:
@@ -371,7 +384,7 @@ def run_bench(args) -> int:
             if source == "in-process":
                 rows.append(overhead_in_process(name, args.repeats))
             elif source == "multiprocess":
-                rows.append(overhead_multiprocess(name, args.repeats, args.python, args.rate))
+                rows += overhead_multiprocess(name, args.repeats, args.python, args.rate)
         if source == "synthetic":
             for n_uavs in (1, 10):
                 rows.append(

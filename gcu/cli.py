@@ -51,7 +51,6 @@ def register(sub) -> None:
 def _cmd_run(args) -> int:
     from common.cli import CliError
     from common.scenario import Scenario, ScenarioError
-    from gcu.sim import report_lines, run_scenario, write_outputs
 
     try:
         scenario = Scenario.load(args.scenario)
@@ -69,6 +68,8 @@ def _cmd_run(args) -> int:
         scenario = scenario.replace(enabled=False)
 
     if args.in_process:
+        from gcu.sim import run_scenario, write_outputs
+
         if args.rate is not None:
             raise CliError("--rate applies to the multiprocess runtime, not --in-process")
         if args.no_record:
@@ -102,3 +103,21 @@ def _cmd_run(args) -> int:
     print("\n".join(report_lines(summary)))
     print(f"summary: {path}", file=sys.stderr if args.quiet else sys.stdout)
     return 0 if summary["ok"] else 1
+
+
+def report_lines(summary: dict) -> list[str]:
+    """A short human-readable report of a summary (both runtimes: the multiprocess one does
+    not import the simulator)."""
+    lines = [
+        f"scenario {summary['scenario']}: {'ok' if summary['ok'] else 'NOT ok'} "
+        f"(sim time {summary['sim_time_s']:g} s)"
+    ]
+    for uid, u in summary["uavs"].items():
+        lines.append(
+            f"  {uid}: {'reached' if u['reached'] else 'NOT reached'} "
+            f"(final error {u['final_error_m']:.3f} m), "
+            f"min clearance {u['min_clearance_m']:.2f} m, "
+            f"collisions {u['collisions']}, replans {u['replans']}, "
+            f"intermediate goals {len(u['intermediate_goals_m'])}"
+        )
+    return lines

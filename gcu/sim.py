@@ -166,20 +166,3 @@ def write_outputs(
     }
     (out / "run.json").write_text(json.dumps(run, indent=1, allow_nan=False) + "\n")
     return path
-
-
-def report_lines(summary: dict) -> list[str]:
-    """A short human-readable report of a summary (used for both runtimes)."""
-    lines = [
-        f"scenario {summary['scenario']}: {'ok' if summary['ok'] else 'NOT ok'} "
-        f"(sim time {summary['sim_time_s']:g} s)"
-    ]
-    for uid, u in summary["uavs"].items():
-        lines.append(
-            f"  {uid}: {'reached' if u['reached'] else 'NOT reached'} "
-            f"(final error {u['final_error_m']:.3f} m), "
-            f"min clearance {u['min_clearance_m']:.2f} m, "
-            f"collisions {u['collisions']}, replans {u['replans']}, "
-            f"intermediate goals {len(u['intermediate_goals_m'])}"
-        )
-    return lines
