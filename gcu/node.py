@@ -6,14 +6,15 @@ subscribers, publishers and the liveliness token ``alive/gcu``; ``run(stop)`` wa
 UAV (and the logger if expected), drives the clock until the run ends and returns the summary;
 ``shutdown()`` undeclares everything and closes the session (always call it, in ``finally``).
 
-The clock. In lockstep (default) simulated time advances only when every UAV has answered,
-and the supervisor is called in exactly the order of the in-process loop
-(`gcu.sim.run_scenario`, the tick sequence is in `common.wire`), so the same scenario gives
-the same summary as ``dcuav run --in-process``. Deconfliction is the supervisor's: each
-approved plan is a moving obstacle (a sphere of radius safety_radius_m) for the others, so
-centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a tick starts every
-1/rate_hz wall seconds; whatever a UAV has not answered by then is skipped for that tick (the
-UAV keeps flying its approved plan, or hovers), so that mode is not deterministic.
+The clock. In lockstep (default) simulated time advances only when every UAV has answered:
+the node is the `UavLink` of `gcu.sim.fly`, the tick sequence the in-process loop
+(`gcu.sim.run_scenario`) runs too (its messages on the wire are in `common.wire`), so the
+same scenario gives the same summary as ``dcuav run --in-process``. Deconfliction is the
+supervisor's: each approved plan is a moving obstacle (a sphere of radius safety_radius_m)
+for the others, so centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a
+tick starts every 1/rate_hz wall seconds; whatever a UAV has not answered by then is skipped
+for that tick (the UAV keeps flying its approved plan, or hovers), so that mode is not
+deterministic.
 
 A UAV whose liveliness token disappears, or that does not answer within `step_timeout_s`, is
 declared lost: the run goes on without it (`Supervisor.retire`: it is no longer monitored;
@@ -42,16 +43,12 @@ from common import bus, wire
 from common.bus import NodeError
 from common.messages import UavState, Verdict
 from common.scenario import Scenario
+from gcu.sim import NegotiationError, RunResult, fly, write_outputs
 
 log = logging.getLogger("dcuav.gcu")
 
 RESEND_S = 2.0  # a request unanswered this long is sent again (requests are idempotent)
 LINGER_S = 10.0  # after the end, how long the GCU waits for the others to leave
-
-
-def _asks_replan(verdict: Verdict) -> bool:
-    """A verdict that reports a conflict and asks the UAV for another plan."""
-    return verdict.decision in ("intermediate_goals", "hold")
 
 
 @dataclass
@@ -111,6 +108,8 @@ class GcuNode(bus.Node):
         self._recorder_alive = False
         self._events_sent = 0
         self._stop = None
+        self._wall0 = 0.0  # real time: the wall clock at tick 0
+        self._deadline: float | None = None  # real time: when the current tick must end
 
     # -- lifecycle -----------------------------------------------------------------------------
     def configure(self) -> None:
@@ -120,9 +119,6 @@ class GcuNode(bus.Node):
         self.supervisor = Supervisor(self.scenario)
         self._ids = sorted(self.scenario.uav_ids)
         self._peers = {uid: _Peer(uid, solve_times_s=[]) for uid in self._ids}
-        from gcu.sim import max_rounds
-
-        self._max_rounds = max_rounds(self.scenario)
         self.state = "configured"
 
     def activate(self) -> None:
@@ -157,8 +153,14 @@ class GcuNode(bus.Node):
                 return None
             self.on_status("started", uavs=len(self._ids), run=self.run_id)
             flight0 = time.perf_counter()
-            reason = self._loop()
+            try:
+                flight = fly(self.scenario, self.supervisor, self)
+            except NegotiationError as exc:
+                raise NodeError(str(exc)) from None
             self.flight_time_s = time.perf_counter() - flight0
+            self.ticks = flight.ticks
+            self.replan_latencies_s = flight.replan_latencies_s
+            reason = flight.reason
             if reason is None:
                 return None
         finally:
@@ -213,81 +215,51 @@ class GcuNode(bus.Node):
             self._handle(self._inbox.get(0.05))
         return False
 
-    def _loop(self) -> str | None:
-        """The ticks; returns why the run ended, or None when stopped."""
-        sc, sup = self.scenario, self.supervisor
-        dt = sc.dt_s
-        last_step = math.ceil(sc.duration_s / dt - 1e-9)
-        wall0 = time.monotonic()
-        for k in range(last_step + 1):
-            if self._stopped():
-                return None
-            t = k * dt
-            self.ticks = k
-            deadline = None if self.rate_hz is None else wall0 + (k + 1) / self.rate_hz
-            self._pub_obstacles.put(sup.world.snapshot(t))
-            tick = wire.Tick(step=k, sim_time_s=t)
-            states = self._gather(
-                lambda uids, tick=tick: self._pub_clock.put(tick),
-                self._live(),
-                lambda item, t=t: (
-                    isinstance(item.msg, UavState) and abs(item.msg.sim_time_s - t) <= 1e-9
-                ),
-                deadline,
-                f"states at t = {t:g} s",
-            )
-            if states is None:
-                return None
-            for uid in self._ids:
-                if uid in states:
-                    try:
-                        sup.on_state(states[uid])
-                    except ValueError as exc:  # implausible: set aside, the run goes on
-                        self._refused(uid, "state", exc)
-            if sup.done(t):
-                self._publish_events()
-                return "every goal reached" if t < sc.duration_s - 1e-9 else "duration spent"
-            pending = {v.uav_id: v for v in sup.monitor(t)}
-            detected = {u: time.perf_counter() for u, v in pending.items() if _asks_replan(v)}
-            answers = self._turns(k, 0, {u: pending.get(u) for u in states}, deadline)
-            if answers is None:
-                return None
-            for uid in self._ids:
-                if uid not in answers:
-                    continue
-                msg = answers[uid].proposal
-                for r in range(1, self._max_rounds + 1):
-                    if msg is None:
-                        break
-                    self._note_proposal(uid, msg)
-                    try:
-                        verdict = sup.review(msg)
-                    except ValueError as exc:  # never die of what a UAV sent: refuse it
-                        self._refused(uid, "proposal", exc)
-                        verdict = sup.refuse(uid, f"plan {msg.plan_id} refused: {exc}")
-                    if _asks_replan(verdict):
-                        detected.setdefault(uid, time.perf_counter())
-                    reply = self._turns(k, r, {uid: verdict}, deadline)
-                    if reply is None:
-                        return None
-                    if uid not in reply:
-                        msg = None
-                        break
-                    if verdict.decision == "approved" and uid in detected:
-                        # The UAV has acknowledged: it now holds the new approved plan.
-                        self.replan_latencies_s.append(time.perf_counter() - detected.pop(uid))
-                    msg = reply[uid].proposal
-                if msg is not None:
-                    raise NodeError(
-                        f"{uid}: negotiation at t = {t:g} s exceeded {self._max_rounds} rounds"
-                    )
-            self._publish_events()
-            self.on_status("progress", **self._progress_fields(t))
-            if deadline is not None:
-                self._idle_until(deadline)
-                if self._stopped():
-                    return None
-        return "duration spent"
+    # -- the UavLink of `gcu.sim.fly`: the UAV processes over Zenoh ---------------------------
+    def start_tick(self, k: int, t: float) -> bool:
+        if self._stopped():
+            return False
+        self.ticks = k
+        if self.rate_hz is not None:
+            if k == 0:
+                self._wall0 = time.monotonic()
+            self._deadline = self._wall0 + (k + 1) / self.rate_hz
+        self._pub_obstacles.put(self.supervisor.world.snapshot(t))
+        return True
+
+    def states(self, k: int, t: float) -> dict[str, UavState] | None:
+        tick = wire.Tick(step=k, sim_time_s=t)
+        return self._gather(
+            lambda uids: self._pub_clock.put(tick),
+            self._live(),
+            lambda item: isinstance(item.msg, UavState) and abs(item.msg.sim_time_s - t) <= 1e-9,
+            self._deadline,
+            f"states at t = {t:g} s",
+        )
+
+    def turns(self, k: int, round_: int, verdicts: dict[str, Verdict | None]):
+        answers = self._turns(k, round_, verdicts, self._deadline)
+        return None if answers is None else {u: a.proposal for u, a in answers.items()}
+
+    def note_proposal(self, uid: str, proposal) -> None:
+        peer = self._peers[uid]
+        peer.proposals += 1
+        peer.solve_times_s.append(float(proposal.solve_time_s))
+        if not proposal.converged:
+            peer.failed_plans += 1
+
+    def refused(self, uid: str, what: str, exc: ValueError) -> None:
+        """A well-formed message from `uid` the supervisor refused: counted (as ignored, by
+        reason; the inbox counted it as received and valid), logged, and the run goes on."""
+        log.warning("%s: %s refused: %s", uid, what, exc)
+        self._inbox.stats.ignore(f"{what} refused by the supervisor: {type(exc).__name__}")
+
+    def end_tick(self, k: int, t: float) -> bool:
+        self._publish_events()
+        self.on_status("progress", **self._progress_fields(t))
+        if self._deadline is not None:
+            self._idle_until(self._deadline)
+        return not self._stopped()
 
     def _turns(self, step: int, round_: int, verdicts: dict[str, Verdict | None], deadline):
         """Send each UAV its turn; their answers (uav_id -> Answer) or None when stopped."""
@@ -395,21 +367,8 @@ class GcuNode(bus.Node):
             self._pub_events.put(wire.RunEvent(sim_time_s=t, source="gcu", kind="lost",
                                                text=f"{uid} lost: {why}"))  # fmt: skip
 
-    def _refused(self, uid: str, what: str, exc: Exception) -> None:
-        """A well-formed message from `uid` the supervisor refused: counted (as ignored, by
-        reason; the inbox counted it as received and valid), logged, and the run goes on."""
-        log.warning("%s: %s refused: %s", uid, what, exc)
-        self._inbox.stats.ignore(f"{what} refused by the supervisor: {type(exc).__name__}")
-
     def _live(self) -> list[str]:
         return [u for u in self._ids if not self._peers[u].lost]
-
-    def _note_proposal(self, uid: str, proposal) -> None:
-        peer = self._peers[uid]
-        peer.proposals += 1
-        peer.solve_times_s.append(float(proposal.solve_time_s))
-        if not proposal.converged:
-            peer.failed_plans += 1
 
     # -- outputs -------------------------------------------------------------------------------
     def _publish_events(self) -> None:
@@ -440,8 +399,6 @@ class GcuNode(bus.Node):
     def _write_outputs(self) -> None:
         if self.out_dir is None:
             return
-        from gcu.sim import RunResult, write_outputs
-
         sup = self.supervisor
         result = RunResult(
             summary=self.summary,

@@ -1,16 +1,19 @@
-"""The single-process run: one `Supervisor` and one `UavAgent` per UAV in deterministic lockstep.
+"""The lockstep tick sequence (`fly`), and the single-process run on it (`run_scenario`).
 
 Each tick at t = k dt_s (k = 0, 1, ..., bounded by duration_s / dt_s)::
 
-    1. every UAV (sorted ids) reports its state        agent.state_report(t) -> sup.on_state
+    1. every UAV (sorted ids) reports its state        link.states -> sup.on_state
     2. stop if every goal is reached or time is up     sup.done(t)
     3. the GCU re-checks every approved flight         sup.monitor(t) -> verdicts
-    4. per UAV (sorted ids): its monitoring verdict, or its own proposal if it needs a plan,
-       then review / answer rounds until the GCU approves or says continue (bounded)
-    5. every UAV flies one step                        agent.advance(t + dt)
+    4. every UAV gets its turn: its monitoring verdict, or None (then it proposes a plan if
+       it needs one); then per UAV (sorted ids) review / answer rounds until the GCU
+       approves or says continue (bounded by `max_rounds`)
+    5. every UAV flies one step                        link.end_tick
 
-Only the messages of `common.messages` pass between the two sides, so the Zenoh runtime
-(issue 4) runs the same classes in the same order over the network with the same outcome.
+`fly` is that sequence, written once; a `UavLink` is how it reaches the UAVs. In this process
+(`run_scenario`) they are `UavAgent` objects; over Zenoh (`gcu.node.GcuNode`, issue 4) they
+are processes that receive a turn and answer, so both runtimes call the supervisor in the same
+order with the same messages (`common.messages`) and give the same summary.
 
 Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of issue 3) and
 ``run.json`` (the resolved scenario that ran, the GCU's event log, interventions, and the
@@ -23,12 +26,13 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
+from common.messages import PlanProposal, UavState, Verdict
 from common.scenario import Scenario
 from gcu.supervisor import Supervisor
-from uav.agent import UavAgent
 
 
 @dataclass(frozen=True)
@@ -57,6 +61,191 @@ def max_rounds(scenario: Scenario) -> int:
     return scenario.gcu.max_attempts + scenario.gcu.max_hold_attempts + 2
 
 
+class NegotiationError(RuntimeError):
+    """A UAV and the GCU did not settle within the rounds `max_rounds` allows."""
+
+
+@dataclass
+class Flight:
+    """What `fly` returns: why the run ended ("every goal reached", "duration spent"; None
+    when the link stopped it), the last tick, and the replanning latencies: wall time from
+    the GCU asking a UAV for another plan (a verdict with intermediate goals or hold) to the
+    UAV's answer to the approval of its new plan, one entry per negotiation settled in its
+    tick."""
+
+    reason: str | None
+    ticks: int
+    replan_latencies_s: list[float] = field(default_factory=list)
+
+
+class UavLink(Protocol):
+    """The UAVs as `fly` sees them. `start_tick` and `end_tick` return False, `states` and
+    `turns` None, when the run is to stop."""
+
+    def start_tick(self, k: int, t: float) -> bool:
+        """Tick k at simulated time t begins (publish the obstacles, start a deadline)."""
+
+    def states(self, k: int, t: float) -> dict[str, UavState] | None:
+        """The UAVs' states at t, by id (a UAV that did not report is left out)."""
+
+    def turns(
+        self, k: int, round_: int, verdicts: dict[str, Verdict | None]
+    ) -> dict[str, PlanProposal | None] | None:
+        """Give each UAV in `verdicts` its turn (None: propose if you need a plan); their
+        answers by id: a proposal, or None when they are content."""
+
+    def note_proposal(self, uid: str, proposal: PlanProposal) -> None:
+        """A proposal the GCU is about to review."""
+
+    def refused(self, uid: str, what: str, exc: ValueError) -> None:
+        """The supervisor refused `what` ("state", "proposal") from `uid`: raise to end the
+        run, or return to go on (a refused proposal is then answered "continue")."""
+
+    def end_tick(self, k: int, t: float) -> bool:
+        """Tick k has ended: the UAVs fly one step."""
+
+
+def _asks_replan(verdict: Verdict) -> bool:
+    """A verdict that reports a conflict and asks the UAV for another plan."""
+    return verdict.decision in ("intermediate_goals", "hold")
+
+
+def fly(
+    scenario: Scenario,
+    sup: Supervisor,
+    link: UavLink,
+    *,
+    observer: Callable[[object], None] | None = None,
+) -> Flight:
+    """Run the ticks of `scenario` (module docstring) between `sup` and the UAVs of `link`.
+
+    observer: called with every message that passes, in order (per tick the `ObstacleStates`
+    first, then each `UavState`, monitoring `Verdict`, `PlanProposal` and review `Verdict`).
+    Raises `NegotiationError` when a UAV and the GCU do not settle within `max_rounds`.
+    """
+    see = observer if observer is not None else (lambda msg: None)
+    ids = sorted(scenario.uav_ids)
+    dt = scenario.dt_s
+    last_step = math.ceil(scenario.duration_s / dt - 1e-9)
+    bound = max_rounds(scenario)
+    flight = Flight(reason=None, ticks=0)
+    for k in range(last_step + 1):
+        t = k * dt
+        flight.ticks = k
+        if not link.start_tick(k, t):
+            return flight
+        if observer is not None:
+            see(sup.world.snapshot(t))
+        states = link.states(k, t)
+        if states is None:
+            return flight
+        for uid in ids:
+            if uid in states:
+                see(states[uid])
+                try:
+                    sup.on_state(states[uid])
+                except ValueError as exc:  # implausible: set aside, the run goes on
+                    link.refused(uid, "state", exc)
+        if sup.done(t):
+            done = "every goal reached" if t < scenario.duration_s - 1e-9 else "duration spent"
+            flight.reason = done
+            return flight
+        pending = {}
+        for verdict in sup.monitor(t):
+            see(verdict)
+            pending[verdict.uav_id] = verdict
+        detected = {u: time.perf_counter() for u, v in pending.items() if _asks_replan(v)}
+        answers = link.turns(k, 0, {u: pending.get(u) for u in ids if u in states})
+        if answers is None:
+            return flight
+        for uid in ids:
+            if uid not in answers:
+                continue
+            msg = answers[uid]
+            for r in range(1, bound + 1):
+                if msg is None:
+                    break
+                see(msg)
+                link.note_proposal(uid, msg)
+                try:
+                    verdict = sup.review(msg)
+                except ValueError as exc:  # never die of what a UAV sent: refuse it
+                    link.refused(uid, "proposal", exc)
+                    verdict = sup.refuse(uid, f"plan {msg.plan_id} refused: {exc}")
+                see(verdict)
+                if _asks_replan(verdict):
+                    detected.setdefault(uid, time.perf_counter())
+                reply = link.turns(k, r, {uid: verdict})
+                if reply is None:
+                    return flight
+                if uid not in reply:  # lost, or late in real time
+                    msg = None
+                    break
+                if verdict.decision == "approved" and uid in detected:
+                    # The UAV has answered the approval: it now holds the new plan.
+                    flight.replan_latencies_s.append(time.perf_counter() - detected.pop(uid))
+                msg = reply[uid]
+            if msg is not None:
+                raise NegotiationError(f"{uid}: negotiation at t = {t:g} s exceeded {bound} rounds")
+        if not link.end_tick(k, t):
+            return flight
+    flight.reason = "duration spent"
+    return flight
+
+
+class _Agents:
+    """`UavLink` to `UavAgent` objects in this process; shows progress if asked."""
+
+    def __init__(self, scenario: Scenario, sup: Supervisor, planner, progress) -> None:
+        from uav.agent import UavAgent  # not imported by the GCU process, which uses fly()
+
+        self.sup = sup
+        self.agents = {
+            uid: UavAgent(scenario, uid, planner=planner) for uid in sorted(scenario.uav_ids)
+        }
+        self.dt = scenario.dt_s
+        self.progress = progress
+        self.shown = 0
+
+    def start_tick(self, k: int, t: float) -> bool:
+        return True
+
+    def states(self, k: int, t: float) -> dict[str, UavState]:
+        return {uid: a.state_report(t) for uid, a in self.agents.items()}
+
+    def turns(self, k: int, round_: int, verdicts: dict[str, Verdict | None]):
+        return {
+            uid: self.agents[uid].on_verdict(v) if v is not None else self.agents[uid].propose()
+            for uid, v in verdicts.items()
+        }
+
+    def note_proposal(self, uid: str, proposal: PlanProposal) -> None:
+        pass  # the agents keep their own planner statistics
+
+    def refused(self, uid: str, what: str, exc: ValueError) -> None:
+        raise exc  # in one process a refused message is a bug: say so
+
+    def end_tick(self, k: int, t: float) -> bool:
+        if self.progress is not None:
+            self.show_events()
+            if k % 10 == 0:
+                where = "  ".join(
+                    f"{uid} {'reached' if a.reached else _fmt(a.state[0:3])}"
+                    for uid, a in self.agents.items()
+                )
+                self.progress(f"t={t:6.1f} s  {where}")
+        for agent in self.agents.values():
+            agent.advance((k + 1) * self.dt)
+        return True
+
+    def show_events(self) -> None:
+        for ev in self.sup.events[self.shown :]:
+            self.progress(
+                f"t={ev['sim_time_s']:6.1f} s  {ev['uav']:>8}  {ev['kind']:<18} {ev['text']}"
+            )
+        self.shown = len(self.sup.events)
+
+
 def run_scenario(
     scenario: Scenario,
     *,
@@ -70,64 +259,16 @@ def run_scenario(
     gcu_enabled: override the scenario's ``[gcu] enabled`` (False: every plan is approved
     unchecked, the baseline); planner: the UAVs' planner (default `uav.planner.plan`);
     progress: called with one line per GCU event and one per 10 simulated steps;
-    observer: called with every message the loop passes, in order (per tick the
-    `ObstacleStates` first, then each `UavState`, monitoring `Verdict`, `PlanProposal` and
-    review `Verdict`), e.g. a recorder's ``record``.
+    observer: called with every message the loop passes, in order (`fly`), e.g. a
+    recorder's ``record``.
     """
-    see = observer if observer is not None else (lambda msg: None)
     wall0 = time.perf_counter()
     sup = Supervisor(scenario, enabled=gcu_enabled)
-    ids = sorted(scenario.uav_ids)
-    agents = {uid: UavAgent(scenario, uid, planner=planner) for uid in ids}
-    dt = scenario.dt_s
-    last_step = math.ceil(scenario.duration_s / dt - 1e-9)
-    bound = max_rounds(scenario)
-    shown = 0
-    ticks = 0
-    for k in range(last_step + 1):
-        t = k * dt
-        ticks = k
-        if observer is not None:
-            see(sup.world.snapshot(t))
-        for uid in ids:
-            report = agents[uid].state_report(t)
-            see(report)
-            sup.on_state(report)
-        if sup.done(t):
-            break
-        pending = {}
-        for verdict in sup.monitor(t):
-            see(verdict)
-            pending[verdict.uav_id] = verdict
-        for uid in ids:
-            agent = agents[uid]
-            msg = agent.on_verdict(pending[uid]) if uid in pending else agent.propose()
-            for _ in range(bound):
-                if msg is None:
-                    break
-                see(msg)
-                verdict = sup.review(msg)
-                see(verdict)
-                msg = agent.on_verdict(verdict)
-            if msg is not None:
-                raise RuntimeError(f"{uid}: negotiation at t = {t} s exceeded {bound} rounds")
-        if progress is not None:
-            for ev in sup.events[shown:]:
-                progress(
-                    f"t={ev['sim_time_s']:6.1f} s  {ev['uav']:>8}  {ev['kind']:<18} {ev['text']}"
-                )
-            shown = len(sup.events)
-            if k % 10 == 0:
-                where = "  ".join(
-                    f"{uid} {'reached' if a.reached else _fmt(a.state[0:3])}"
-                    for uid, a in agents.items()
-                )
-                progress(f"t={t:6.1f} s  {where}")
-        for uid in ids:
-            agents[uid].advance((k + 1) * dt)
+    link = _Agents(scenario, sup, planner, progress)
+    flight = fly(scenario, sup, link, observer=observer)
     if progress is not None:
-        for ev in sup.events[shown:]:
-            progress(f"t={ev['sim_time_s']:6.1f} s  {ev['uav']:>8}  {ev['kind']:<18} {ev['text']}")
+        link.show_events()
+    agents = link.agents
     return RunResult(
         summary=sup.summary(),
         scenario=scenario.to_dict(),
@@ -135,7 +276,7 @@ def run_scenario(
         interventions=sup.interventions(),
         solve_times_s={uid: list(a.solve_times_s) for uid, a in agents.items()},
         failed_plans={uid: a.failed_plans for uid, a in agents.items()},
-        ticks=ticks,
+        ticks=flight.ticks,
         wall_time_s=time.perf_counter() - wall0,
     )
 

@@ -19,7 +19,7 @@ from common.messages import (
 )
 from common.scenario import Scenario
 from gcu.response import ResponseModel
-from gcu.sim import run_scenario
+from gcu.sim import NegotiationError, _Agents, fly, max_rounds, run_scenario
 from gcu.supervisor import Supervisor, candidate_goals
 from gcu.world import Motion, Obstacle
 from uav.agent import UavAgent
@@ -282,6 +282,28 @@ def test_negotiations_are_bounded_by_the_attempt_limits():
         if e["kind"] in ("rejected", "approved"):
             per_tick[e["sim_time_s"]] = per_tick.get(e["sim_time_s"], 0) + 1
     assert max(per_tick.values()) <= 4
+
+
+def test_fly_stops_when_the_link_says_so():
+    sc = scene(duration_s=60.0)
+    sup = Supervisor(sc)
+    link = _Agents(sc, sup, None, None)
+    ends = []
+    link.end_tick = lambda k, t, end=link.end_tick: ends.append(k) or (end(k, t) and k < 3)
+    flight = fly(sc, sup, link)
+    assert flight.reason is None and flight.ticks == 3 and ends == [0, 1, 2, 3]
+
+
+def test_fly_bounds_a_negotiation_that_never_settles():
+    """A UAV that answers every verdict, approval included, with another proposal."""
+    sc = scene(duration_s=10.0)
+    sup = Supervisor(sc)
+    link = _Agents(sc, sup, None, None)
+    agent = link.agents["uav1"]
+    first = agent.propose()
+    link.turns = lambda k, r, verdicts: {u: dataclasses.replace(first, plan_id=r) for u in verdicts}
+    with pytest.raises(NegotiationError, match=f"exceeded {max_rounds(sc)} rounds"):
+        fly(sc, sup, link)
 
 
 def test_runs_are_deterministic():
