@@ -1,18 +1,22 @@
 """`dcuav run` over Zenoh: the GCU, one process per UAV and the logger as separate OS processes.
 
-`run_multiprocess` starts each as a fresh interpreter running a service command
-(``python -m common.services gcu|uav ...``, ``python -m common.logger record ...``: the
-`dcuav gcu|uav|record` commands, ending without the interpreter's teardown; nothing is forked
-after a session is open). They talk over loopback without a router: the GCU is the hub
-listening on a unix socket in a private temporary directory, everybody else a client of it
-(`common.bus`). Multicast scouting is off everywhere.
+`run_multiprocess` starts the GCU and the logger as fresh interpreters running a service
+command (``python -m common.services gcu ...``, ``python -m common.logger record ...``: the
+`dcuav gcu|record` commands, ending without the interpreter's teardown), and forks each UAV
+process (``dcuav uav ...``) from the fork server (`common.forkserver`), which loads the
+planner once for all of them; nothing is forked after a session is open. They talk over
+loopback without a router: the GCU is the hub listening on a unix socket in a private
+temporary directory, everybody else a client of it (`common.bus`). Multicast scouting is off
+everywhere.
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
 
-1. GCU: started, waits for its ``ready`` status line (session open, listening).
+1. Fork server, GCU, logger: started at once; the GCU's ``ready`` status line (session
+   open, listening) is waited for.
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
    liveliness token is up, so the recording misses nothing.
-3. UAVs: all at once; the GCU reports ``started`` when every UAV's token is up.
+3. UAVs: forked once the fork server has loaded the planner, all at once; the GCU reports
+   ``started`` when every UAV's token is up.
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
 5. End: the GCU writes ``summary.json``, reports ``done`` and exits; UAVs and the logger exit
    on the run's `RunDone`. Anything still alive after a grace period is terminated. A logger
@@ -20,10 +24,10 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
    the summary stays where the GCU wrote it).
 
 Ctrl-C or SIGTERM: every child gets SIGTERM (then SIGKILL after a grace period), is reaped,
-the temporary directory is removed, and `KeyboardInterrupt` propagates (exit code 130). The
-children run in their own sessions (so a terminal's Ctrl-C reaches only the launcher, which
-stops them in order) and watch their stdin: if the launcher itself dies, its pipes close and
-they exit.
+the temporary directory is removed, the fork server is closed last (it reaps the UAVs), and
+`KeyboardInterrupt` propagates (exit code 130). The children run in their own sessions (so a
+terminal's Ctrl-C reaches only the launcher, which stops them in order) and watch their
+stdin: if the launcher itself dies, its pipes close and they exit.
 
 Status lines: a child writes ``@dcuav {json}`` lines on stdout (`status_line`); every other
 line of its output is passed through to stderr with the child's name.
@@ -49,6 +53,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from common.cli import CliError
+from common.forkserver import ForkedProcess, ForkServer, ForkServerError
 
 STATUS_PREFIX = "@dcuav "
 READY_TIMEOUT_S = 30.0
@@ -80,10 +85,11 @@ def parse_status(line: str) -> dict[str, Any] | None:
 # ---------------------------------------------------------------------------------------------
 @dataclass
 class Child:
-    """One subprocess and the thread that reads its stdout into the launcher's queue."""
+    """One subprocess (started, or forked by the fork server) and the thread that reads its
+    stdout into the launcher's queue."""
 
     name: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | ForkedProcess
     reader: threading.Thread | None = None
     statuses: list[dict[str, Any]] = field(default_factory=list)
 
@@ -112,6 +118,7 @@ class Launcher:
     def __init__(self, python: str = sys.executable) -> None:
         self.python = python
         self.children: dict[str, Child] = {}
+        self.forks: ForkServer | None = None
         self.events: queue.Queue = queue.Queue()
         env = dict(os.environ)
         for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
@@ -135,6 +142,25 @@ class Launcher:
             env=self.env,
             start_new_session=True,
         )
+        return self._add(name, proc)
+
+    def start_fork_server(self) -> None:
+        """Start the fork server (`common.forkserver`): it loads the planner meanwhile."""
+        if self.forks is None:
+            self.forks = ForkServer(self.python, self.env)
+            self.forks.start()
+
+    def start_forked(self, name: str, args: Sequence[str]) -> Child:
+        """A ``dcuav ARGS`` service process forked from the fork server (started if needed);
+        waits for the server to have loaded the planner."""
+        self.start_fork_server()
+        try:
+            proc = self.forks.spawn(name, list(args))
+        except ForkServerError as exc:
+            raise LaunchError(str(exc)) from None
+        return self._add(name, proc)
+
+    def _add(self, name: str, proc) -> Child:
         child = Child(name, proc)
         child.reader = threading.Thread(
             target=_read_lines, args=(child, proc.stdout, self.events), daemon=True
@@ -208,6 +234,9 @@ class Launcher:
                         stream.close()
             if child.reader is not None:
                 child.reader.join(timeout=grace_s)
+        if self.forks is not None:  # last: it reaps and reports the forked children
+            self.forks.close(grace_s)
+            self.forks = None
 
 
 @contextlib.contextmanager
@@ -327,6 +356,9 @@ def run_multiprocess(
                 gcu_args += ["--rate", str(rate_hz)]
             # Every process starts at once: the clients retry their connection every 50 ms
             # until the GCU listens (`BusConfig`), so their start-up (imports) overlaps its.
+            # The UAVs are forked from the fork server, which loads the planner once while
+            # the GCU and the logger start.
+            launcher.start_fork_server()
             launcher.start("gcu", gcu_args)
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
             if record:
@@ -338,8 +370,8 @@ def run_multiprocess(
                     module=RECORDER_MODULE,
                 )  # fmt: skip
             for uav_id in uav_ids:
-                launcher.start(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
-                                        "--parent-watch"])  # fmt: skip
+                launcher.start_forked(uav_id, ["uav", scenario, "--id", uav_id, *client,
+                                               "--status", "--parent-watch"])  # fmt: skip
             everyone = ["gcu", *uav_ids] + (["recorder"] if record else [])
             launcher.wait_for(
                 lambda n, s: n == "gcu" and s["event"] == "ready",

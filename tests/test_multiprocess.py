@@ -325,3 +325,77 @@ def test_bad_service_arguments_exit_2(args, words, entry):
     )  # fmt: skip
     assert res.returncode == 2, res.stderr
     assert words in res.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# The fork server (`common.forkserver`): UAV processes forked from one that loaded the planner.
+def _fork_server():
+    from common.forkserver import ForkServer
+
+    server = ForkServer(sys.executable, {**_env(), "OPENBLAS_NUM_THREADS": "1"})
+    server.start()
+    return server
+
+
+def _uav_args(endpoint: str) -> list[str]:
+    return ["uav", "case2", "--id", "uav1", "--run", "forked", "--mode", "client",
+            "--connect", endpoint, "--status", "--parent-watch"]  # fmt: skip
+
+
+def test_a_forked_uav_is_a_process_of_its_own(tmp_path):
+    """It joins the bus, says so on its own stdout, runs in its own session, stops when its
+    stdin closes (the launcher gone) with the service's exit code, and nothing outlives the
+    server's close."""
+    from common import bus
+    from common.launch import parse_status
+    from common.services import EXIT_STOPPED
+
+    endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
+    hub, _ = bus.hub_and_client(endpoint)
+    server = _fork_server()
+    try:
+        with bus.open_session(hub):
+            child = server.spawn("uav1", _uav_args(endpoint))
+            assert child.pid != server.proc.pid and child.poll() is None
+            line = _line_reader(child.stdout).get(timeout=60)
+            assert line is not None and parse_status(line)["event"] == "ready"
+            assert os.getsid(child.pid) == child.pid
+            child.stdin.close()
+            assert child.wait(timeout=60) == EXIT_STOPPED
+    finally:
+        server.close()
+    assert server.proc.returncode == 0
+    assert not alive(child.pid)
+
+
+def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
+    server = _fork_server()
+    try:
+        child = server.spawn("nobody", ["uav", "case2", "--id", "nobody"])
+        assert child.wait(timeout=60) == 2
+    finally:
+        server.close()
+    assert "is not a UAV of case2" in capfd.readouterr().err
+
+
+def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_path):
+    """Signals go through the child's pidfd, and its end is seen without the server's report."""
+    from common import bus
+
+    endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
+    hub, _ = bus.hub_and_client(endpoint)
+    server = _fork_server()
+    try:
+        with bus.open_session(hub):
+            child = server.spawn("uav1", _uav_args(endpoint))
+            assert _line_reader(child.stdout).get(timeout=60) is not None  # joined
+            server.proc.kill()
+            server.proc.wait(timeout=30)
+            assert child.poll() is None and alive(child.pid)
+            child.send_signal(signal.SIGTERM)
+            assert child.wait(timeout=60) is not None
+            assert not alive(child.pid)
+    finally:
+        server.close()
+        if alive(child.pid):
+            os.kill(child.pid, signal.SIGKILL)

@@ -1,0 +1,351 @@
+"""A fork server for the UAV processes of a run: the planner is loaded once, not once per UAV.
+
+A UAV process spends ~0.5 s of CPU at start importing numba and loading the compiled planner
+(`uav.planner_kernel`); ten of them on two cores cost ~2.5 s before the first tick. The fork
+server is one process (``python -m common.forkserver FD``, started by `ForkServer.start`)
+that imports the UAV service and loads the kernels once, then forks one child per request;
+a child runs ``dcuav uav ...`` (`common.services`) like a freshly started process and shares
+the loaded code with the server and its siblings (copy on write).
+
+Rules that keep a forked child equal to a fresh process:
+
+- The server never opens a Zenoh session (a session must never be forked,
+  ``../shared/NOTES-deps.md``) and has no thread of its own when it forks.
+- Each child gets the launcher's pipes as its stdin (EOF: the launcher is gone) and stdout
+  (status lines), passed over a unix socket with SCM_RIGHTS; stderr is the launcher's, like
+  every child's. It runs in a session of its own (a terminal's Ctrl-C reaches only the
+  launcher), with default signal dispositions, and ends without the interpreter's teardown.
+- The server reaps its children and reports each exit code; the launcher signals a child
+  through a pidfd the server sends along (never by a pid that may have been reused).
+
+Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
+``{"name", "args"}`` with the child's stdin and stdout descriptors; the server answers
+``{"spawned": name, "pid"}`` (with a pidfd when the platform has them) or ``{"failed": name,
+"error"}``, and later ``{"exited": name, "code"}`` (negative: killed by that signal). When the
+launcher closes the socket, the server waits for its children (they see their stdin close),
+kills what is left after a grace period and exits.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from typing import IO
+
+MAX_PACKET = 1 << 16
+READY_TIMEOUT_S = 60.0  # the server's start-up (kernels from the cache: ~0.5 s)
+GRACE_S = 5.0
+
+
+class ForkServerError(RuntimeError):
+    """The fork server could not start, or could not fork a child."""
+
+
+# ---------------------------------------------------------------------------------------------
+# The launcher's side
+class ForkedProcess:
+    """A child of the fork server, with the parts of `subprocess.Popen` the launcher uses."""
+
+    def __init__(self, name: str, pid: int, pidfd: int | None, stdin: IO, stdout: IO) -> None:
+        self.name = name
+        self.pid = pid
+        self.stdin = stdin
+        self.stdout = stdout
+        self.returncode: int | None = None
+        self._pidfd = pidfd
+        self._exited = threading.Event()
+        self._server_lost = False
+
+    def _set_exit(self, code: int) -> None:
+        self.returncode = code
+        self._exited.set()
+        if self._pidfd is not None:
+            with contextlib.suppress(OSError):
+                os.close(self._pidfd)
+            self._pidfd = None
+
+    def _ended_unreported(self, timeout: float) -> bool:
+        """Without the server's report (it died): whether the process ended (exit code
+        unknown, reported as -SIGKILL), waiting up to `timeout` on its pidfd."""
+        pidfd = self._pidfd
+        if not self._server_lost or pidfd is None:
+            return False
+        with contextlib.suppress(OSError, ValueError):
+            if select.select([pidfd], [], [], timeout)[0]:
+                self._set_exit(-signal.SIGKILL)
+                return True
+        return False
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            self._ended_unreported(0.0)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._exited.is_set() and not self._ended_unreported(0.0):
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                raise subprocess.TimeoutExpired(self.name, timeout)
+            step = 0.05 if self._server_lost else 0.5
+            self._exited.wait(step if left is None else min(step, left))
+        return self.returncode
+
+    def send_signal(self, sig: int) -> None:
+        if self.returncode is not None:
+            return  # reaped: its pid may belong to another process by now
+        pidfd = self._pidfd
+        if pidfd is not None:
+            with contextlib.suppress(ProcessLookupError, OSError):
+                signal.pidfd_send_signal(pidfd, sig)
+        else:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.pid, sig)
+
+    def terminate(self) -> None:
+        self.send_signal(signal.SIGTERM)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+class ForkServer:
+    """The launcher's handle on one fork server process (`start`, `spawn`, `close`)."""
+
+    def __init__(self, python: str, env: dict[str, str]) -> None:
+        self.python = python
+        self.env = env
+        self.proc: subprocess.Popen | None = None
+        self._sock: socket.socket | None = None
+        self._children: dict[str, ForkedProcess] = {}
+        self._replies: dict[str, dict] = {}
+        self._cond = threading.Condition()
+        self._reader: threading.Thread | None = None
+        self._lost = ""
+
+    def start(self) -> subprocess.Popen:
+        """Start the server process (it loads the kernels meanwhile; `spawn` waits for it)."""
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+        try:
+            self.proc = subprocess.Popen(
+                [self.python, "-m", "common.forkserver", str(theirs.fileno())],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL,
+                pass_fds=(theirs.fileno(),),
+                env=self.env,
+                start_new_session=True,
+            )
+        finally:
+            theirs.close()
+        self._sock = ours
+        self._reader = threading.Thread(target=self._read, name="forkserver", daemon=True)
+        self._reader.start()
+        return self.proc
+
+    def _read(self) -> None:
+        try:
+            while True:
+                msg, fds, _flags, _addr = socket.recv_fds(self._sock, MAX_PACKET, 1)
+                if not msg:
+                    break
+                reply = json.loads(msg)
+                with self._cond:
+                    if "exited" in reply:
+                        child = self._children.get(reply["exited"])
+                        if child is not None:
+                            child._set_exit(int(reply["code"]))
+                    else:
+                        reply["pidfd"] = fds[0] if fds else None
+                        self._replies[reply.get("spawned") or reply.get("failed")] = reply
+                    self._cond.notify_all()
+        except (OSError, ValueError) as exc:
+            self._lost = str(exc)
+        with self._cond:
+            self._lost = self._lost or "the fork server exited"
+            for child in self._children.values():
+                child._server_lost = True  # no more reports: its pidfd tells when it ends
+            self._cond.notify_all()
+
+    def spawn(self, name: str, args: list[str], timeout_s: float = READY_TIMEOUT_S):
+        """Fork a child running ``dcuav ARGS``; a `ForkedProcess` with text stdin and stdout."""
+        stdin_r, stdin_w = os.pipe()
+        stdout_r, stdout_w = os.pipe()
+        try:
+            request = json.dumps({"name": name, "args": list(args)}).encode()
+            socket.send_fds(self._sock, [request], [stdin_r, stdout_w])
+        except OSError as exc:
+            for fd in (stdin_r, stdin_w, stdout_r, stdout_w):
+                os.close(fd)
+            raise ForkServerError(f"cannot reach the fork server: {exc}") from None
+        finally:
+            with contextlib.suppress(OSError):
+                os.close(stdin_r)
+                os.close(stdout_w)
+        deadline = time.monotonic() + timeout_s
+        with self._cond:
+            while name not in self._replies and not self._lost:
+                left = deadline - time.monotonic()
+                if left <= 0 or self.proc.poll() is not None:
+                    break
+                self._cond.wait(min(left, 0.5))
+            reply = self._replies.pop(name, None)
+            if reply is None or "spawned" not in reply:
+                os.close(stdin_w)
+                os.close(stdout_r)
+                why = (reply or {}).get("error") or self._lost or f"no answer in {timeout_s} s"
+                raise ForkServerError(f"cannot fork {name}: {why}")
+            child = ForkedProcess(
+                name,
+                int(reply["pid"]),
+                reply["pidfd"],
+                os.fdopen(stdin_w, "w"),
+                os.fdopen(stdout_r, "r", buffering=1),
+            )
+            self._children[name] = child
+        return child
+
+    def close(self, grace_s: float = GRACE_S) -> None:
+        """Close the socket (the server then waits for its children and exits) and reap it."""
+        if self._sock is not None:
+            with contextlib.suppress(OSError):
+                self._sock.shutdown(socket.SHUT_RDWR)
+            self._sock.close()
+            self._sock = None
+        if self.proc is not None:
+            try:
+                self.proc.wait(timeout=grace_s + 1.0)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(timeout=grace_s)
+        if self._reader is not None:
+            self._reader.join(timeout=grace_s)
+
+
+# ---------------------------------------------------------------------------------------------
+# The server's side
+def serve(sock_fd: int) -> int:
+    """The fork server's loop (see the module docstring); returns its exit code."""
+    import zenoh  # noqa: F401 - imported, never opened: the children open their sessions
+
+    from common import cli, services  # noqa: F401 - loaded once for every child
+    from uav import node  # noqa: F401
+    from uav.planner_kernel import compile_kernels
+
+    compile_kernels()
+    sock = socket.socket(fileno=sock_fd)
+    wake_r, wake_w = os.pipe()
+    os.set_blocking(wake_w, False)
+    signal.set_wakeup_fd(wake_w)
+    signal.signal(signal.SIGCHLD, lambda signum, frame: None)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher decides when its children stop
+    children: dict[int, str] = {}
+
+    def reap(block: bool = False) -> None:
+        while children:
+            try:
+                pid, status = os.waitpid(-1, 0 if block else os.WNOHANG)
+            except ChildProcessError:
+                return
+            if pid == 0:
+                return
+            name = children.pop(pid, None)
+            if name is not None:
+                code = os.waitstatus_to_exitcode(status)
+                with contextlib.suppress(OSError):
+                    sock.send(json.dumps({"exited": name, "code": code}).encode())
+
+    while True:
+        ready, _, _ = select.select([sock, wake_r], [], [], 1.0)
+        if wake_r in ready:
+            with contextlib.suppress(BlockingIOError):
+                os.read(wake_r, 4096)
+        reap()
+        if sock not in ready:
+            continue
+        try:
+            msg, fds, _flags, _addr = socket.recv_fds(sock, MAX_PACKET, 2)
+        except OSError:
+            msg, fds = b"", []
+        if not msg:
+            break  # the launcher is done (or gone)
+        try:
+            req = json.loads(msg)
+            name, args = str(req["name"]), [str(a) for a in req["args"]]
+            if len(fds) != 2:
+                raise ValueError(f"expected 2 descriptors, got {len(fds)}")
+        except (ValueError, KeyError, TypeError) as exc:
+            for fd in fds:
+                os.close(fd)
+            sock.send(json.dumps({"failed": str(req.get("name", "?")), "error": str(exc)}).encode())
+            continue
+        sys.stdout.flush()
+        sys.stderr.flush()
+        pid = os.fork()
+        if pid == 0:
+            _child(args, fds, (sock.fileno(), wake_r, wake_w))  # never returns
+        for fd in fds:
+            os.close(fd)
+        children[pid] = name
+        pidfds = []
+        with contextlib.suppress(AttributeError, OSError):
+            pidfds.append(os.pidfd_open(pid))
+        reply = json.dumps({"spawned": name, "pid": pid}).encode()
+        socket.send_fds(sock, [reply], pidfds)
+        for fd in pidfds:
+            os.close(fd)
+    # The launcher has closed its end: the children see their stdin close and end.
+    deadline = time.monotonic() + GRACE_S
+    while children and time.monotonic() < deadline:
+        reap()
+        time.sleep(0.02)
+    for pid in children:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+    reap(block=True)
+    return 0
+
+
+def _child(args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
+    """In the forked child: become a fresh ``dcuav`` service process and run `args`."""
+    code = 4
+    try:
+        signal.set_wakeup_fd(-1)
+        for sig in (signal.SIGCHLD, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a fresh interpreter
+        for fd in close:
+            os.close(fd)
+        os.setsid()
+        os.dup2(fds[0], 0)
+        os.dup2(fds[1], 1)
+        for fd in fds:
+            os.close(fd)
+        from common import cli
+
+        code = cli.main(args)
+    except SystemExit as exc:  # argparse
+        code = exc.code if isinstance(exc.code, int) else 2
+    except BaseException:  # noqa: BLE001 - a child must never return into the server's loop
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+            sys.stderr.flush()
+        os._exit(code)
+
+
+if __name__ == "__main__":
+    from common import cli
+
+    cli.exit_without_teardown(serve(int(sys.argv[1])))
