@@ -12,6 +12,7 @@ of CPU that every process of a run would pay at start.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import os
 import sys
@@ -58,7 +59,7 @@ def main(argv: list[str] | None = None, modules=None) -> int:
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     if modules is None:
         args = sys.argv[1:] if argv is None else argv
-        command = next((a for a in args if not a.startswith("-")), None)
+        command = args[0] if args else None  # dcuav has no option before the command
         modules = (_COMMANDS[command],) if command in _COMMANDS else _COMMAND_MODULES
     parser = build_parser(modules)
     args = parser.parse_args(argv)
@@ -76,12 +77,13 @@ def main(argv: list[str] | None = None, modules=None) -> int:
 
 
 def exit_without_teardown(code: int):
-    """End a service process (`python -m common.services|common.logger`) once its command has
-    returned: everything it wrote is closed by then (summary, recording, zenoh session), so
-    skip the interpreter's teardown, which with numba or rerun loaded takes 0.1-0.3 s
-    (measured) that the launcher of a run would wait for."""
-    sys.stdout.flush()
-    sys.stderr.flush()
+    """End a service process (`python -m common.services|common.logger|common.forkserver`)
+    once its command has returned: everything it wrote is closed by then (summary,
+    recording, zenoh session), so skip the interpreter's teardown, which with numba or rerun
+    loaded takes 0.1-0.3 s (measured) that the launcher of a run would wait for."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):  # a closed pipe must not lose the exit code
+            stream.flush()
     os._exit(code)
 
 

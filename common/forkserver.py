@@ -21,9 +21,10 @@ Rules that keep a forked child equal to a fresh process:
 Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
 ``{"name", "args"}`` with the child's stdin and stdout descriptors; the server answers
 ``{"spawned": name, "pid"}`` (with a pidfd when the platform has them) or ``{"failed": name,
-"error"}``, and later ``{"exited": name, "code"}`` (negative: killed by that signal). When the
-launcher closes the socket, the server waits for its children (they see their stdin close),
-kills what is left after a grace period and exits.
+"error"}``, and later ``{"exited": pid, "code"}`` (negative: killed by that signal). When the
+launcher closes the socket, the server waits for its children (once the launcher has closed
+their stdin too, or died, they stop), kills what is left after a grace period and exits.
+A forked UAV shows in ``ps`` as the server's command line, ``python -m common.forkserver``.
 """
 
 from __future__ import annotations
@@ -51,6 +52,9 @@ class ForkServerError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------
 # The launcher's side
+UNKNOWN_EXIT = -signal.SIGKILL  # the code of a child that ended after its server died
+
+
 class ForkedProcess:
     """A child of the fork server, with the parts of `subprocess.Popen` the launcher uses."""
 
@@ -61,28 +65,35 @@ class ForkedProcess:
         self.stdout = stdout
         self.returncode: int | None = None
         self._pidfd = pidfd
+        self._lock = threading.Lock()  # the pidfd is closed by one thread, used by another
         self._exited = threading.Event()
         self._server_lost = False
 
     def _set_exit(self, code: int) -> None:
-        self.returncode = code
+        with self._lock:
+            if self.returncode is None:
+                self.returncode = code
+            if self._pidfd is not None:
+                with contextlib.suppress(OSError):
+                    os.close(self._pidfd)
+                self._pidfd = None
         self._exited.set()
-        if self._pidfd is not None:
-            with contextlib.suppress(OSError):
-                os.close(self._pidfd)
-            self._pidfd = None
 
     def _ended_unreported(self, timeout: float) -> bool:
-        """Without the server's report (it died): whether the process ended (exit code
-        unknown, reported as -SIGKILL), waiting up to `timeout` on its pidfd."""
-        pidfd = self._pidfd
-        if not self._server_lost or pidfd is None:
+        """With no server to report it (it died): whether the process has ended, from its
+        pidfd (waiting up to `timeout`); its exit code is then unknown (`UNKNOWN_EXIT`)."""
+        if not self._server_lost:
             return False
-        with contextlib.suppress(OSError, ValueError):
-            if select.select([pidfd], [], [], timeout)[0]:
-                self._set_exit(-signal.SIGKILL)
-                return True
-        return False
+        ended = False
+        with self._lock:
+            pidfd = self._pidfd
+            if pidfd is None:
+                return False
+            with contextlib.suppress(OSError, ValueError):
+                ended = bool(select.select([pidfd], [], [], timeout)[0])
+        if ended:
+            self._set_exit(UNKNOWN_EXIT)
+        return ended
 
     def poll(self) -> int | None:
         if self.returncode is None:
@@ -100,15 +111,15 @@ class ForkedProcess:
         return self.returncode
 
     def send_signal(self, sig: int) -> None:
-        if self.returncode is not None:
-            return  # reaped: its pid may belong to another process by now
-        pidfd = self._pidfd
-        if pidfd is not None:
-            with contextlib.suppress(ProcessLookupError, OSError):
-                signal.pidfd_send_signal(pidfd, sig)
-        else:
-            with contextlib.suppress(ProcessLookupError):
-                os.kill(self.pid, sig)
+        with self._lock:
+            if self.returncode is not None:
+                return  # reaped: its pid may belong to another process by now
+            if self._pidfd is not None:
+                with contextlib.suppress(OSError):
+                    signal.pidfd_send_signal(self._pidfd, sig)
+                return
+        with contextlib.suppress(ProcessLookupError):  # no pidfds on this platform
+            os.kill(self.pid, sig)
 
     def terminate(self) -> None:
         self.send_signal(signal.SIGTERM)
@@ -122,10 +133,12 @@ class ForkServer:
 
     def __init__(self, python: str, env: dict[str, str]) -> None:
         self.python = python
-        self.env = env
+        # No BLAS threads in the server: it must have no thread of its own when it forks.
+        self.env = {**env, "OPENBLAS_NUM_THREADS": "1"}
         self.proc: subprocess.Popen | None = None
         self._sock: socket.socket | None = None
-        self._children: dict[str, ForkedProcess] = {}
+        self._children: dict[int, ForkedProcess] = {}  # by pid
+        self._early_exits: dict[int, int] = {}  # reported before `spawn` registered them
         self._replies: dict[str, dict] = {}
         self._cond = threading.Condition()
         self._reader: threading.Thread | None = None
@@ -154,14 +167,19 @@ class ForkServer:
         try:
             while True:
                 msg, fds, _flags, _addr = socket.recv_fds(self._sock, MAX_PACKET, 1)
+                for fd in fds:
+                    os.set_inheritable(fd, False)
                 if not msg:
                     break
                 reply = json.loads(msg)
                 with self._cond:
                     if "exited" in reply:
-                        child = self._children.get(reply["exited"])
+                        pid, code = int(reply["exited"]), int(reply["code"])
+                        child = self._children.get(pid)
                         if child is not None:
-                            child._set_exit(int(reply["code"]))
+                            child._set_exit(code)
+                        else:
+                            self._early_exits[pid] = code
                     else:
                         reply["pidfd"] = fds[0] if fds else None
                         self._replies[reply.get("spawned") or reply.get("failed")] = reply
@@ -175,20 +193,43 @@ class ForkServer:
             self._cond.notify_all()
 
     def spawn(self, name: str, args: list[str], timeout_s: float = READY_TIMEOUT_S):
-        """Fork a child running ``dcuav ARGS``; a `ForkedProcess` with text stdin and stdout."""
+        """Fork a child running ``dcuav ARGS``; a `ForkedProcess` with text stdin and stdout.
+        Raises `ForkServerError` if the server cannot fork it."""
         stdin_r, stdin_w = os.pipe()
         stdout_r, stdout_w = os.pipe()
+        ours = [stdin_w, stdout_r]
         try:
-            request = json.dumps({"name": name, "args": list(args)}).encode()
-            socket.send_fds(self._sock, [request], [stdin_r, stdout_w])
-        except OSError as exc:
-            for fd in (stdin_r, stdin_w, stdout_r, stdout_w):
-                os.close(fd)
-            raise ForkServerError(f"cannot reach the fork server: {exc}") from None
+            try:
+                request = json.dumps({"name": name, "args": list(args)}).encode()
+                socket.send_fds(self._sock, [request], [stdin_r, stdout_w])
+            except OSError as exc:
+                raise ForkServerError(f"cannot reach the fork server: {exc}") from None
+            finally:
+                for fd in (stdin_r, stdout_w):  # the server has its own copies now
+                    with contextlib.suppress(OSError):
+                        os.close(fd)
+            reply = self._reply(name, timeout_s)
+            with self._cond:
+                pid = int(reply["pid"])
+                child = ForkedProcess(
+                    name,
+                    pid,
+                    reply["pidfd"],
+                    os.fdopen(stdin_w, "w"),
+                    os.fdopen(stdout_r, "r", buffering=1),
+                )
+                ours = []
+                self._children[pid] = child
+                child._server_lost = bool(self._lost)
+                if pid in self._early_exits:
+                    child._set_exit(self._early_exits.pop(pid))
+            return child
         finally:
-            with contextlib.suppress(OSError):
-                os.close(stdin_r)
-                os.close(stdout_w)
+            for fd in ours:  # not handed over to a ForkedProcess: failed or interrupted
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+
+    def _reply(self, name: str, timeout_s: float) -> dict:
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while name not in self._replies and not self._lost:
@@ -197,23 +238,14 @@ class ForkServer:
                     break
                 self._cond.wait(min(left, 0.5))
             reply = self._replies.pop(name, None)
-            if reply is None or "spawned" not in reply:
-                os.close(stdin_w)
-                os.close(stdout_r)
-                why = (reply or {}).get("error") or self._lost or f"no answer in {timeout_s} s"
-                raise ForkServerError(f"cannot fork {name}: {why}")
-            child = ForkedProcess(
-                name,
-                int(reply["pid"]),
-                reply["pidfd"],
-                os.fdopen(stdin_w, "w"),
-                os.fdopen(stdout_r, "r", buffering=1),
-            )
-            self._children[name] = child
-        return child
+        if reply is None or "spawned" not in reply:
+            why = (reply or {}).get("error") or self._lost or f"no answer in {timeout_s:g} s"
+            raise ForkServerError(f"cannot fork {name}: {why}")
+        return reply
 
     def close(self, grace_s: float = GRACE_S) -> None:
-        """Close the socket (the server then waits for its children and exits) and reap it."""
+        """Close the socket (the server then waits up to its `GRACE_S` for its children, kills
+        what is left, and exits) and reap the server."""
         if self._sock is not None:
             with contextlib.suppress(OSError):
                 self._sock.shutdown(socket.SHUT_RDWR)
@@ -221,7 +253,7 @@ class ForkServer:
             self._sock = None
         if self.proc is not None:
             try:
-                self.proc.wait(timeout=grace_s + 1.0)
+                self.proc.wait(timeout=GRACE_S + grace_s)
             except subprocess.TimeoutExpired:
                 self.proc.kill()
                 self.proc.wait(timeout=grace_s)
@@ -245,9 +277,15 @@ def serve(sock_fd: int) -> int:
     os.set_blocking(wake_w, False)
     signal.set_wakeup_fd(wake_w)
     signal.signal(signal.SIGCHLD, lambda signum, frame: None)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the launcher decides when its children stop
     children: dict[int, str] = {}
+
+    def send(reply: dict, fds=()) -> bool:
+        try:
+            socket.send_fds(sock, [json.dumps(reply).encode()], list(fds))
+            return True
+        except OSError:
+            return False  # the launcher is gone
 
     def reap(block: bool = False) -> None:
         while children:
@@ -257,91 +295,101 @@ def serve(sock_fd: int) -> int:
                 return
             if pid == 0:
                 return
-            name = children.pop(pid, None)
-            if name is not None:
-                code = os.waitstatus_to_exitcode(status)
-                with contextlib.suppress(OSError):
-                    sock.send(json.dumps({"exited": name, "code": code}).encode())
+            if children.pop(pid, None) is not None:
+                send({"exited": pid, "code": os.waitstatus_to_exitcode(status)})
 
-    while True:
-        ready, _, _ = select.select([sock, wake_r], [], [], 1.0)
-        if wake_r in ready:
-            with contextlib.suppress(BlockingIOError):
-                os.read(wake_r, 4096)
-        reap()
-        if sock not in ready:
-            continue
-        try:
-            msg, fds, _flags, _addr = socket.recv_fds(sock, MAX_PACKET, 2)
-        except OSError:
-            msg, fds = b"", []
-        if not msg:
-            break  # the launcher is done (or gone)
-        try:
-            req = json.loads(msg)
-            name, args = str(req["name"]), [str(a) for a in req["args"]]
-            if len(fds) != 2:
-                raise ValueError(f"expected 2 descriptors, got {len(fds)}")
-        except (ValueError, KeyError, TypeError) as exc:
+    try:
+        while True:
+            ready, _, _ = select.select([sock, wake_r], [], [], 1.0)
+            if wake_r in ready:
+                with contextlib.suppress(BlockingIOError):
+                    os.read(wake_r, 4096)
+            reap()
+            if sock not in ready:
+                continue
+            try:
+                msg, fds, _flags, _addr = socket.recv_fds(sock, MAX_PACKET, 2)
+            except OSError:
+                break
+            if not msg:
+                break  # the launcher is done (or gone)
+            name = "?"
+            try:
+                req = json.loads(msg)
+                name, args = str(req["name"]), [str(a) for a in req["args"]]
+                if len(fds) != 2:
+                    raise ValueError(f"expected 2 descriptors, got {len(fds)}")
+                threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc") else 1
+                if threads != 1:
+                    raise RuntimeError(f"the server has {threads} threads: it cannot fork")
+                sys.stdout.flush()
+                sys.stderr.flush()
+                pid = os.fork()
+            except (ValueError, KeyError, TypeError, RuntimeError, OSError) as exc:
+                for fd in fds:
+                    os.close(fd)
+                if not send({"failed": name, "error": f"{type(exc).__name__}: {exc}"}):
+                    break
+                continue
+            if pid == 0:
+                _child(args, fds, (sock.fileno(), wake_r, wake_w))  # never returns
             for fd in fds:
                 os.close(fd)
-            sock.send(json.dumps({"failed": str(req.get("name", "?")), "error": str(exc)}).encode())
-            continue
-        sys.stdout.flush()
-        sys.stderr.flush()
-        pid = os.fork()
-        if pid == 0:
-            _child(args, fds, (sock.fileno(), wake_r, wake_w))  # never returns
-        for fd in fds:
-            os.close(fd)
-        children[pid] = name
-        pidfds = []
-        with contextlib.suppress(AttributeError, OSError):
-            pidfds.append(os.pidfd_open(pid))
-        reply = json.dumps({"spawned": name, "pid": pid}).encode()
-        socket.send_fds(sock, [reply], pidfds)
-        for fd in pidfds:
-            os.close(fd)
-    # The launcher has closed its end: the children see their stdin close and end.
-    deadline = time.monotonic() + GRACE_S
-    while children and time.monotonic() < deadline:
-        reap()
-        time.sleep(0.02)
-    for pid in children:
-        with contextlib.suppress(ProcessLookupError):
-            os.kill(pid, signal.SIGKILL)
-    reap(block=True)
+            children[pid] = name
+            pidfds = []
+            with contextlib.suppress(AttributeError, OSError):
+                pidfds.append(os.pidfd_open(pid))
+            sent = send({"spawned": name, "pid": pid}, pidfds)
+            for fd in pidfds:
+                os.close(fd)
+            if not sent:
+                break
+    finally:
+        # The launcher is done or gone: the children see their stdin close (the launcher's
+        # end of it) and stop; what is left after the grace period is killed. All reaped.
+        deadline = time.monotonic() + GRACE_S
+        while children and time.monotonic() < deadline:
+            reap()
+            time.sleep(0.02)
+        for pid in children:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        reap(block=True)
     return 0
 
 
 def _child(args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
-    """In the forked child: become a fresh ``dcuav`` service process and run `args`."""
-    code = 4
+    """In the forked child: become a fresh ``dcuav`` service process and run `args`; never
+    returns (whatever happens, it ends with os._exit)."""
+    code = 4  # EXIT_CRASHED of `common.services`
     try:
-        signal.set_wakeup_fd(-1)
-        for sig in (signal.SIGCHLD, signal.SIGTERM):
-            signal.signal(sig, signal.SIG_DFL)
-        signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a fresh interpreter
-        for fd in close:
-            os.close(fd)
-        os.setsid()
-        os.dup2(fds[0], 0)
-        os.dup2(fds[1], 1)
-        for fd in fds:
-            os.close(fd)
-        from common import cli
+        try:
+            signal.set_wakeup_fd(-1)
+            for sig in (signal.SIGCHLD, signal.SIGTERM):
+                signal.signal(sig, signal.SIG_DFL)
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # as a fresh interpreter
+            for fd in close:
+                os.close(fd)
+            os.setsid()
+            os.dup2(fds[0], 0)
+            os.dup2(fds[1], 1)
+            for fd in fds:
+                os.close(fd)
+            from common import cli
 
-        code = cli.main(args)
-    except SystemExit as exc:  # argparse
-        code = exc.code if isinstance(exc.code, int) else 2
-    except BaseException:  # noqa: BLE001 - a child must never return into the server's loop
-        import traceback
+            code = cli.main(args)
+        except SystemExit as exc:  # argparse, as `sys.exit` would end a fresh interpreter
+            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+        except BaseException:  # noqa: BLE001 - reported, then the crash code
+            import traceback
 
-        traceback.print_exc()
+            traceback.print_exc()
+        finally:
+            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+            for stream in (sys.stdout, sys.stderr):
+                with contextlib.suppress(Exception):
+                    stream.flush()
     finally:
-        with contextlib.suppress(Exception):
-            sys.stdout.flush()
-            sys.stderr.flush()
         os._exit(code)
 
 

@@ -257,8 +257,9 @@ class GcuNode(bus.Node):
     def end_tick(self, k: int, t: float) -> bool:
         self._publish_events()
         self.on_status("progress", **self._progress_fields(t))
-        if self._deadline is not None:
-            self._idle_until(self._deadline)
+        if self._deadline is None:
+            return True  # lockstep: a stop is seen when the next tick starts
+        self._idle_until(self._deadline)
         return not self._stopped()
 
     def _turns(self, step: int, round_: int, verdicts: dict[str, Verdict | None], deadline):

@@ -100,16 +100,33 @@ def test_run_with_the_logger(tmp_path):
 
 def test_the_gcu_process_never_loads_the_compiled_model():
     # Importing numba and loading the kernels costs ~0.6 s of CPU at start; the GCU needs only
-    # the hover linearisation (closed form), so on 2 cores the UAV and the logger keep a core each.
-    code = (
-        "import sys\n"
-        "from common.services import load_scenario\n"
-        "from gcu.node import GcuNode\n"
-        "from gcu.supervisor import Supervisor\n"
-        "sup = Supervisor(load_scenario('case2'))\n"
-        "assert sup.response.leg([0.0] * 12, [1.0, 0.0, 2.0]).shape[-1] == 12\n"
-        "print(sorted(m for m in ('numba', 'llvmlite') if m in sys.modules))\n"
-    )
+    # the hover linearisation (closed form). Here it reviews Case 2's straight plan (from its
+    # own response model: it conflicts with ball1, so the intermediate-goal search runs too).
+    code = """
+import sys
+import numpy as np
+from common.messages import PlanProposal, UavState
+from common.services import load_scenario
+from gcu.node import GcuNode
+from gcu.supervisor import Supervisor
+
+sc = load_scenario("case2")
+u = sc.uav("uav1")
+sup = Supervisor(sc)
+start = np.r_[u.start_m, np.zeros(9)]
+sup.on_state(UavState(uav_id="uav1", sim_time_s=0.0, state=start))
+sup.monitor(0.0)
+states = sup.response.leg(start, u.goal_m)
+plan = PlanProposal(
+    uav_id="uav1", plan_id=0, sim_time_s=0.0, dt_s=sc.dt_s, purpose="goal",
+    target_m=u.goal_m, intermediate_goals_m=np.zeros((0, 3)), leg_ends=(sc.steps,),
+    states=states, controls=np.zeros((sc.steps, 4)),
+)
+verdict = sup.review(plan)
+assert verdict.decision == "intermediate_goals", verdict
+sup.summary()
+print(sorted(m for m in ("numba", "llvmlite", "uav.planner") if m in sys.modules))
+"""
     proc = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
         timeout=60,
@@ -381,6 +398,7 @@ def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
 def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_path):
     """Signals go through the child's pidfd, and its end is seen without the server's report."""
     from common import bus
+    from common.forkserver import UNKNOWN_EXIT
 
     endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
     hub, _ = bus.hub_and_client(endpoint)
@@ -393,9 +411,33 @@ def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_pa
             server.proc.wait(timeout=30)
             assert child.poll() is None and alive(child.pid)
             child.send_signal(signal.SIGTERM)
-            assert child.wait(timeout=60) is not None
+            assert child.wait(timeout=60) == UNKNOWN_EXIT  # nobody left to report its code
             assert not alive(child.pid)
     finally:
         server.close()
         if alive(child.pid):
             os.kill(child.pid, signal.SIGKILL)
+
+
+def test_forked_siblings_share_no_pipes_and_a_quick_exit_is_not_lost(tmp_path):
+    """A child that fails at once (a bad argument) while a sibling runs: its exit code is
+    reported however soon it comes, and its stdout ends (no sibling holds the pipe open)."""
+    from common import bus
+
+    endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
+    hub, _ = bus.hub_and_client(endpoint)
+    server = _fork_server()
+    try:
+        with bus.open_session(hub):
+            running = server.spawn("uav1", _uav_args(endpoint))
+            assert _line_reader(running.stdout).get(timeout=60) is not None  # joined
+            quick = server.spawn("nobody", ["uav", "case2", "--id", "nobody", "--status"])
+            quick_lines = _line_reader(quick.stdout)
+            assert quick.wait(timeout=60) == 2
+            while (line := quick_lines.get(timeout=30)) is not None:  # bounded: EOF or Empty
+                assert line.startswith("@dcuav ")
+            assert running.poll() is None
+            running.stdin.close()
+            running.wait(timeout=60)
+    finally:
+        server.close()

@@ -4,6 +4,7 @@ checked on its own (the contract's keys, the goal, the clearance of the flown pa
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -116,7 +117,6 @@ def test_the_command_table_matches_what_each_module_registers():
     [
         (["uav", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.logger", "numpy")),
         (["run", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.services", "numpy")),
-        (["--help"], ()),
     ],
 )
 def test_a_command_imports_only_its_own_module(argv, absent):
@@ -133,7 +133,19 @@ def test_a_command_imports_only_its_own_module(argv, absent):
         f"print(sorted(m for m in {list(absent) + ['common.cli']!r} if m in sys.modules))\n"
     )
     proc = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
-    )
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True,
+        cwd=Path(__file__).resolve().parent.parent,
+    )  # fmt: skip
     assert proc.stdout.strip().splitlines()[-1] == "['common.cli']"
-    assert "usage: dcuav" in proc.stdout
+    assert f"usage: dcuav {argv[0]}" in proc.stdout
+
+
+@pytest.mark.parametrize("argv", [["--help"], ["--help", "run"]])
+def test_help_lists_every_command(argv, capsys):
+    from common import cli
+
+    with pytest.raises(SystemExit) as exc:
+        cli.main(argv)
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert all(command in out for command in cli._COMMANDS)
