@@ -14,7 +14,9 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
 1. Fork server, GCU, logger: started at once; the GCU's ``ready`` status line (session
    open, listening) is waited for.
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
-   liveliness token is up, so the recording misses nothing.
+   liveliness token is up, so the recording misses nothing. It runs at a lower CPU priority
+   until the run ends (``--nice``, `common.logger.lower_priority`): an observer should not
+   slow what it records.
 3. UAVs: forked once the fork server has loaded the planner, all at once; the GCU reports
    ``started`` when every UAV's token is up.
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
@@ -60,6 +62,7 @@ READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
 SERVICE_MODULE = "common.services"  # dcuav gcu | uav
 RECORDER_MODULE, RECORDER_COMMAND = "common.logger", "record"  # issue 5's logger process
+RECORDER_NICE = 10  # the logger yields the CPU to the GCU and the UAVs while the run lasts
 
 
 class LaunchError(CliError):
@@ -365,7 +368,7 @@ def run_multiprocess(
                 launcher.start(
                     "recorder",
                     [RECORDER_COMMAND, scenario, *client, "--out", str(out / "recording.rrd"),
-                     "--status", "--parent-watch",
+                     "--status", "--parent-watch", "--nice", str(RECORDER_NICE),
                      *(["--viewer"] if viewer else []), *(["--serve"] if serve else [])],
                     module=RECORDER_MODULE,
                 )  # fmt: skip

@@ -371,10 +371,11 @@ class LoggerNode:
     this node's token to go, then ends while the backlog is recorded and the file written.
     """
 
-    def __init__(self, session: Any, run: str) -> None:
+    def __init__(self, session: Any, run: str, on_end: Callable[[], None] | None = None) -> None:
         from common import bus, wire
 
         self.session = session
+        self.on_end = on_end  # called once, when the node leaves the bus (the run has ended)
         self.keys = wire.Keys(run)
         self.recorder = None
         self.drops = bus.DropStats()
@@ -500,6 +501,9 @@ class LoggerNode:
             self._pull(limit=None)
             self.shutdown()
             self.marks["left_bus"] = time.monotonic()
+            if self.on_end is not None:
+                on_end, self.on_end = self.on_end, None
+                on_end()
         return came
 
     def receive(
@@ -612,14 +616,16 @@ def run_logger(
     join_timeout_s: float | None = None,
     gone_timeout_s: float | None = None,
     on_ready: Callable[[], None] | None = None,
+    on_end: Callable[[], None] | None = None,
     announce: Callable[[str], None] = _announce,
 ) -> LoggerStats:
     """Record run `run` of `scenario` (a `Scenario`) from the bus into `out` (an .rrd path).
 
     bus: the `common.bus.BusConfig` to join with. viewer / serve: also stream to a native
     viewer / a loopback web viewer (see the module docstring). on_ready: called once the
-    subscriber and the liveliness token are declared. idle_timeout_s, join_timeout_s,
-    gone_timeout_s: the bounds of `LoggerNode.run` (None: none).
+    subscriber and the liveliness token are declared; on_end: once the run has ended (the
+    node leaves the bus), before the rest of what arrived is recorded. idle_timeout_s,
+    join_timeout_s, gone_timeout_s: the bounds of `LoggerNode.run` (None: none).
     """
     stop = stop or threading.Event()
     bounds = {
@@ -630,10 +636,10 @@ def run_logger(
     # Viewers first: one that cannot start fails the logger before it joins the run.
     ports = {"viewer_port": viewer_port, "grpc_port": grpc_port, "web_port": web_port}
     with _viewers_kept_on_success(viewer, serve, ports, announce) as urls:
-        return _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds)
+        return _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, bounds)
 
 
-def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> LoggerStats:
+def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, bounds) -> LoggerStats:
     from common import bus as bus_mod
 
     # rerun's start-up (~0.4 s of CPU, measured) overlaps joining the bus and the run itself:
@@ -642,7 +648,7 @@ def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, bounds) -> L
     started = time.monotonic()
     loader = _RerunLoader()
     with bus_mod.open_session(bus) as session:
-        node = LoggerNode(session, run)
+        node = LoggerNode(session, run, on_end=on_end)
         try:
             node.configure()
             if on_ready is not None:
@@ -694,6 +700,45 @@ class _RerunLoader:
         except ImportError as exc:
             raise LoggerError(f"cannot start rerun: {exc}") from None
         return Recorder, blueprint_for_scenario(scenario)
+
+
+AUTOGROUP = Path("/proc/self/autogroup")  # Linux: this process's scheduling group
+
+
+def lower_priority(by: int) -> Callable[[], None]:
+    """Lower this process's CPU priority by `by` nice steps, and return the function that
+    puts it back.
+
+    Why: the logger is an observer; while the run lasts, the GCU and the UAVs should have the
+    CPU first, and the logger what they leave (on two cores, recording a short run otherwise
+    slows it by a fifth). On Linux with autogroups (the default) every session is one
+    scheduling group and the children of `dcuav run` each have a session of their own, so the
+    process's own nice value would only rank it against its own threads: the group's nice
+    value is the one changed. Putting it back needs a privilege an ordinary user may lack
+    (raising a priority): then it stays lowered, which costs only when other sessions load
+    the machine while the logger finishes.
+    """
+    if by <= 0:
+        return lambda: None
+    with contextlib.suppress(OSError, ValueError):
+        before = int(AUTOGROUP.read_text().split()[-1])  # "/autogroup-123 nice 0"
+        AUTOGROUP.write_text(str(min(19, before + by)))
+
+        def restore_group() -> None:
+            with contextlib.suppress(OSError):
+                AUTOGROUP.write_text(str(before))
+
+        return restore_group
+    with contextlib.suppress(OSError, AttributeError):
+        nice = os.getpriority(os.PRIO_PROCESS, 0)
+        os.setpriority(os.PRIO_PROCESS, 0, min(19, nice + by))
+
+        def restore_process() -> None:
+            with contextlib.suppress(OSError):
+                os.setpriority(os.PRIO_PROCESS, 0, nice)
+
+        return restore_process
+    return lambda: None
 
 
 class _NoPandas:
@@ -759,11 +804,23 @@ def register(sub) -> None:
         help="stop S seconds after the GCU left without RunDone, once the bus is quiet "
         f"(default {GONE_TIMEOUT_S:g}; 0: wait forever)",
     )
+    p.add_argument(
+        "--nice",
+        type=int,
+        default=0,
+        metavar="N",
+        help="while the run lasts, run at a CPU priority N steps below the others (Linux: "
+        "the nice value of this process's session group); `dcuav run` passes 10",
+    )
     add_bus_flags(p)
     p.set_defaults(func=cmd_record)
 
 
 def cmd_record(args: argparse.Namespace) -> int:
+    from common.cli import CliError
+
+    if not 0 <= args.nice <= 19:
+        raise CliError(f"--nice must be within 0..19, got {args.nice}")
     refuse_pandas()  # this process is the logger (`dcuav record`)
     from common.bus import BusError
     from common.services import (
@@ -777,6 +834,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     run = run_id(args, scenario)
     emit = status_printer(args.status)
+    restore_priority = lower_priority(args.nice)
 
     stop = threading.Event()
     with stop_on_signals(stop, args.parent_watch):
@@ -796,6 +854,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 join_timeout_s=args.join_timeout or None,
                 gone_timeout_s=args.gone_timeout or None,
                 on_ready=lambda: emit("ready", run=run),
+                on_end=restore_priority,
             )
         except (BusError, LoggerError) as exc:
             emit("error", message=str(exc))

@@ -596,7 +596,8 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
     with bus.open_session(hub_cfg) as hub, bus.open_session(client_cfg) as client:
         presence = bus.Inbox()
         presence.watch(hub, keys.alive_recorder)
-        node = LoggerNode(client, keys.run)
+        ended = []  # the backlog's length whenever on_end is called
+        node = LoggerNode(client, keys.run, on_end=lambda: ended.append(len(node._backlog)))
         try:
             node.configure()
             item = presence.get(10.0)
@@ -608,6 +609,7 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
             gone = presence.get(10.0)
             assert gone is not None and not gone.alive, "the token stayed up after RunDone"
             assert len(node._backlog) == len(msgs)  # every message queued, none recorded yet
+            assert ended == [len(msgs)]  # the run's end was told once, before any recording
             rec = rr.RecordingStream("dcuav", recording_id="apart")
             rec.save(path)
             stats = node.run(Recorder.for_scenario(rec, sc), stop)
@@ -618,7 +620,43 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
             presence.close()
     assert stats.done and stats.reason == "all goals reached"
     assert stats.bus["accepted"] == len(msgs) and stats.bus["dropped"] == 0
+    assert ended == [len(msgs)]
     check_message_recording(path, flown_plan)
+
+
+def test_the_logger_lowers_its_session_priority_and_restores_it():
+    """In a session of its own (as `dcuav run` starts the logger), so the test's is untouched;
+    putting the priority back is only possible with the privilege to raise it."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    if not Path("/proc/self/autogroup").exists():
+        pytest.skip("no Linux autogroups here: the process's own nice value is lowered")
+    code = (
+        "from common.logger import AUTOGROUP, lower_priority\n"
+        "nice = lambda: int(AUTOGROUP.read_text().split()[-1])\n"
+        "before = nice()\n"
+        "restore = lower_priority(7)\n"
+        "during = nice()\n"
+        "restore()\n"
+        "print(before, during, nice())\n"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+        start_new_session=True, check=True,
+    )  # fmt: skip
+    before, during, after = map(int, proc.stdout.split())
+    assert during == min(19, before + 7)
+    assert after == (before if os.geteuid() == 0 else during) or after == before
+
+
+def test_record_rejects_a_nice_value_out_of_range(capsys):
+    from common.cli import main
+
+    assert main(["record", "case2", "--out", "x.rrd", "--nice", "20"]) == 2
+    assert "--nice must be within 0..19" in capsys.readouterr().err
 
 
 def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
