@@ -7,6 +7,7 @@ deadline, never by sleeping.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import queue
@@ -359,28 +360,40 @@ def _uav_args(endpoint: str) -> list[str]:
             "--connect", endpoint, "--status", "--parent-watch"]  # fmt: skip
 
 
-def test_a_forked_uav_is_a_process_of_its_own(tmp_path):
-    """It joins the bus, says so on its own stdout, runs in its own session, stops when its
-    stdin closes (the launcher gone) with the service's exit code, and nothing outlives the
-    server's close."""
+@contextlib.contextmanager
+def _forked_uav(tmp_path):
+    """A fork server and a UAV forked from it that has joined a hub session of the test's
+    (its ``ready`` line read); the server is closed, and the UAV killed if alive, at the end."""
     from common import bus
     from common.launch import parse_status
-    from common.services import EXIT_STOPPED
 
     endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
     hub, _ = bus.hub_and_client(endpoint)
     server = _fork_server()
+    child = None
     try:
         with bus.open_session(hub):
             child = server.spawn("uav1", _uav_args(endpoint))
-            assert child.pid != server.proc.pid and child.poll() is None
             line = _line_reader(child.stdout).get(timeout=60)
             assert line is not None and parse_status(line)["event"] == "ready"
-            assert os.getsid(child.pid) == child.pid
-            child.stdin.close()
-            assert child.wait(timeout=60) == EXIT_STOPPED
+            yield server, child
     finally:
         server.close()
+        if child is not None and alive(child.pid):
+            os.kill(child.pid, signal.SIGKILL)
+
+
+def test_a_forked_uav_is_a_process_of_its_own(tmp_path):
+    """It joins the bus, says so on its own stdout, runs in its own session, stops when its
+    stdin closes (the launcher gone) with the service's exit code, and nothing outlives the
+    server's close."""
+    from common.services import EXIT_STOPPED
+
+    with _forked_uav(tmp_path) as (server, child):
+        assert child.pid != server.proc.pid
+        assert os.getsid(child.pid) == child.pid
+        child.stdin.close()
+        assert child.wait(timeout=60) == EXIT_STOPPED
     assert server.proc.returncode == 0
     assert not alive(child.pid)
 
@@ -397,47 +410,26 @@ def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
 
 def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_path):
     """Signals go through the child's pidfd, and its end is seen without the server's report."""
-    from common import bus
     from common.forkserver import UNKNOWN_EXIT
 
-    endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
-    hub, _ = bus.hub_and_client(endpoint)
-    server = _fork_server()
-    try:
-        with bus.open_session(hub):
-            child = server.spawn("uav1", _uav_args(endpoint))
-            assert _line_reader(child.stdout).get(timeout=60) is not None  # joined
-            server.proc.kill()
-            server.proc.wait(timeout=30)
-            assert child.poll() is None and alive(child.pid)
-            child.send_signal(signal.SIGTERM)
-            assert child.wait(timeout=60) == UNKNOWN_EXIT  # nobody left to report its code
-            assert not alive(child.pid)
-    finally:
-        server.close()
-        if alive(child.pid):
-            os.kill(child.pid, signal.SIGKILL)
+    with _forked_uav(tmp_path) as (server, child):
+        server.proc.kill()
+        server.proc.wait(timeout=30)
+        assert child.poll() is None and alive(child.pid)
+        child.send_signal(signal.SIGTERM)
+        assert child.wait(timeout=60) == UNKNOWN_EXIT  # nobody left to report its code
+        assert not alive(child.pid)
 
 
 def test_forked_siblings_share_no_pipes_and_a_quick_exit_is_not_lost(tmp_path):
     """A child that fails at once (a bad argument) while a sibling runs: its exit code is
     reported however soon it comes, and its stdout ends (no sibling holds the pipe open)."""
-    from common import bus
-
-    endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
-    hub, _ = bus.hub_and_client(endpoint)
-    server = _fork_server()
-    try:
-        with bus.open_session(hub):
-            running = server.spawn("uav1", _uav_args(endpoint))
-            assert _line_reader(running.stdout).get(timeout=60) is not None  # joined
-            quick = server.spawn("nobody", ["uav", "case2", "--id", "nobody", "--status"])
-            quick_lines = _line_reader(quick.stdout)
-            assert quick.wait(timeout=60) == 2
-            while (line := quick_lines.get(timeout=30)) is not None:  # bounded: EOF or Empty
-                assert line.startswith("@dcuav ")
-            assert running.poll() is None
-            running.stdin.close()
-            running.wait(timeout=60)
-    finally:
-        server.close()
+    with _forked_uav(tmp_path) as (server, running):
+        quick = server.spawn("nobody", ["uav", "case2", "--id", "nobody", "--status"])
+        quick_lines = _line_reader(quick.stdout)
+        assert quick.wait(timeout=60) == 2
+        while (line := quick_lines.get(timeout=30)) is not None:  # bounded: EOF or Empty
+            assert line.startswith("@dcuav ")
+        assert running.poll() is None
+        running.stdin.close()
+        running.wait(timeout=60)
