@@ -11,7 +11,12 @@ lockstep with one OS process per role (`common.launch.run_multiprocess`, no logg
 - wall time of the whole run (`dcuav run`: starting every process, the flight, the end), and
   of the flight alone (the GCU's loop from the first tick to the summary, from run.json),
   medians;
-- the baseline, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`).
+- the baselines, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`),
+  and the same multiprocess run with every UAV process started as a fresh interpreter
+  instead of forked from the fork server (`common.forkserver`);
+- memory: the peak of the summed proportional set size (PSS: shared pages divided among the
+  processes that share them) of the run's processes, sampled every 50 ms in one more run of
+  each kind.
 
 Every run must give the in-process summary (checked: a benchmark of a wrong run is void).
 """
@@ -63,6 +68,59 @@ def grid_scenario_toml(per_side: int = 5) -> str:
     return to_toml(grid_scenario_dict(per_side))
 
 
+def _descendants(pid: int) -> list[int]:
+    parents: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+        except (OSError, IndexError, ValueError):
+            continue
+        parents.setdefault(ppid, []).append(int(stat.parent.name))
+    found, todo = [], [pid]
+    while todo:
+        for child in parents.get(todo.pop(), []):
+            found.append(child)
+            todo.append(child)
+    return found
+
+
+def _pss_kb(pid: int) -> int:
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1])
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def peak_pss_mb(scenario: str, *, fork_uavs: bool) -> float:
+    """The peak summed PSS (MB) of one multiprocess run's processes (NaN without /proc)."""
+    import os
+    import threading
+
+    from common.launch import run_multiprocess
+
+    if not Path("/proc/self/smaps_rollup").exists():
+        return float("nan")
+    peak, done = [0], threading.Event()
+
+    def sample() -> None:
+        me = os.getpid()
+        while not done.wait(0.05):
+            peak[0] = max(peak[0], sum(_pss_kb(p) for p in _descendants(me)))
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
+    try:
+        with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
+            run_multiprocess(scenario, tmp, record=False, progress=False, fork_uavs=fork_uavs)
+    finally:
+        done.set()
+        sampler.join(timeout=5.0)
+    return peak[0] / 1024
+
+
 def _percentile(samples: list[float], q: float) -> float:
     return float(np.percentile(samples, q)) if samples else float("nan")
 
@@ -74,21 +132,25 @@ def bench_scene(scenario: str, repeats: int) -> dict:
     from gcu.sim import run_scenario
 
     sc = Scenario.load(scenario)
-    base, total, flight, latencies = [], [], [], []
+    base, total, fresh, flight, latencies = [], [], [], [], []
     reference = None
     for _ in range(repeats):
         t0 = time.perf_counter()
         reference = run_scenario(sc).summary
         base.append(time.perf_counter() - t0)
-        with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
-            t0 = time.perf_counter()
-            summary = run_multiprocess(scenario, tmp, record=False, progress=False)
-            total.append(time.perf_counter() - t0)
-            run = json.loads((Path(tmp) / "run.json").read_text())
-        if summary != reference:
-            raise RuntimeError(f"{sc.name}: the multiprocess run differs from the in-process one")
-        flight.append(run["flight_time_s"])
-        latencies += run["replan_latency_s"]
+        for fork_uavs, walls in ((True, total), (False, fresh)):
+            with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
+                t0 = time.perf_counter()
+                summary = run_multiprocess(
+                    scenario, tmp, record=False, progress=False, fork_uavs=fork_uavs
+                )
+                walls.append(time.perf_counter() - t0)
+                run = json.loads((Path(tmp) / "run.json").read_text())
+            if summary != reference:
+                raise RuntimeError(f"{sc.name}: a multiprocess run differs from the in-process one")
+            if fork_uavs:
+                flight.append(run["flight_time_s"])
+                latencies += run["replan_latency_s"]
     return {
         "scenario": sc.name,
         "uavs": len(sc.uavs),
@@ -97,6 +159,9 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         "repeats": repeats,
         "in_process_wall_s": statistics.median(base),
         "multiprocess_wall_s": statistics.median(total),
+        "fresh_uavs_wall_s": statistics.median(fresh),
+        "peak_pss_mb": peak_pss_mb(scenario, fork_uavs=True),
+        "fresh_uavs_peak_pss_mb": peak_pss_mb(scenario, fork_uavs=False),
         "multiprocess_flight_s": statistics.median(flight),
         "replans": len(latencies) / repeats,  # per run (latencies pool every run's replans)
         "replan_latency_median_s": _percentile(latencies, 50),
@@ -140,6 +205,17 @@ def run_bench(args) -> int:
         "dcuav run s: the whole command (process start-up included); flight s: the GCU's loop; "
         "latency: conflict detected -> new plan approved and held by the UAV"
     )
+    print("UAV processes forked from the fork server vs started fresh (same invocation):")
+    print(f"{'scenario':<10} {'forked s':>8} {'fresh s':>8} {'ratio':>6} "
+          f"{'forked MB':>9} {'fresh MB':>8} {'ratio':>6}")  # fmt: skip
+    for r in rows:
+        print(
+            f"{r['scenario']:<10} {r['multiprocess_wall_s']:>8.2f} {r['fresh_uavs_wall_s']:>8.2f} "
+            f"{r['multiprocess_wall_s'] / r['fresh_uavs_wall_s']:>6.2f} "
+            f"{r['peak_pss_mb']:>9.0f} {r['fresh_uavs_peak_pss_mb']:>8.0f} "
+            f"{r['peak_pss_mb'] / r['fresh_uavs_peak_pss_mb']:>6.2f}"
+        )
+    print("s: median whole run; MB: peak summed PSS of the run's processes (one sampled run)")
     return 0
 
 

@@ -320,6 +320,7 @@ def run_multiprocess(
     timeout_s: float | None = None,
     stall_timeout_s: float = 300.0,
     python: str = sys.executable,
+    fork_uavs: bool = True,
 ) -> dict[str, Any]:
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
 
@@ -327,7 +328,8 @@ def run_multiprocess(
     directory that is removed afterwards. record: start the logger (viewer, serve: it also
     opens a live Rerun viewer, or serves a web viewer on loopback). rate_hz: real-time mode
     (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
-    time (None: none, but a GCU silent for `stall_timeout_s` aborts the run).
+    time (None: none, but a GCU silent for `stall_timeout_s` aborts the run). fork_uavs:
+    False starts every UAV process as a fresh interpreter instead (the benchmarks' baseline).
     """
     try:
         name, uav_ids, duration_s = _scenario_uav_ids(scenario)
@@ -361,7 +363,8 @@ def run_multiprocess(
             # until the GCU listens (`BusConfig`), so their start-up (imports) overlaps its.
             # The UAVs are forked from the fork server, which loads the planner once while
             # the GCU and the logger start.
-            launcher.start_fork_server()
+            if fork_uavs:
+                launcher.start_fork_server()
             launcher.start("gcu", gcu_args)
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
             if record:
@@ -372,9 +375,10 @@ def run_multiprocess(
                      *(["--viewer"] if viewer else []), *(["--serve"] if serve else [])],
                     module=RECORDER_MODULE,
                 )  # fmt: skip
+            start_uav = launcher.start_forked if fork_uavs else launcher.start
             for uav_id in uav_ids:
-                launcher.start_forked(uav_id, ["uav", scenario, "--id", uav_id, *client,
-                                               "--status", "--parent-watch"])  # fmt: skip
+                start_uav(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
+                                   "--parent-watch"])  # fmt: skip
             everyone = ["gcu", *uav_ids] + (["recorder"] if record else [])
             launcher.wait_for(
                 lambda n, s: n == "gcu" and s["event"] == "ready",

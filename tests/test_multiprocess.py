@@ -69,6 +69,14 @@ def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path
     assert f"scenario {name}: " in res.stdout
 
 
+def test_uav_processes_started_fresh_give_the_same_summary(tmp_path):
+    """The benchmarks' baseline (`fork_uavs=False`: no fork server) is a valid run too."""
+    from common.launch import run_multiprocess
+
+    summary = run_multiprocess("case2", tmp_path, record=False, progress=False, fork_uavs=False)
+    assert summary == in_process_summary("case2")
+
+
 @pytest.mark.slow
 def test_ten_uavs(tmp_path):
     scene = grid_toml(tmp_path / "grid10.toml")
