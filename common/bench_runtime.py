@@ -15,8 +15,8 @@ lockstep with one OS process per role (`common.launch.run_multiprocess`, no logg
   and the same multiprocess run with every UAV process started as a fresh interpreter
   instead of forked from the fork server (`common.forkserver`);
 - memory: the peak of the summed proportional set size (PSS: shared pages divided among the
-  processes that share them) of the run's processes, sampled every 50 ms in one more run of
-  each kind.
+  processes that share them) of the run's processes (this process, the launcher, left out),
+  sampled every 50 ms in one more run of each kind.
 
 Every run must give the in-process summary (checked: a benchmark of a wrong run is void).
 """
@@ -134,11 +134,12 @@ def bench_scene(scenario: str, repeats: int) -> dict:
     sc = Scenario.load(scenario)
     base, total, fresh, flight, latencies = [], [], [], [], []
     reference = None
-    for _ in range(repeats):
+    for i in range(repeats):
         t0 = time.perf_counter()
         reference = run_scenario(sc).summary
         base.append(time.perf_counter() - t0)
-        for fork_uavs, walls in ((True, total), (False, fresh)):
+        kinds = ((True, total), (False, fresh))
+        for fork_uavs, walls in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
             with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
                 t0 = time.perf_counter()
                 summary = run_multiprocess(

@@ -87,10 +87,16 @@ class ForkedProcess:
         ended = False
         with self._lock:
             pidfd = self._pidfd
-            if pidfd is None:
-                return False
-            with contextlib.suppress(OSError, ValueError):
-                ended = bool(select.select([pidfd], [], [], timeout)[0])
+            if pidfd is None:  # no pidfds on this platform: whether the pid is still there
+                try:
+                    os.kill(self.pid, 0)
+                except ProcessLookupError:
+                    ended = True
+                except OSError:
+                    pass
+            else:
+                with contextlib.suppress(OSError, ValueError):
+                    ended = bool(select.select([pidfd], [], [], timeout)[0])
         if ended:
             self._set_exit(UNKNOWN_EXIT)
         return ended
@@ -140,6 +146,7 @@ class ForkServer:
         self._children: dict[int, ForkedProcess] = {}  # by pid
         self._early_exits: dict[int, int] = {}  # reported before `spawn` registered them
         self._replies: dict[str, dict] = {}
+        self._abandoned: set[str] = set()  # spawns given up on: a late reply is dropped
         self._cond = threading.Condition()
         self._reader: threading.Thread | None = None
         self._lost = ""
@@ -181,8 +188,14 @@ class ForkServer:
                         else:
                             self._early_exits[pid] = code
                     else:
-                        reply["pidfd"] = fds[0] if fds else None
-                        self._replies[reply.get("spawned") or reply.get("failed")] = reply
+                        name = reply.get("spawned") or reply.get("failed")
+                        if name in self._abandoned:  # too late: its child sees EOF and ends
+                            self._abandoned.discard(name)
+                            for fd in fds:
+                                os.close(fd)
+                        else:
+                            reply["pidfd"] = fds[0] if fds else None
+                            self._replies[name] = reply
                     self._cond.notify_all()
         except (OSError, ValueError) as exc:
             self._lost = str(exc)
@@ -238,6 +251,8 @@ class ForkServer:
                     break
                 self._cond.wait(min(left, 0.5))
             reply = self._replies.pop(name, None)
+            if reply is None:
+                self._abandoned.add(name)
         if reply is None or "spawned" not in reply:
             why = (reply or {}).get("error") or self._lost or f"no answer in {timeout_s:g} s"
             raise ForkServerError(f"cannot fork {name}: {why}")

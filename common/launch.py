@@ -15,7 +15,7 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
    open, listening) is waited for.
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
    liveliness token is up, so the recording misses nothing. It runs at a lower CPU priority
-   until the run ends (``--nice``, `common.logger.lower_priority`): an observer should not
+   until the run ends (``--nice``, `common.logger.LowerPriority`): an observer should not
    slow what it records.
 3. UAVs: forked once the fork server has loaded the planner, all at once; the GCU reports
    ``started`` when every UAV's token is up.

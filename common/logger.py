@@ -702,43 +702,71 @@ class _RerunLoader:
         return Recorder, blueprint_for_scenario(scenario)
 
 
-AUTOGROUP = Path("/proc/self/autogroup")  # Linux: this process's scheduling group
+AUTOGROUP = Path("/proc/self/autogroup")  # Linux: the scheduling group of this session
+AUTOGROUP_RETRY_S = 0.3  # unprivileged writes are refused for 100 ms after any other one
 
 
-def lower_priority(by: int) -> Callable[[], None]:
-    """Lower this process's CPU priority by `by` nice steps, and return the function that
-    puts it back.
+class LowerPriority:
+    """The logger's lower CPU priority while the run lasts (``dcuav record --nice N``).
 
-    Why: the logger is an observer; while the run lasts, the GCU and the UAVs should have the
-    CPU first, and the logger what they leave (on two cores, recording a short run otherwise
-    slows it by a fifth). On Linux with autogroups (the default) every session is one
-    scheduling group and the children of `dcuav run` each have a session of their own, so the
-    process's own nice value would only rank it against its own threads: the group's nice
-    value is the one changed. Putting it back needs a privilege an ordinary user may lack
-    (raising a priority): then it stays lowered, which costs only when other sessions load
-    the machine while the logger finishes.
+    Why: the logger is an observer; while the run lasts the GCU and the UAVs should have the
+    CPU first and the logger what they leave (on two cores, recording a short run otherwise
+    slowed its flight by a quarter). Two knobs, because Linux weighs the CPU between groups
+    first: with autogroups (the default) every session is one group, and the children of
+    `dcuav run` each lead a session of their own, so `group` lowers the nice value of the
+    session's group (only when this process leads its session: run from a shell, it would
+    lower the shell and its jobs); where autogroups do not apply (disabled, or the processes
+    share a cgroup with the cpu controller, as in a container) the threads' own nice values
+    rank them, so `threads` lowers those (call it before any thread starts: threads inherit
+    it). `restore` puts both back, idempotent; a group's nice value can always be put back to
+    a value >= 0, the threads' only with the privilege to raise a priority (otherwise they
+    stay lowered for the little the logger does after the run).
     """
-    if by <= 0:
-        return lambda: None
-    with contextlib.suppress(OSError, ValueError):
-        before = int(AUTOGROUP.read_text().split()[-1])  # "/autogroup-123 nice 0"
-        AUTOGROUP.write_text(str(min(19, before + by)))
 
-        def restore_group() -> None:
+    def __init__(self, by: int) -> None:
+        self.by = by
+        self._group_before: int | None = None
+        self._thread_before: int | None = None
+
+    def threads(self) -> None:
+        if self.by <= 0:
+            return
+        with contextlib.suppress(OSError, AttributeError):
+            before = os.getpriority(os.PRIO_PROCESS, 0)
+            os.setpriority(os.PRIO_PROCESS, 0, min(19, before + self.by))
+            self._thread_before = before
+
+    def group(self) -> None:
+        if self.by <= 0 or os.getsid(0) != os.getpid():
+            return
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            before = int(AUTOGROUP.read_text().split()[-1])  # "/autogroup-123 nice 0"
+            if _write_autogroup(min(19, before + self.by)):
+                self._group_before = before
+
+    def restore(self) -> None:
+        if self._group_before is not None:
+            _write_autogroup(self._group_before)
+            self._group_before = None
+        if self._thread_before is not None:
             with contextlib.suppress(OSError):
-                AUTOGROUP.write_text(str(before))
+                os.setpriority(os.PRIO_PROCESS, 0, self._thread_before)
+            self._thread_before = None
 
-        return restore_group
-    with contextlib.suppress(OSError, AttributeError):
-        nice = os.getpriority(os.PRIO_PROCESS, 0)
-        os.setpriority(os.PRIO_PROCESS, 0, min(19, nice + by))
 
-        def restore_process() -> None:
-            with contextlib.suppress(OSError):
-                os.setpriority(os.PRIO_PROCESS, 0, nice)
-
-        return restore_process
-    return lambda: None
+def _write_autogroup(nice: int) -> bool:
+    """Set this session's group nice value; retries while the kernel's rate limit refuses."""
+    deadline = time.monotonic() + AUTOGROUP_RETRY_S
+    while True:
+        try:
+            AUTOGROUP.write_text(str(nice))
+            return True
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.02)
+        except OSError:
+            return False
 
 
 class _NoPandas:
@@ -834,7 +862,12 @@ def cmd_record(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     run = run_id(args, scenario)
     emit = status_printer(args.status)
-    restore_priority = lower_priority(args.nice)
+    priority = LowerPriority(args.nice)
+    priority.threads()  # before any thread starts
+
+    def ready() -> None:
+        emit("ready", run=run)
+        priority.group()  # once the token is up: joining the run is not slowed
 
     stop = threading.Event()
     with stop_on_signals(stop, args.parent_watch):
@@ -853,13 +886,15 @@ def cmd_record(args: argparse.Namespace) -> int:
                 idle_timeout_s=args.idle_timeout,
                 join_timeout_s=args.join_timeout or None,
                 gone_timeout_s=args.gone_timeout or None,
-                on_ready=lambda: emit("ready", run=run),
-                on_end=restore_priority,
+                on_ready=ready,
+                on_end=priority.restore,
             )
         except (BusError, LoggerError) as exc:
             emit("error", message=str(exc))
             print(f"dcuav record: {exc}", file=sys.stderr)
             return 3
+        finally:
+            priority.restore()
     dropped = stats.bus.get("dropped", 0)
     emit("done", **stats.as_dict())
     if dropped:

@@ -223,7 +223,7 @@ class _Agents:
         pass  # the agents keep their own planner statistics
 
     def refused(self, uid: str, what: str, exc: ValueError) -> None:
-        raise  # in one process a refused message is a bug: say so (`fly` is handling it)
+        raise exc  # in one process a refused message is a bug: say so
 
     def end_tick(self, k: int, t: float) -> bool:
         if self.progress is not None:

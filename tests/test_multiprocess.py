@@ -441,3 +441,41 @@ def test_forked_siblings_share_no_pipes_and_a_quick_exit_is_not_lost(tmp_path):
         assert running.poll() is None
         running.stdin.close()
         running.wait(timeout=60)
+
+
+def test_an_exit_reported_before_the_spawn_reply_is_kept():
+    """A child that fails at once can be reaped, and reported, before `spawn` has registered
+    it: its code must not be lost. A stand-in server on a socket pair sends the exit first."""
+    import json
+
+    from common.forkserver import ForkServer
+
+    class _Running:  # the stand-in server's process, as `spawn` polls it
+        def poll(self):
+            return None
+
+    server = ForkServer(sys.executable, _env())
+    ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
+    server._sock, server.proc = ours, _Running()
+    server._reader = threading.Thread(target=server._read, daemon=True)
+    server._reader.start()
+    pid = 1 << 23  # above Linux's largest pid_max default: no such process
+
+    def stand_in() -> None:
+        _msg, fds, _flags, _addr = socket.recv_fds(theirs, 1 << 16, 2)
+        for fd in fds:
+            os.close(fd)
+        theirs.send(json.dumps({"exited": pid, "code": 3}).encode())
+        theirs.send(json.dumps({"spawned": "quick", "pid": pid}).encode())
+
+    answer = threading.Thread(target=stand_in, daemon=True)
+    answer.start()
+    try:
+        child = server.spawn("quick", ["uav"], timeout_s=30)
+        assert child.pid == pid
+        assert child.wait(timeout=10) == 3
+    finally:
+        answer.join(timeout=10)
+        theirs.close()
+        ours.close()
+        server._reader.join(timeout=10)

@@ -624,32 +624,36 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
     check_message_recording(path, flown_plan)
 
 
-def test_the_logger_lowers_its_session_priority_and_restores_it():
-    """In a session of its own (as `dcuav run` starts the logger), so the test's is untouched;
-    putting the priority back is only possible with the privilege to raise it."""
-    import os
+@pytest.mark.parametrize("own_session", [True, False])
+def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
+    """Leading a session of its own (as `dcuav run` starts the logger) it lowers its group's
+    priority and puts it back; in somebody else's session (a shell's) it leaves the group
+    alone. The wait before restoring passes the kernel's 100 ms limit between two writes."""
     import subprocess
     import sys
     from pathlib import Path
 
     if not Path("/proc/self/autogroup").exists():
-        pytest.skip("no Linux autogroups here: the process's own nice value is lowered")
+        pytest.skip("no Linux autogroups here")
     code = (
-        "from common.logger import AUTOGROUP, lower_priority\n"
+        "import time\n"
+        "from common.logger import AUTOGROUP, LowerPriority\n"
         "nice = lambda: int(AUTOGROUP.read_text().split()[-1])\n"
         "before = nice()\n"
-        "restore = lower_priority(7)\n"
+        "priority = LowerPriority(7)\n"
+        "priority.group()\n"
         "during = nice()\n"
-        "restore()\n"
+        "time.sleep(0.15)\n"
+        "priority.restore()\n"
         "print(before, during, nice())\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
-        start_new_session=True, check=True,
+        start_new_session=own_session, check=True,
     )  # fmt: skip
     before, during, after = map(int, proc.stdout.split())
-    assert during == min(19, before + 7)
-    assert after == (before if os.geteuid() == 0 else during) or after == before
+    assert during == (min(19, before + 7) if own_session else before)
+    assert after == before
 
 
 def test_record_rejects_a_nice_value_out_of_range(capsys):
