@@ -68,7 +68,8 @@ def grid_scenario_toml(per_side: int = 5) -> str:
     return to_toml(grid_scenario_dict(per_side))
 
 
-def _descendants(pid: int) -> list[int]:
+def descendants(pid: int) -> list[int]:
+    """The pids of every live descendant of `pid` (Linux /proc), children first."""
     parents: dict[int, list[int]] = {}
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -108,7 +109,7 @@ def peak_pss_mb(scenario: str, *, fork_uavs: bool) -> float:
     def sample() -> None:
         me = os.getpid()
         while not done.wait(0.05):
-            peak[0] = max(peak[0], sum(_pss_kb(p) for p in _descendants(me)))
+            peak[0] = max(peak[0], sum(_pss_kb(p) for p in descendants(me)))
 
     sampler = threading.Thread(target=sample, daemon=True)
     sampler.start()

@@ -157,27 +157,10 @@ def test_a_failed_logger_fails_the_run(tmp_path):
 
 # ---------------------------------------------------------------------------------------------
 # Stopping: Ctrl-C (SIGINT) or SIGTERM leaves no process behind.
-def _children_by_parent() -> dict[int, list[int]]:
-    out: dict[int, list[int]] = {}
-    for entry in os.listdir("/proc"):
-        if not entry.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{entry}/stat").read_text()
-        except OSError:
-            continue
-        ppid = int(stat.rsplit(")", 1)[1].split()[1])
-        out.setdefault(ppid, []).append(int(entry))
-    return out
-
-
 def descendants(pid: int) -> set[int]:
-    tree, found, todo = _children_by_parent(), set(), [pid]
-    while todo:
-        for child in tree.get(todo.pop(), []):
-            found.add(child)
-            todo.append(child)
-    return found
+    from common.bench_runtime import descendants as tree
+
+    return set(tree(pid))
 
 
 def alive(pid: int) -> bool:
