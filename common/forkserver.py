@@ -375,37 +375,34 @@ def serve(sock_fd: int) -> int:
 
 def _child(args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
     """In the forked child: become a fresh ``dcuav`` service process and run `args`; never
-    returns (whatever happens, it ends with os._exit)."""
-    code = 4  # EXIT_CRASHED of `common.services`
+    returns (whatever happens, it ends in `cli.exit_without_teardown`)."""
+    from common import cli  # both loaded by the server already
+    from common.services import EXIT_CRASHED
+
+    code = EXIT_CRASHED
     try:
-        try:
-            signal.set_wakeup_fd(-1)
-            for sig in (signal.SIGCHLD, signal.SIGTERM):
-                signal.signal(sig, signal.SIG_DFL)
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # as a fresh interpreter
-            for fd in close:
-                os.close(fd)
-            os.setsid()
-            os.dup2(fds[0], 0)
-            os.dup2(fds[1], 1)
-            for fd in fds:
-                os.close(fd)
-            from common import cli
+        signal.set_wakeup_fd(-1)
+        for sig in (signal.SIGCHLD, signal.SIGTERM):
+            signal.signal(sig, signal.SIG_DFL)
+        signal.signal(signal.SIGINT, signal.default_int_handler)  # as a fresh interpreter
+        for fd in close:
+            os.close(fd)
+        os.setsid()
+        os.dup2(fds[0], 0)
+        os.dup2(fds[1], 1)
+        for fd in fds:
+            os.close(fd)
+        code = cli.main(args)
+    except SystemExit as exc:  # argparse, as `sys.exit` would end a fresh interpreter
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException:  # noqa: BLE001 - reported, then the crash code
+        import traceback
 
-            code = cli.main(args)
-        except SystemExit as exc:  # argparse, as `sys.exit` would end a fresh interpreter
-            code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
-        except BaseException:  # noqa: BLE001 - reported, then the crash code
-            import traceback
-
-            traceback.print_exc()
-        finally:
-            signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-            for stream in (sys.stdout, sys.stderr):
-                with contextlib.suppress(Exception):
-                    stream.flush()
+        traceback.print_exc()
     finally:
-        os._exit(code)
+        # No signal may interrupt the exit and return this child into the server's loop.
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
+        cli.exit_without_teardown(code)
 
 
 if __name__ == "__main__":

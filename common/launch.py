@@ -127,11 +127,7 @@ class Launcher:
         for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
             del env[key]  # the launcher passes explicit flags; stray settings must not leak in
         env["PYTHONUNBUFFERED"] = "1"
-        # numpy's OpenBLAS starts a thread per core at import (~0.06 s of CPU per process,
-        # measured) for matrices far too small to share; the processes of a run share the
-        # cores already. A setting of the user's is kept.
-        env.setdefault("OPENBLAS_NUM_THREADS", "1")
-        self.env = env
+        self.env = env  # one BLAS thread: every child runs `common.cli.main`, which sees to it
 
     def start(self, name: str, args: Sequence[str], module: str = SERVICE_MODULE) -> Child:
         cmd = [self.python, "-m", module, *args]
@@ -319,7 +315,6 @@ def run_multiprocess(
     serve: bool = False,
     timeout_s: float | None = None,
     stall_timeout_s: float = 300.0,
-    python: str = sys.executable,
     fork_uavs: bool = True,
 ) -> dict[str, Any]:
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
@@ -346,7 +341,7 @@ def run_multiprocess(
     # derives it, so all the processes of a run agree on one id.
     run_id = f"{name[:40]}-{os.getpid()}-{secrets.token_hex(3)}"
     endpoint = f"unixsock-stream/{tmp}/gcu.sock"
-    launcher = Launcher(python)
+    launcher = Launcher()
     bar = _Progress(name, progress)
     started = time.monotonic()
     try:

@@ -852,6 +852,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     refuse_pandas()  # this process is the logger (`dcuav record`)
     from common.bus import BusError
     from common.services import (
+        EXIT_FAILED,
         bus_config,
         load_scenario,
         run_id,
@@ -892,7 +893,7 @@ def cmd_record(args: argparse.Namespace) -> int:
         except (BusError, LoggerError) as exc:
             emit("error", message=str(exc))
             print(f"dcuav record: {exc}", file=sys.stderr)
-            return 3
+            return EXIT_FAILED
         finally:
             priority.restore()
     dropped = stats.bus.get("dropped", 0)
@@ -905,16 +906,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 130 if stop.is_set() else 1
 
 
-def main(argv: list[str] | None = None) -> int:
-    """``python -m common.logger record ...``: the `record` command without the rest of dcuav
-    (none of the other command modules is imported)."""
+if __name__ == "__main__":  # what `common.launch` starts: ``python -m common.logger record ...``
     from common import cli
 
-    return cli.main(argv, modules=("common.logger",))
-
-
-if __name__ == "__main__":
-    refuse_pandas()  # this process is the logger and nothing else
-    from common import cli
-
-    cli.exit_without_teardown(main())
+    cli.exit_without_teardown(cli.main())

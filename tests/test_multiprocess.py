@@ -341,7 +341,7 @@ def test_bad_service_arguments_exit_2(args, words, entry):
 def _fork_server():
     from common.forkserver import ForkServer
 
-    server = ForkServer(sys.executable, {**_env(), "OPENBLAS_NUM_THREADS": "1"})
+    server = ForkServer(sys.executable, _env())
     server.start()
     return server
 

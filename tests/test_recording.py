@@ -627,8 +627,9 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
 @pytest.mark.parametrize("own_session", [True, False])
 def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     """Leading a session of its own (as `dcuav run` starts the logger) it lowers its group's
-    priority and puts it back; in somebody else's session (a shell's) it leaves the group
-    alone. The wait before restoring passes the kernel's 100 ms limit between two writes."""
+    priority and puts it back at once (unprivileged, that write meets the kernel's 100 ms
+    limit between two writes and is retried); in somebody else's session (a shell's) it
+    leaves the group alone."""
     import subprocess
     import sys
     from pathlib import Path
@@ -636,14 +637,12 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     if not Path("/proc/self/autogroup").exists():
         pytest.skip("no Linux autogroups here")
     code = (
-        "import time\n"
         "from common.logger import AUTOGROUP, LowerPriority\n"
         "nice = lambda: int(AUTOGROUP.read_text().split()[-1])\n"
         "before = nice()\n"
         "priority = LowerPriority(7)\n"
         "priority.group()\n"
         "during = nice()\n"
-        "time.sleep(0.15)\n"
         "priority.restore()\n"
         "print(before, during, nice())\n"
     )
