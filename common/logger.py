@@ -739,10 +739,9 @@ class LowerPriority:
     def group(self) -> None:
         if self.by <= 0 or os.getsid(0) != os.getpid():
             return
-        with contextlib.suppress(OSError, ValueError, IndexError):
-            before = int(AUTOGROUP.read_text().split()[-1])  # "/autogroup-123 nice 0"
-            if _write_autogroup(min(19, before + self.by)):
-                self._group_before = before
+        before = autogroup_nice()
+        if before is not None and _write_autogroup(min(19, before + self.by)):
+            self._group_before = before
 
     def restore(self) -> None:
         if self._group_before is not None:
@@ -752,6 +751,19 @@ class LowerPriority:
             with contextlib.suppress(OSError):
                 os.setpriority(os.PRIO_PROCESS, 0, self._thread_before)
             self._thread_before = None
+
+
+def autogroup_nice() -> int | None:
+    """This session's group nice value, or None where it has no group of its own.
+
+    The file reads "/autogroup-123 nice 0"; it reads empty for a session in the kernel's
+    default group (one whose processes never called setsid, such as a container's first
+    session), and is missing without autogroups.
+    """
+    try:
+        return int(AUTOGROUP.read_text().split()[-1])
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 def _write_autogroup(nice: int) -> bool:

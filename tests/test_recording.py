@@ -629,7 +629,8 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     """Leading a session of its own (as `dcuav run` starts the logger) it lowers its group's
     priority and puts it back at once (unprivileged, that write meets the kernel's 100 ms
     limit between two writes and is retried); in somebody else's session (a shell's) it
-    leaves the group alone."""
+    leaves the group alone, also where that session has no group of its own (the kernel's
+    default group, whose file reads empty: CI's first session in a container)."""
     import subprocess
     import sys
     from pathlib import Path
@@ -637,8 +638,7 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     if not Path("/proc/self/autogroup").exists():
         pytest.skip("no Linux autogroups here")
     code = (
-        "from common.logger import AUTOGROUP, LowerPriority\n"
-        "nice = lambda: int(AUTOGROUP.read_text().split()[-1])\n"
+        "from common.logger import autogroup_nice as nice, LowerPriority\n"
         "before = nice()\n"
         "priority = LowerPriority(7)\n"
         "priority.group()\n"
@@ -650,9 +650,29 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
         start_new_session=own_session, check=True,
     )  # fmt: skip
-    before, during, after = map(int, proc.stdout.split())
-    assert during == (min(19, before + 7) if own_session else before)
+    before, during, after = proc.stdout.split()
+    if own_session:  # setsid always makes a group of its own
+        assert int(during) == min(19, int(before) + 7)
+    else:  # untouched, whether a number or "None" (no group of its own)
+        assert during == before
     assert after == before
+
+
+@pytest.mark.parametrize(
+    "content, nice", [("/autogroup-123 nice 5\n", 5), ("", None), ("garbled", None), (None, None)]
+)
+def test_autogroup_nice_reads_none_where_the_session_has_no_group(
+    tmp_path, monkeypatch, content, nice
+):
+    """The kernel's default group reads empty (CI ran there once, and a parser that took the
+    last word failed); no file means no autogroups."""
+    from common import logger
+
+    path = tmp_path / "autogroup"
+    if content is not None:
+        path.write_text(content)
+    monkeypatch.setattr(logger, "AUTOGROUP", path)
+    assert logger.autogroup_nice() == nice
 
 
 def test_record_rejects_a_nice_value_out_of_range(capsys):
