@@ -12,8 +12,8 @@ lockstep with one OS process per role (`common.launch.run_multiprocess`, no logg
   of the flight alone (the GCU's loop from the first tick to the summary, from run.json),
   medians;
 - the baselines, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`),
-  and the same multiprocess run with every UAV process started as a fresh interpreter
-  instead of forked from the fork server (`common.forkserver`);
+  and the same multiprocess run with every process started as a fresh interpreter instead
+  of forked from the fork server (`common.forkserver`);
 - memory: the peak of the summed proportional set size (PSS: shared pages divided among the
   processes that share them) of the run's processes (this process, the launcher, left out),
   sampled every 50 ms in one more run of each kind.
@@ -95,7 +95,7 @@ def _pss_kb(pid: int) -> int:
     return 0
 
 
-def peak_pss_mb(scenario: str, *, fork_uavs: bool) -> float:
+def peak_pss_mb(scenario: str, *, fork: bool) -> float:
     """The peak summed PSS (MB) of one multiprocess run's processes (NaN without /proc)."""
     import os
     import threading
@@ -115,7 +115,7 @@ def peak_pss_mb(scenario: str, *, fork_uavs: bool) -> float:
     sampler.start()
     try:
         with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
-            run_multiprocess(scenario, tmp, record=False, progress=False, fork_uavs=fork_uavs)
+            run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
     finally:
         done.set()
         sampler.join(timeout=5.0)
@@ -140,17 +140,15 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         reference = run_scenario(sc).summary
         base.append(time.perf_counter() - t0)
         kinds = ((True, total), (False, fresh))
-        for fork_uavs, walls in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
+        for fork, walls in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
             with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
                 t0 = time.perf_counter()
-                summary = run_multiprocess(
-                    scenario, tmp, record=False, progress=False, fork_uavs=fork_uavs
-                )
+                summary = run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
                 walls.append(time.perf_counter() - t0)
                 run = json.loads((Path(tmp) / "run.json").read_text())
             if summary != reference:
                 raise RuntimeError(f"{sc.name}: a multiprocess run differs from the in-process one")
-            if fork_uavs:
+            if fork:
                 flight.append(run["flight_time_s"])
                 latencies += run["replan_latency_s"]
     return {
@@ -161,9 +159,9 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         "repeats": repeats,
         "in_process_wall_s": statistics.median(base),
         "multiprocess_wall_s": statistics.median(total),
-        "fresh_uavs_wall_s": statistics.median(fresh),
-        "peak_pss_mb": peak_pss_mb(scenario, fork_uavs=True),
-        "fresh_uavs_peak_pss_mb": peak_pss_mb(scenario, fork_uavs=False),
+        "fresh_wall_s": statistics.median(fresh),
+        "peak_pss_mb": peak_pss_mb(scenario, fork=True),
+        "fresh_peak_pss_mb": peak_pss_mb(scenario, fork=False),
         "multiprocess_flight_s": statistics.median(flight),
         "replans": len(latencies) / repeats,  # per run (latencies pool every run's replans)
         "replan_latency_median_s": _percentile(latencies, 50),
@@ -207,15 +205,15 @@ def run_bench(args) -> int:
         "dcuav run s: the whole command (process start-up included); flight s: the GCU's loop; "
         "latency: conflict detected -> new plan approved and held by the UAV"
     )
-    print("UAV processes forked from the fork server vs started fresh (same invocation):")
+    print("processes forked from the fork server vs started fresh (same invocation):")
     print(f"{'scenario':<10} {'forked s':>8} {'fresh s':>8} {'ratio':>6} "
           f"{'forked MB':>9} {'fresh MB':>8} {'ratio':>6}")  # fmt: skip
     for r in rows:
         print(
-            f"{r['scenario']:<10} {r['multiprocess_wall_s']:>8.2f} {r['fresh_uavs_wall_s']:>8.2f} "
-            f"{r['multiprocess_wall_s'] / r['fresh_uavs_wall_s']:>6.2f} "
-            f"{r['peak_pss_mb']:>9.0f} {r['fresh_uavs_peak_pss_mb']:>8.0f} "
-            f"{r['peak_pss_mb'] / r['fresh_uavs_peak_pss_mb']:>6.2f}"
+            f"{r['scenario']:<10} {r['multiprocess_wall_s']:>8.2f} {r['fresh_wall_s']:>8.2f} "
+            f"{r['multiprocess_wall_s'] / r['fresh_wall_s']:>6.2f} "
+            f"{r['peak_pss_mb']:>9.0f} {r['fresh_peak_pss_mb']:>8.0f} "
+            f"{r['peak_pss_mb'] / r['fresh_peak_pss_mb']:>6.2f}"
         )
     print("s: median whole run; MB: peak summed PSS of the run's processes (one sampled run)")
     return 0

@@ -1,11 +1,19 @@
-"""A fork server for the UAV processes of a run: the planner is loaded once, not once per UAV.
+"""A fork server for the processes of a run: the runtime is loaded once, not once per process.
 
-A UAV process spends ~0.5 s of CPU at start importing numba and loading the compiled planner
-(`uav.planner_kernel`); ten of them on two cores cost ~2.5 s before the first tick. The fork
-server is one process (``python -m common.forkserver FD``, started by `ForkServer.start`)
-that imports the UAV service and loads the kernels once, then forks one child per request;
-a child runs ``dcuav uav ...`` (`common.services`) like a freshly started process and shares
-the loaded code with the server and its siblings (copy on write).
+A fresh service process spends ~0.15 s of CPU importing Zenoh, numpy and the dcuav services,
+and a UAV process another ~0.35 s importing numba and loading the compiled planner
+(`uav.planner_kernel`); ten UAVs, the GCU and the logger on two cores cost seconds before the
+first tick. The fork server is one process (``python -m common.forkserver FD``, started by
+`ForkServer.start`) that loads in two stages and forks one child per request:
+
+1. at its start, the runtime every service shares (Zenoh, the services, the GCU node, the
+   logger's module without rerun): the GCU and the logger are forked from it;
+2. before the first ``uav`` child, the UAV service and the planner's kernels: every UAV is
+   forked from it. The GCU and the logger, forked before, start meanwhile.
+
+A child runs ``dcuav ARGS`` (`common.cli.main`: ``gcu ...``, ``record ...``, ``uav ...``)
+like a freshly started process and shares the loaded code with the server and its siblings
+(copy on write).
 
 Rules that keep a forked child equal to a fresh process:
 
@@ -24,7 +32,8 @@ Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
 "error"}``, and later ``{"exited": pid, "code"}`` (negative: killed by that signal). When the
 launcher closes the socket, the server waits for its children (once the launcher has closed
 their stdin too, or died, they stop), kills what is left after a grace period and exits.
-A forked UAV shows in ``ps`` as the server's command line, ``python -m common.forkserver``.
+A forked child keeps the server's command line (``ps -f``: ``python -m common.forkserver``)
+but is named ``dcuav NAME`` (``ps``, ``top``, ``pgrep -l dcuav``: the thread name, 15 bytes).
 """
 
 from __future__ import annotations
@@ -42,7 +51,8 @@ import time
 from typing import IO
 
 MAX_PACKET = 1 << 16
-READY_TIMEOUT_S = 60.0  # the server's start-up (kernels from the cache: ~0.5 s)
+READY_TIMEOUT_S = 60.0  # a stage of the server's loading (kernels from the cache: ~0.35 s)
+PLANNER_COMMAND = "uav"  # the command whose children need the planner (stage 2)
 GRACE_S = 5.0
 
 
@@ -152,7 +162,7 @@ class ForkServer:
         self._lost = ""
 
     def start(self) -> subprocess.Popen:
-        """Start the server process (it loads the kernels meanwhile; `spawn` waits for it)."""
+        """Start the server process (it loads the runtime meanwhile; `spawn` waits for it)."""
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self.proc = subprocess.Popen(
@@ -282,11 +292,10 @@ def serve(sock_fd: int) -> int:
     """The fork server's loop (see the module docstring); returns its exit code."""
     import zenoh  # noqa: F401 - imported, never opened: the children open their sessions
 
-    from common import cli, services  # noqa: F401 - loaded once for every child
-    from uav import node  # noqa: F401
-    from uav.planner_kernel import compile_kernels
+    from common import cli, logger, services  # noqa: F401 - stage 1: loaded for every child
+    from gcu import node  # noqa: F401
 
-    compile_kernels()
+    planner_loaded = False
     sock = socket.socket(fileno=sock_fd)
     wake_r, wake_w = os.pipe()
     os.set_blocking(wake_w, False)
@@ -334,20 +343,23 @@ def serve(sock_fd: int) -> int:
                 name, args = str(req["name"]), [str(a) for a in req["args"]]
                 if len(fds) != 2:
                     raise ValueError(f"expected 2 descriptors, got {len(fds)}")
+                if args[:1] == [PLANNER_COMMAND] and not planner_loaded:
+                    _load_planner()  # stage 2, once: the children forked before start meanwhile
+                    planner_loaded = True
                 threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc") else 1
                 if threads != 1:
                     raise RuntimeError(f"the server has {threads} threads: it cannot fork")
                 sys.stdout.flush()
                 sys.stderr.flush()
                 pid = os.fork()
-            except (ValueError, KeyError, TypeError, RuntimeError, OSError) as exc:
+            except (ValueError, KeyError, TypeError, RuntimeError, OSError, ImportError) as exc:
                 for fd in fds:
                     os.close(fd)
                 if not send({"failed": name, "error": f"{type(exc).__name__}: {exc}"}):
                     break
                 continue
             if pid == 0:
-                _child(args, fds, (sock.fileno(), wake_r, wake_w))  # never returns
+                _child(name, args, fds, (sock.fileno(), wake_r, wake_w))  # never returns
             for fd in fds:
                 os.close(fd)
             children[pid] = name
@@ -373,7 +385,15 @@ def serve(sock_fd: int) -> int:
     return 0
 
 
-def _child(args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
+def _load_planner() -> None:
+    """Stage 2: the UAV service and the planner's compiled kernels (from numba's cache)."""
+    from uav import node  # noqa: F401
+    from uav.planner_kernel import compile_kernels
+
+    compile_kernels()
+
+
+def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
     """In the forked child: become a fresh ``dcuav`` service process and run `args`; never
     returns (whatever happens, it ends in `cli.exit_without_teardown`)."""
     from common import cli  # both loaded by the server already
@@ -381,6 +401,8 @@ def _child(args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
 
     code = EXIT_CRASHED
     try:
+        with contextlib.suppress(OSError), open("/proc/self/comm", "w") as comm:
+            comm.write(f"dcuav {name}"[:15])  # what ps and top show (Linux; 15 bytes at most)
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)

@@ -1,24 +1,25 @@
 """`dcuav run` over Zenoh: the GCU, one process per UAV and the logger as separate OS processes.
 
-`run_multiprocess` starts the GCU and the logger as fresh interpreters running a service
-command (``python -m common.services gcu ...``, ``python -m common.logger record ...``: the
-`dcuav gcu|record` commands, ending without the interpreter's teardown), and forks each UAV
-process (``dcuav uav ...``) from the fork server (`common.forkserver`), which loads the
-planner once for all of them; nothing is forked after a session is open. They talk over
-loopback without a router: the GCU is the hub listening on a unix socket in a private
-temporary directory, everybody else a client of it (`common.bus`). Multicast scouting is off
-everywhere.
+`run_multiprocess` forks every process of the run from the fork server
+(`common.forkserver`), which loads the runtime once for all of them (the services, then the
+planner before the first UAV); each child runs a service command (``dcuav gcu|record|uav
+...``) in a session of its own and ends without the interpreter's teardown; nothing is
+forked after a session is open. With ``fork=False`` they start as fresh interpreters instead
+(``python -m common.services gcu ...``, ``python -m common.logger record ...``: the
+benchmarks' baseline). They talk over loopback without a router: the GCU is the hub
+listening on a unix socket in a private temporary directory, everybody else a client of it
+(`common.bus`). Multicast scouting is off everywhere.
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
 
-1. Fork server, GCU, logger: started at once; the GCU's ``ready`` status line (session
-   open, listening) is waited for.
+1. Fork server, then GCU and logger, forked as soon as it has loaded the services; the
+   GCU's ``ready`` status line (session open, listening) is waited for.
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
    liveliness token is up, so the recording misses nothing. It runs at a lower CPU priority
    until the run ends (``--nice``, `common.logger.LowerPriority`): an observer should not
    slow what it records.
-3. UAVs: forked once the fork server has loaded the planner, all at once; the GCU reports
-   ``started`` when every UAV's token is up.
+3. UAVs: forked once the fork server has loaded the planner (while the GCU and the logger
+   start), all at once; the GCU reports ``started`` when every UAV's token is up.
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
 5. End: the GCU writes ``summary.json``, reports ``done`` and exits; UAVs and the logger exit
    on the run's `RunDone`. Anything still alive after a grace period is terminated. A logger
@@ -26,7 +27,7 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
    the summary stays where the GCU wrote it).
 
 Ctrl-C or SIGTERM: every child gets SIGTERM (then SIGKILL after a grace period), is reaped,
-the temporary directory is removed, the fork server is closed last (it reaps the UAVs), and
+the temporary directory is removed, the fork server is closed last (it reaps its children), and
 `KeyboardInterrupt` propagates (exit code 130). The children run in their own sessions (so a
 terminal's Ctrl-C reaches only the launcher, which stops them in order) and watch their
 stdin: if the launcher itself dies, its pipes close and they exit.
@@ -62,7 +63,7 @@ READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
 SERVICE_MODULE = "common.services"  # dcuav gcu | uav
 RECORDER_MODULE, RECORDER_COMMAND = "common.logger", "record"  # issue 5's logger process
-RECORDER_NICE = 10  # the logger yields the CPU to the GCU and the UAVs while the run lasts
+RECORDER_NICE = 19  # the logger yields the CPU to the GCU and the UAVs while the run lasts
 
 
 class LaunchError(CliError):
@@ -144,14 +145,14 @@ class Launcher:
         return self._add(name, proc)
 
     def start_fork_server(self) -> None:
-        """Start the fork server (`common.forkserver`): it loads the planner meanwhile."""
+        """Start the fork server (`common.forkserver`): it loads the runtime meanwhile."""
         if self.forks is None:
             self.forks = ForkServer(self.python, self.env)
             self.forks.start()
 
     def start_forked(self, name: str, args: Sequence[str]) -> Child:
         """A ``dcuav ARGS`` service process forked from the fork server (started if needed);
-        waits for the server to have loaded the planner."""
+        waits for the server to have loaded what the command needs."""
         self.start_fork_server()
         try:
             proc = self.forks.spawn(name, list(args))
@@ -315,7 +316,7 @@ def run_multiprocess(
     serve: bool = False,
     timeout_s: float | None = None,
     stall_timeout_s: float = 300.0,
-    fork_uavs: bool = True,
+    fork: bool = True,
 ) -> dict[str, Any]:
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
 
@@ -323,8 +324,9 @@ def run_multiprocess(
     directory that is removed afterwards. record: start the logger (viewer, serve: it also
     opens a live Rerun viewer, or serves a web viewer on loopback). rate_hz: real-time mode
     (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
-    time (None: none, but a GCU silent for `stall_timeout_s` aborts the run). fork_uavs:
-    False starts every UAV process as a fresh interpreter instead (the benchmarks' baseline).
+    time (None: none, but a GCU silent for `stall_timeout_s` aborts the run). fork: False
+    starts every process as a fresh interpreter instead of forking it from the fork server
+    (the benchmarks' baseline).
     """
     try:
         name, uav_ids, duration_s = _scenario_uav_ids(scenario)
@@ -355,25 +357,28 @@ def run_multiprocess(
             if rate_hz is not None:
                 gcu_args += ["--rate", str(rate_hz)]
             # Every process starts at once: the clients retry their connection every 50 ms
-            # until the GCU listens (`BusConfig`), so their start-up (imports) overlaps its.
-            # The UAVs are forked from the fork server, which loads the planner once while
-            # the GCU and the logger start.
-            if fork_uavs:
-                launcher.start_fork_server()
-            launcher.start("gcu", gcu_args)
+            # until the GCU listens (`BusConfig`), so their start-up overlaps its. Forked,
+            # the GCU and the logger start while the fork server loads the planner.
+
+            def start(name: str, args: list[str], module: str = SERVICE_MODULE) -> None:
+                if fork:
+                    launcher.start_forked(name, args)
+                else:
+                    launcher.start(name, args, module)
+
+            start("gcu", gcu_args)
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
             if record:
-                launcher.start(
+                start(
                     "recorder",
                     [RECORDER_COMMAND, scenario, *client, "--out", str(out / "recording.rrd"),
                      "--status", "--parent-watch", "--nice", str(RECORDER_NICE),
                      *(["--viewer"] if viewer else []), *(["--serve"] if serve else [])],
                     module=RECORDER_MODULE,
                 )  # fmt: skip
-            start_uav = launcher.start_forked if fork_uavs else launcher.start
             for uav_id in uav_ids:
-                start_uav(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
-                                   "--parent-watch"])  # fmt: skip
+                start(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",
+                               "--parent-watch"])  # fmt: skip
             everyone = ["gcu", *uav_ids] + (["recorder"] if record else [])
             launcher.wait_for(
                 lambda n, s: n == "gcu" and s["event"] == "ready",

@@ -850,7 +850,7 @@ def register(sub) -> None:
         default=0,
         metavar="N",
         help="while the run lasts, run at a CPU priority N steps below the others (Linux: "
-        "the nice value of this process's session group); `dcuav run` passes 10",
+        "the nice value of this process's session group); `dcuav run` passes 19",
     )
     add_bus_flags(p)
     p.set_defaults(func=cmd_record)

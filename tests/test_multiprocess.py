@@ -70,10 +70,10 @@ def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path
 
 
 def test_uav_processes_started_fresh_give_the_same_summary(tmp_path):
-    """The benchmarks' baseline (`fork_uavs=False`: no fork server) is a valid run too."""
+    """The benchmarks' baseline (`fork=False`: no fork server) is a valid run too."""
     from common.launch import run_multiprocess
 
-    summary = run_multiprocess("case2", tmp_path, record=False, progress=False, fork_uavs=False)
+    summary = run_multiprocess("case2", tmp_path, record=False, progress=False, fork=False)
     assert summary == in_process_summary("case2")
 
 
@@ -387,6 +387,47 @@ def test_a_forked_uav_is_a_process_of_its_own(tmp_path):
         assert child.wait(timeout=60) == EXIT_STOPPED
     assert server.proc.returncode == 0
     assert not alive(child.pid)
+
+
+def _maps(pid: int, library: str) -> bool:
+    """Whether process `pid` has `library` (a shared object's file name part) mapped."""
+    return library in Path(f"/proc/{pid}/maps").read_text()
+
+
+def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
+    """Stage 1 (the services) serves the GCU and the logger, which never map numba's LLVM;
+    stage 2 (the planner) is loaded before the first UAV, which has it loaded when it starts.
+    Every child is named after its role in ps."""
+    from common.launch import parse_status
+    from common.services import EXIT_STOPPED
+
+    endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
+    gcu_args = ["gcu", "case2", "--run", "forked", "--mode", "peer", "--listen", endpoint,
+                "--status", "--parent-watch"]  # fmt: skip
+    server = _fork_server()
+    children = []
+    try:
+        gcu = server.spawn("gcu", gcu_args)
+        children.append(gcu)
+        assert parse_status(_line_reader(gcu.stdout).get(timeout=60))["event"] == "ready"
+        assert not _maps(gcu.pid, "libllvmlite")
+        assert not _maps(server.proc.pid, "libllvmlite")  # not loaded before a UAV asks
+        uav = server.spawn("uav1", _uav_args(endpoint))
+        children.append(uav)
+        assert parse_status(_line_reader(uav.stdout).get(timeout=60))["event"] == "ready"
+        assert _maps(uav.pid, "libllvmlite") and _maps(server.proc.pid, "libllvmlite")
+        assert [Path(f"/proc/{c.pid}/comm").read_text().strip() for c in children] == [
+            "dcuav gcu",
+            "dcuav uav1",
+        ]
+        for child in reversed(children):
+            child.stdin.close()
+            assert child.wait(timeout=60) == EXIT_STOPPED
+    finally:
+        server.close()
+        for child in children:
+            if alive(child.pid):
+                os.kill(child.pid, signal.SIGKILL)
 
 
 def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
