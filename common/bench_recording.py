@@ -2,11 +2,13 @@
 
 Two measurements, each against a baseline timed in the same process:
 
-- overhead: the wall time of a run with and without recording (target: <= 10 % slower), for
-  Case 2 and a 10-UAV scene (``swarm10``, generated): ``multiprocess`` times the command
-  ``dcuav run`` with and without the logger process (``--no-record``), start to exit;
-  ``in-process`` times `gcu.sim.run_scenario` with and without a recording of it;
-  ``synthetic`` a synthetic flight with a fixed CPU load per step.
+- overhead: the wall time of a run with and without recording, for Case 2 and a 10-UAV
+  scene (``swarm10``, generated). The target (<= 10 % slower, issue 5) is judged on what
+  ``multiprocess`` times: the command ``dcuav run`` with and without the logger process
+  (``--no-record``), start to exit, what a user waits for. Shown beside it, not judged: the
+  flight alone of those runs (the GCU's ticks, without the processes' start-up), and the
+  other sources: ``in-process`` times `gcu.sim.run_scenario` with and without a recording of
+  it, ``synthetic`` a synthetic flight with a fixed CPU load per step.
 - growth: the `.rrd` size of synthetic flights of increasing length; the bytes per step must
   stay flat (linear growth), not grow with the length (quadratic growth, the cost of
   re-logging a whole path each step).
@@ -286,10 +288,14 @@ def overhead_synthetic(
     return _overhead_row(f"synthetic {n_uavs} UAVs x {steps} steps", without, with_rec)
 
 
-def _overhead_row(name: str, without: list[float], with_rec: list[float]) -> dict:
+def _overhead_row(
+    name: str, without: list[float], with_rec: list[float], *, judged: bool = False
+) -> dict:
+    """Medians with and without recording; `judged`: a row the target is judged on."""
     a, b = statistics.median(without), statistics.median(with_rec)
     return {
         "case": name,
+        "judged": judged,
         "without_s": a,
         "with_s": b,
         "overhead_pct": 100.0 * (b - a) / a if a > 0 else math.nan,
@@ -352,7 +358,8 @@ def overhead_multiprocess(
         with_rec, without = [], []
         flight = {False: [], True: []}
         for i in range(repeats):
-            for record, samples in ((False, without), (True, with_rec)):
+            kinds = ((False, without), (True, with_rec))
+            for record, samples in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
                 out = Path(tmp) / f"{i}-{int(record)}"
                 cmd = [python, "-m", "common.cli", "run", arg, "--out", str(out), "--quiet"]
                 cmd += ([] if record else ["--no-record"]) + (
@@ -371,7 +378,7 @@ def overhead_multiprocess(
                 flight[record].append(float(run["flight_time_s"]))
     pace = f" {rate_hz:g} Hz" if rate_hz else ""
     return [
-        _overhead_row(f"{name} multiprocess{pace}", without, with_rec),
+        _overhead_row(f"{name} multiprocess{pace}", without, with_rec, judged=True),
         _overhead_row("  its flight (GCU's ticks)", flight[False], flight[True]),
     ]
 
@@ -405,18 +412,22 @@ def run_bench(args) -> int:
     for r in g["rows"]:
         print(f"  {r['steps']:5d} steps  {r['bytes']:9d} B  {r['bytes_per_step']:8.0f} B/step")
     print(f"  bytes/step ratio last/first = {g['per_step_ratio_last_first']:.2f} (1 = linear)")
-    print(f"recording overhead (median of {args.repeats} runs each, interleaved):")
-    worst = 0.0
+    print(f"recording overhead (median of {args.repeats} runs each, interleaved; *: judged):")
     for r in rows:
-        worst = max(worst, r["overhead_pct"])
         print(
-            f"  {r['case']:28s} without {r['without_s']:7.3f} s  with {r['with_s']:7.3f} s"
-            f"  overhead {r['overhead_pct']:+6.1f} %"
+            f"{'*' if r['judged'] else ' '} {r['case']:28s} without {r['without_s']:7.3f} s"
+            f"  with {r['with_s']:7.3f} s  overhead {r['overhead_pct']:+6.1f} %"
         )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
-    ok = worst <= 10.0 and g["per_step_ratio_last_first"] < 1.5
-    print("target (overhead <= 10 %, linear growth):", "met" if ok else "NOT met")
+    judged = [r["overhead_pct"] for r in rows if r["judged"]]
+    linear = g["per_step_ratio_last_first"] < 1.5
+    ok = bool(judged) and max(judged) <= 10.0 and linear
+    what = "" if judged else " (no judged row: add --source multiprocess)"
+    print(
+        "target (`dcuav run` with the logger <= 10 % slower, linear growth):",
+        ("met" if ok else "NOT met") + what,
+    )
     return 0 if ok else 1
 
 
