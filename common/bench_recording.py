@@ -33,6 +33,9 @@ import numpy as np
 
 from common.model import rotor_speeds
 
+MAX_OVERHEAD_PCT = 10.0  # issue 5: recording slows a run by no more than 10 %
+MAX_PER_STEP_RATIO = 1.5  # bytes per step, longest run over shortest: flat means linear
+
 
 @dataclass
 class SyntheticObstacle:
@@ -345,7 +348,7 @@ def overhead_in_process(name: str, repeats: int) -> dict:
 
 def overhead_multiprocess(
     name: str, repeats: int, python: str = sys.executable, rate_hz: float | None = None
-) -> dict:
+) -> list[dict]:
     """Median wall time of the command ``dcuav run`` (GCU, UAV processes; plus the logger
     process or not, ``--no-record``), in lockstep or at `rate_hz` steps per second: what a
     user waits for, from the command's start to its exit; and the median of its flight alone
@@ -420,15 +423,23 @@ def run_bench(args) -> int:
         )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
-    judged = [r["overhead_pct"] for r in rows if r["judged"]]
-    linear = g["per_step_ratio_last_first"] < 1.5
-    ok = bool(judged) and max(judged) <= 10.0 and linear
-    what = "" if judged else " (no judged row: add --source multiprocess)"
-    print(
-        "target (`dcuav run` with the logger <= 10 % slower, linear growth):",
-        ("met" if ok else "NOT met") + what,
-    )
+    ok, text = verdict(rows, g)
+    print(text)
     return 0 if ok else 1
+
+
+def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
+    """Whether issue 5's target is met: every judged row (the `dcuav run` command with vs
+    without the logger) at most 10 % slower, and the file's bytes per step flat."""
+    judged = [r["overhead_pct"] for r in rows if r["judged"]]
+    linear = growth["per_step_ratio_last_first"] < MAX_PER_STEP_RATIO
+    ok = bool(judged) and max(judged) <= MAX_OVERHEAD_PCT and linear
+    what = "" if judged else " (no judged row: add --source multiprocess)"
+    return ok, (
+        f"target (`dcuav run` with the logger <= {MAX_OVERHEAD_PCT:g} % slower, linear growth): "
+        + ("met" if ok else "NOT met")
+        + what
+    )
 
 
 def register_bench(sub) -> None:

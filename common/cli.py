@@ -77,11 +77,11 @@ def main(argv: list[str] | None = None, modules=None) -> int:
 
 
 def exit_without_teardown(code: int):
-    """End a service process (`python -m common.services|common.logger|common.forkserver`)
-    once its command has returned: everything it wrote is closed by then (summary,
-    recording, zenoh session), so skip the interpreter's teardown, which with numba loaded
-    takes ~0.17 s (README, Runtime: how to measure it) that the launcher of a run would wait
-    for."""
+    """End a service process (`python -m common.services|common.logger|common.forkserver`,
+    and every child of the fork server) once its command has returned: everything it wrote
+    is closed by then (summary, recording, zenoh session), so skip the interpreter's
+    teardown, which with numba loaded takes ~0.17 s (README, Runtime: how to measure it) that
+    the launcher of a run would wait for."""
     for stream in (sys.stdout, sys.stderr):
         with contextlib.suppress(Exception):  # a closed pipe must not lose the exit code
             stream.flush()

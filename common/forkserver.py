@@ -33,7 +33,7 @@ Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
 launcher closes the socket, the server waits for its children (once the launcher has closed
 their stdin too, or died, they stop), kills what is left after a grace period and exits.
 A forked child keeps the server's command line (``ps -f``: ``python -m common.forkserver``)
-but is named ``dcuav NAME`` (``ps``, ``top``, ``pgrep -l dcuav``: the thread name, 15 bytes).
+but is named ``dcuav-NAME`` (``ps``, ``top``, ``pgrep -l dcuav``: the thread name, 15 bytes).
 """
 
 from __future__ import annotations
@@ -263,8 +263,12 @@ class ForkServer:
             reply = self._replies.pop(name, None)
             if reply is None:
                 self._abandoned.add(name)
+            code = self.proc.poll()
         if reply is None or "spawned" not in reply:
-            why = (reply or {}).get("error") or self._lost or f"no answer in {timeout_s:g} s"
+            gone = f"the fork server exited with code {code}" if code is not None else ""
+            why = (
+                (reply or {}).get("error") or gone or self._lost or f"no answer in {timeout_s:g} s"
+            )
             raise ForkServerError(f"cannot fork {name}: {why}")
         return reply
 
@@ -292,10 +296,10 @@ def serve(sock_fd: int) -> int:
     """The fork server's loop (see the module docstring); returns its exit code."""
     import zenoh  # noqa: F401 - imported, never opened: the children open their sessions
 
-    from common import cli, logger, services  # noqa: F401 - stage 1: loaded for every child
+    from common import cli, launch, logger, services  # noqa: F401 - stage 1: for every child
     from gcu import node  # noqa: F401
 
-    planner_loaded = False
+    planner: str | None = None  # stage 2: "" once loaded, the error if it could not be
     sock = socket.socket(fileno=sock_fd)
     wake_r, wake_w = os.pipe()
     os.set_blocking(wake_w, False)
@@ -343,16 +347,18 @@ def serve(sock_fd: int) -> int:
                 name, args = str(req["name"]), [str(a) for a in req["args"]]
                 if len(fds) != 2:
                     raise ValueError(f"expected 2 descriptors, got {len(fds)}")
-                if args[:1] == [PLANNER_COMMAND] and not planner_loaded:
-                    _load_planner()  # stage 2, once: the children forked before start meanwhile
-                    planner_loaded = True
+                if args[:1] == [PLANNER_COMMAND]:
+                    if planner is None:  # stage 2, once: the children forked before start
+                        planner = _load_planner()
+                    if planner:
+                        raise RuntimeError(planner)
                 threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc") else 1
                 if threads != 1:
                     raise RuntimeError(f"the server has {threads} threads: it cannot fork")
                 sys.stdout.flush()
                 sys.stderr.flush()
                 pid = os.fork()
-            except (ValueError, KeyError, TypeError, RuntimeError, OSError, ImportError) as exc:
+            except (ValueError, KeyError, TypeError, RuntimeError, OSError) as exc:
                 for fd in fds:
                     os.close(fd)
                 if not send({"failed": name, "error": f"{type(exc).__name__}: {exc}"}):
@@ -385,12 +391,22 @@ def serve(sock_fd: int) -> int:
     return 0
 
 
-def _load_planner() -> None:
-    """Stage 2: the UAV service and the planner's compiled kernels (from numba's cache)."""
-    from uav import node  # noqa: F401
-    from uav.planner_kernel import compile_kernels
+def _load_planner() -> str:
+    """Stage 2: the UAV service and the planner's compiled kernels (from numba's cache); ""
+    once loaded, else what went wrong (the server goes on: its other children run on, and
+    every UAV request is refused with that error). SIGCHLD waits meanwhile: a child that
+    ends must not interrupt numba's compiler (~10 s on a cold cache)."""
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCHLD})
+    try:
+        from uav import node  # noqa: F401
+        from uav.planner_kernel import compile_kernels
 
-    compile_kernels()
+        compile_kernels()
+        return ""
+    except Exception as exc:  # noqa: BLE001 - any error of the UAV code or numba's
+        return f"cannot load the planner: {type(exc).__name__}: {exc}"
+    finally:
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGCHLD})
 
 
 def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
@@ -402,7 +418,7 @@ def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -
     code = EXIT_CRASHED
     try:
         with contextlib.suppress(OSError), open("/proc/self/comm", "w") as comm:
-            comm.write(f"dcuav {name}"[:15])  # what ps and top show (Linux; 15 bytes at most)
+            comm.write(f"dcuav-{name}"[:15])  # what ps and top show (Linux; 15 bytes at most)
         signal.set_wakeup_fd(-1)
         for sig in (signal.SIGCHLD, signal.SIGTERM):
             signal.signal(sig, signal.SIG_DFL)

@@ -360,11 +360,14 @@ def run_multiprocess(
             # until the GCU listens (`BusConfig`), so their start-up overlaps its. Forked,
             # the GCU and the logger start while the fork server loads the planner.
 
-            def start(name: str, args: list[str], module: str = SERVICE_MODULE) -> None:
+            # The order matters when forked: the GCU and the logger are forked before the
+            # first UAV makes the server load the planner, so they never carry numba.
+
+            def start(role: str, args: list[str], module: str = SERVICE_MODULE) -> None:
                 if fork:
-                    launcher.start_forked(name, args)
+                    launcher.start_forked(role, args)
                 else:
-                    launcher.start(name, args, module)
+                    launcher.start(role, args, module)
 
             start("gcu", gcu_args)
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]

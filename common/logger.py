@@ -15,8 +15,9 @@ the bus at once (the GCU, which waits for its token to go, is not held up by the
 records what it has received and flushes the file, in every case; the process exits once the
 file is complete, which is what `common.launch` waits for.
 
-Run it as ``python -m common.logger record ...`` (what `common.launch` starts) or, once
-registered in `common.cli`, as ``dcuav record ...``.
+Run it as ``dcuav record ...`` (`dcuav run` forks it from its fork server, which has
+imported this module, not rerun) or ``python -m common.logger record ...`` (the same command,
+in a fresh interpreter: `common.launch` with ``fork=False``).
 
 Viewers (never started by the tests):
 
@@ -711,46 +712,53 @@ class LowerPriority:
 
     Why: the logger is an observer; while the run lasts the GCU and the UAVs should have the
     CPU first and the logger what they leave (on two cores, recording a short run otherwise
-    slowed its flight by a quarter). Two knobs, because Linux weighs the CPU between groups
-    first: with autogroups (the default) every session is one group, and the children of
-    `dcuav run` each lead a session of their own, so `group` lowers the nice value of the
-    session's group (only when this process leads its session: run from a shell, it would
-    lower the shell and its jobs); where autogroups do not apply (disabled, or the processes
-    share a cgroup with the cpu controller, as in a container) the threads' own nice values
-    rank them, so `threads` lowers those (call it before any thread starts: threads inherit
-    it). `restore` puts both back, idempotent; a group's nice value can always be put back to
-    a value >= 0, the threads' only with the privilege to raise a priority (otherwise they
-    stay lowered for the little the logger does after the run).
+    slowed its flight by a quarter). `lower` turns two knobs, because Linux weighs the CPU
+    between groups first: with autogroups (the default) every session is one group, and the
+    children of `dcuav run` each lead a session of their own, so it lowers the nice value of
+    the session's group (only when this process leads its session: run from a shell, it
+    would lower the shell and its jobs); where autogroups do not apply (disabled, or the
+    processes share a cgroup with the cpu controller, as in a container) the threads' own
+    nice values rank them, so it lowers every thread's (threads started later inherit it).
+    Call it once the logger has joined the run: joining is not slowed. `restore` puts both
+    back, idempotent; a group's nice value can always be put back to a value >= 0, the
+    threads' only with the privilege to raise a priority (otherwise they stay lowered for
+    the little the logger does after the run).
     """
 
     def __init__(self, by: int) -> None:
         self.by = by
         self._group_before: int | None = None
-        self._thread_before: int | None = None
+        self._threads_before: dict[int, int] = {}
 
-    def threads(self) -> None:
+    def lower(self) -> None:
         if self.by <= 0:
             return
-        with contextlib.suppress(OSError, AttributeError):
-            before = os.getpriority(os.PRIO_PROCESS, 0)
-            os.setpriority(os.PRIO_PROCESS, 0, min(19, before + self.by))
-            self._thread_before = before
-
-    def group(self) -> None:
-        if self.by <= 0 or os.getsid(0) != os.getpid():
-            return
-        before = autogroup_nice()
-        if before is not None and _write_autogroup(min(19, before + self.by)):
-            self._group_before = before
+        if os.getsid(0) == os.getpid():
+            before = autogroup_nice()
+            if before is not None and _write_autogroup(min(19, before + self.by)):
+                self._group_before = before
+        for tid in _thread_ids():
+            with contextlib.suppress(OSError):
+                before = os.getpriority(os.PRIO_PROCESS, tid)
+                os.setpriority(os.PRIO_PROCESS, tid, min(19, before + self.by))
+                self._threads_before[tid] = before
 
     def restore(self) -> None:
         if self._group_before is not None:
             _write_autogroup(self._group_before)
             self._group_before = None
-        if self._thread_before is not None:
-            with contextlib.suppress(OSError):
-                os.setpriority(os.PRIO_PROCESS, 0, self._thread_before)
-            self._thread_before = None
+        for tid, before in self._threads_before.items():
+            with contextlib.suppress(OSError):  # a thread ended, or no privilege to raise it
+                os.setpriority(os.PRIO_PROCESS, tid, before)
+        self._threads_before = {}
+
+
+def _thread_ids() -> list[int]:
+    """This process's threads (Linux: a nice value is a thread's; elsewhere the process's)."""
+    try:
+        return [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
 
 
 def autogroup_nice() -> int | None:
@@ -876,11 +884,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     run = run_id(args, scenario)
     emit = status_printer(args.status)
     priority = LowerPriority(args.nice)
-    priority.threads()  # before any thread starts
 
     def ready() -> None:
         emit("ready", run=run)
-        priority.group()  # once the token is up: joining the run is not slowed
+        priority.lower()  # once the token is up: joining the run is not slowed
 
     stop = threading.Event()
     with stop_on_signals(stop, args.parent_watch):
@@ -918,7 +925,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 130 if stop.is_set() else 1
 
 
-if __name__ == "__main__":  # what `common.launch` starts: ``python -m common.logger record ...``
+if __name__ == "__main__":  # ``python -m common.logger record ...`` (`common.launch`, fork=False)
     from common import cli
 
     cli.exit_without_teardown(cli.main())

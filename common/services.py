@@ -334,7 +334,9 @@ def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **r
             node.shutdown()
 
 
-if __name__ == "__main__":  # the launcher's ``python -m common.services gcu|uav ...``
+if (
+    __name__ == "__main__"
+):  # ``python -m common.services gcu|uav ...`` (`common.launch`, fork=False)
     from common import cli
 
     cli.exit_without_teardown(cli.main())

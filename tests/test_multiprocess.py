@@ -69,8 +69,9 @@ def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path
     assert f"scenario {name}: " in res.stdout
 
 
-def test_uav_processes_started_fresh_give_the_same_summary(tmp_path):
-    """The benchmarks' baseline (`fork=False`: no fork server) is a valid run too."""
+def test_processes_started_fresh_give_the_same_summary(tmp_path):
+    """The benchmarks' baseline (`fork=False`: no fork server, every process a fresh
+    interpreter) is a valid run too (with the logger: tests/test_recording.py)."""
     from common.launch import run_multiprocess
 
     summary = run_multiprocess("case2", tmp_path, record=False, progress=False, fork=False)
@@ -326,8 +327,8 @@ def test_line_reader_has_a_deadline():
 )
 @pytest.mark.parametrize("entry", ["common.cli", "common.services"])
 def test_bad_service_arguments_exit_2(args, words, entry):
-    # `python -m common.services` is what the launcher starts: it ends without the
-    # interpreter's teardown, so its error must still be flushed out before the exit.
+    # `python -m common.services` is what the launcher starts with `fork=False`: it ends
+    # without the interpreter's teardown, so its error must still be flushed out first.
     res = subprocess.run(
         [sys.executable, "-m", entry, *args], cwd=ROOT, env=_env(), capture_output=True,
         text=True, timeout=60,
@@ -337,7 +338,7 @@ def test_bad_service_arguments_exit_2(args, words, entry):
 
 
 # ---------------------------------------------------------------------------------------------
-# The fork server (`common.forkserver`): UAV processes forked from one that loaded the planner.
+# The fork server (`common.forkserver`): a run's processes forked from one that loaded the runtime.
 def _fork_server():
     from common.forkserver import ForkServer
 
@@ -395,39 +396,76 @@ def _maps(pid: int, library: str) -> bool:
 
 
 def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
-    """Stage 1 (the services) serves the GCU and the logger, which never map numba's LLVM;
-    stage 2 (the planner) is loaded before the first UAV, which has it loaded when it starts.
-    Every child is named after its role in ps."""
+    """Stage 1 (the services) serves the GCU and the logger, forked first as `dcuav run`
+    does: neither maps numba's LLVM; stage 2 (the planner) is loaded before the first UAV,
+    which has it when it starts. Every child is named after its role in ps. The GCU of grid10
+    waits for its ten UAVs, so nothing flies before the children are stopped."""
     from common.launch import parse_status
     from common.services import EXIT_STOPPED
 
     endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
-    gcu_args = ["gcu", "case2", "--run", "forked", "--mode", "peer", "--listen", endpoint,
-                "--status", "--parent-watch"]  # fmt: skip
+    client = ["--run", "forked", "--mode", "client", "--connect", endpoint, "--status",
+              "--parent-watch"]  # fmt: skip
+    roles = {
+        "gcu": ["gcu", "grid10", "--run", "forked", "--mode", "peer", "--listen", endpoint,
+                "--status", "--parent-watch", "--expect-recorder"],
+        "recorder": ["record", "grid10", "--out", str(tmp_path / "r.rrd"), *client],
+        "e0": ["uav", "grid10", "--id", "e0", *client],
+    }  # fmt: skip
     server = _fork_server()
-    children = []
+    children = {}
     try:
-        gcu = server.spawn("gcu", gcu_args)
-        children.append(gcu)
-        assert parse_status(_line_reader(gcu.stdout).get(timeout=60))["event"] == "ready"
-        assert not _maps(gcu.pid, "libllvmlite")
-        assert not _maps(server.proc.pid, "libllvmlite")  # not loaded before a UAV asks
-        uav = server.spawn("uav1", _uav_args(endpoint))
-        children.append(uav)
-        assert parse_status(_line_reader(uav.stdout).get(timeout=60))["event"] == "ready"
-        assert _maps(uav.pid, "libllvmlite") and _maps(server.proc.pid, "libllvmlite")
-        assert [Path(f"/proc/{c.pid}/comm").read_text().strip() for c in children] == [
-            "dcuav gcu",
-            "dcuav uav1",
-        ]
-        for child in reversed(children):
+        for role, args in roles.items():
+            children[role] = server.spawn(role, args)
+            line = _line_reader(children[role].stdout).get(timeout=60)
+            assert line is not None and parse_status(line)["event"] == "ready", (role, line)
+            planner = role == "e0"  # the server loads it for the UAV, before forking it
+            assert _maps(server.proc.pid, "libllvmlite") == planner
+            assert _maps(children[role].pid, "libllvmlite") == planner
+            comm = Path(f"/proc/{children[role].pid}/comm").read_text().strip()
+            assert comm == f"dcuav-{role}"
+        for child in reversed(children.values()):
             child.stdin.close()
             assert child.wait(timeout=60) == EXIT_STOPPED
     finally:
         server.close()
-        for child in children:
+        for child in children.values():
             if alive(child.pid):
                 os.kill(child.pid, signal.SIGKILL)
+
+
+def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
+    """Stage 2 failing (here numba raises a plain Exception at its import, from a shim first
+    on the path) refuses every UAV with the error, at once, while the GCU forked before runs
+    on and the server serves on."""
+    from common.forkserver import ForkServer, ForkServerError
+    from common.launch import parse_status
+    from common.services import EXIT_STOPPED
+
+    shim = tmp_path / "shim" / "numba"
+    shim.mkdir(parents=True)
+    (shim / "__init__.py").write_text("raise Exception('no numba here (a test shim)')\n")
+    env = _env()
+    env["PYTHONPATH"] = os.pathsep.join([str(shim.parent), str(ROOT)])
+    endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
+    server = ForkServer(sys.executable, env)
+    server.start()
+    gcu = None
+    try:
+        gcu = server.spawn("gcu", ["gcu", "case2", "--run", "forked", "--mode", "peer",
+                                   "--listen", endpoint, "--status", "--parent-watch"])  # fmt: skip
+        line = _line_reader(gcu.stdout).get(timeout=60)
+        assert line is not None and parse_status(line)["event"] == "ready"
+        for _ in range(2):  # the second is refused without another attempt to load
+            with pytest.raises(ForkServerError, match="cannot load the planner.*a test shim"):
+                server.spawn("uav1", _uav_args(endpoint), timeout_s=60)
+        assert gcu.poll() is None and server.proc.poll() is None
+        gcu.stdin.close()
+        assert gcu.wait(timeout=60) == EXIT_STOPPED
+    finally:
+        server.close()
+        if gcu is not None and alive(gcu.pid):
+            os.kill(gcu.pid, signal.SIGKILL)
 
 
 def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):

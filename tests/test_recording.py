@@ -638,24 +638,40 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     if not Path("/proc/self/autogroup").exists():
         pytest.skip("no Linux autogroups here")
     code = (
+        "import os, threading\n"
         "from common.logger import autogroup_nice as nice, LowerPriority\n"
-        "before = nice()\n"
+        "mine = lambda: os.getpriority(os.PRIO_PROCESS, 0)\n"
+        "before = nice(), mine()\n"
         "priority = LowerPriority(7)\n"
-        "priority.group()\n"
-        "during = nice()\n"
+        "priority.lower()\n"
+        "during, born = (nice(), mine()), []\n"
+        "t = threading.Thread(target=lambda: born.append(mine())); t.start(); t.join()\n"
         "priority.restore()\n"
-        "print(before, during, nice())\n"
+        "def probe():  # may this process raise a priority back? (a thread of its own)\n"
+        "    os.setpriority(os.PRIO_PROCESS, 0, mine() + 1)\n"
+        "    try:\n"
+        "        os.setpriority(os.PRIO_PROCESS, 0, mine() - 1); born.append(1)\n"
+        "    except PermissionError:\n"
+        "        born.append(0)\n"
+        "t = threading.Thread(target=probe); t.start(); t.join()\n"
+        "print(*before, *during, born[0], nice(), mine(), born[1])\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
         start_new_session=own_session, check=True,
     )  # fmt: skip
-    before, during, after = proc.stdout.split()
+    group, thread, group_during, thread_during, born, group_after, thread_after, can = (
+        proc.stdout.split()
+    )
     if own_session:  # setsid always makes a group of its own
-        assert int(during) == min(19, int(before) + 7)
+        assert int(group_during) == min(19, int(group) + 7)
     else:  # untouched, whether a number or "None" (no group of its own)
-        assert during == before
-    assert after == before
+        assert group_during == group
+    lowered = str(min(19, int(thread) + 7))
+    assert thread_during == born == lowered  # the thread's, and a thread started later
+    assert group_after == group
+    # Raising a thread's priority back takes the privilege to do so (CAP_SYS_NICE).
+    assert thread_after == (thread if can == "1" else lowered)
 
 
 @pytest.mark.parametrize(
@@ -673,6 +689,22 @@ def test_autogroup_nice_reads_none_where_the_session_has_no_group(
         path.write_text(content)
     monkeypatch.setattr(logger, "AUTOGROUP", path)
     assert logger.autogroup_nice() == nice
+
+
+def test_the_recording_bench_judges_the_command_rows_only():
+    """The verdict reads the `dcuav run` rows (judged), not the flight alone nor in-process,
+    and needs flat growth and at least one judged row."""
+    from common.bench_recording import verdict
+
+    def row(pct, judged):
+        return {"overhead_pct": pct, "judged": judged}
+
+    flat, growing = {"per_step_ratio_last_first": 0.7}, {"per_step_ratio_last_first": 2.0}
+    assert verdict([row(9.9, True), row(30.0, False)], flat)[0]
+    assert not verdict([row(9.9, True), row(10.1, True)], flat)[0]
+    assert not verdict([row(5.0, True)], growing)[0]
+    ok, text = verdict([row(1.0, False)], flat)
+    assert not ok and "no judged row" in text
 
 
 def test_record_rejects_a_nice_value_out_of_range(capsys):
@@ -1064,14 +1096,16 @@ def test_in_process_run_recording(tmp_path, name):
 
 
 @pytest.mark.slow
-def test_dcuav_run_recording(tmp_path):
-    """The recording of a real multiprocess `dcuav run` (GCU, UAV and logger processes)."""
+@pytest.mark.parametrize("fork", [True, False])
+def test_dcuav_run_recording(tmp_path, fork):
+    """The recording of a real multiprocess `dcuav run` (GCU, UAV and logger processes),
+    forked from the fork server (as `dcuav run` does) or started fresh (the baseline)."""
     import json
 
     from common.launch import run_multiprocess
     from common.scenario import Scenario
 
     out = tmp_path / "run"
-    summary = run_multiprocess("case2", out, progress=False, timeout_s=300)
+    summary = run_multiprocess("case2", out, progress=False, timeout_s=300, fork=fork)
     assert summary == json.loads((out / "summary.json").read_text())
     check_run_recording(out / "recording.rrd", Scenario.load("case2"), summary)
