@@ -43,6 +43,7 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, fields, is_dataclass
 from typing import Any, Literal
@@ -78,29 +79,38 @@ def _shape(*dims: int | None) -> dict[str, Any]:
     return {"wire": {"shape": dims}}
 
 
+@functools.cache
+def _array_fields(cls: type) -> tuple[tuple[str, tuple, bool, bool], ...]:
+    """The array fields of a message class: name, declared shape, optional, finite."""
+    return tuple(
+        (f.name, shape, bool(f.metadata.get("optional")), bool(f.metadata.get("finite", True)))
+        for f in fields(cls)
+        if (shape := f.metadata.get("wire", {}).get("shape")) is not None
+    )
+
+
 def _validate(msg: Any) -> None:
-    """Coerce array fields to float64 of their declared shape; check numbers and strings."""
-    name = type(msg).__name__
-    for f in fields(msg):
-        value = getattr(msg, f.name)
-        shape = f.metadata.get("wire", {}).get("shape")
-        if shape is not None:
-            if value is None and f.metadata.get("optional"):
-                continue
-            try:
-                arr = np.array(value, dtype=np.float64)
-            except (TypeError, ValueError):
-                raise MessageError(name, f.name, "must be a float array", value) from None
-            ok = arr.ndim == len(shape) and all(
-                want is None or want == got for want, got in zip(shape, arr.shape, strict=False)
-            )
-            if not ok:
-                shown = tuple("N" if s is None else s for s in shape)
-                raise MessageError(name, f.name, f"must have shape {shown}", arr)
-            if f.metadata.get("finite", True) and not np.all(np.isfinite(arr)):
-                raise MessageError(name, f.name, "must be finite", arr)
-            arr.flags.writeable = False
-            object.__setattr__(msg, f.name, arr)
+    """Coerce array fields to float64 of their declared shape, read-only, finite unless
+    declared otherwise."""
+    for fname, shape, optional, finite in _array_fields(type(msg)):
+        value = getattr(msg, fname)
+        if value is None and optional:
+            continue
+        name = type(msg).__name__
+        try:
+            arr = np.array(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise MessageError(name, fname, "must be a float array", value) from None
+        ok = arr.ndim == len(shape) and all(
+            want is None or want == got for want, got in zip(shape, arr.shape, strict=False)
+        )
+        if not ok:
+            shown = tuple("N" if s is None else s for s in shape)
+            raise MessageError(name, fname, f"must have shape {shown}", arr)
+        if finite and not np.isfinite(arr).all():
+            raise MessageError(name, fname, "must be finite", arr)
+        arr.flags.writeable = False
+        object.__setattr__(msg, fname, arr)
 
 
 def _check_str(msg: str, name: str, value: Any, allowed: tuple[str, ...] | None = None) -> None:

@@ -429,6 +429,7 @@ class Codec:
             _hints(cls)  # resolve the annotations now: a bad one fails at construction
             found[cls.__name__] = cls
         self._types: Mapping[str, type] = types.MappingProxyType(found)
+        self._plans: dict[type, tuple] = {}  # per class, built at its first decoding
 
     @property
     def types(self) -> dict[str, type]:
@@ -554,7 +555,7 @@ class Codec:
         return self._decode_body({"type": obj["type"], "body": obj["body"]}, None, "")
 
     def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
-        if not isinstance(obj, dict) or set(obj) != {"type", "body"}:
+        if not isinstance(obj, dict) or obj.keys() != {"type", "body"}:
             raise WireError(path or "message", "must be a map with type and body", obj)
         name = obj["type"]
         if not isinstance(name, str) or name not in self._types:
@@ -566,85 +567,134 @@ class Codec:
         body = obj["body"]
         if not isinstance(body, dict):
             raise WireError(f"{path}.body", "must be a map", body)
-        fields = {f.name: f for f in dataclasses.fields(found)}
-        unknown = set(body) - set(fields)
-        if unknown:
-            raise WireError(path, f"unknown fields {sorted(map(str, unknown))}")
-        missing = set(fields) - set(body)
-        if missing:
-            raise WireError(path, f"missing fields {sorted(missing)}")
-        hints = _hints(found)
+        names, plan = self._plan(found)
+        if body.keys() != names:
+            unknown = set(body) - names
+            if unknown:
+                raise WireError(path, f"unknown fields {sorted(map(str, unknown))}")
+            raise WireError(path, f"missing fields {sorted(names - set(body))}")
         kwargs = {}
-        for fname, f in fields.items():
-            meta = f.metadata.get("wire", {})
-            kwargs[fname] = self._from_wire(body[fname], hints[fname], f"{path}.{fname}", meta)
+        for fname, convert, init in plan:
+            value = convert(body[fname], f"{path}.{fname}")  # every field is checked
+            if init:
+                kwargs[fname] = value
         try:
-            msg = found(**{k: v for k, v in kwargs.items() if fields[k].init})
+            msg = found(**kwargs)
         except WireError:
             raise
         except (ValueError, TypeError) as exc:
             raise WireError(path, f"rejected by {name}: {exc}") from None
         return msg
 
-    def _from_wire(self, value: Any, hint: Any, path: str, meta: Mapping[str, Any]) -> Any:
+    def _plan(self, cls: type) -> tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]:
+        """How to decode the fields of `cls`: their names, and per field a converter
+        ``convert(value, path)`` built once from its type hint and wire metadata."""
+        plan = self._plans.get(cls)
+        if plan is None:
+            hints = _hints(cls)
+            fields = dataclasses.fields(cls)
+            convert = [self._converter(hints[f.name], f.metadata.get("wire", {})) for f in fields]
+            plan = (
+                frozenset(f.name for f in fields),
+                tuple((f.name, c, f.init) for f, c in zip(fields, convert, strict=True)),
+            )
+            self._plans[cls] = plan  # a benign race: two threads build equal plans
+        return plan
+
+    def _converter(self, hint: Any, meta: Mapping[str, Any]):
+        """``convert(value, path)`` for values of type `hint`: the checked value, or
+        `WireError` naming `path` (the rules of the module docstring, one per kind of hint)."""
         origin = typing.get_origin(hint)
         if hint is Any:
-            return _untyped(value)
+            return lambda value, path: _untyped(value)
         if origin in (typing.Union, types.UnionType):
             args = typing.get_args(hint)
-            if value is None:
-                if type(None) in args:
-                    return None
-                raise WireError(path, "must not be null")
-            problems = []
-            for arg in args:
-                if arg is type(None):
-                    continue
-                try:
-                    return self._from_wire(value, arg, path, meta)
-                except WireError as exc:
-                    problems.append(exc.problem)
-            raise WireError(path, f"matches none of {hint} ({'; '.join(problems)})", value)
+            nullable = type(None) in args
+            members = [self._converter(a, meta) for a in args if a is not type(None)]
+
+            def union(value, path):
+                if value is None:
+                    if nullable:
+                        return None
+                    raise WireError(path, "must not be null")
+                problems = []
+                for convert in members:
+                    try:
+                        return convert(value, path)
+                    except WireError as exc:
+                        problems.append(exc.problem)
+                raise WireError(path, f"matches none of {hint} ({'; '.join(problems)})", value)
+
+            return union
         if origin is Literal:
             allowed = typing.get_args(hint)
-            if not any(type(value) is type(a) and value == a for a in allowed):
-                raise WireError(path, f"must be one of {list(allowed)}", _untyped(value))
-            return value
+
+            def literal(value, path):
+                if not any(type(value) is type(a) and value == a for a in allowed):
+                    raise WireError(path, f"must be one of {list(allowed)}", _untyped(value))
+                return value
+
+            return literal
         if origin in (tuple, list):
-            if not isinstance(value, list):
-                raise WireError(path, "must be a list", _untyped(value))
             args = typing.get_args(hint)
             if origin is tuple and args and not (len(args) == 2 and args[1] is Ellipsis):
-                if len(value) != len(args):
-                    raise WireError(path, f"must have {len(args)} items, has {len(value)}")
-                return tuple(
-                    self._from_wire(v, a, f"{path}[{i}]", {})
-                    for i, (v, a) in enumerate(zip(value, args, strict=True))
-                )
-            item = args[0] if args else Any
-            items = [self._from_wire(v, item, f"{path}[{i}]", meta) for i, v in enumerate(value)]
-            return tuple(items) if origin is tuple else items
+                items = [self._converter(a, {}) for a in args]
+
+                def fixed(value, path):
+                    if not isinstance(value, list):
+                        raise WireError(path, "must be a list", _untyped(value))
+                    if len(value) != len(items):
+                        raise WireError(path, f"must have {len(items)} items, has {len(value)}")
+                    return tuple(
+                        convert(v, f"{path}[{i}]")
+                        for i, (v, convert) in enumerate(zip(value, items, strict=True))
+                    )
+
+                return fixed
+            item = self._converter(args[0] if args else Any, meta)
+            as_tuple = origin is tuple
+
+            def sequence(value, path):
+                if not isinstance(value, list):
+                    raise WireError(path, "must be a list", _untyped(value))
+                out = [item(v, f"{path}[{i}]") for i, v in enumerate(value)]
+                return tuple(out) if as_tuple else out
+
+            return sequence
         if origin in (dict, Mapping):
-            if not isinstance(value, dict):
-                raise WireError(path, "must be a map", _untyped(value))
             args = typing.get_args(hint)
-            key_hint, item = (args[0], args[1]) if args else (str, Any)
-            out = {}
-            for k, v in value.items():
-                if key_hint is str and not isinstance(k, str):
-                    raise WireError(path, "keys must be strings", k)
-                out[k] = self._from_wire(v, item, f"{path}[{k!r}]", meta)
-            return out
+            key_hint, item_hint = (args[0], args[1]) if args else (str, Any)
+            item = self._converter(item_hint, meta)
+
+            def mapping(value, path):
+                if not isinstance(value, dict):
+                    raise WireError(path, "must be a map", _untyped(value))
+                out = {}
+                for k, v in value.items():
+                    if key_hint is str and not isinstance(k, str):
+                        raise WireError(path, "keys must be strings", k)
+                    out[k] = item(v, f"{path}[{k!r}]")
+                return out
+
+            return mapping
         if isinstance(hint, type):
             if dataclasses.is_dataclass(hint):
-                return self._decode_body(value, hint, path)
+                return lambda value, path: self._decode_body(value, hint, path)
             if issubclass(hint, enum.Enum):
-                try:
-                    return hint(value)
-                except (ValueError, TypeError):
-                    raise WireError(path, f"not a {hint.__name__}", _untyped(value)) from None
-            return _scalar(value, hint, path, meta)
-        raise WireError(path, f"unsupported field type {hint}")
+
+                def member(value, path):
+                    try:
+                        return hint(value)
+                    except (ValueError, TypeError):
+                        raise WireError(path, f"not a {hint.__name__}", _untyped(value)) from None
+
+                return member
+            return lambda value, path: _scalar(value, hint, path, meta)
+
+        def unsupported(value, path):
+            raise WireError(path, f"unsupported field type {hint}")
+
+        return unsupported
 
 
 def _matches(value: Any, hint: Any) -> bool:
