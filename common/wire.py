@@ -63,7 +63,7 @@ import types
 import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from functools import cache
+from functools import cache, cached_property
 from typing import Any, Literal
 
 import msgpack
@@ -230,24 +230,28 @@ class Keys:
         """The message classes allowed on `key` (the table in the module docstring) and the UAV
         id it names; `WireError` for a key that carries no messages of this run."""
         key = str(key)
-        run_keys = {
-            self.clock: (Tick,),
-            self.obstacles: (messages.ObstacleStates,),
-            self.events: (RunEvent,),
-            self.done: (RunDone,),
-        }
-        if key in run_keys:
-            return KeySpec(run_keys[key])
+        spec = self._run_keys.get(key)
+        if spec is not None:
+            return spec
         parts = key.split("/")
-        per_uav = {"state": (messages.UavState,), "verdict": (Turn,), "plan": (Answer,)}
         if (
             len(parts) == 5
             and parts[:3] == ["dcuav", self.run, "uav"]
-            and parts[4] in per_uav
+            and parts[4] in _PER_UAV
             and NAME_RE.fullmatch(parts[3])
         ):
-            return KeySpec(per_uav[parts[4]], parts[3])
+            return KeySpec(_PER_UAV[parts[4]], parts[3])
         raise WireError("key", f"not a message key of run {self.run!r}", key)
+
+    @cached_property
+    def _run_keys(self) -> dict[str, KeySpec]:
+        """The run-wide keys and what each carries (built once per `Keys`)."""
+        return {
+            self.clock: KeySpec((Tick,)),
+            self.obstacles: KeySpec((messages.ObstacleStates,)),
+            self.events: KeySpec((RunEvent,)),
+            self.done: KeySpec((RunDone,)),
+        }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -792,6 +796,7 @@ def _array(value: Any, path: str, meta: Mapping[str, Any]) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------------
 # The codec of the runtime: the protocol messages above and every message of common.messages.
+_PER_UAV = {"state": (messages.UavState,), "verdict": (Turn,), "plan": (Answer,)}  # Keys
 CODEC = Codec(Tick, Turn, Answer, RunEvent, RunDone, *messages.MESSAGE_TYPES)
 
 
