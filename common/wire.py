@@ -433,7 +433,11 @@ class Codec:
             _hints(cls)  # resolve the annotations now: a bad one fails at construction
             found[cls.__name__] = cls
         self._types: Mapping[str, type] = types.MappingProxyType(found)
-        self._plans: dict[type, tuple] = {}  # per class, built at its first decoding
+        # How to decode each class, built now (a converter never raises while it is built:
+        # an unsupported hint fails when a value reaches it), read-only afterwards.
+        self._plans: Mapping[type, tuple] = types.MappingProxyType(
+            {cls: self._build_plan(cls) for cls in found.values()}
+        )
 
     @property
     def types(self) -> dict[str, type]:
@@ -548,7 +552,7 @@ class Codec:
 
     def _decode_envelope(self, obj: Any) -> Any:
         if not isinstance(obj, dict):
-            raise WireError("payload", "must be a map", obj)
+            raise WireError("payload", "must be a map", _untyped(obj))
         if set(obj) != {"v", "type", "body"}:
             raise WireError("payload", "keys must be exactly v, type, body", sorted(map(str, obj)))
         version = obj["v"]
@@ -560,17 +564,19 @@ class Codec:
 
     def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
         if not isinstance(obj, dict) or obj.keys() != {"type", "body"}:
-            raise WireError(path or "message", "must be a map with type and body", obj)
+            raise WireError(path or "message", "must be a map with type and body", _untyped(obj))
         name = obj["type"]
         if not isinstance(name, str) or name not in self._types:
-            raise WireError(f"{path}.type" if path else "type", "unknown message type", name)
+            raise WireError(
+                f"{path}.type" if path else "type", "unknown message type", _untyped(name)
+            )
         found = self._types[name]
         if cls is not None and found is not cls:
             raise WireError(path, f"expected a {cls.__name__}", name)
         path = path or name
         body = obj["body"]
         if not isinstance(body, dict):
-            raise WireError(f"{path}.body", "must be a map", body)
+            raise WireError(f"{path}.body", "must be a map", _untyped(body))
         names, plan = self._plan(found)
         if body.keys() != names:
             unknown = set(body) - names
@@ -591,19 +597,18 @@ class Codec:
         return msg
 
     def _plan(self, cls: type) -> tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]:
+        return self._plans[cls]  # every registered class has one
+
+    def _build_plan(self, cls: type) -> tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]:
         """How to decode the fields of `cls`: their names, and per field a converter
-        ``convert(value, path)`` built once from its type hint and wire metadata."""
-        plan = self._plans.get(cls)
-        if plan is None:
-            hints = _hints(cls)
-            fields = dataclasses.fields(cls)
-            convert = [self._converter(hints[f.name], f.metadata.get("wire", {})) for f in fields]
-            plan = (
-                frozenset(f.name for f in fields),
-                tuple((f.name, c, f.init) for f, c in zip(fields, convert, strict=True)),
-            )
-            self._plans[cls] = plan  # a benign race: two threads build equal plans
-        return plan
+        ``convert(value, path)`` built from its type hint and wire metadata."""
+        hints = _hints(cls)
+        fields = dataclasses.fields(cls)
+        convert = [self._converter(hints[f.name], f.metadata.get("wire", {})) for f in fields]
+        return (
+            frozenset(f.name for f in fields),
+            tuple((f.name, c, f.init) for f, c in zip(fields, convert, strict=True)),
+        )
 
     def _converter(self, hint: Any, meta: Mapping[str, Any]):
         """``convert(value, path)`` for values of type `hint`: the checked value, or

@@ -584,3 +584,13 @@ def test_domain_checks_run_at_the_edge():
     obj["body"]["state"] = _array_ext("<f8", (12,), np.full(12, np.inf).tobytes())
     with pytest.raises(wire.WireError, match="must be finite"):
         wire.decode(msgpack.packb(obj, use_bin_type=True))
+
+
+def test_an_array_where_a_map_belongs_is_named_as_an_array():
+    """The error shows the array (dtype, shape), not the decoder's internal wrapper."""
+    payload = msgpack.packb(
+        {"v": wire.SCHEMA_VERSION, "type": "Tick", "body": wire._pack_array(np.zeros(2))},
+        use_bin_type=True,
+    )
+    with pytest.raises(wire.WireError, match=r"Tick\.body: must be a map .*array.*\(2,\)"):
+        wire.decode(payload)
