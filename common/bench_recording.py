@@ -19,7 +19,6 @@ truth it fed to the recorder.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import statistics
@@ -346,9 +345,7 @@ def overhead_in_process(name: str, repeats: int) -> dict:
     return _overhead_row(f"{name} in-process", without, with_rec)
 
 
-def overhead_multiprocess(
-    name: str, repeats: int, python: str = sys.executable, rate_hz: float | None = None
-) -> list[dict]:
+def overhead_multiprocess(name: str, repeats: int, rate_hz: float | None = None) -> list[dict]:
     """Median wall time of the command ``dcuav run`` (GCU, UAV processes; plus the logger
     process or not, ``--no-record``), in lockstep or at `rate_hz` steps per second: what a
     user waits for, from the command's start to its exit; and the median of its flight alone
@@ -364,7 +361,8 @@ def overhead_multiprocess(
             kinds = ((False, without), (True, with_rec))
             for record, samples in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
                 out = Path(tmp) / f"{i}-{int(record)}"
-                cmd = [python, "-m", "common.cli", "run", arg, "--out", str(out), "--quiet"]
+                cmd = [sys.executable, "-m", "common.cli", "run", arg, "--out", str(out)]
+                cmd.append("--quiet")
                 cmd += ([] if record else ["--no-record"]) + (
                     ["--rate", str(rate_hz)] if rate_hz else []
                 )
@@ -382,7 +380,7 @@ def overhead_multiprocess(
     pace = f" {rate_hz:g} Hz" if rate_hz else ""
     return [
         _overhead_row(f"{name} multiprocess{pace}", without, with_rec, judged=True),
-        _overhead_row("  its flight (GCU's ticks)", flight[False], flight[True]),
+        _overhead_row(f"{name} multiprocess{pace}: its flight", flight[False], flight[True]),
     ]
 
 
@@ -394,7 +392,7 @@ def run_bench(args) -> int:
             if source == "in-process":
                 rows.append(overhead_in_process(name, args.repeats))
             elif source == "multiprocess":
-                rows += overhead_multiprocess(name, args.repeats, args.python, args.rate)
+                rows += overhead_multiprocess(name, args.repeats, args.rate)
         if source == "synthetic":
             for n_uavs in (1, 10):
                 rows.append(
@@ -418,7 +416,7 @@ def run_bench(args) -> int:
     print(f"recording overhead (median of {args.repeats} runs each, interleaved; *: judged):")
     for r in rows:
         print(
-            f"{'*' if r['judged'] else ' '} {r['case']:28s} without {r['without_s']:7.3f} s"
+            f"{'*' if r['judged'] else ' '} {r['case']:38s} without {r['without_s']:7.3f} s"
             f"  with {r['with_s']:7.3f} s  overhead {r['overhead_pct']:+6.1f} %"
         )
     if args.json:
@@ -471,6 +469,5 @@ def register_bench(sub) -> None:
         default=20.0,
         help="synthetic: per-UAV per-step CPU load standing in for planning",
     )
-    p.add_argument("--python", default=sys.executable, help=argparse.SUPPRESS)
     p.add_argument("--json", help="write the report to this file")
     p.set_defaults(func=run_bench)

@@ -8,7 +8,8 @@ lockstep with one OS process per role (`common.launch.run_multiprocess`, no logg
   its new plan, i.e. holding a new approved plan. It covers the GCU's search for intermediate
   goals, the UAV's planning and every message in between (`GcuNode.replan_latencies_s`).
   Median and p95 over every negotiation of every repeat;
-- wall time of the whole run (`dcuav run`: starting every process, the flight, the end), and
+- wall time of the whole run (`run_multiprocess`, what `dcuav run` calls, from this process:
+  starting every process, the flight, the end; the CLI's own start-up is not in it), and
   of the flight alone (the GCU's loop from the first tick to the summary, from run.json),
   medians;
 - the baselines, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`),
@@ -95,8 +96,9 @@ def _pss_kb(pid: int) -> int:
     return 0
 
 
-def peak_pss_mb(scenario: str, *, fork: bool) -> float:
-    """The peak summed PSS (MB) of one multiprocess run's processes (NaN without /proc)."""
+def peak_pss_mb(scenario: str, *, fork: bool, reference: dict | None = None) -> float:
+    """The peak summed PSS (MB) of one multiprocess run's processes (NaN without /proc); with
+    `reference`, the run must give that summary."""
     import os
     import threading
 
@@ -115,10 +117,12 @@ def peak_pss_mb(scenario: str, *, fork: bool) -> float:
     sampler.start()
     try:
         with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
-            run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
+            summary = run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
     finally:
         done.set()
         sampler.join(timeout=5.0)
+    if reference is not None and summary != reference:
+        raise RuntimeError(f"{scenario}: a sampled run differs from the in-process one")
     return peak[0] / 1024
 
 
@@ -160,8 +164,8 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         "in_process_wall_s": statistics.median(base),
         "multiprocess_wall_s": statistics.median(total),
         "fresh_wall_s": statistics.median(fresh),
-        "peak_pss_mb": peak_pss_mb(scenario, fork=True),
-        "fresh_peak_pss_mb": peak_pss_mb(scenario, fork=False),
+        "peak_pss_mb": peak_pss_mb(scenario, fork=True, reference=reference),
+        "fresh_peak_pss_mb": peak_pss_mb(scenario, fork=False, reference=reference),
         "multiprocess_flight_s": statistics.median(flight),
         "replans": len(latencies) / repeats,  # per run (latencies pool every run's replans)
         "replan_latency_median_s": _percentile(latencies, 50),
@@ -190,7 +194,7 @@ def run_bench(args) -> int:
         return 0
     print(f"dcuav bench runtime: lockstep, one process per role, medians of {args.repeats} runs")
     head = (
-        f"{'scenario':<10} {'uavs':>4} {'sim s':>6} {'in-proc s':>9} {'dcuav run s':>11} "
+        f"{'scenario':<10} {'uavs':>4} {'sim s':>6} {'in-proc s':>9} {'run s':>11} "
         f"{'flight s':>8} {'replans':>7} {'latency med ms':>14} {'p95 ms':>7}"
     )
     print(head)
@@ -202,7 +206,8 @@ def run_bench(args) -> int:
             f"{1e3 * r['replan_latency_median_s']:>14.1f} {1e3 * r['replan_latency_p95_s']:>7.1f}"
         )
     print(
-        "dcuav run s: the whole command (process start-up included); flight s: the GCU's loop; "
+        "run s: run_multiprocess from this process (its processes' start-up included, not the "
+        "CLI's); flight s: the GCU's loop; "
         "latency: conflict detected -> new plan approved and held by the UAV"
     )
     print("processes forked from the fork server vs started fresh (same invocation):")

@@ -50,17 +50,16 @@ def build_parser(modules=_COMMAND_MODULES) -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None, modules=None) -> int:
-    """Parse `argv` with the commands of `modules` (default: the module of the command named
-    in `argv`, or all of dcuav's), run the one chosen and return its exit code (2 for a bad
-    argument, 130 when interrupted)."""
+def main(argv: list[str] | None = None) -> int:
+    """Parse `argv` with the module of the command it names (all of dcuav's for `--help` or
+    an unknown command), run the one chosen and return its exit code (2 for a bad argument,
+    130 when interrupted)."""
     # One BLAS thread (unless the user chose): dcuav's matrices are far too small to share,
     # and OpenBLAS starting a thread per core costs ~0.06 s of CPU at numpy's import.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    if modules is None:
-        args = sys.argv[1:] if argv is None else argv
-        command = args[0] if args else None  # dcuav has no option before the command
-        modules = (_COMMANDS[command],) if command in _COMMANDS else _COMMAND_MODULES
+    words = sys.argv[1:] if argv is None else argv
+    command = words[0] if words else None  # dcuav has no option before the command
+    modules = (_COMMANDS[command],) if command in _COMMANDS else _COMMAND_MODULES
     parser = build_parser(modules)
     args = parser.parse_args(argv)
     try:

@@ -5,10 +5,10 @@
 planner before the first UAV); each child runs a service command (``dcuav gcu|record|uav
 ...``) in a session of its own and ends without the interpreter's teardown; nothing is
 forked after a session is open. With ``fork=False`` they start as fresh interpreters instead
-(``python -m common.services gcu ...``, ``python -m common.logger record ...``: the
-benchmarks' baseline). They talk over loopback without a router: the GCU is the hub
-listening on a unix socket in a private temporary directory, everybody else a client of it
-(`common.bus`). Multicast scouting is off everywhere.
+(``python -m common.services gcu|record|uav ...``: the benchmarks' baseline). They talk
+over loopback without a router: the GCU is the hub listening on a unix socket in a private
+temporary directory, everybody else a client of it (`common.bus`).
+Multicast scouting is off everywhere.
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
 
@@ -61,8 +61,8 @@ from common.forkserver import ForkedProcess, ForkServer, ForkServerError
 STATUS_PREFIX = "@dcuav "
 READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
-SERVICE_MODULE = "common.services"  # dcuav gcu | uav
-RECORDER_MODULE, RECORDER_COMMAND = "common.logger", "record"  # issue 5's logger process
+SERVICE_MODULE = "common.services"  # `python -m` of a fresh service: any dcuav command
+RECORDER_COMMAND = "record"  # issue 5's logger process
 RECORDER_NICE = 19  # the logger yields the CPU to the GCU and the UAVs while the run lasts
 
 
@@ -128,10 +128,13 @@ class Launcher:
         for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
             del env[key]  # the launcher passes explicit flags; stray settings must not leak in
         env["PYTHONUNBUFFERED"] = "1"
-        self.env = env  # one BLAS thread: every child runs `common.cli.main`, which sees to it
+        # One BLAS thread: a fresh child runs `common.cli.main`, which defaults it to 1 (the
+        # user may choose); a forked one always has 1 (`ForkServer`: no thread may run in it).
+        self.env = env
 
-    def start(self, name: str, args: Sequence[str], module: str = SERVICE_MODULE) -> Child:
-        cmd = [self.python, "-m", module, *args]
+    def start(self, name: str, args: Sequence[str]) -> Child:
+        """A ``dcuav ARGS`` service process started as a fresh interpreter."""
+        cmd = [self.python, "-m", SERVICE_MODULE, *args]
         proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,  # kept open: its EOF tells the child the launcher is gone
@@ -356,18 +359,11 @@ def run_multiprocess(
                 gcu_args.append("--expect-recorder")
             if rate_hz is not None:
                 gcu_args += ["--rate", str(rate_hz)]
-            # Every process starts at once: the clients retry their connection every 50 ms
-            # until the GCU listens (`BusConfig`), so their start-up overlaps its. Forked,
-            # the GCU and the logger start while the fork server loads the planner.
-
-            # The order matters when forked: the GCU and the logger are forked before the
-            # first UAV makes the server load the planner, so they never carry numba.
-
-            def start(role: str, args: list[str], module: str = SERVICE_MODULE) -> None:
-                if fork:
-                    launcher.start_forked(role, args)
-                else:
-                    launcher.start(role, args, module)
+            # The clients retry their connection every 50-100 ms until the GCU listens
+            # (`BusConfig`), so their start-ups overlap. Forked, the order matters: the GCU
+            # and the logger are forked before the first UAV makes the server load the
+            # planner (they start meanwhile, and never carry numba).
+            start = launcher.start_forked if fork else launcher.start
 
             start("gcu", gcu_args)
             client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
@@ -377,7 +373,6 @@ def run_multiprocess(
                     [RECORDER_COMMAND, scenario, *client, "--out", str(out / "recording.rrd"),
                      "--status", "--parent-watch", "--nice", str(RECORDER_NICE),
                      *(["--viewer"] if viewer else []), *(["--serve"] if serve else [])],
-                    module=RECORDER_MODULE,
                 )  # fmt: skip
             for uav_id in uav_ids:
                 start(uav_id, ["uav", scenario, "--id", uav_id, *client, "--status",

@@ -16,8 +16,8 @@ records what it has received and flushes the file, in every case; the process ex
 file is complete, which is what `common.launch` waits for.
 
 Run it as ``dcuav record ...`` (`dcuav run` forks it from its fork server, which has
-imported this module, not rerun) or ``python -m common.logger record ...`` (the same command,
-in a fresh interpreter: `common.launch` with ``fork=False``).
+imported this module, not rerun; with ``fork=False`` it starts the command in a fresh
+interpreter) or ``python -m common.logger record ...``.
 
 Viewers (never started by the tests):
 
@@ -478,9 +478,11 @@ class LoggerNode:
         idle_timeout_s: float | None,
         join_timeout_s: float | None,
         gone_timeout_s: float | None,
+        check_bounds: bool = True,
     ) -> bool:
-        """Pull once; end the reception if the run has ended (its `RunDone`, `stop`, a bound):
-        then whatever is still waiting (it arrived before the end) is pulled too and the node
+        """Pull once; end the reception if the run has ended (its `RunDone`, `stop`, a bound;
+        the bounds only with `check_bounds`, i.e. when nothing waits to be recorded): then
+        whatever is still waiting (it arrived before the end) is pulled too and the node
         leaves the bus. True if anything came."""
         if self._ended and self._token is None:
             return False
@@ -489,7 +491,7 @@ class LoggerNode:
             why = ""
             if stop.is_set():
                 why = "stopped"
-            elif not came:
+            elif not came and check_bounds:
                 idle = time.monotonic() - self._last
                 if idle_timeout_s is not None and idle > idle_timeout_s:
                     why = f"no traffic for {idle_timeout_s:g} s"
@@ -558,7 +560,6 @@ class LoggerNode:
         join_timeout_s: float | None = None,
         gone_timeout_s: float | None = None,
         poll_s: float = 0.005,
-        flush_every_s: float = QUIET_FLUSH_S,
     ) -> LoggerStats:
         """Record the backlog and what follows until the run has ended: its `RunDone`, `stop`,
         `idle_timeout_s` without any message, no GCU token within `join_timeout_s`, or
@@ -567,26 +568,20 @@ class LoggerNode:
 
         The FIFO is polled (`poll_s` while it is empty): a blocking receive would not let this
         thread see `stop` or a signal. When nothing waits, what the recorder holds back goes
-        out if the last flush is `flush_every_s` old (a live viewer lags by that much at most;
+        out if its last flush is `QUIET_FLUSH_S` old (a live viewer lags by that much at most;
         flushing at every lull of a lockstep run would cost one `send_columns` per entity and
         step); everything goes out at the end.
         """
         self.recorder = recorder
         bounds = (idle_timeout_s, join_timeout_s, gone_timeout_s)
-        last_flush = time.monotonic()
-        flushed = True
         while True:
-            self._receive_step(stop, *bounds)
+            self._receive_step(stop, *bounds, check_bounds=not self._backlog)
             if self._backlog:
                 self.handle(self._backlog.popleft())
-                flushed = False
                 continue
             if self._ended:
                 break
-            now = time.monotonic()
-            if not flushed and now - last_flush >= flush_every_s:
-                self.recorder.flush()  # the bus is quiet: let a live viewer catch up
-                flushed, last_flush = True, now
+            self.recorder.flush_if_older(QUIET_FLUSH_S)  # the bus is quiet: a viewer catches up
             stop.wait(poll_s)
         self.recorder.flush()
         self.stats.bus = self.drops.as_dict()
@@ -857,8 +852,9 @@ def register(sub) -> None:
         type=int,
         default=0,
         metavar="N",
-        help="while the run lasts, run at a CPU priority N steps below the others (Linux: "
-        "the nice value of this process's session group); `dcuav run` passes 19",
+        help="once joined, until the run ends, run at a CPU priority N steps below the others "
+        "(Linux: the nice value of this process's session group when it leads its session, "
+        "and of its threads); `dcuav run` passes 19",
     )
     add_bus_flags(p)
     p.set_defaults(func=cmd_record)
@@ -925,7 +921,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     return 130 if stop.is_set() else 1
 
 
-if __name__ == "__main__":  # ``python -m common.logger record ...`` (`common.launch`, fork=False)
+if __name__ == "__main__":  # ``python -m common.logger record ...``, as ``dcuav record ...``
     from common import cli
 
     cli.exit_without_teardown(cli.main())

@@ -2,8 +2,8 @@
 
 A `Recorder` wraps a ready `rr.RecordingStream` that the caller opened (never a global) and
 turns the run's data into Rerun entities. It is not thread-safe: Rerun's `set_time` is sticky
-per thread, so exactly one thread owns the recorder; other threads feed it through a queue
-(see `common.logger`).
+per thread, so exactly one thread owns the recorder (the logger's main thread records what
+its node has queued, `common.logger`).
 
 Timelines
     ``sim_time``      simulated time (a duration timeline, seconds); everything in the world.
@@ -375,10 +375,14 @@ class Recorder:
             pending = self._pending[key] = _Columns(archetype, widths)
         pending.add(float(t_s), **values)
         self._rows += 1
-        if self._rows >= self.max_rows or (
-            self.flush_every_s is not None
-            and time.monotonic() - self._flushed_at >= self.flush_every_s
-        ):
+        if self._rows >= self.max_rows:
+            self.flush()
+        elif self.flush_every_s is not None:
+            self.flush_if_older(self.flush_every_s)
+
+    def flush_if_older(self, age_s: float) -> None:
+        """Send the queued rows if there are any and the last flush is `age_s` old."""
+        if self._rows and time.monotonic() - self._flushed_at >= age_s:
             self.flush()
 
     def flush(self) -> None:

@@ -334,9 +334,8 @@ def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **r
             node.shutdown()
 
 
-if (
-    __name__ == "__main__"
-):  # ``python -m common.services gcu|uav ...`` (`common.launch`, fork=False)
+# ``python -m common.services COMMAND ...``: `common.launch` with fork=False.
+if __name__ == "__main__":
     from common import cli
 
     cli.exit_without_teardown(cli.main())

@@ -24,7 +24,7 @@ key                                 message           from       meaning
 ``dcuav/<run>/alive/recorder``      token             logger     it is up and subscribed
 ==================================  ================  =========  ===================================
 
-One tick, lockstep (the order of `gcu.sim.run_scenario`, so both runtimes give the same
+One tick, lockstep (the order of `gcu.sim.fly`, which both runtimes run, so they give the same
 outcome): ``Tick`` -> every ``UavState`` -> (GCU: ``on_state`` in sorted id order, ``done``,
 ``monitor``) -> ``Turn`` round 0 to every UAV -> every ``Answer`` round 0 (the first proposals
 are planned in parallel: they depend on nothing the GCU decides later) -> per UAV in sorted id
@@ -397,7 +397,7 @@ def _unpack_array(data: bytes) -> _RawArray:
         raise WireError("array.shape", f"must be a list of at most {MAX_NDIM} ints", shape)
     if not all(type(n) is int and 0 <= n < 2**31 for n in shape):
         raise WireError("array.shape", "dimensions must be ints in [0, 2**31)", shape)
-    raw = data[offset:]
+    raw = memoryview(data)[offset:]  # no copy: `frombuffer(...).copy()` below owns the array
     itemsize = np.dtype(dtype).itemsize
     if math.prod(shape) * itemsize != len(raw):
         raise WireError(

@@ -106,8 +106,8 @@ def _cmd_run(args) -> int:
 
 
 def report_lines(summary: dict) -> list[str]:
-    """A short human-readable report of a summary (both runtimes: the multiprocess one does
-    not import the simulator)."""
+    """A short human-readable report of a summary (both runtimes; here, so that the CLI
+    process of a multiprocess run imports neither `gcu.sim` nor the supervisor)."""
     lines = [
         f"scenario {summary['scenario']}: {'ok' if summary['ok'] else 'NOT ok'} "
         f"(sim time {summary['sim_time_s']:g} s)"

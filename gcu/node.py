@@ -44,6 +44,7 @@ from common.bus import NodeError
 from common.messages import UavState, Verdict
 from common.scenario import Scenario
 from gcu.sim import NegotiationError, RunResult, fly, write_outputs
+from gcu.supervisor import Supervisor
 
 log = logging.getLogger("dcuav.gcu")
 
@@ -113,8 +114,6 @@ class GcuNode(bus.Node):
 
     # -- lifecycle -----------------------------------------------------------------------------
     def configure(self) -> None:
-        from gcu.supervisor import Supervisor
-
         self._require("unconfigured")
         self.supervisor = Supervisor(self.scenario)
         self._ids = sorted(self.scenario.uav_ids)
@@ -219,7 +218,7 @@ class GcuNode(bus.Node):
     def start_tick(self, k: int, t: float) -> bool:
         if self._stopped():
             return False
-        self.ticks = k
+        self.ticks = k  # the progress status line reports it
         if self.rate_hz is not None:
             if k == 0:
                 self._wall0 = time.monotonic()
@@ -238,7 +237,21 @@ class GcuNode(bus.Node):
         )
 
     def turns(self, k: int, round_: int, verdicts: dict[str, Verdict | None]):
-        answers = self._turns(k, round_, verdicts, self._deadline)
+        """Send each UAV its turn; their proposals (uav_id -> proposal or None), or None when
+        stopped."""
+        turns = {
+            uid: wire.Turn(uav_id=uid, step=k, round=round_, verdict=v)
+            for uid, v in verdicts.items()
+        }
+        answers = self._gather(
+            lambda uids: [self._pub_turn[u].put(turns[u]) for u in uids],
+            [u for u in turns if not self._peers[u].lost],
+            lambda item: (
+                isinstance(item.msg, wire.Answer) and (item.msg.step, item.msg.round) == (k, round_)
+            ),
+            self._deadline,
+            f"answers to step {k} round {round_}",
+        )
         return None if answers is None else {u: a.proposal for u, a in answers.items()}
 
     def note_proposal(self, uid: str, proposal) -> None:
@@ -261,23 +274,6 @@ class GcuNode(bus.Node):
             return True  # lockstep: a stop is seen when the next tick starts
         self._idle_until(self._deadline)
         return not self._stopped()
-
-    def _turns(self, step: int, round_: int, verdicts: dict[str, Verdict | None], deadline):
-        """Send each UAV its turn; their answers (uav_id -> Answer) or None when stopped."""
-        turns = {
-            uid: wire.Turn(uav_id=uid, step=step, round=round_, verdict=v)
-            for uid, v in verdicts.items()
-        }
-        return self._gather(
-            lambda uids: [self._pub_turn[u].put(turns[u]) for u in uids],
-            [u for u in turns if not self._peers[u].lost],
-            lambda item: (
-                isinstance(item.msg, wire.Answer)
-                and (item.msg.step, item.msg.round) == (step, round_)
-            ),
-            deadline,
-            f"answers to step {step} round {round_}",
-        )
 
     def _gather(self, send, uids, matches, deadline, what: str):
         """Send the request (``send(uids)``) and collect one matching reply from each UAV.

@@ -339,10 +339,10 @@ def test_bad_service_arguments_exit_2(args, words, entry):
 
 # ---------------------------------------------------------------------------------------------
 # The fork server (`common.forkserver`): a run's processes forked from one that loaded the runtime.
-def _fork_server():
+def _fork_server(env: dict[str, str] | None = None):
     from common.forkserver import ForkServer
 
-    server = ForkServer(sys.executable, _env())
+    server = ForkServer(sys.executable, env or _env())
     server.start()
     return server
 
@@ -438,7 +438,7 @@ def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
     """Stage 2 failing (here numba raises a plain Exception at its import, from a shim first
     on the path) refuses every UAV with the error, at once, while the GCU forked before runs
     on and the server serves on."""
-    from common.forkserver import ForkServer, ForkServerError
+    from common.forkserver import ForkServerError
     from common.launch import parse_status
     from common.services import EXIT_STOPPED
 
@@ -448,8 +448,7 @@ def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
     env = _env()
     env["PYTHONPATH"] = os.pathsep.join([str(shim.parent), str(ROOT)])
     endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
-    server = ForkServer(sys.executable, env)
-    server.start()
+    server = _fork_server(env)
     gcu = None
     try:
         gcu = server.spawn("gcu", ["gcu", "case2", "--run", "forked", "--mode", "peer",
@@ -498,7 +497,7 @@ def test_forked_siblings_share_no_pipes_and_a_quick_exit_is_not_lost(tmp_path):
         quick = server.spawn("nobody", ["uav", "case2", "--id", "nobody", "--status"])
         quick_lines = _line_reader(quick.stdout)
         assert quick.wait(timeout=60) == 2
-        while (line := quick_lines.get(timeout=30)) is not None:  # bounded: EOF or Empty
+        for line in _rest(quick_lines, 30.0).splitlines():  # bounded: EOF, or Empty raised
             assert line.startswith("@dcuav ")
         assert running.poll() is None
         running.stdin.close()

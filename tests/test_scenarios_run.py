@@ -142,10 +142,14 @@ def test_a_command_imports_only_its_own_module(argv, absent):
 
 @pytest.mark.parametrize("argv", [["--help"], ["--help", "run"]])
 def test_help_lists_every_command(argv, capsys):
+    """`main` loads every command's module for `--help` first, whatever follows it (it picks a
+    single module only for a command named first); each command has its own help line."""
+    import re
+
     from common import cli
 
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    assert all(command in out for command in cli._COMMANDS)
+    assert re.findall(r"^    (\w+)  ", out, re.M) == list(cli._COMMANDS)
