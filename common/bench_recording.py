@@ -8,7 +8,9 @@ Two measurements, each against a baseline timed in the same process:
   (``--no-record``), start to exit, what a user waits for. Shown beside it, not judged: the
   flight alone of those runs (the GCU's ticks, without the processes' start-up), and the
   other sources: ``in-process`` times `gcu.sim.run_scenario` with and without a recording of
-  it, ``synthetic`` a synthetic flight with a fixed CPU load per step.
+  it, ``synthetic`` a synthetic flight with a fixed CPU load per step. Each overhead comes
+  with a bootstrap confidence interval (`overhead_ci`); the target counts as met only when
+  the whole interval is under it.
 - growth: the `.rrd` size of synthetic flights of increasing length; the bytes per step must
   stay flat (linear growth), not grow with the length (quadratic growth, the cost of
   re-logging a whole path each step).
@@ -34,6 +36,9 @@ from common.model import rotor_speeds
 
 MAX_OVERHEAD_PCT = 10.0  # issue 5: recording slows a run by no more than 10 %
 MAX_PER_STEP_RATIO = 1.5  # bytes per step, longest run over shortest: flat means linear
+CI_LEVEL = 0.90  # of the overhead's bootstrap confidence interval
+CI_RESAMPLES = 2000  # bootstrap resamples
+CI_SEED = 0  # the resampling's seed (with numpy's Generator: a report recomputes to its interval)
 
 
 @dataclass
@@ -290,17 +295,52 @@ def overhead_synthetic(
     return _overhead_row(f"synthetic {n_uavs} UAVs x {steps} steps", without, with_rec)
 
 
+def overhead_ci(
+    without: list[float],
+    with_rec: list[float],
+    *,
+    level: float = CI_LEVEL,
+    resamples: int = CI_RESAMPLES,
+    seed: int = CI_SEED,
+) -> tuple[float, float] | None:
+    """A percentile-bootstrap confidence interval (in %) of the overhead, the ratio of the
+    medians with and without recording; None with fewer than 5 pairs (ValueError if the two
+    lists differ in length: they are pairs).
+
+    Run i with and run i without were timed one after the other, so the pairs are resampled
+    whole: what the machine was doing at that moment weighs on both sides alike. On this
+    shared machine an invocation's median moves by several points from one invocation to
+    the next; the interval says how far that one invocation pins the overhead down, not
+    how far the next invocation may drift.
+    """
+    if len(without) != len(with_rec):
+        raise ValueError(f"{len(without)} runs without and {len(with_rec)} with: not pairs")
+    if len(without) < 5:
+        return None
+    a, b = np.asarray(without, dtype=float), np.asarray(with_rec, dtype=float)
+    idx = np.random.default_rng(seed).integers(0, len(a), size=(resamples, len(a)))
+    ratios = np.median(b[idx], axis=1) / np.median(a[idx], axis=1)
+    lo, hi = np.quantile(ratios, [(1 - level) / 2, (1 + level) / 2])
+    return 100.0 * (float(lo) - 1.0), 100.0 * (float(hi) - 1.0)
+
+
 def _overhead_row(
     name: str, without: list[float], with_rec: list[float], *, judged: bool = False
 ) -> dict:
-    """Medians with and without recording; `judged`: a row the target is judged on."""
+    """Medians with and without recording, and the overhead's confidence interval; `judged`:
+    a row the target is judged on."""
     a, b = statistics.median(without), statistics.median(with_rec)
+    ci = overhead_ci(without, with_rec)
     return {
         "case": name,
         "judged": judged,
         "without_s": a,
         "with_s": b,
         "overhead_pct": 100.0 * (b - a) / a if a > 0 else math.nan,
+        "ci_pct": list(ci) if ci is not None else None,
+        "ci_level": CI_LEVEL,
+        "ci_resamples": CI_RESAMPLES,
+        "ci_seed": CI_SEED,
         "samples_without_s": without,
         "samples_with_s": with_rec,
     }
@@ -413,11 +453,16 @@ def run_bench(args) -> int:
     for r in g["rows"]:
         print(f"  {r['steps']:5d} steps  {r['bytes']:9d} B  {r['bytes_per_step']:8.0f} B/step")
     print(f"  bytes/step ratio last/first = {g['per_step_ratio_last_first']:.2f} (1 = linear)")
-    print(f"recording overhead (median of {args.repeats} runs each, interleaved; *: judged):")
+    print(
+        f"recording overhead (median of {args.repeats} runs each, interleaved; "
+        f"{100 * CI_LEVEL:.0f} % bootstrap interval; *: judged):"
+    )
     for r in rows:
+        ci = r["ci_pct"]
         print(
             f"{'*' if r['judged'] else ' '} {r['case']:38s} without {r['without_s']:7.3f} s"
             f"  with {r['with_s']:7.3f} s  overhead {r['overhead_pct']:+6.1f} %"
+            + (f"  [{ci[0]:+6.1f}, {ci[1]:+6.1f}]" if ci else "  [n/a: under 5 runs]")
         )
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2))
@@ -427,15 +472,41 @@ def run_bench(args) -> int:
 
 
 def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
-    """Whether issue 5's target is met: every judged row (the `dcuav run` command with vs
-    without the logger) at most 10 % slower, and the file's bytes per step flat."""
-    judged = [r["overhead_pct"] for r in rows if r["judged"]]
+    """Whether issue 5's target is met by this invocation: every judged row (the `dcuav run`
+    command with vs without the logger) at most 10 % slower, the upper end of its confidence
+    interval included, and the file's bytes per step flat. A median under 10 % whose
+    interval reaches past it is reported as not shown. The interval measures this
+    invocation's precision only; the drift between invocations on a shared machine comes
+    on top (the README compares several)."""
+    judged = [r for r in rows if r["judged"]]
     linear = growth["per_step_ratio_last_first"] < MAX_PER_STEP_RATIO
-    ok = bool(judged) and max(judged) <= MAX_OVERHEAD_PCT and linear
-    what = "" if judged else " (no judged row: add --source multiprocess)"
+
+    def finite(x) -> bool:  # NaN (a zero baseline) or no interval never passes
+        return x is not None and math.isfinite(x)
+
+    medians_ok = bool(judged) and all(
+        finite(r["overhead_pct"]) and r["overhead_pct"] <= MAX_OVERHEAD_PCT for r in judged
+    )
+    # A judged row without an interval (fewer than 5 runs) cannot show the target met.
+    reaches = [r["ci_pct"][1] if r["ci_pct"] else math.inf for r in judged]
+    reach = max(reaches, key=lambda x: x if finite(x) else math.inf, default=math.inf)
+    ok = medians_ok and finite(reach) and reach <= MAX_OVERHEAD_PCT and linear
+    if not judged:
+        what = "NOT met (no judged row: add --source multiprocess)"
+    elif ok:
+        what = f"met (every {100 * CI_LEVEL:.0f} % interval under it)"
+    elif not linear:
+        what = "NOT met (the file's bytes per step grow with the run's length)"
+    elif medians_ok:
+        what = (
+            f"NOT shown: the medians are under it, but an interval reaches {reach:+.1f} %"
+            if finite(reach)
+            else "NOT shown: the medians are under it, too few runs for an interval"
+        )
+    else:
+        what = "NOT met"
     return ok, (
         f"target (`dcuav run` with the logger <= {MAX_OVERHEAD_PCT:g} % slower, linear growth): "
-        + ("met" if ok else "NOT met")
         + what
     )
 
@@ -456,7 +527,9 @@ def register_bench(sub) -> None:
         default=["case2", "swarm10"],
         help="shipped scenarios, or swarmN (N UAVs on parallel lanes, generated)",
     )
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument(
+        "--repeats", type=int, default=21, help="runs of each kind (an interval needs 5 or more)"
+    )
     p.add_argument(
         "--rate", type=float, metavar="HZ", help="multiprocess: real-time mode (default lockstep)"
     )

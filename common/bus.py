@@ -16,7 +16,10 @@ counted (DROP lost 15-80 % of bursts); a put before the remote subscriber is kno
 `CountedPublisher.wait_matched`; callbacks run on zenoh threads and exceptions in them are only
 logged by zenoh, so `Receiver` catches everything and hands decoded messages to a queue that
 the node's own thread drains; a callback subscriber alive at exit hangs the interpreter, so
-`open_session` closes in ``finally``.
+`open_session` closes in ``finally``. Zenoh's ``lowlatency`` unicast transport (with QoS off)
+is not used, although it made the logger's share of a run smaller in ad-hoc trials: it drops
+a message larger than its batch (64 KiB) and the link stops carrying anything after it
+(zenoh 1.10, tried on loopback), and a `RunDone` carries the run's whole summary.
 """
 
 from __future__ import annotations

@@ -215,6 +215,33 @@ def test_arrays_cross_the_bus_bitwise(endpoint):
             sub.undeclare()
 
 
+def test_a_long_runs_run_done_crosses_the_hub_whole(endpoint):
+    """A `RunDone` carries the whole summary: its flown paths alone make a 10-UAV run of 400
+    steps three times zenoh's 64 KiB batch. It must reach a client through the hub whole, and
+    the link must go on carrying what follows (zenoh's lowlatency transport fails both: see
+    `common.bus`)."""
+    import json
+
+    flown = {f"uav{i}": [[float(t), 1.0 / 3, 2.0 / 3, 1.0] for t in range(401)] for i in range(10)}
+    summary = json.dumps({"scenario": "long", "ok": True, "uavs": flown})
+    assert len(summary) > 3 * 65536
+    done = wire.RunDone(sim_time_s=400.0, reason="all goals reached", ok=True, summary_json=summary)
+    keys = wire.Keys("t-long")
+    with hub_and_clients(endpoint, 2) as (hub, (sender, receiver)):
+        inbox = bus.Inbox()
+        try:
+            inbox.subscribe(receiver, keys.done, wire.RunDone)
+            pub = bus.CountedPublisher(sender, keys.done)
+            assert pub.wait_matched(WAIT_S)
+            pub.put(done)
+            pub.put(wire.RunDone(sim_time_s=0.0, reason="after", ok=False, summary_json="{}"))
+            first, second = inbox.get(WAIT_S), inbox.get(WAIT_S)
+            assert first is not None and first.msg == done
+            assert second is not None and second.msg.reason == "after"
+        finally:
+            inbox.close()
+
+
 # ---------------------------------------------------------------------------------------------
 # The GCU and UAV nodes as objects here, each with its own session, against the in-process loop.
 JOIN_S = 30.0

@@ -693,18 +693,66 @@ def test_autogroup_nice_reads_none_where_the_session_has_no_group(
 
 def test_the_recording_bench_judges_the_command_rows_only():
     """The verdict reads the `dcuav run` rows (judged), not the flight alone nor in-process,
-    and needs flat growth and at least one judged row."""
+    and needs flat growth, at least one judged row, and every judged median and interval
+    under 10 %."""
     from common.bench_recording import verdict
 
-    def row(pct, judged):
-        return {"overhead_pct": pct, "judged": judged}
+    def row(pct, judged=True, ci="+-2"):
+        return {
+            "overhead_pct": pct,
+            "judged": judged,
+            "ci_pct": [pct - 2, pct + 2] if ci == "+-2" else ci,
+        }
 
     flat, growing = {"per_step_ratio_last_first": 0.7}, {"per_step_ratio_last_first": 2.0}
-    assert verdict([row(9.9, True), row(30.0, False)], flat)[0]
-    assert not verdict([row(9.9, True), row(10.1, True)], flat)[0]
-    assert not verdict([row(5.0, True)], growing)[0]
-    ok, text = verdict([row(1.0, False)], flat)
+    ok, text = verdict([row(7.9), row(30.0, judged=False)], flat)
+    assert ok and text.endswith("met (every 90 % interval under it)")
+    assert not verdict([row(7.9), row(10.1)], flat)[0]
+    assert not verdict([row(10.1, ci=[8.0, 9.9])], flat)[0]  # the median alone over 10 %
+    ok, text = verdict([row(5.0)], growing)
+    assert not ok and "grow" in text
+    ok, text = verdict([row(9.0)], flat)  # the median under 10 %, its interval not
+    assert not ok and "NOT shown" in text and "+11.0 %" in text
+    ok, text = verdict([row(5.0, ci=None)], flat)  # too few runs for an interval
+    assert not ok and "too few runs" in text
+    nan = math.nan
+    for rows in ([row(5.0), row(nan, ci=[nan, nan])], [row(nan, ci=[nan, nan]), row(5.0)]):
+        assert not verdict(rows, flat)[0]  # a NaN row fails whatever the order
+    ok, text = verdict([row(1.0, judged=False)], flat)
     assert not ok and "no judged row" in text
+
+
+def test_the_overhead_interval_is_a_bootstrap_of_the_pairs():
+    """Closed-form cases: a constant ratio gives a zero-width interval at it; the interval
+    brackets the ratio of the medians, a lower level gives a narrower one inside it, and
+    more pairs (the same noise) a narrower one around the true ratio; the same samples give
+    the same interval (seeded); too few pairs give none, unpaired lists an error."""
+    from common.bench_recording import overhead_ci
+
+    lo, hi = overhead_ci([1.0, 1.2, 0.9, 1.1, 1.3], [1.05, 1.26, 0.945, 1.155, 1.365])
+    assert lo == pytest.approx(5.0) and hi == pytest.approx(5.0)
+    rng = np.random.default_rng(7)
+
+    def noisy(n):
+        base = 1.0 + 0.3 * rng.random(n)  # the machine's drift, shared by both runs of a pair
+        return list(base * (1 + 0.05 * rng.standard_normal(n))), list(
+            1.08 * base * (1 + 0.05 * rng.standard_normal(n))
+        )
+
+    a, b = noisy(21)
+    lo, hi = overhead_ci(a, b)
+    point = 100 * (np.median(b) / np.median(a) - 1)
+    assert lo < point < hi
+    assert overhead_ci(a, b) == (lo, hi) == overhead_ci(a, b, level=0.9)
+    lo50, hi50 = overhead_ci(a, b, level=0.5)
+    # The bootstrap distribution of a median of 21 is discrete: its quartile may be the point.
+    assert lo <= lo50 <= point <= hi50 <= hi and hi50 - lo50 < 0.6 * (hi - lo)
+    a2, b2 = noisy(400)
+    lo2, hi2 = overhead_ci(a2, b2)
+    assert hi2 - lo2 < hi - lo and lo2 < 8.0 < hi2
+    assert overhead_ci(a[:4], b[:4]) is None
+    with pytest.raises(ValueError, match="not pairs"):
+        overhead_ci(a, b[:-1])
 
 
 def test_record_rejects_a_nice_value_out_of_range(capsys):
