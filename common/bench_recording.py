@@ -38,7 +38,7 @@ MAX_OVERHEAD_PCT = 10.0  # issue 5: recording slows a run by no more than 10 %
 MAX_PER_STEP_RATIO = 1.5  # bytes per step, longest run over shortest: flat means linear
 CI_LEVEL = 0.90  # of the overhead's bootstrap confidence interval
 CI_RESAMPLES = 2000  # bootstrap resamples
-CI_SEED = 0  # the resampling's seed (with numpy's Generator: a report recomputes to its interval)
+CI_SEED = 0  # the resampling's seed: with the same numpy, a report recomputes to its interval
 
 
 @dataclass
@@ -488,21 +488,24 @@ def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
         finite(r["overhead_pct"]) and r["overhead_pct"] <= MAX_OVERHEAD_PCT for r in judged
     )
     # A judged row without an interval (fewer than 5 runs) cannot show the target met.
-    reaches = [r["ci_pct"][1] if r["ci_pct"] else math.inf for r in judged]
-    reach = max(reaches, key=lambda x: x if finite(x) else math.inf, default=math.inf)
-    ok = medians_ok and finite(reach) and reach <= MAX_OVERHEAD_PCT and linear
+    no_interval = any(not r["ci_pct"] for r in judged)
+    reach = max(
+        (r["ci_pct"][1] if finite(r["ci_pct"][1]) else math.inf for r in judged if r["ci_pct"]),
+        default=math.inf,
+    )
+    ok = medians_ok and not no_interval and reach <= MAX_OVERHEAD_PCT and linear
     if not judged:
         what = "NOT met (no judged row: add --source multiprocess)"
     elif ok:
         what = f"met (every {100 * CI_LEVEL:.0f} % interval under it)"
     elif not linear:
         what = "NOT met (the file's bytes per step grow with the run's length)"
+    elif medians_ok and no_interval:
+        what = "NOT shown: the medians are under it, too few runs for an interval"
+    elif medians_ok and finite(reach):
+        what = f"NOT shown: the medians are under it, but an interval reaches {reach:+.1f} %"
     elif medians_ok:
-        what = (
-            f"NOT shown: the medians are under it, but an interval reaches {reach:+.1f} %"
-            if finite(reach)
-            else "NOT shown: the medians are under it, too few runs for an interval"
-        )
+        what = "NOT shown: the medians are under it, but an interval is not finite"
     else:
         what = "NOT met"
     return ok, (

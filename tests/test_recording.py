@@ -715,6 +715,8 @@ def test_the_recording_bench_judges_the_command_rows_only():
     assert not ok and "NOT shown" in text and "+11.0 %" in text
     ok, text = verdict([row(5.0, ci=None)], flat)  # too few runs for an interval
     assert not ok and "too few runs" in text
+    ok, text = verdict([row(5.0, ci=[3.0, math.nan])], flat)
+    assert not ok and "not finite" in text
     nan = math.nan
     for rows in ([row(5.0), row(nan, ci=[nan, nan])], [row(nan, ci=[nan, nan]), row(5.0)]):
         assert not verdict(rows, flat)[0]  # a NaN row fails whatever the order
