@@ -531,7 +531,10 @@ def register_bench(sub) -> None:
         help="shipped scenarios, or swarmN (N UAVs on parallel lanes, generated)",
     )
     p.add_argument(
-        "--repeats", type=int, default=21, help="runs of each kind (an interval needs 5 or more)"
+        "--repeats",
+        type=int,
+        default=21,
+        help="runs of each kind (default 21; an interval needs 5)",
     )
     p.add_argument(
         "--rate", type=float, metavar="HZ", help="multiprocess: real-time mode (default lockstep)"
