@@ -396,14 +396,10 @@ class GcuNode(bus.Node):
     def _write_outputs(self) -> None:
         if self.out_dir is None:
             return
-        sup = self.supervisor
-        result = RunResult(
-            summary=self.summary,
-            scenario=self.scenario.to_dict(),
-            events=list(sup.events),
-            interventions=sup.interventions(),
-            solve_times_s={u: list(p.solve_times_s) for u, p in self._peers.items()},
-            failed_plans={u: p.failed_plans for u, p in self._peers.items()},
+        result = RunResult.of(
+            self.supervisor,
+            self.summary,
+            self._peers,
             ticks=self.ticks,
             wall_time_s=self.wall_time_s,
         )

@@ -25,7 +25,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
@@ -53,6 +53,24 @@ class RunResult:
     @property
     def ok(self) -> bool:
         return bool(self.summary["ok"])
+
+    @classmethod
+    def of(
+        cls, sup: Supervisor, summary: dict, uavs: Mapping, *, ticks: int, wall_time_s: float
+    ) -> RunResult:
+        """The result of a run the supervisor `sup` watched; `uavs`: per UAV id, whatever
+        counted its plans (`solve_times_s`, `failed_plans`): an agent in this process, the
+        GCU's record of a UAV process."""
+        return cls(
+            summary=summary,
+            scenario=sup.scenario.to_dict(),
+            events=list(sup.events),
+            interventions=sup.interventions(),
+            solve_times_s={uid: list(u.solve_times_s) for uid, u in uavs.items()},
+            failed_plans={uid: u.failed_plans for uid, u in uavs.items()},
+            ticks=ticks,
+            wall_time_s=wall_time_s,
+        )
 
 
 def max_rounds(scenario: Scenario) -> int:
@@ -268,14 +286,10 @@ def run_scenario(
     flight = fly(scenario, sup, link, observer=observer)
     if progress is not None:
         link.show_events()
-    agents = link.agents
-    return RunResult(
-        summary=sup.summary(),
-        scenario=scenario.to_dict(),
-        events=list(sup.events),
-        interventions=sup.interventions(),
-        solve_times_s={uid: list(a.solve_times_s) for uid, a in agents.items()},
-        failed_plans={uid: a.failed_plans for uid, a in agents.items()},
+    return RunResult.of(
+        sup,
+        sup.summary(),
+        link.agents,
         ticks=flight.ticks,
         wall_time_s=time.perf_counter() - wall0,
     )
