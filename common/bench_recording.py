@@ -393,19 +393,20 @@ def overhead_multiprocess(name: str, repeats: int, rate_hz: float | None = None)
     start-up."""
     import subprocess
 
+    from common.bench_runtime import alternated
+
     with tempfile.TemporaryDirectory() as tmp:
         _, arg = _load(name, Path(tmp))
         with_rec, without = [], []
         flight = {False: [], True: []}
         for i in range(repeats):
-            kinds = ((False, without), (True, with_rec))
-            for record, samples in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
+            for record, samples in alternated(i, ((False, without), (True, with_rec))):
                 out = Path(tmp) / f"{i}-{int(record)}"
-                cmd = [sys.executable, "-m", "common.cli", "run", arg, "--out", str(out)]
-                cmd.append("--quiet")
-                cmd += ([] if record else ["--no-record"]) + (
-                    ["--rate", str(rate_hz)] if rate_hz else []
-                )
+                cmd = [
+                    sys.executable, "-m", "common.cli", "run", arg, "--out", str(out), "--quiet",
+                    *([] if record else ["--no-record"]),
+                    *(["--rate", str(rate_hz)] if rate_hz else []),
+                ]  # fmt: skip
                 t0 = time.perf_counter()
                 proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
                 samples.append(time.perf_counter() - t0)
@@ -481,19 +482,18 @@ def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
     judged = [r for r in rows if r["judged"]]
     linear = growth["per_step_ratio_last_first"] < MAX_PER_STEP_RATIO
 
-    def finite(x) -> bool:  # NaN (a zero baseline) or no interval never passes
-        return x is not None and math.isfinite(x)
-
-    medians_ok = bool(judged) and all(
-        finite(r["overhead_pct"]) and r["overhead_pct"] <= MAX_OVERHEAD_PCT for r in judged
-    )
-    # A judged row without an interval (fewer than 5 runs) cannot show the target met.
+    # NaN (a zero baseline) is never <= anything; a row without an interval (fewer than 5
+    # runs) or with an undefined one reaches infinity: neither can show the target met.
+    medians_ok = bool(judged) and all(r["overhead_pct"] <= MAX_OVERHEAD_PCT for r in judged)
     no_interval = any(not r["ci_pct"] for r in judged)
     reach = max(
-        (r["ci_pct"][1] if finite(r["ci_pct"][1]) else math.inf for r in judged if r["ci_pct"]),
+        (
+            r["ci_pct"][1] if r["ci_pct"] and math.isfinite(r["ci_pct"][1]) else math.inf
+            for r in judged
+        ),
         default=math.inf,
     )
-    ok = medians_ok and not no_interval and reach <= MAX_OVERHEAD_PCT and linear
+    ok = medians_ok and reach <= MAX_OVERHEAD_PCT and linear
     if not judged:
         what = "NOT met (no judged row: add --source multiprocess)"
     elif ok:
@@ -502,7 +502,7 @@ def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
         what = "NOT met (the file's bytes per step grow with the run's length)"
     elif medians_ok and no_interval:
         what = "NOT shown: the medians are under it, too few runs for an interval"
-    elif medians_ok and finite(reach):
+    elif medians_ok and math.isfinite(reach):
         what = f"NOT shown: the medians are under it, but an interval reaches {reach:+.1f} %"
     elif medians_ok:
         what = "NOT shown: the medians are under it, but an interval is not finite"

@@ -35,6 +35,13 @@ import numpy as np
 GRID_SPAN_M = (10.0, 40.0)
 
 
+def alternated(i: int, kinds: tuple) -> tuple:
+    """The kinds of run to time in round `i`: in order in even rounds, reversed in odd ones,
+    so that neither kind always goes first (a machine that warms up or slows down over a
+    round weighs on both alike)."""
+    return kinds if i % 2 == 0 else kinds[::-1]
+
+
 def grid_scenario_dict(per_side: int = 5) -> dict:
     """2 x `per_side` UAVs on a crossing grid at one altitude: `per_side` fly east along
     y lanes, as many fly north along x lanes offset by 1 m, so every lane crosses every other
@@ -143,8 +150,7 @@ def bench_scene(scenario: str, repeats: int) -> dict:
         t0 = time.perf_counter()
         reference = run_scenario(sc).summary
         base.append(time.perf_counter() - t0)
-        kinds = ((True, total), (False, fresh))
-        for fork, walls in kinds if i % 2 == 0 else kinds[::-1]:  # alternate the order
+        for fork, walls in alternated(i, ((True, total), (False, fresh))):
             with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
                 t0 = time.perf_counter()
                 summary = run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)

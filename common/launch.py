@@ -147,16 +147,13 @@ class Launcher:
         )
         return self._add(name, proc)
 
-    def start_fork_server(self) -> None:
-        """Start the fork server (`common.forkserver`): it loads the runtime meanwhile."""
+    def start_forked(self, name: str, args: Sequence[str]) -> Child:
+        """A ``dcuav ARGS`` service process forked from the fork server (`common.forkserver`,
+        started at the first call); waits for the server to have loaded what the command
+        needs."""
         if self.forks is None:
             self.forks = ForkServer(self.python, self.env)
             self.forks.start()
-
-    def start_forked(self, name: str, args: Sequence[str]) -> Child:
-        """A ``dcuav ARGS`` service process forked from the fork server (started if needed);
-        waits for the server to have loaded what the command needs."""
-        self.start_fork_server()
         try:
             proc = self.forks.spawn(name, list(args))
         except ForkServerError as exc:

@@ -869,6 +869,9 @@ def cmd_record(args: argparse.Namespace) -> int:
     from common.bus import BusError
     from common.services import (
         EXIT_FAILED,
+        EXIT_NOT_OK,
+        EXIT_OK,
+        EXIT_STOPPED,
         bus_config,
         load_scenario,
         run_id,
@@ -917,8 +920,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         print(f"dcuav record: dropped {dropped} invalid message(s): {stats.bus.get('reasons')}",
               file=sys.stderr)  # fmt: skip
     if stats.done:
-        return 0
-    return 130 if stop.is_set() else 1
+        return EXIT_OK
+    return EXIT_STOPPED if stop.is_set() else EXIT_NOT_OK
 
 
 if __name__ == "__main__":  # ``python -m common.logger record ...``, as ``dcuav record ...``

@@ -92,11 +92,11 @@ def _array_fields(cls: type) -> tuple[tuple[str, tuple, bool, bool], ...]:
 def _validate(msg: Any) -> None:
     """Coerce array fields to float64 of their declared shape, read-only, finite unless
     declared otherwise."""
+    name = type(msg).__name__
     for fname, shape, optional, finite in _array_fields(type(msg)):
         value = getattr(msg, fname)
         if value is None and optional:
             continue
-        name = type(msg).__name__
         try:
             arr = np.array(value, dtype=np.float64)
         except (TypeError, ValueError):

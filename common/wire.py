@@ -415,6 +415,10 @@ def _ext_hook(code: int, data: bytes) -> Any:
 
 # ---------------------------------------------------------------------------------------------
 # The codec: a registry of message classes by name, type-directed encoding and decoding.
+# How a class is decoded: its field names, and per field (name, convert(value, path), init).
+_Plan = tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]
+
+
 class Codec:
     """Encodes and decodes the message dataclasses given to it (names must be unique).
 
@@ -430,12 +434,12 @@ class Codec:
             known = found.get(cls.__name__)
             if known is not None and known is not cls:
                 raise TypeError(f"two message classes named {cls.__name__}: {known!r}, {cls!r}")
-            _hints(cls)  # resolve the annotations now: a bad one fails at construction
             found[cls.__name__] = cls
         self._types: Mapping[str, type] = types.MappingProxyType(found)
-        # How to decode each class, built now (a converter never raises while it is built:
-        # an unsupported hint fails when a value reaches it), read-only afterwards.
-        self._plans: Mapping[type, tuple] = types.MappingProxyType(
+        # How to decode each class, built now (its annotations resolved: a bad one fails at
+        # construction; a converter never raises while it is built: an unsupported hint
+        # fails when a value reaches it), read-only afterwards.
+        self._plans: Mapping[type, _Plan] = types.MappingProxyType(
             {cls: self._build_plan(cls) for cls in found.values()}
         )
 
@@ -553,19 +557,23 @@ class Codec:
     def _decode_envelope(self, obj: Any) -> Any:
         if not isinstance(obj, dict):
             raise WireError("payload", "must be a map", _untyped(obj))
-        if set(obj) != {"v", "type", "body"}:
+        if obj.keys() != {"v", "type", "body"}:
             raise WireError("payload", "keys must be exactly v, type, body", sorted(map(str, obj)))
         version = obj["v"]
         if type(version) is not int or version != SCHEMA_VERSION:
             raise WireError(
                 "v", f"unsupported schema version (this end speaks {SCHEMA_VERSION})", version
             )
-        return self._decode_body({"type": obj["type"], "body": obj["body"]}, None, "")
+        return self._decode_typed(obj["type"], obj["body"], None, "")
 
     def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
+        """A nested message: a map of its type and body."""
         if not isinstance(obj, dict) or obj.keys() != {"type", "body"}:
             raise WireError(path or "message", "must be a map with type and body", _untyped(obj))
-        name = obj["type"]
+        return self._decode_typed(obj["type"], obj["body"], cls, path)
+
+    def _decode_typed(self, name: Any, body: Any, cls: type | None, path: str) -> Any:
+        """The message of type `name` (`cls` if given) whose fields are `body`."""
         if not isinstance(name, str) or name not in self._types:
             raise WireError(
                 f"{path}.type" if path else "type", "unknown message type", _untyped(name)
@@ -574,10 +582,9 @@ class Codec:
         if cls is not None and found is not cls:
             raise WireError(path, f"expected a {cls.__name__}", name)
         path = path or name
-        body = obj["body"]
         if not isinstance(body, dict):
             raise WireError(f"{path}.body", "must be a map", _untyped(body))
-        names, plan = self._plan(found)
+        names, plan = self._plans[found]  # every registered class has one
         if body.keys() != names:
             unknown = set(body) - names
             if unknown:
@@ -596,10 +603,7 @@ class Codec:
             raise WireError(path, f"rejected by {name}: {exc}") from None
         return msg
 
-    def _plan(self, cls: type) -> tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]:
-        return self._plans[cls]  # every registered class has one
-
-    def _build_plan(self, cls: type) -> tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]:
+    def _build_plan(self, cls: type) -> _Plan:
         """How to decode the fields of `cls`: their names, and per field a converter
         ``convert(value, path)`` built from its type hint and wire metadata."""
         hints = _hints(cls)

@@ -352,12 +352,19 @@ def _uav_args(endpoint: str) -> list[str]:
             "--connect", endpoint, "--status", "--parent-watch"]  # fmt: skip
 
 
+def _ready(child, name: str) -> None:
+    """`child`'s first status line (read within 60 s) says it is ready."""
+    from common.launch import parse_status
+
+    line = _line_reader(child.stdout).get(timeout=60)
+    assert line is not None and parse_status(line)["event"] == "ready", (name, line)
+
+
 @contextlib.contextmanager
 def _forked_uav(tmp_path):
     """A fork server and a UAV forked from it that has joined a hub session of the test's
     (its ``ready`` line read); the server is closed, and the UAV killed if alive, at the end."""
     from common import bus
-    from common.launch import parse_status
 
     endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
     hub, _ = bus.hub_and_client(endpoint)
@@ -366,8 +373,7 @@ def _forked_uav(tmp_path):
     try:
         with bus.open_session(hub):
             child = server.spawn("uav1", _uav_args(endpoint))
-            line = _line_reader(child.stdout).get(timeout=60)
-            assert line is not None and parse_status(line)["event"] == "ready"
+            _ready(child, "uav1")
             yield server, child
     finally:
         server.close()
@@ -400,7 +406,6 @@ def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
     does: neither maps numba's LLVM; stage 2 (the planner) is loaded before the first UAV,
     which has it when it starts. Every child is named after its role in ps. The GCU of grid10
     waits for its ten UAVs, so nothing flies before the children are stopped."""
-    from common.launch import parse_status
     from common.services import EXIT_STOPPED
 
     endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
@@ -417,8 +422,7 @@ def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
     try:
         for role, args in roles.items():
             children[role] = server.spawn(role, args)
-            line = _line_reader(children[role].stdout).get(timeout=60)
-            assert line is not None and parse_status(line)["event"] == "ready", (role, line)
+            _ready(children[role], role)
             planner = role == "e0"  # the server loads it for the UAV, before forking it
             assert _maps(server.proc.pid, "libllvmlite") == planner
             assert _maps(children[role].pid, "libllvmlite") == planner
@@ -437,14 +441,17 @@ def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
 def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
     """Stage 2 failing (here numba raises a plain Exception at its import, from a shim first
     on the path) refuses every UAV with the error, at once, while the GCU forked before runs
-    on and the server serves on."""
+    on and the server serves on; the server tries to load the planner once."""
     from common.forkserver import ForkServerError
-    from common.launch import parse_status
     from common.services import EXIT_STOPPED
 
     shim = tmp_path / "shim" / "numba"
     shim.mkdir(parents=True)
-    (shim / "__init__.py").write_text("raise Exception('no numba here (a test shim)')\n")
+    attempts = tmp_path / "attempts"  # a line per import of the shim
+    (shim / "__init__.py").write_text(
+        f"open({str(attempts)!r}, 'a').write('import\\n')\n"
+        "raise Exception('no numba here (a test shim)')\n"
+    )
     env = _env()
     env["PYTHONPATH"] = os.pathsep.join([str(shim.parent), str(ROOT)])
     endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
@@ -453,11 +460,11 @@ def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
     try:
         gcu = server.spawn("gcu", ["gcu", "case2", "--run", "forked", "--mode", "peer",
                                    "--listen", endpoint, "--status", "--parent-watch"])  # fmt: skip
-        line = _line_reader(gcu.stdout).get(timeout=60)
-        assert line is not None and parse_status(line)["event"] == "ready"
+        _ready(gcu, "gcu")
         for _ in range(2):  # the second is refused without another attempt to load
             with pytest.raises(ForkServerError, match="cannot load the planner.*a test shim"):
                 server.spawn("uav1", _uav_args(endpoint), timeout_s=60)
+        assert attempts.read_text().splitlines() == ["import"]
         assert gcu.poll() is None and server.proc.poll() is None
         gcu.stdin.close()
         assert gcu.wait(timeout=60) == EXIT_STOPPED
@@ -471,7 +478,11 @@ def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
     server = _fork_server()
     try:
         child = server.spawn("nobody", ["uav", "case2", "--id", "nobody"])
-        assert child.wait(timeout=60) == 2
+        try:
+            assert child.wait(timeout=60) == 2
+        finally:
+            child.stdin.close()
+            child.stdout.close()
     finally:
         server.close()
     assert "is not a UAV of case2" in capfd.readouterr().err

@@ -663,6 +663,8 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
     group, thread, group_during, thread_during, born, group_after, thread_after, can = (
         proc.stdout.split()
     )
+    if int(thread) >= 19:
+        pytest.skip("this test already runs at the lowest priority: no lowering to see")
     if own_session:  # setsid always makes a group of its own
         assert int(group_during) == min(19, int(group) + 7)
     else:  # untouched, whether a number or "None" (no group of its own)
