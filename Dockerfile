@@ -21,7 +21,7 @@ RUN groupadd --gid 1000 dcuav \
     && chown dcuav:dcuav /runs
 
 WORKDIR /src
-COPY pyproject.toml README.md ./
+COPY pyproject.toml README.md __init__.py ./
 COPY common/ common/
 COPY gcu/ gcu/
 COPY uav/ uav/
@@ -32,7 +32,7 @@ COPY scenarios/ scenarios/
 RUN pip install . \
     && cd / \
     && rm -rf /src \
-    && python -m uav.planner_kernel \
+    && python -m dcuav.uav.planner_kernel \
     && chmod -R a+rwX /var/cache/dcuav
 
 USER dcuav

@@ -1,4 +1,4 @@
-"""Draw docs/intermediate-goals.svg: the GCU's intermediate-goal rule (gcu.supervisor).
+"""Draw docs/intermediate-goals.svg: the GCU's intermediate-goal rule (dcuav.gcu.supervisor).
 
 The points are computed by the project's own code (`candidate_goals`, `ResponseModel`), so
 the picture shows the rule as implemented. Run (numpy only; writes the SVG beside this file):
@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.messages import Conflict
-from gcu.response import ResponseModel
-from gcu.supervisor import candidate_goals
-from gcu.world import Motion, Obstacle
+from dcuav.common.domain.messages import Conflict
+from dcuav.gcu.response import ResponseModel
+from dcuav.gcu.supervisor import candidate_goals
+from dcuav.gcu.world import Motion, Obstacle
 
 S, MARGIN, DT = 0.5, 0.5, 1.0
 RULE = dict(

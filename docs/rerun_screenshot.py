@@ -1,6 +1,7 @@
 """Regenerate docs/rerun-layout.png: the default Rerun layout of a recorded run, from a real viewer.
 
-Records SCENARIO in process (`gcu.sim.run_scenario` feeding `common.recorder.Recorder`), serves
+Records SCENARIO in process (`dcuav.gcu.sim.run_scenario` feeding
+`dcuav.common.recording.recorder.Recorder`), serves
 the recording with Rerun's web viewer on loopback only (``rerun --serve-web --bind 127.0.0.1``)
 and photographs it with headless Chromium driven over the DevTools protocol on a pipe (no
 network port, standard library only). Needs a ``chromium`` binary (Debian: ``apt-get install
@@ -39,9 +40,9 @@ def free_port() -> int:
 
 
 def record(scenario: str, path: Path) -> None:
-    from common.logger import run_recording
-    from common.scenario import Scenario
-    from gcu.sim import run_scenario
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.logger import run_recording
+    from dcuav.gcu.sim import run_scenario
 
     sc = Scenario.load(scenario)
     with run_recording(sc, path) as recorder:
@@ -132,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--wait", type=float, default=40.0, help="seconds to let it render")
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.split("x"))
-    from common.logger import _rerun_cli, _wait_listening
+    from dcuav.common.runtime.logger import _rerun_cli, _wait_listening
 
     with tempfile.TemporaryDirectory(prefix="dcuav-shot-") as tmp:
         rrd = Path(tmp) / "recording.rrd"

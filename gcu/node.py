@@ -7,8 +7,9 @@ UAV (and the logger if expected), drives the clock until the run ends and return
 ``shutdown()`` undeclares everything and closes the session (always call it, in ``finally``).
 
 The clock. In lockstep (default) simulated time advances only when every UAV has answered:
-the node is the `UavLink` of `gcu.sim.fly`, the tick sequence the in-process loop
-(`gcu.sim.run_scenario`) runs too (its messages on the wire are in `common.wire`), so the
+the node is the `UavLink` of `dcuav.gcu.sim.fly`, the tick sequence the in-process loop
+(`dcuav.gcu.sim.run_scenario`) runs too (its messages on the wire are in `dcuav.common.net.wire`),
+so the
 same scenario gives the same summary as ``dcuav run --in-process``. Deconfliction is the
 supervisor's: each approved plan is a moving obstacle (a sphere of radius safety_radius_m)
 for the others, so centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a
@@ -39,12 +40,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from common import bus, wire
-from common.bus import NodeError
-from common.messages import UavState, Verdict
-from common.scenario import Scenario
-from gcu.sim import NegotiationError, RunResult, fly, write_outputs
-from gcu.supervisor import Supervisor
+from dcuav.common.domain.messages import UavState, Verdict
+from dcuav.common.domain.scenario import Scenario
+from dcuav.common.net import bus, wire
+from dcuav.common.net.bus import NodeError
+from dcuav.gcu.sim import NegotiationError, RunResult, fly, write_outputs
+from dcuav.gcu.supervisor import Supervisor
 
 log = logging.getLogger("dcuav.gcu")
 
@@ -214,7 +215,8 @@ class GcuNode(bus.Node):
             self._handle(self._inbox.get(0.05))
         return False
 
-    # -- the UavLink of `gcu.sim.fly`: the UAV processes over Zenoh ---------------------------
+    # -- the UavLink of `dcuav.gcu.sim.fly`: the UAV processes over Zenoh
+    # ---------------------------
     def start_tick(self, k: int, t: float) -> bool:
         if self._stopped():
             return False

@@ -13,14 +13,14 @@ the Lagrangian at hover: tilting by theta needs thrust m g / cos(theta), so it c
 1/2 (m g)^2 theta^2 more; without it horizontal motion would look free. The solution is affine
 in (start, goal), so it is precomputed once and evaluated for a whole batch of candidates with
 a matrix product. It is only used to rank candidates: every plan the UAV
-proposes is checked exactly (`gcu.world`).
+proposes is checked exactly (`dcuav.gcu.world`).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from common.model import NX, PHI, POS, THETA, Params, get_params, hover_jacobians
+from dcuav.common.domain.model import NX, PHI, POS, THETA, Params, get_params, hover_jacobians
 
 
 class ResponseModel:

@@ -11,9 +11,9 @@ Each tick at t = k dt_s (k = 0, 1, ..., bounded by duration_s / dt_s)::
     5. every UAV flies one step                        link.end_tick
 
 `fly` is that sequence, written once; a `UavLink` is how it reaches the UAVs. In this process
-(`run_scenario`) they are `UavAgent` objects; over Zenoh (`gcu.node.GcuNode`, issue 4) they
+(`run_scenario`) they are `UavAgent` objects; over Zenoh (`dcuav.gcu.node.GcuNode`, issue 4) they
 are processes that receive a turn and answer, so both runtimes call the supervisor in the same
-order with the same messages (`common.messages`) and give the same summary.
+order with the same messages (`dcuav.common.domain.messages`) and give the same summary.
 
 Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of issue 3) and
 ``run.json`` (the resolved scenario that ran, the GCU's event log, interventions, and the
@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
-from common.messages import PlanProposal, UavState, Verdict
-from common.scenario import Scenario
-from gcu.supervisor import Supervisor
+from dcuav.common.domain.messages import PlanProposal, UavState, Verdict
+from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.supervisor import Supervisor
 
 
 @dataclass(frozen=True)
@@ -215,7 +215,7 @@ class _Agents:
     """`UavLink` to `UavAgent` objects in this process; shows progress if asked."""
 
     def __init__(self, scenario: Scenario, sup: Supervisor, planner, progress) -> None:
-        from uav.agent import UavAgent  # not imported by the GCU process, which uses fly()
+        from dcuav.uav.agent import UavAgent  # not imported by the GCU process, which uses fly()
 
         self.sup = sup
         self.agents = {
@@ -275,7 +275,7 @@ def run_scenario(
     """Fly `scenario` in this process until every goal is reached or duration_s is spent.
 
     gcu_enabled: override the scenario's ``[gcu] enabled`` (False: every plan is approved
-    unchecked, the baseline); planner: the UAVs' planner (default `uav.planner.plan`);
+    unchecked, the baseline); planner: the UAVs' planner (default `dcuav.uav.planner.plan`);
     progress: called with one line per GCU event and one per 10 simulated steps;
     observer: called with every message the loop passes, in order (`fly`), e.g. a
     recorder's ``record``.

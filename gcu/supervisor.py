@@ -2,7 +2,7 @@
 UAV proposes, chooses intermediate goals, falls back to a checked hold, and monitors the rest
 of every approved flight as time advances (SPEC section 4).
 
-It talks only in the messages of `common.messages`:
+It talks only in the messages of `dcuav.common.domain.messages`:
 
 - `on_state(UavState)`: a UAV's full state at a tick (also recorded for the summary);
 - `monitor(t_s) -> [Verdict]`: re-check every approved flight from now on against what the
@@ -16,7 +16,7 @@ its end for `hold_horizon_s` (a UAV at rest cannot dodge at once), against the o
 GCU knows at that time, the world bounds, and every other UAV's approved plan (a sphere of
 radius safety_radius_m moving along it, hovering at its end forever; so centres stay 2 x
 safety_radius_m apart). Safe means clearance >= safety_radius_m (+ `CHECK_EPS_M`) everywhere,
-computed exactly in continuous time (`gcu.world`).
+computed exactly in continuous time (`dcuav.gcu.world`).
 
 The intermediate-goal rule (the paper leaves it open: "chosen based on the orientation, speed
 and size of the obstacle"; picture: docs/intermediate-goals.svg). From the first conflict, at
@@ -73,7 +73,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import (
+from dcuav.common.domain.messages import (
     GOAL_TOLERANCE_M,
     REST_SPEED_MPS,
     Conflict,
@@ -81,10 +81,10 @@ from common.messages import (
     UavState,
     Verdict,
 )
-from common.model import ANG, POS, RATE, VEL
-from common.scenario import Scenario
-from gcu.response import ResponseModel
-from gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
+from dcuav.common.domain.model import ANG, POS, RATE, VEL
+from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.response import ResponseModel
+from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
 
 CHECK_EPS_M = 1e-9  # approvals demand clearance >= safety radius + this (float round-off)
 MIN_CROSSING_SPEED_MPS = 0.2  # below this an obstacle counts as not crossing the path
@@ -99,7 +99,8 @@ _UNSAFE_TRIES = 2  # routes predicted unsafe that are still tried (the furthest-
 
 @dataclass(frozen=True)
 class SupervisorSettings:
-    """What the supervisor needs from a scenario (see `common.scenario` for each key)."""
+    """What the supervisor needs from a scenario (see `dcuav.common.domain.scenario` for each
+    key)."""
 
     enabled: bool
     safety_radius_m: float

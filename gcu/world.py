@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.messages import Conflict, ObstacleStates
-from common.scenario import ObstacleSpec, Scenario
+from dcuav.common.domain.messages import Conflict, ObstacleStates
+from dcuav.common.domain.scenario import ObstacleSpec, Scenario
 
 BOUND_FACES = (
     "bounds:x_min",

@@ -1,6 +1,6 @@
 """Suite-wide set-up."""
 
-from uav.planner_kernel import compile_kernels
+from dcuav.uav.planner_kernel import compile_kernels
 
 
 def pytest_sessionstart(session) -> None:

@@ -18,7 +18,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common import bus, messages, wire
+from dcuav.common.domain import messages
+from dcuav.common.net import bus, wire
 
 WAIT_S = 10.0
 
@@ -219,7 +220,7 @@ def test_a_long_runs_run_done_crosses_the_hub_whole(endpoint):
     """A `RunDone` carries the whole summary: its flown paths alone make a 10-UAV run of 400
     steps three times zenoh's 64 KiB batch. It must reach a client through the hub whole, and
     the link must go on carrying what follows (zenoh's lowlatency transport fails both: see
-    `common.bus`)."""
+    `dcuav.common.net.bus`)."""
     import json
 
     flown = {f"uav{i}": [[float(t), 1.0 / 3, 2.0 / 3, 1.0] for t in range(401)] for i in range(10)}
@@ -251,8 +252,8 @@ STEP_S = 60.0  # lockstep: a UAV silent this long is declared lost (never reache
 @pytest.fixture(scope="module")
 def reference():
     """Summaries of the single-process loop, computed once per scenario."""
-    from common.scenario import Scenario
-    from gcu.sim import run_scenario
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.gcu.sim import run_scenario
 
     cache = {}
 
@@ -273,9 +274,9 @@ class Fleet:
 
     def __init__(self, scenario_name: str, endpoint: str, *, run: str, orphan_timeout_s=None,
                  gcu_status=None, rate_hz=None):  # fmt: skip
-        from common.scenario import Scenario
-        from gcu.node import GcuNode
-        from uav.node import UavNode
+        from dcuav.common.domain.scenario import Scenario
+        from dcuav.gcu.node import GcuNode
+        from dcuav.uav.node import UavNode
 
         self.scenario = Scenario.load(scenario_name)
         self.keys = wire.Keys(run)
@@ -435,7 +436,7 @@ def test_real_time_mode_paces_the_clock(endpoint):
 def test_uav_holds_when_the_gcu_disappears(endpoint):
     """The GCU dies mid-flight: the UAV notices (liveliness), holds, and flies nothing more,
     not even a well-formed tick or turn sent afterwards."""
-    from common.messages import Verdict
+    from dcuav.common.domain.messages import Verdict
 
     reached_step = threading.Event()
 
@@ -498,8 +499,8 @@ def test_gcu_goes_on_without_a_lost_uav(endpoint):
 
 def test_a_lost_sample_is_recovered_by_a_resend(endpoint, reference):
     """A UAV that misses its first tick (as if the sample were lost) is asked again after
-    `gcu.node.RESEND_S`; the outcome is unchanged."""
-    from gcu import node as gcu_node
+    `dcuav.gcu.node.RESEND_S`; the outcome is unchanged."""
+    from dcuav.gcu import node as gcu_node
 
     with Fleet("case2", endpoint, run="e2e-resend") as fleet:
         uav = fleet.uavs["uav1"]
@@ -534,8 +535,8 @@ class _Sink:
 def test_uav_answers_repeated_requests_idempotently():
     """No bus: a repeated tick or turn is answered with the same message, never acted on twice;
     a tick out of sequence is ignored (the UAV never flies two steps at once)."""
-    from common.scenario import Scenario
-    from uav.node import UavNode
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.uav.node import UavNode
 
     sc = Scenario.load("case2")
     cfg = bus.BusConfig(mode="peer")
@@ -595,8 +596,8 @@ def test_the_gcu_survives_messages_its_supervisor_refuses(endpoint):
 
 
 def test_a_uav_without_a_gcu_gives_up_after_its_join_timeout(endpoint):
-    from common.scenario import Scenario
-    from uav.node import NodeError, UavNode
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.uav.node import NodeError, UavNode
 
     hub_cfg, client_cfg = bus.hub_and_client(endpoint, lease_ms=500)
     with bus.open_session(hub_cfg):
@@ -628,17 +629,17 @@ def keep_signals():
 @pytest.mark.parametrize(
     ("argv", "node"),
     [
-        (["gcu", "case2"], "gcu.node.GcuNode"),
-        (["uav", "case2", "--id", "uav1"], "uav.node.UavNode"),
+        (["gcu", "case2"], "dcuav.gcu.node.GcuNode"),
+        (["uav", "case2", "--id", "uav1"], "dcuav.uav.node.UavNode"),
     ],
 )
 def test_a_crashing_service_exits_4_with_an_error_status(argv, node, monkeypatch, capsys,
                                                           keep_signals):  # fmt: skip
     """An unexpected exception (a bug) is reported (status line, traceback on stderr) with an
     exit code of its own, never 1 ("summary not ok") or a traceback-only death."""
-    from common import launch
-    from common.cli import main
-    from common.services import EXIT_CRASHED
+    from dcuav.common.cli import main
+    from dcuav.common.runtime import process
+    from dcuav.common.runtime.process import EXIT_CRASHED
 
     def broken(self):
         raise RuntimeError("a bug in configure")
@@ -647,7 +648,7 @@ def test_a_crashing_service_exits_4_with_an_error_status(argv, node, monkeypatch
     monkeypatch.delenv("DCUAV_RUN", raising=False)
     assert main([*argv, "--status"]) == EXIT_CRASHED == 4
     out, err = capsys.readouterr()
-    statuses = [launch.parse_status(line) for line in out.splitlines()]
+    statuses = [process.parse_status(line) for line in out.splitlines()]
     (error,) = [s for s in statuses if s and s["event"] == "error"]
     assert error["message"] == "RuntimeError: a bug in configure" and error["crashed"]
     assert "crashed: RuntimeError: a bug in configure" in err
@@ -659,8 +660,8 @@ def test_the_run_id_is_the_same_from_every_source(monkeypatch):
     and a UAV told the same run in different ways meet on one key space)."""
     import argparse
 
-    from common.scenario import Scenario
-    from common.services import run_id
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.services import run_id
 
     sc = Scenario.load("case2")
     monkeypatch.setenv("DCUAV_RUN", "my_run-1")

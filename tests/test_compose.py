@@ -429,7 +429,10 @@ def test_dockerfile_copies_only_what_exists():
     # `pip install .` needs what pyproject.toml names: its packages and its readme.
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
     needed = {"pyproject.toml", project["project"]["readme"]}
-    needed |= {p.split(".")[0] for p in project["tool"]["setuptools"]["packages"]}
+    setup = project["tool"]["setuptools"]
+    assert setup["package-dir"] == {"dcuav": "."}, "dcuav is the repository's top level"
+    # dcuav itself is the top-level __init__.py; dcuav.common.x is the folder common/x.
+    needed |= {p.split(".")[1] if "." in p else "__init__.py" for p in setup["packages"]}
     copied = {s.strip("/").split("/")[0] for s in sources}
     assert needed <= copied, f"not copied: {sorted(needed - copied)}"
     assert not copied & {"tests", ".venv", ".git", "runs"}, copied
@@ -447,7 +450,7 @@ def test_dockerfile_installs_the_project_and_runs_as_a_user():
 
 
 def test_dockerfile_runs_a_dcuav_subcommand():
-    from common.cli import build_parser
+    from dcuav.common.cli import build_parser
 
     df = Dockerfile.read()
     assert df.exec_form("ENTRYPOINT") == ["dcuav"]
@@ -499,8 +502,9 @@ def test_dockerfile_sources_build_the_package(tmp_path):
         entry_points = tf.extractfile(
             tf.getmember(f"{sdist.name[:-7]}/dcuav.egg-info/entry_points.txt")
         )
-        assert "dcuav = common.cli:main" in entry_points.read().decode()
-    wanted = {project["project"]["readme"], "common/cli.py", "gcu/node.py", "uav/node.py"}
+        assert "dcuav = dcuav.common.cli:main" in entry_points.read().decode()
+    wanted = {project["project"]["readme"], "__init__.py", "common/cli/__init__.py", "gcu/node.py"}
+    wanted |= {"uav/node.py"}
     wanted |= {f"scenarios/{p.name}" for p in (ROOT / "scenarios").glob("*.toml")}
     assert wanted <= names, f"missing from the package: {sorted(wanted - names)}"
 
@@ -535,9 +539,9 @@ def test_compose_commands_parse_and_fit_together(env_name, monkeypatch):
     """Every service's command parses with dcuav's argparse and resolves (flags, then its
     environment) to a client of the router; the UAV services fly each UAV of the scenario
     once; the GCU and the logger write into the same bind-mounted folder."""
-    from common.cli import build_parser
-    from common.scenario import Scenario
-    from common.services import bus_config
+    from dcuav.common.cli import build_parser
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.services import bus_config
 
     env = env_set(env_name)
     services = active_services(env)
@@ -574,12 +578,12 @@ def test_compose_commands_parse_and_fit_together(env_name, monkeypatch):
 
 
 def test_compose_environment_is_read_by_the_code():
-    import common.bus
-    import common.services
+    import dcuav.common.net.bus
+    import dcuav.common.runtime.services
 
     read = {
         value
-        for module in (common.bus, common.services)
+        for module in (dcuav.common.net.bus, dcuav.common.runtime.services)
         for key, value in vars(module).items()
         if key.startswith("ENV_") and isinstance(value, str)
     }
@@ -745,7 +749,7 @@ def recorded_flown(path: Path) -> tuple[dict[str, list[list[float]]], list[str]]
     """From a recording: each UAV's flown points ``[sim_time_s, x, y, z]`` and the event texts."""
     from rerun.chunk import RrdReader
 
-    from common.recorder import SIM_TIME
+    from dcuav.common.recording.recorder import SIM_TIME
 
     flown: dict[str, list[list[float]]] = defaultdict(list)
     texts: list[str] = []
@@ -768,7 +772,7 @@ def recorded_flown(path: Path) -> tuple[dict[str, list[list[float]]], list[str]]
 @pytest.mark.slow
 @pytest.mark.parametrize("env_name", ENV_SETS)
 def test_compose_stack_as_local_processes(env_name, tmp_path):
-    from common.scenario import Scenario
+    from dcuav.common.domain.scenario import Scenario
 
     env = env_set(env_name)
     scenario = Scenario.load(env["DCUAV_SCENARIO"])

@@ -1,7 +1,8 @@
-"""Tests of the quadrotor model `common.model` (SPEC section 1-2).
+"""Tests of the quadrotor model `dcuav.common.domain.model` (SPEC section 1-2).
 
 Each numerical check is against something independent of the code under test: a closed form
-(hover, free fall), finite differences, or the CasADi transcription of `uav.reference`, which is
+(hover, free fall), finite differences, or the CasADi transcription of `dcuav.uav.reference`, which
+is
 written separately from the SPEC equations. Each tolerance says why it is what it is.
 """
 
@@ -17,7 +18,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from common.model import (
+from dcuav.common.domain.model import (
     NU,
     NX,
     PARAM_SETS,
@@ -35,7 +36,7 @@ from common.model import (
     rotor_speeds,
     rotor_speeds_squared,
 )
-from uav.reference import dynamics_function, dynamics_sx
+from dcuav.uav.reference import dynamics_function, dynamics_sx
 
 EPS = np.finfo(float).eps
 PARAM_NAMES = sorted(PARAM_SETS)
@@ -201,7 +202,7 @@ def test_dynamics_is_vectorised_over_leading_axes():
 
 
 # ---------------------------------------------------------------------------------------------
-# Against the independent CasADi transcription (uav.reference.dynamics_sx)
+# Against the independent CasADi transcription (dcuav.uav.reference.dynamics_sx)
 @given(point=points)
 @settings(max_examples=200, deadline=None)
 def test_dynamics_matches_the_casadi_transcription(point):

@@ -21,10 +21,10 @@ from pathlib import Path
 
 import pytest
 
-from common.scenario import Scenario, shipped
+from dcuav.common.domain.scenario import Scenario, shipped
 
 RUN_TIMEOUT_S = 300  # one whole `dcuav run`, generous for 2 shared cores
-DCUAV = [sys.executable, "-m", "common.cli"]
+DCUAV = [sys.executable, "-m", "dcuav.common.cli"]
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -42,14 +42,14 @@ def dcuav(*args: str, timeout: float = RUN_TIMEOUT_S, env=None) -> subprocess.Co
 
 
 def in_process_summary(scenario: str) -> dict:
-    from gcu.sim import run_scenario
+    from dcuav.gcu.sim import run_scenario
 
     return run_scenario(Scenario.load(scenario)).summary
 
 
 def grid_toml(path: Path, per_side: int = 5) -> Path:
     """A scene of 2 x per_side UAVs flying a crossing grid at one altitude (deconfliction)."""
-    from common.bench_runtime import grid_scenario_toml
+    from dcuav.common.bench.runtime import grid_scenario_toml
 
     path.write_text(grid_scenario_toml(per_side))
     return path
@@ -72,7 +72,7 @@ def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path
 def test_processes_started_fresh_give_the_same_summary(tmp_path):
     """The benchmarks' baseline (`fork=False`: no fork server, every process a fresh
     interpreter) is a valid run too (with the logger: tests/test_recording.py)."""
-    from common.launch import run_multiprocess
+    from dcuav.common.runtime.launch import run_multiprocess
 
     summary = run_multiprocess("case2", tmp_path, record=False, progress=False, fork=False)
     assert summary == in_process_summary("case2")
@@ -115,10 +115,10 @@ def test_the_gcu_process_never_loads_the_compiled_model():
     code = """
 import sys
 import numpy as np
-from common.messages import PlanProposal, UavState
-from common.services import load_scenario
-from gcu.node import GcuNode
-from gcu.supervisor import Supervisor
+from dcuav.common.domain.messages import PlanProposal, UavState
+from dcuav.common.runtime.services import load_scenario
+from dcuav.gcu.node import GcuNode
+from dcuav.gcu.supervisor import Supervisor
 
 sc = load_scenario("case2")
 u = sc.uav("uav1")
@@ -135,7 +135,7 @@ plan = PlanProposal(
 verdict = sup.review(plan)
 assert verdict.decision == "intermediate_goals", verdict
 sup.summary()
-print(sorted(m for m in ("numba", "llvmlite", "uav.planner") if m in sys.modules))
+print(sorted(m for m in ("numba", "llvmlite", "dcuav.uav.planner") if m in sys.modules))
 """
     proc = subprocess.run(
         [sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
@@ -159,7 +159,7 @@ def test_a_failed_logger_fails_the_run(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Stopping: Ctrl-C (SIGINT) or SIGTERM leaves no process behind.
 def descendants(pid: int) -> set[int]:
-    from common.bench_runtime import descendants as tree
+    from dcuav.common.bench.runtime import descendants as tree
 
     return set(tree(pid))
 
@@ -325,9 +325,10 @@ def test_line_reader_has_a_deadline():
         (["gcu", "case2", "--run", "a/b"], "--run"),
     ],
 )
-@pytest.mark.parametrize("entry", ["common.cli", "common.services"])
+@pytest.mark.parametrize("entry", ["dcuav.common.cli", "dcuav.common.runtime.services"])
 def test_bad_service_arguments_exit_2(args, words, entry):
-    # `python -m common.services` is what the launcher starts with `fork=False`: it ends
+    # `python -m dcuav.common.runtime.services` is what the launcher starts with `fork=False`: it
+    # ends
     # without the interpreter's teardown, so its error must still be flushed out first.
     res = subprocess.run(
         [sys.executable, "-m", entry, *args], cwd=ROOT, env=_env(), capture_output=True,
@@ -338,9 +339,10 @@ def test_bad_service_arguments_exit_2(args, words, entry):
 
 
 # ---------------------------------------------------------------------------------------------
-# The fork server (`common.forkserver`): a run's processes forked from one that loaded the runtime.
+# The fork server (`dcuav.common.runtime.forkserver`): a run's processes forked from one that
+# loaded the runtime.
 def _fork_server(env: dict[str, str] | None = None):
-    from common.forkserver import ForkServer
+    from dcuav.common.runtime.forkserver import ForkServer
 
     server = ForkServer(sys.executable, env or _env())
     server.start()
@@ -354,7 +356,7 @@ def _uav_args(endpoint: str) -> list[str]:
 
 def _ready(child, name: str) -> None:
     """`child`'s first status line (read within 60 s) says it is ready."""
-    from common.launch import parse_status
+    from dcuav.common.runtime.process import parse_status
 
     line = _line_reader(child.stdout).get(timeout=60)
     assert line is not None and parse_status(line)["event"] == "ready", (name, line)
@@ -364,7 +366,7 @@ def _ready(child, name: str) -> None:
 def _forked_uav(tmp_path):
     """A fork server and a UAV forked from it that has joined a hub session of the test's
     (its ``ready`` line read); the server is closed, and the UAV killed if alive, at the end."""
-    from common import bus
+    from dcuav.common.net import bus
 
     endpoint = f"unixsock-stream/{tmp_path}/hub.sock"
     hub, _ = bus.hub_and_client(endpoint)
@@ -385,7 +387,7 @@ def test_a_forked_uav_is_a_process_of_its_own(tmp_path):
     """It joins the bus, says so on its own stdout, runs in its own session, stops when its
     stdin closes (the launcher gone) with the service's exit code, and nothing outlives the
     server's close."""
-    from common.services import EXIT_STOPPED
+    from dcuav.common.runtime.process import EXIT_STOPPED
 
     with _forked_uav(tmp_path) as (server, child):
         assert child.pid != server.proc.pid
@@ -406,7 +408,7 @@ def test_the_fork_server_loads_the_planner_for_uavs_only(tmp_path):
     does: neither maps numba's LLVM; stage 2 (the planner) is loaded before the first UAV,
     which has it when it starts. Every child is named after its role in ps. The GCU of grid10
     waits for its ten UAVs, so nothing flies before the children are stopped."""
-    from common.services import EXIT_STOPPED
+    from dcuav.common.runtime.process import EXIT_STOPPED
 
     endpoint = f"unixsock-stream/{tmp_path}/gcu.sock"
     client = ["--run", "forked", "--mode", "client", "--connect", endpoint, "--status",
@@ -442,8 +444,8 @@ def test_a_planner_that_cannot_load_refuses_the_uavs_not_the_others(tmp_path):
     """Stage 2 failing (here numba raises a plain Exception at its import, from a shim first
     on the path) refuses every UAV with the error, at once, while the GCU forked before runs
     on and the server serves on; the server tries to load the planner once."""
-    from common.forkserver import ForkServerError
-    from common.services import EXIT_STOPPED
+    from dcuav.common.runtime.forkserver import ForkServerError
+    from dcuav.common.runtime.process import EXIT_STOPPED
 
     shim = tmp_path / "shim" / "numba"
     shim.mkdir(parents=True)
@@ -490,7 +492,7 @@ def test_a_forked_child_reports_a_bad_argument_like_a_fresh_one(capfd):
 
 def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_path):
     """Signals go through the child's pidfd, and its end is seen without the server's report."""
-    from common.forkserver import UNKNOWN_EXIT
+    from dcuav.common.runtime.forkserver import UNKNOWN_EXIT
 
     with _forked_uav(tmp_path) as (server, child):
         server.proc.kill()
@@ -520,7 +522,7 @@ def test_an_exit_reported_before_the_spawn_reply_is_kept():
     it: its code must not be lost. A stand-in server on a socket pair sends the exit first."""
     import json
 
-    from common.forkserver import ForkServer
+    from dcuav.common.runtime.forkserver import ForkServer
 
     class _Running:  # the stand-in server's process, as `spawn` polls it
         def poll(self):

@@ -11,9 +11,9 @@ import sys
 import numpy as np
 import pytest
 
-from common.model import PARAM_SETS, euler_step
-from uav.planner import GradientCoordinator, NewtonCoordinator, plan
-from uav.reference import reference_solver
+from dcuav.common.domain.model import PARAM_SETS, euler_step
+from dcuav.uav.planner import GradientCoordinator, NewtonCoordinator, plan
+from dcuav.uav.reference import reference_solver
 
 P = PARAM_SETS["paper"]
 CASE1 = ([5.0, 7.0, 2.0], [10.0, 33.0, 45.0])
@@ -141,7 +141,10 @@ def test_bad_arguments_raise_errors_that_name_them(kwargs, message):
 
 def _dcuav(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "common.cli", *args], capture_output=True, text=True, timeout=60
+        [sys.executable, "-m", "dcuav.common.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
 
 
@@ -193,7 +196,7 @@ def test_the_newton_coordination_step_solves_the_linearised_kkt_system(terminal_
     # J d is taken by central differences of the residual along d, at a generic point (random
     # states, controls and multipliers, so no structural zero hides an assembly error, and
     # nothing in the band storage may be dropped).
-    from uav.planner import _NewtonSolver, _Problem
+    from dcuav.uav.planner import _NewtonSolver, _Problem
 
     rng = np.random.default_rng(3)
     prob = _Problem(
@@ -225,7 +228,7 @@ def test_stage_solve_pivots_and_reports_singular_systems():
     # systems, systems whose leading entry is zero (only partial pivoting solves them), and a
     # singular one, which must be reported, not divided through. Tolerance: a backward-stable
     # LU on well-conditioned 4 x 4 systems agrees with LAPACK to ~1e-14 relative.
-    from uav.planner_kernel import _solve4
+    from dcuav.uav.planner_kernel import _solve4
 
     rng = np.random.default_rng(11)
     for i in range(50):
@@ -246,8 +249,8 @@ def test_every_kernel_is_compiled_for_one_signature_only():
     # Inputs of every kind (read-only, non-contiguous, integer, single states, batches, soft and
     # hard terminals) must reach the compiled kernels as one type each: a second signature
     # would mean a ~seconds compilation in the middle of some caller's run.
-    from common import model, model_kernel
-    from uav import planner_kernel
+    from dcuav.common.domain import model, model_kernel
+    from dcuav.uav import planner_kernel
 
     p = PARAM_SETS["paper"]
     x = np.zeros((3, 12))
@@ -274,7 +277,7 @@ def test_band_solve_matches_a_dense_solve(n, kl, ku):
     # with zero diagonals that only row pivoting gets past. Tolerance: both are backward
     # stable, so each is within ~cond(A) eps of the exact solution; 100 cond(A) eps bounds
     # their difference with room for the growth factor of partial pivoting.
-    from uav.planner_kernel import band_solve
+    from dcuav.uav.planner_kernel import band_solve
 
     rng = np.random.default_rng(n)
     for trial in range(5):
@@ -298,7 +301,7 @@ def test_band_solve_matches_a_dense_solve(n, kl, ku):
 
 
 def test_band_solve_reports_a_singular_matrix():
-    from uav.planner_kernel import band_solve
+    from dcuav.uav.planner_kernel import band_solve
 
     ab = np.zeros((4, 5), order="F")  # kl = ku = 1: the diagonal is row kl + ku = 2
     ab[2, :] = 1.0

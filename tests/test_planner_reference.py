@@ -1,4 +1,5 @@
-"""The DC planner lands on the optimum of an independent solver (CasADi + IPOPT, `uav.reference`).
+"""The DC planner lands on the optimum of an independent solver (CasADi + IPOPT,
+`dcuav.uav.reference`).
 
 Both solve the same discretised problem (SPEC section 2): forward Euler, N steps of dt,
 p_0 = start, p_N = goal (hard), minimise J1. The reference is first checked against the
@@ -11,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from common.model import get_params, rollout
-from uav.planner import NewtonCoordinator, plan
-from uav.reference import (
+from dcuav.common.domain.model import get_params, rollout
+from dcuav.uav.planner import NewtonCoordinator, plan
+from dcuav.uav.reference import (
     CASE1_GOAL,
     CASE1_J1,
     CASE1_START,
@@ -86,7 +87,7 @@ def test_reference_is_independent_of_the_k_d_reading(case1_reference):
 
 
 def test_reference_solution_satisfies_the_numpy_model(case1_reference):
-    """The SX transcription and common.model agree on the solution's dynamics."""
+    """The SX transcription and dcuav.common.domain.model agree on the solution's dynamics."""
     ref = case1_reference
     replay = rollout(ref.states[0], ref.controls, ref.dt, ref.params)
     # IPOPT's constraint tolerance (1e-10) amplified by at most N steps of propagation.
@@ -171,7 +172,7 @@ def test_case1_planner_matches_reference(params):
 
 # Positions at rest. For dt = 0.2 the horizons are 2, 4 and 10 s: a 50 m flight in 2 s asks
 # ~5 g (IPOPT itself fails on a third of such pairs), so the box shrinks with the square of
-# the horizon below 10 s (uav.reference.box_side_m: the same acceleration as 50 m in 10 s).
+# the horizon below 10 s (dcuav.uav.reference.box_side_m: the same acceleration as 50 m in 10 s).
 @pytest.mark.parametrize("seed", SEEDS)
 @pytest.mark.parametrize("case", GRID, ids=grid_id)
 def test_random_pairs_planner_matches_reference(case, seed):
@@ -199,7 +200,7 @@ def test_bench_planner_smoke(tmp_path, capsys):
     import argparse
     import json
 
-    from uav.bench import register_bench
+    from dcuav.common.bench.planner import register_bench
 
     parser = argparse.ArgumentParser()
     register_bench(parser.add_subparsers(dest="benchmark"))

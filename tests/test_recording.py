@@ -16,9 +16,10 @@ import pytest
 import rerun as rr
 from rerun.chunk import RrdReader
 
-from common.bench_recording import file_growth, synthetic_flight
-from common.model import get_params, rotor_speeds
-from common.recorder import (
+from dcuav.common.bench.recording import file_growth, synthetic_flight
+from dcuav.common.domain.model import get_params, rotor_speeds
+from dcuav.common.domain.scenario import to_toml
+from dcuav.common.recording.recorder import (
     DC_ITERATION,
     SIM_TIME,
     Recorder,
@@ -26,7 +27,6 @@ from common.recorder import (
     default_blueprint,
     euler_to_quaternion_xyzw,
 )
-from common.scenario import to_toml
 
 # Rerun stores positions as float32: 60 m carries a rounding error of ~4e-6 m.
 POS_ATOL_M = 1e-4
@@ -309,7 +309,7 @@ SCENARIO = {
 
 
 def scenario():
-    from common.scenario import Scenario
+    from dcuav.common.domain.scenario import Scenario
 
     return Scenario.from_dict(SCENARIO, source="test_recording")
 
@@ -317,8 +317,8 @@ def scenario():
 def run_messages(sc, steps: int = 4):
     """The messages of a small run, in the order the in-process loop produces them: plan 0 is
     refused with an intermediate goal, plan 1 approved and flown; obstacles every tick."""
-    from common import wire
-    from common.messages import ObstacleStates, PlanProposal, UavState, Verdict
+    from dcuav.common.domain.messages import ObstacleStates, PlanProposal, UavState, Verdict
+    from dcuav.common.net import wire
 
     u = sc.uavs[0]
     start = np.r_[u.start_m, np.zeros(9)]
@@ -370,7 +370,7 @@ def run_messages(sc, steps: int = 4):
 
 
 def test_recorder_consumes_run_messages(tmp_path):
-    from common.recorder import Recorder, blueprint_for_scenario
+    from dcuav.common.recording.recorder import Recorder, blueprint_for_scenario
 
     sc = scenario()
     msgs, flown_plan = run_messages(sc)
@@ -430,7 +430,7 @@ def check_message_recording(path: Path, flown_plan) -> None:
 
 def test_verdict_before_its_proposal(tmp_path):
     """On the bus a verdict may overtake the copy of its proposal: it still counts once."""
-    from common.recorder import Recorder
+    from dcuav.common.recording.recorder import Recorder
 
     sc = scenario()
     msgs, _ = run_messages(sc)
@@ -463,7 +463,7 @@ def endpoint():
 def _on_wire(keys, msg, *, step: int = 0, round_: int = 0):
     """(key, message) as the runtime carries `msg`: a proposal inside the UAV's `Answer` on
     ``uav/<id>/plan``, a verdict inside the GCU's `Turn` on ``uav/<id>/verdict``."""
-    from common import wire
+    from dcuav.common.net import wire
 
     name = type(msg).__name__
     if name == "PlanProposal":
@@ -481,8 +481,8 @@ def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes
     on its key, and wait for the logger to end; its stats and the recording's path."""
     import threading
 
-    from common import bus, wire
-    from common.logger import run_logger
+    from dcuav.common.net import bus, wire
+    from dcuav.common.runtime.logger import run_logger
 
     sc = scenario()
     keys = wire.Keys(run)
@@ -525,7 +525,7 @@ def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes
 def test_logger_node_over_zenoh(tmp_path, endpoint):
     """The logger process role with real Zenoh sessions on loopback: it records every valid
     message, drops and counts invalid ones, and ends on RunDone with the file complete."""
-    from common import wire
+    from dcuav.common.net import wire
 
     msgs, flown_plan = run_messages(scenario())
     keys = wire.Keys("t-logger")
@@ -547,8 +547,8 @@ def test_logger_drops_messages_on_the_wrong_key(tmp_path, endpoint):
     """Each key carries only its message classes, and a UAV's key only that UAV's messages
     (`wire.Keys.expected_for`): a `RunDone` on another key does not end the recording, a
     `UavState` on another UAV's key is not drawn; each is dropped and counted."""
-    from common import wire
-    from common.messages import UavState
+    from dcuav.common.domain.messages import UavState
+    from dcuav.common.net import wire
 
     msgs, flown_plan = run_messages(scenario())
     keys = wire.Keys("t-impostor")
@@ -584,8 +584,8 @@ def test_logger_leaves_the_bus_before_it_records(tmp_path, endpoint):
     import threading
     import time
 
-    from common import bus, wire
-    from common.logger import LoggerNode
+    from dcuav.common.net import bus, wire
+    from dcuav.common.runtime.logger import LoggerNode
 
     sc = scenario()
     msgs, flown_plan = run_messages(sc)
@@ -639,7 +639,7 @@ def test_the_logger_lowers_its_session_priority_and_restores_it(own_session):
         pytest.skip("no Linux autogroups here")
     code = (
         "import os, threading\n"
-        "from common.logger import autogroup_nice as nice, LowerPriority\n"
+        "from dcuav.common.runtime.logger import autogroup_nice as nice, LowerPriority\n"
         "mine = lambda: os.getpriority(os.PRIO_PROCESS, 0)\n"
         "before = nice(), mine()\n"
         "priority = LowerPriority(7)\n"
@@ -684,7 +684,7 @@ def test_autogroup_nice_reads_none_where_the_session_has_no_group(
 ):
     """The kernel's default group reads empty (CI ran there once, and a parser that took the
     last word failed); no file means no autogroups."""
-    from common import logger
+    from dcuav.common.runtime import logger
 
     path = tmp_path / "autogroup"
     if content is not None:
@@ -697,7 +697,7 @@ def test_the_recording_bench_judges_the_command_rows_only():
     """The verdict reads the `dcuav run` rows (judged), not the flight alone nor in-process,
     and needs flat growth, at least one judged row, and every judged median and interval
     under 10 %."""
-    from common.bench_recording import verdict
+    from dcuav.common.bench.recording import verdict
 
     def row(pct, judged=True, ci="+-2"):
         return {
@@ -731,7 +731,7 @@ def test_the_overhead_interval_is_a_bootstrap_of_the_pairs():
     brackets the ratio of the medians, a lower level gives a narrower one inside it, and
     more pairs (the same noise) a narrower one around the true ratio; the same samples give
     the same interval (seeded); too few pairs give none, unpaired lists an error."""
-    from common.bench_recording import overhead_ci
+    from dcuav.common.bench.recording import overhead_ci
 
     lo, hi = overhead_ci([1.0, 1.2, 0.9, 1.1, 1.3], [1.05, 1.26, 0.945, 1.155, 1.365])
     assert lo == pytest.approx(5.0) and hi == pytest.approx(5.0)
@@ -760,14 +760,14 @@ def test_the_overhead_interval_is_a_bootstrap_of_the_pairs():
 
 
 def test_record_rejects_a_nice_value_out_of_range(capsys):
-    from common.cli import main
+    from dcuav.common.cli import main
 
     assert main(["record", "case2", "--out", "x.rrd", "--nice", "20"]) == 2
     assert "--nice must be within 0..19" in capsys.readouterr().err
 
 
 def _publish_run(hub, keys, msgs, *, upto: int | None = None) -> None:
-    from common import bus
+    from dcuav.common.net import bus
 
     sent = [_on_wire(keys, msg) for msg in msgs[:upto]]
     pubs = {key: bus.CountedPublisher(hub, key) for key, _ in sent}
@@ -785,7 +785,7 @@ def test_record_command_process(tmp_path, endpoint, ending):
     import subprocess
     import sys
 
-    from common import bus, wire
+    from dcuav.common.net import bus, wire
 
     sc_file = tmp_path / "rectest.toml"
     sc_file.write_text(to_toml(SCENARIO))
@@ -797,7 +797,8 @@ def test_record_command_process(tmp_path, endpoint, ending):
         presence = bus.Inbox()
         presence.watch(hub, keys.alive_recorder)
         proc = subprocess.Popen(
-            [sys.executable, "-m", "common.logger", "record", str(sc_file), "--run", keys.run,
+            [sys.executable, "-m", "dcuav.common.runtime.logger", "record", str(sc_file),
+             "--run", keys.run,
              "--mode", "client", "--connect", endpoint, "--out", str(path), "--status"],
             stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True,
         )  # fmt: skip
@@ -860,8 +861,8 @@ def test_serve_binds_loopback_only(tmp_path):
     proxy alone, which is what the web viewer connects to)."""
     import socket
 
-    from common.logger import open_recording, start_web_server
-    from common.recorder import Recorder
+    from dcuav.common.recording.recorder import Recorder
+    from dcuav.common.runtime.logger import open_recording, start_web_server
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -891,7 +892,7 @@ def test_a_viewer_port_taken_already_is_refused():
     the new viewer: `start_*` fails and starts nothing."""
     import socket
 
-    from common.logger import LoggerError, start_viewer, start_web_server
+    from dcuav.common.runtime.logger import LoggerError, start_viewer, start_web_server
 
     with socket.socket() as old:
         old.bind(("127.0.0.1", 0))
@@ -911,7 +912,7 @@ def test_wait_listening_wants_the_new_process_itself():
     import subprocess
     import sys
 
-    from common.logger import LoggerError, _wait_listening
+    from dcuav.common.runtime.logger import LoggerError, _wait_listening
 
     proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
     try:
@@ -930,9 +931,9 @@ def test_a_failed_logger_leaves_no_viewer_behind(tmp_path):
     is stopped (not left running with a pid announced for a run that never happened)."""
     import os
 
-    from common import bus
-    from common.bus import BusError
-    from common.logger import run_logger
+    from dcuav.common.net import bus
+    from dcuav.common.net.bus import BusError
+    from dcuav.common.runtime.logger import run_logger
 
     said: list[str] = []
     unreachable = bus.BusConfig(
@@ -959,8 +960,8 @@ def test_record_gives_up_on_a_run_that_is_not_coming(tmp_path, endpoint, gcu):
     import threading
     import time
 
-    from common import bus, wire
-    from common.logger import run_logger
+    from dcuav.common.net import bus, wire
+    from dcuav.common.runtime.logger import run_logger
 
     keys = wire.Keys(f"t-gone-{gcu}")
     path = tmp_path / "recording.rrd"
@@ -1041,7 +1042,7 @@ def test_batched_rows_equal_rows_logged_one_by_one(tmp_path):
     by `max_rows`) read back as the same rows logged one at a time with `rr.log` at
     `set_time`: the same times to the nanosecond, the same values. The times are multiples of
     1/30 s, whose nanoseconds truncate and round differently (set_time rounds)."""
-    from common.recorder import THRUST, uav_path, world_path
+    from dcuav.common.recording.recorder import THRUST, uav_path, world_path
 
     rng = np.random.default_rng(7)
     times = [k / 30 for k in range(40)]
@@ -1081,7 +1082,7 @@ def test_batched_rows_equal_rows_logged_one_by_one(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # Tier 3: recordings of real runs, compared with their summary.
 def obstacle_center(spec, t_s: float) -> np.ndarray:
-    """Where the scenario puts an obstacle at `t_s` (independent of gcu.world): constant
+    """Where the scenario puts an obstacle at `t_s` (independent of dcuav.gcu.world): constant
     velocity from position_m, or the piecewise-linear waypoints held outside their span."""
     if spec.waypoints:
         wp = np.array(spec.waypoints, dtype=float)
@@ -1134,9 +1135,9 @@ def check_run_recording(path: Path, sc, summary: dict) -> None:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["case2", "crossing"])
 def test_in_process_run_recording(tmp_path, name):
-    from common.logger import run_recording
-    from common.scenario import Scenario
-    from gcu.sim import run_scenario
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.logger import run_recording
+    from dcuav.gcu.sim import run_scenario
 
     sc = Scenario.load(name)
     path = tmp_path / "recording.rrd"
@@ -1154,8 +1155,8 @@ def test_dcuav_run_recording(tmp_path, fork):
     forked from the fork server (as `dcuav run` does) or started fresh (the baseline)."""
     import json
 
-    from common.launch import run_multiprocess
-    from common.scenario import Scenario
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.launch import run_multiprocess
 
     out = tmp_path / "run"
     summary = run_multiprocess("case2", out, progress=False, timeout_s=300, fork=fork)

@@ -8,7 +8,7 @@ import json
 
 import pytest
 
-from common.scenario import SCENARIO_DIR, Scenario, ScenarioError, shipped
+from dcuav.common.domain.scenario import SCENARIO_DIR, Scenario, ScenarioError, shipped
 
 REQUIRED = {"case1", "case2", "crossing", "wall_gap", "fast"}
 

@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from common.cli import main
-from common.scenario import Scenario, shipped
-from gcu.sim import run_scenario, write_outputs
-from gcu.world import Motion, Obstacle, World
+from dcuav.common.cli import main
+from dcuav.common.domain.scenario import Scenario, shipped
+from dcuav.gcu.sim import run_scenario, write_outputs
+from dcuav.gcu.world import Motion, Obstacle, World
 
 TOP_KEYS = {"scenario", "ok", "sim_time_s", "uavs"}
 UAV_KEYS = {
@@ -104,19 +104,37 @@ def test_dcuav_run_in_process_exit_codes(tmp_path, capsys):
 # ---------------------------------------------------------------------------------------------
 # The command line: each command imports only its own module.
 def test_the_command_table_matches_what_each_module_registers():
-    from common import cli
+    from dcuav.common import cli
 
-    for module in cli._COMMAND_MODULES:
+    for module in cli.COMMAND_MODULES:
         parser = cli.build_parser((module,))
         registered = set(parser._subparsers._group_actions[0].choices)
-        assert registered == {c for c, m in cli._COMMANDS.items() if m == module}, module
+        assert registered == {c for c, m in cli.COMMANDS.items() if m == module}, module
 
 
 @pytest.mark.parametrize(
     ("argv", "absent"),
     [
-        (["uav", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.logger", "numpy")),
-        (["run", "--help"], ("uav.cli", "gcu.sim", "common.bench", "common.services", "numpy")),
+        (
+            ["uav", "--help"],
+            (
+                "dcuav.common.cli.plan",
+                "dcuav.gcu.sim",
+                "dcuav.common.bench",
+                "dcuav.common.runtime.logger",
+                "numpy",
+            ),
+        ),
+        (
+            ["run", "--help"],
+            (
+                "dcuav.common.cli.plan",
+                "dcuav.gcu.sim",
+                "dcuav.common.bench",
+                "dcuav.common.runtime.services",
+                "numpy",
+            ),
+        ),
     ],
 )
 def test_a_command_imports_only_its_own_module(argv, absent):
@@ -125,18 +143,18 @@ def test_a_command_imports_only_its_own_module(argv, absent):
 
     code = (
         "import sys\n"
-        "from common.cli import main\n"
+        "from dcuav.common.cli import main\n"
         "try:\n"
         f"    main({argv!r})\n"
         "except SystemExit:\n"
         "    pass\n"
-        f"print(sorted(m for m in {list(absent) + ['common.cli']!r} if m in sys.modules))\n"
+        f"print(sorted(m for m in {list(absent) + ['dcuav.common.cli']!r} if m in sys.modules))\n"
     )
     proc = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True,
         cwd=Path(__file__).resolve().parent.parent,
     )  # fmt: skip
-    assert proc.stdout.strip().splitlines()[-1] == "['common.cli']"
+    assert proc.stdout.strip().splitlines()[-1] == "['dcuav.common.cli']"
     assert f"usage: dcuav {argv[0]}" in proc.stdout
 
 
@@ -146,10 +164,10 @@ def test_help_lists_every_command(argv, capsys):
     single module only for a command named first); each command has its own help line."""
     import re
 
-    from common import cli
+    from dcuav.common import cli
 
     with pytest.raises(SystemExit) as exc:
         cli.main(argv)
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    assert re.findall(r"^    (\w+)  ", out, re.M) == list(cli._COMMANDS)
+    assert re.findall(r"^    (\w+)  ", out, re.M) == list(cli.COMMANDS)

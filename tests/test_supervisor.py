@@ -1,4 +1,5 @@
-"""The GCU's logic (`gcu.supervisor`), the UAV agent (`uav.agent`) and their messages."""
+"""The GCU's logic (`dcuav.gcu.supervisor`), the UAV agent (`dcuav.uav.agent`) and their
+messages."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from common.messages import (
+from dcuav.common.domain.messages import (
     MESSAGE_TYPES,
     Conflict,
     MessageError,
@@ -17,13 +18,13 @@ from common.messages import (
     Verdict,
     to_plain,
 )
-from common.scenario import Scenario
-from gcu.response import ResponseModel
-from gcu.sim import NegotiationError, _Agents, fly, max_rounds, run_scenario
-from gcu.supervisor import Supervisor, candidate_goals
-from gcu.world import Motion, Obstacle
-from uav.agent import UavAgent
-from uav.planner import plan
+from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.response import ResponseModel
+from dcuav.gcu.sim import NegotiationError, _Agents, fly, max_rounds, run_scenario
+from dcuav.gcu.supervisor import Supervisor, candidate_goals
+from dcuav.gcu.world import Motion, Obstacle
+from dcuav.uav.agent import UavAgent
+from dcuav.uav.planner import plan
 
 
 def scene(obstacles=(), uavs=None, duration_s=60.0, **gcu) -> Scenario:
@@ -327,7 +328,7 @@ def test_response_model_predicts_the_planner():
 
 
 # ---------------------------------------------------------------------------------------------
-# What is refused (module doc of gcu.supervisor)
+# What is refused (module doc of dcuav.gcu.supervisor)
 def test_a_hold_refused_as_invalid_is_never_approved():
     """The goal is blocked, so the GCU asks for holds; every hold proposed is a real plan
     marked not converged. None may be approved (not even as "the best unsafe hold"): the

@@ -12,9 +12,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from common import messages, wire
+from dcuav.common.domain import messages
 
 # ---------------------------------------------------------------------------------------------
+from dcuav.common.net import wire
+
 # Sample messages: one instance of every registered type, built from its type hints.
 
 
@@ -432,7 +434,7 @@ def test_keys():
 def test_keys_name_what_they_carry():
     """`Keys.expected_for`: the message classes of each key (the module docstring's table) and
     the UAV a per-UAV key names; a key that carries no messages is refused."""
-    keys = wire.Keys("run_1")  # "_" is allowed in a run id (common.launch keeps it)
+    keys = wire.Keys("run_1")  # "_" is allowed in a run id (dcuav.common.runtime.launch keeps it)
     assert keys.expected_for(keys.clock) == wire.KeySpec((wire.Tick,))
     assert keys.expected_for(keys.obstacles) == wire.KeySpec((messages.ObstacleStates,))
     assert keys.expected_for(keys.events) == wire.KeySpec((wire.RunEvent,))
@@ -458,7 +460,7 @@ def test_drop_reasons_stay_few_whatever_arrives():
     """`bus.DropStats` is keyed by field and class of problem (`bus.drop_reason`), never by the
     values or exception text a payload carries, and keeps at most `MAX_REASONS` of them: a
     flood of distinct garbage cannot grow it (nor run.json's dropped_messages)."""
-    from common import bus
+    from dcuav.common.net import bus
 
     stats = bus.DropStats()
     rng = np.random.default_rng(3)
@@ -493,7 +495,7 @@ def test_drop_reasons_stay_few_whatever_arrives():
 
 
 def test_names_share_one_pattern():
-    from common import scenario
+    from dcuav.common.domain import scenario
 
     assert wire.NAME_RE is scenario.NAME_RE
 

@@ -1,4 +1,4 @@
-"""The continuous-time clearance of `gcu.world` against brute-force dense sampling, an
+"""The continuous-time clearance of `dcuav.gcu.world` against brute-force dense sampling, an
 independent minimiser, and properties that must hold for any motion."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
+from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
 
 DENSE = 20001  # samples per interval for the brute-force references
 BIG = [-1e3, -1e3, -1e3], [1e3, 1e3, 1e3]  # bounds far away (their clearance never matters)

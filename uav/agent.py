@@ -1,7 +1,8 @@
 """The UAV side, pure (no I/O, no clock): its full state, planning with the DC planner, and
 flying only what the GCU approved.
 
-It talks only in the messages of `common.messages`: `state_report(t)` gives a `UavState`;
+It talks only in the messages of `dcuav.common.domain.messages`: `state_report(t)` gives a
+`UavState`;
 `propose()` plans from the current full 12-state to the goal when it needs a plan;
 `on_verdict(Verdict)` stores an approval or plans what the GCU asks (through intermediate
 goals, or to a hold point) and returns that `PlanProposal`; `advance(t_next)` flies one step.
@@ -13,7 +14,7 @@ of its plan (at rest, by the hard terminal constraint) it hovers there. With no 
 it never flies anything of its own: at rest it hovers, moving it coasts (hover thrust).
 
 Routes. Planning "through intermediate goals g_1..g_K then to the goal" is K+1 calls of
-`uav.planner.plan`, each leg from the full state where the last one ended (at rest at g_i,
+`dcuav.uav.planner.plan`, each leg from the full state where the last one ended (at rest at g_i,
 as the paper's T1 = [T_d1, T_d2, T_d]), N steps each.
 """
 
@@ -23,19 +24,25 @@ from collections.abc import Callable
 
 import numpy as np
 
-from common.messages import GOAL_TOLERANCE_M, REST_SPEED_MPS, PlanProposal, UavState, Verdict
-from common.model import NX, euler_step, get_params
-from common.scenario import Scenario
+from dcuav.common.domain.messages import (
+    GOAL_TOLERANCE_M,
+    REST_SPEED_MPS,
+    PlanProposal,
+    UavState,
+    Verdict,
+)
+from dcuav.common.domain.model import NX, euler_step, get_params
+from dcuav.common.domain.scenario import Scenario
 
 
 class UavAgent:
-    """One UAV of a scenario. `planner` defaults to `uav.planner.plan` (same signature)."""
+    """One UAV of a scenario. `planner` defaults to `dcuav.uav.planner.plan` (same signature)."""
 
     def __init__(self, scenario: Scenario, uav_id: str, *, planner: Callable | None = None):
         spec = scenario.uav(uav_id)
         if planner is None:
-            from uav.planner import plan as planner
-            from uav.planner_kernel import compile_kernels
+            from dcuav.uav.planner import plan as planner
+            from dcuav.uav.planner_kernel import compile_kernels
 
             compile_kernels()  # now, at start-up, rather than inside the first plan
         self.uav_id = uav_id

@@ -1,6 +1,6 @@
 """The UAV process role: `UavNode` runs one `UavAgent` over Zenoh.
 
-Lifecycle: ``configure()`` builds the agent (its planner is `uav.planner.plan`);
+Lifecycle: ``configure()`` builds the agent (its planner is `dcuav.uav.planner.plan`);
 ``activate()`` opens the session, subscribes to the clock, its turns (``uav/<id>/verdict``),
 the end of the run and the GCU's liveliness, then declares its own token ``alive/uav/<id>``
 (last, so the GCU never talks to it before it listens); ``run(stop)`` answers the GCU until the
@@ -34,10 +34,10 @@ import logging
 import time
 from collections.abc import Callable
 
-from common import bus, wire
-from common.bus import NodeError
-from common.messages import UavState
-from common.scenario import Scenario
+from dcuav.common.domain.messages import UavState
+from dcuav.common.domain.scenario import Scenario
+from dcuav.common.net import bus, wire
+from dcuav.common.net.bus import NodeError
 
 log = logging.getLogger("dcuav.uav")
 
@@ -45,7 +45,7 @@ log = logging.getLogger("dcuav.uav")
 class UavNode(bus.Node):
     """One UAV of a run (see the module docstring).
 
-    planner: passed to `UavAgent` (default `uav.planner.plan`); on_status: called as
+    planner: passed to `UavAgent` (default `dcuav.uav.planner.plan`); on_status: called as
     ``on_status(event, **fields)`` (``holding``, ``done``).
     """
 
@@ -86,7 +86,7 @@ class UavNode(bus.Node):
 
     # -- lifecycle -----------------------------------------------------------------------------
     def configure(self) -> None:
-        from uav.agent import UavAgent
+        from dcuav.uav.agent import UavAgent
 
         self._require("unconfigured")
         self.agent = UavAgent(self.scenario, self.uav_id, planner=self.planner)

@@ -13,7 +13,7 @@ form, its own copies p_k, mu_k). The two coordinators differ in how the levels a
 * ``NewtonCoordinator`` (the default). Lower level: every stage takes a Newton step on its
   own stationarity condition dL/du_k = 0 for the current coordination values (a 4 x 4 solve
   per stage) and condenses its local Newton system into its sensitivity to the coordination
-  variables; the stages are independent and run in one compiled loop (`uav.planner_kernel`,
+  variables; the stages are independent and run in one compiled loop (`dcuav.uav.planner_kernel`,
   numba: at N = 10 numpy's per-call overhead was most of the time). Upper level: one Newton
   step on the coordination conditions (state coupling p_{k+1} = f(p_k, u_k), costate
   coupling beta_k = -A_k^T mu_k and the terminal condition), whose Jacobian is
@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from common.model import (
+from dcuav.common.domain.model import (
     ANG,
     NX,
     VZ,
@@ -55,7 +55,7 @@ from common.model import (
     rotor_speeds,
     rotor_speeds_squared,
 )
-from uav.planner_kernel import kkt_residual, newton_step
+from dcuav.uav.planner_kernel import kkt_residual, newton_step
 
 TERMINAL_MODES = ("hard", "soft")
 
@@ -258,7 +258,7 @@ def _coupling_reach() -> int:
     banded LU's work. The pattern comes from the model's derivatives at generic (random)
     arguments, so a change of the model cannot silently fall outside the band.
     """
-    from common.model import PARAM_SETS
+    from dcuav.common.domain.model import PARAM_SETS
 
     rng = np.random.default_rng(7)
     x, lam = rng.uniform(-1, 1, (2, 3, NX))
@@ -276,7 +276,7 @@ _KL = NX + max(0, _coupling_reach())  # band half-width of the upper-level matri
 
 class _NewtonSolver:
     """Newton coordination: the iteration and its line search, around the compiled stage and
-    band kernels of `uav.planner_kernel`."""
+    band kernels of `dcuav.uav.planner_kernel`."""
 
     def __init__(self, prob: _Problem):
         self.prob = prob
@@ -433,7 +433,8 @@ def plan(
     """Plan an optimal trajectory from `start` to `goal` with the DC method.
 
     start, goal: 3-vectors (positions at rest) or 12-vectors (full states). steps: N;
-    dt: step in s; params: a parameter-set name of `common.model.PARAM_SETS` or `Params`;
+    dt: step in s; params: a parameter-set name of `dcuav.common.domain.model.PARAM_SETS` or
+    `Params`;
     coordinator: None (the default Newton coordination), "newton", "gradient" or a settings
     object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2 J2);
     weights: (w1, w2), w_i >= 0, summing to 1.

@@ -1,9 +1,9 @@
-"""The compiled inner loops of the Newton coordination (`uav.planner`), per stage.
+"""The compiled inner loops of the Newton coordination (`dcuav.uav.planner`), per stage.
 
-The kernels below, called from `uav.planner._NewtonSolver`, which keeps the iteration logic
+The kernels below, called from `dcuav.uav.planner._NewtonSolver`, which keeps the iteration logic
 and the line search in Python:
 
-* `kkt_residual`: every stage's Euler step and derivatives (`common.model_kernel`), the
+* `kkt_residual`: every stage's Euler step and derivatives (`dcuav.common.domain.model_kernel`), the
   residual blocks of the KKT conditions and the merit values.
 * `condense`: the lower level. Each stage solves its own Newton system for its control
   (R_k du_k = -(ru_k + S_k dx_k + B_k^T dlam_k), R_k = Huu_k + cu I, a 4 x 4 LU with partial
@@ -28,8 +28,8 @@ import functools
 import numpy as np
 from numba import njit
 
-from common.model import DPSI, NU, NX, PSI
-from common.model_kernel import stage_terms
+from dcuav.common.domain.model import DPSI, NU, NX, PSI
+from dcuav.common.domain.model_kernel import stage_terms
 
 _JIT = {"cache": True, "error_model": "numpy", "nogil": True}
 
@@ -144,7 +144,7 @@ def condense(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
 
     Returns (ab (3 kl + 1, n), LAPACK's Fortran-ordered band storage with ku = kl, rhs (n,),
     RinvS (N, 4, 12), RinvBT (N, 4, 12), Rru (N, 4), ok); ok is False when some R_k is
-    singular. Entries outside the band are structurally zero (`uav.planner._coupling_reach`)
+    singular. Entries outside the band are structurally zero (`dcuav.uav.planner._coupling_reach`)
     and skipped.
     """
     N = ru.shape[0]
@@ -319,7 +319,7 @@ def compile_kernels() -> float:
     cache, by evaluating the model at each derivative order and planning two small problems
     (hard and soft terminal); once per process (later calls return at once). Returns the
     seconds it took: ~10 s when compiling, ~0.05 s from the cache. `make` and the Dockerfile
-    run it after installing (``python -m uav.planner_kernel``) and the test suite at its
+    run it after installing (``python -m dcuav.uav.planner_kernel``) and the test suite at its
     start, so that no process pays the compilation in the middle of a run."""
     import time
 
@@ -330,8 +330,8 @@ def compile_kernels() -> float:
 
 @functools.cache
 def _warm_up() -> None:
-    from common.model import PARAM_SETS, discrete_derivatives, dynamics, jacobians
-    from uav.planner import plan
+    from dcuav.common.domain.model import PARAM_SETS, discrete_derivatives, dynamics, jacobians
+    from dcuav.uav.planner import plan
 
     p = PARAM_SETS["paper"]
     x, u = np.zeros(NX), np.array([p.hover_thrust_N, 0.0, 0.0, 0.0])

@@ -12,7 +12,7 @@ decision variable, start and goal are NLP parameters, so one solver serves every
 pair and is built once per (N, dt, params, objective) (`reference_solver` caches it).
 
 The model f is transcribed again here as CasADi SX expressions straight from SPEC section 1,
-deliberately *not* from `common.model` (only the `Params` values are shared): two
+deliberately *not* from `dcuav.common.domain.model` (only the `Params` values are shared): two
 independent transcriptions that agree are the point (`tests/test_model.py` compares them).
 
 Variants of the objective, for cross-checking the planner's other modes:
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from common.model import Params, get_params
+from dcuav.common.domain.model import Params, get_params
 
 _NX = 12  # state and control sizes, restated from SPEC section 1 (independent transcription)
 _NU = 4
@@ -87,7 +87,8 @@ def random_pair(seed: int, horizon_s: float = BOX_HORIZON_S) -> tuple[np.ndarray
 def dynamics_sx(x: ca.SX, u: ca.SX, p: Params) -> ca.SX:
     """Continuous dynamics x_dot (12,) of SPEC section 1 as SX, from x (12,) and u (4,).
 
-    Written from the SPEC equations (misprints corrected there), not from `common.model`.
+    Written from the SPEC equations (misprints corrected there), not from
+    `dcuav.common.domain.model`.
     """
     m, g, l, k, d = p.m, p.g, p.l, p.k, p.d  # noqa: E741 - the paper's symbol (arm length)
     Ix, Iy, Iz, Ir = p.Ix, p.Iy, p.Iz, p.Ir

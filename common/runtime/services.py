@@ -1,17 +1,18 @@
 """The service commands for deployment: ``dcuav gcu SCENARIO`` and ``dcuav uav SCENARIO --id ID``.
 
-Each runs one node (`gcu.node.GcuNode`, `uav.node.UavNode`) until the run ends, SIGINT or
-SIGTERM. Zenoh settings come from flags, else the environment (`common.bus`:
+Each runs one node (`dcuav.gcu.node.GcuNode`, `dcuav.uav.node.UavNode`) until the run ends, SIGINT
+or
+SIGTERM. Zenoh settings come from flags, else the environment (`dcuav.common.net.bus`:
 ``DCUAV_ZENOH_MODE``, ``DCUAV_ZENOH_LISTEN``, ``DCUAV_ZENOH_CONNECT``, ``DCUAV_ZENOH_LEASE_MS``),
 else these defaults: the GCU is a peer listening on ``tcp/127.0.0.1:7447``, a UAV a client
 connecting to it. Endpoints must be loopback unless ``--allow-remote``.
 
-``--status`` prints machine-readable ``@dcuav {json}`` lines for `common.launch`;
+``--status`` prints machine-readable ``@dcuav {json}`` lines for `dcuav.common.runtime.launch`;
 ``--parent-watch`` stops the node when its stdin closes (the launcher died).
 
 The run id (``--run``, else ``$DCUAV_RUN``, else the scenario name) is used as given, from
 every source alike, so the GCU and the UAVs of one run always share one key space; it must
-match `common.wire`'s name pattern (letters, digits, ``_``, ``-``).
+match `dcuav.common.net.wire`'s name pattern (letters, digits, ``_``, ``-``).
 
 A UAV waits at most ``--join-timeout`` (default 120 s, like the GCU) for the GCU to appear,
 and, once the GCU has gone, holds at most ``--orphan-timeout`` (default: until stopped).
@@ -20,8 +21,9 @@ Exit codes:
 
 - 0: GCU: the summary is ``ok``; UAV: the run ended normally (the GCU's RunDone);
 - 1: GCU: the run ended, the summary is not ``ok`` (summary.json is written);
-- 2: a bad argument (`common.cli.CliError`);
-- 3: the bus or a peer failed (`common.bus.BusError`, the node's ``NodeError``: the UAVs never
+- 2: a bad argument (`CliError`);
+- 3: the bus or a peer failed (`dcuav.common.net.bus.BusError`, the node's ``NodeError``: the UAVs
+  never
   joined, no GCU within ``--join-timeout``, a negotiation without end);
 - 4: the node crashed (any other exception: a bug); a status ``error`` line and the
   traceback summary go to stderr;
@@ -40,16 +42,18 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
+from dcuav.common.runtime.process import (
+    EXIT_CRASHED,
+    EXIT_FAILED,
+    EXIT_NOT_OK,
+    EXIT_OK,
+    EXIT_STOPPED,
+    CliError,
+    status_line,
+)
+
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV_RUN = "DCUAV_RUN"
-EXIT_OK, EXIT_NOT_OK, EXIT_BAD_ARGUMENT, EXIT_FAILED, EXIT_CRASHED, EXIT_STOPPED = (
-    0,
-    1,
-    2,
-    3,
-    4,
-    130,
-)
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
@@ -157,8 +161,7 @@ def register(sub) -> None:
 
 def bus_config(args: argparse.Namespace, *, default_mode: str):
     """The `BusConfig` of a service: flags, else the environment, else the defaults."""
-    from common.bus import BusConfig, BusError
-    from common.cli import CliError
+    from dcuav.common.net.bus import BusConfig, BusError
 
     try:
         return BusConfig.from_env(
@@ -176,8 +179,7 @@ def bus_config(args: argparse.Namespace, *, default_mode: str):
 
 def load_scenario(name: str):
     """`Scenario.load(name)` (a shipped name or a TOML file); CliError naming the problem."""
-    from common.cli import CliError
-    from common.scenario import Scenario
+    from dcuav.common.domain.scenario import Scenario
 
     try:
         return Scenario.load(name)
@@ -188,8 +190,7 @@ def load_scenario(name: str):
 def run_id(args: argparse.Namespace, scenario) -> str:
     """The run id: ``--run``, else ``$DCUAV_RUN``, else the scenario name, used as given
     (one rule for every source, so every process of a run agrees); CliError if invalid."""
-    from common import wire
-    from common.cli import CliError
+    from dcuav.common.net import wire
 
     run = args.run or os.environ.get(ENV_RUN) or scenario.name
     try:
@@ -233,7 +234,6 @@ def stop_on_signals(stop: threading.Event, parent_watch: bool) -> Iterator[None]
 def status_printer(enabled: bool):
     """``emit(event, **fields)``: prints one ``@dcuav {json}`` status line (thread-safe) when
     `enabled`, else does nothing."""
-    from common.launch import status_line
 
     lock = threading.Lock()
 
@@ -256,8 +256,7 @@ def _crashed(emit, who: str, exc: BaseException) -> int:
 
 
 def cmd_gcu(args: argparse.Namespace) -> int:
-    from common.cli import CliError
-    from gcu.node import GcuNode
+    from dcuav.gcu.node import GcuNode
 
     scenario = load_scenario(args.scenario)
     if args.rate is not None and not args.rate > 0:
@@ -284,8 +283,7 @@ def cmd_gcu(args: argparse.Namespace) -> int:
 
 
 def cmd_uav(args: argparse.Namespace) -> int:
-    from common.cli import CliError
-    from uav.node import UavNode
+    from dcuav.uav.node import UavNode
 
     scenario = load_scenario(args.scenario)
     if args.uav_id not in [u.id for u in scenario.uavs]:
@@ -316,7 +314,7 @@ def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **r
     """A node's whole lifecycle under the signal handlers: (None, what `run` returned), or
     (an exit code, None) when it failed: EXIT_FAILED for the bus or a peer, the crash code
     for a bug (never 1, which means "summary not ok")."""
-    from common.bus import BusError, NodeError
+    from dcuav.common.net.bus import BusError, NodeError
 
     with stop_on_signals(stop, parent_watch):
         try:
@@ -334,8 +332,9 @@ def _serve(node, name: str, emit, stop: threading.Event, parent_watch: bool, **r
             node.shutdown()
 
 
-# ``python -m common.services COMMAND ...``: `common.launch` with fork=False.
+# ``python -m dcuav.common.runtime.services COMMAND ...``: `dcuav.common.runtime.launch` with
+# fork=False.
 if __name__ == "__main__":
-    from common import cli
+    from dcuav.common.runtime import process
 
-    cli.exit_without_teardown(cli.main())
+    process.exit_without_teardown(process.main())

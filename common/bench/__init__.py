@@ -13,10 +13,10 @@ import time
 from collections.abc import Callable
 
 _BENCH_MODULES = (
-    "uav.bench",  # planner
-    "common.bench_recording",  # recording
-    "gcu.bench",  # avoidance
-    "common.bench_runtime",  # runtime (Zenoh: replanning latency, lockstep wall time)
+    "dcuav.common.bench.planner",  # planner
+    "dcuav.common.bench.recording",  # recording
+    "dcuav.common.bench.avoidance",  # avoidance
+    "dcuav.common.bench.runtime",  # runtime (Zenoh: replanning latency, lockstep wall time)
 )
 
 

@@ -1,13 +1,15 @@
 """`dcuav run` over Zenoh: the GCU, one process per UAV and the logger as separate OS processes.
 
 `run_multiprocess` forks every process of the run from the fork server
-(`common.forkserver`), which loads the runtime once for all of them (the services, then the
+(`dcuav.common.runtime.forkserver`), which loads the runtime once for all of them (the services,
+then the
 planner before the first UAV); each child runs a service command (``dcuav gcu|record|uav
 ...``) in a session of its own and ends without the interpreter's teardown; nothing is
 forked after a session is open. With ``fork=False`` they start as fresh interpreters instead
-(``python -m common.services gcu|record|uav ...``: the benchmarks' baseline). They talk
+(``python -m dcuav.common.runtime.services gcu|record|uav ...``: the benchmarks' baseline). They
+talk
 over loopback without a router: the GCU is the hub listening on a unix socket in a private
-temporary directory, everybody else a client of it (`common.bus`).
+temporary directory, everybody else a client of it (`dcuav.common.net.bus`).
 Multicast scouting is off everywhere.
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
@@ -16,7 +18,8 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
    GCU's ``ready`` status line (session open, listening) is waited for.
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
    liveliness token is up, so the recording misses nothing. It runs at a lower CPU priority
-   until the run ends (``--nice``, `common.logger.LowerPriority`): an observer should not
+   until the run ends (``--nice``, `dcuav.common.runtime.logger.LowerPriority`): an observer should
+   not
    slow what it records.
 3. UAVs: forked once the fork server has loaded the planner (while the GCU and the logger
    start), all at once; the GCU reports ``started`` when every UAV's token is up.
@@ -55,35 +58,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
-from common.cli import CliError
-from common.forkserver import ForkedProcess, ForkServer, ForkServerError
+from dcuav.common.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
+from dcuav.common.runtime.process import CliError, parse_status
 
-STATUS_PREFIX = "@dcuav "
 READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
-SERVICE_MODULE = "common.services"  # `python -m` of a fresh service: any dcuav command
+SERVICE_MODULE = (
+    "dcuav.common.runtime.services"  # `python -m` of a fresh service: any dcuav command
+)
 RECORDER_COMMAND = "record"  # issue 5's logger process
 RECORDER_NICE = 19  # the logger yields the CPU to the GCU and the UAVs while the run lasts
 
 
 class LaunchError(CliError):
     """A child failed to start, died, or stalled: says which and why (one line, exit 2)."""
-
-
-def status_line(event: str, **fields: Any) -> str:
-    """One machine-readable status line (what the services print for the launcher)."""
-    return STATUS_PREFIX + json.dumps({"event": event, **fields}, sort_keys=True)
-
-
-def parse_status(line: str) -> dict[str, Any] | None:
-    """The status in `line`, or None for ordinary output."""
-    if not line.startswith(STATUS_PREFIX):
-        return None
-    try:
-        status = json.loads(line[len(STATUS_PREFIX) :])
-    except json.JSONDecodeError:
-        return None
-    return status if isinstance(status, dict) and isinstance(status.get("event"), str) else None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -128,7 +116,7 @@ class Launcher:
         for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
             del env[key]  # the launcher passes explicit flags; stray settings must not leak in
         env["PYTHONUNBUFFERED"] = "1"
-        # One BLAS thread: a fresh child runs `common.cli.main`, which defaults it to 1 (the
+        # One BLAS thread: a fresh child runs `dcuav.common.cli.main`, which defaults it to 1 (the
         # user may choose); a forked one always has 1 (`ForkServer`: no thread may run in it).
         self.env = env
 
@@ -148,7 +136,8 @@ class Launcher:
         return self._add(name, proc)
 
     def start_forked(self, name: str, args: Sequence[str]) -> Child:
-        """A ``dcuav ARGS`` service process forked from the fork server (`common.forkserver`,
+        """A ``dcuav ARGS`` service process forked from the fork server
+        (`dcuav.common.runtime.forkserver`,
         started at the first call); waits for the server to have loaded what the command
         needs."""
         if self.forks is None:
@@ -283,7 +272,7 @@ class _Progress:
 
 def _scenario_uav_ids(scenario: str) -> tuple[str, list[str], float]:
     """The resolved name, UAV ids and duration of `scenario` (a shipped name or a file)."""
-    from common.scenario import Scenario
+    from dcuav.common.domain.scenario import Scenario
 
     sc = Scenario.load(scenario)
     return sc.name, [u.id for u in sc.uavs], float(sc.duration_s)
@@ -339,7 +328,7 @@ def run_multiprocess(
     tmp = Path(tempfile.mkdtemp(prefix="dcuav-"))
     out = Path(out_dir) if out_dir is not None else tmp / "out"
     out.mkdir(parents=True, exist_ok=True)
-    # Kept as it is (``_`` included: `common.wire.check_name` allows it), as every service
+    # Kept as it is (``_`` included: `dcuav.common.net.wire.check_name` allows it), as every service
     # derives it, so all the processes of a run agree on one id.
     run_id = f"{name[:40]}-{os.getpid()}-{secrets.token_hex(3)}"
     endpoint = f"unixsock-stream/{tmp}/gcu.sock"

@@ -2,10 +2,12 @@
 
 Two runtimes, one summary contract (issue 3):
 
-- ``--in-process``: `gcu.sim.run_scenario`, the GCU's `Supervisor` and one `UavAgent` per UAV
-  in this process, in deterministic lockstep, recorded by a `common.recorder.Recorder` fed the
+- ``--in-process``: `dcuav.gcu.sim.run_scenario`, the GCU's `Supervisor` and one `UavAgent` per UAV
+  in this process, in deterministic lockstep, recorded by a
+  `dcuav.common.recording.recorder.Recorder` fed the
   same messages;
-- the default, multiprocess: `common.launch.run_multiprocess` (issue 4: the GCU, one process per
+- the default, multiprocess: `dcuav.common.runtime.launch.run_multiprocess` (issue 4: the GCU, one
+  process per
   UAV and the logger as OS processes over Zenoh). It is called as
   ``run_multiprocess(SCENARIO, out_dir, record=..., rate_hz=..., progress=...) -> summary dict``
   (SCENARIO as given on the command line) and writes DIR/summary.json itself; it raises
@@ -49,8 +51,8 @@ def register(sub) -> None:
 
 
 def _cmd_run(args) -> int:
-    from common.cli import CliError
-    from common.scenario import Scenario, ScenarioError
+    from dcuav.common.domain.scenario import Scenario, ScenarioError
+    from dcuav.common.runtime.process import CliError
 
     try:
         scenario = Scenario.load(args.scenario)
@@ -68,14 +70,14 @@ def _cmd_run(args) -> int:
         scenario = scenario.replace(enabled=False)
 
     if args.in_process:
-        from gcu.sim import run_scenario, write_outputs
+        from dcuav.gcu.sim import run_scenario, write_outputs
 
         if args.rate is not None:
             raise CliError("--rate applies to the multiprocess runtime, not --in-process")
         if args.no_record:
             result = run_scenario(scenario, progress=progress)
         else:
-            from common.logger import LoggerError, run_recording
+            from dcuav.common.runtime.logger import LoggerError, run_recording
 
             try:
                 with run_recording(
@@ -88,7 +90,7 @@ def _cmd_run(args) -> int:
         path = write_outputs(result, out_dir)
         summary = result.summary
     else:
-        from common.launch import run_multiprocess
+        from dcuav.common.runtime.launch import run_multiprocess
 
         summary = run_multiprocess(
             args.scenario,
@@ -107,7 +109,7 @@ def _cmd_run(args) -> int:
 
 def report_lines(summary: dict) -> list[str]:
     """A short human-readable report of a summary (both runtimes; here, so that the CLI
-    process of a multiprocess run imports neither `gcu.sim` nor the supervisor)."""
+    process of a multiprocess run imports neither `dcuav.gcu.sim` nor the supervisor)."""
     lines = [
         f"scenario {summary['scenario']}: {'ok' if summary['ok'] else 'NOT ok'} "
         f"(sim time {summary['sim_time_s']:g} s)"

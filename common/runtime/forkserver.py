@@ -2,8 +2,9 @@
 
 A fresh service process spends ~0.15 s of CPU importing Zenoh, numpy and the dcuav services,
 and a UAV process another ~0.35 s importing numba and loading the compiled planner
-(`uav.planner_kernel`); ten UAVs, the GCU and the logger on two cores cost seconds before the
-first tick. The fork server is one process (``python -m common.forkserver FD``, started by
+(`dcuav.uav.planner_kernel`); ten UAVs, the GCU and the logger on two cores cost seconds before the
+first tick. The fork server is one process (``python -m dcuav.common.runtime.forkserver FD``,
+started by
 `ForkServer.start`) that loads in two stages and forks one child per request:
 
 1. at its start, the runtime every service shares (Zenoh, the services, the GCU node, the
@@ -11,7 +12,7 @@ first tick. The fork server is one process (``python -m common.forkserver FD``, 
 2. before the first ``uav`` child, the UAV service and the planner's kernels: every UAV is
    forked from it. The GCU and the logger, forked before, start meanwhile.
 
-A child runs ``dcuav ARGS`` (`common.cli.main`: ``gcu ...``, ``record ...``, ``uav ...``)
+A child runs ``dcuav ARGS`` (`dcuav.common.cli.main`: ``gcu ...``, ``record ...``, ``uav ...``)
 like a freshly started process and shares the loaded code with the server and its siblings
 (copy on write).
 
@@ -32,7 +33,8 @@ Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
 "error"}``, and later ``{"exited": pid, "code"}`` (negative: killed by that signal). When the
 launcher closes the socket, the server waits for its children (once the launcher has closed
 their stdin too, or died, they stop), kills what is left after a grace period and exits.
-A forked child keeps the server's command line (``ps -f``: ``python -m common.forkserver``)
+A forked child keeps the server's command line (``ps -f``: ``python -m
+dcuav.common.runtime.forkserver``)
 but is named ``dcuav-NAME`` (``ps``, ``top``, ``pgrep -l dcuav``: the thread name, 15 bytes).
 """
 
@@ -166,7 +168,7 @@ class ForkServer:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             self.proc = subprocess.Popen(
-                [self.python, "-m", "common.forkserver", str(theirs.fileno())],
+                [self.python, "-m", "dcuav.common.runtime.forkserver", str(theirs.fileno())],
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.DEVNULL,
                 pass_fds=(theirs.fileno(),),
@@ -296,8 +298,8 @@ def serve(sock_fd: int) -> int:
     """The fork server's loop (see the module docstring); returns its exit code."""
     import zenoh  # noqa: F401 - imported, never opened: the children open their sessions
 
-    from common import cli, launch, logger, services  # noqa: F401 - stage 1: for every child
-    from gcu import node  # noqa: F401
+    from dcuav.common.runtime import logger, services  # noqa: F401 - stage 1: for every child
+    from dcuav.gcu import node  # noqa: F401
 
     planner: str | None = None  # stage 2: "" once loaded, the error if it could not be
     sock = socket.socket(fileno=sock_fd)
@@ -398,8 +400,8 @@ def _load_planner() -> str:
     ends must not interrupt numba's compiler (~10 s on a cold cache)."""
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCHLD})
     try:
-        from uav import node  # noqa: F401
-        from uav.planner_kernel import compile_kernels
+        from dcuav.uav import node  # noqa: F401
+        from dcuav.uav.planner_kernel import compile_kernels
 
         compile_kernels()
         return ""
@@ -411,11 +413,10 @@ def _load_planner() -> str:
 
 def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -> None:
     """In the forked child: become a fresh ``dcuav`` service process and run `args`; never
-    returns (whatever happens, it ends in `cli.exit_without_teardown`)."""
-    from common import cli  # both loaded by the server already
-    from common.services import EXIT_CRASHED
+    returns (whatever happens, it ends in `process.exit_without_teardown`)."""
+    from dcuav.common.runtime import process  # loaded by the server already
 
-    code = EXIT_CRASHED
+    code = process.EXIT_CRASHED
     try:
         with contextlib.suppress(OSError), open("/proc/self/comm", "w") as comm:
             comm.write(f"dcuav-{name}"[:15])  # what ps and top show (Linux; 15 bytes at most)
@@ -430,7 +431,7 @@ def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -
         os.dup2(fds[1], 1)
         for fd in fds:
             os.close(fd)
-        code = cli.main(args)
+        code = process.main(args)
     except SystemExit as exc:  # argparse, as `sys.exit` would end a fresh interpreter
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     except BaseException:  # noqa: BLE001 - reported, then the crash code
@@ -440,10 +441,10 @@ def _child(name: str, args: list[str], fds: list[int], close: tuple[int, ...]) -
     finally:
         # No signal may interrupt the exit and return this child into the server's loop.
         signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-        cli.exit_without_teardown(code)
+        process.exit_without_teardown(code)
 
 
 if __name__ == "__main__":
-    from common import cli
+    from dcuav.common.runtime import process
 
-    cli.exit_without_teardown(serve(int(sys.argv[1])))
+    process.exit_without_teardown(serve(int(sys.argv[1])))

@@ -1,7 +1,8 @@
 """The messages between the UAV agents and the GCU supervisor, as plain frozen dataclasses.
 
-Both sides import this module. The in-process loop (`gcu.sim`) hands these objects from one
-side to the other; the Zenoh runtime encodes the same objects (`common.wire`), so the two give
+Both sides import this module. The in-process loop (`dcuav.gcu.sim`) hands these objects from one
+side to the other; the Zenoh runtime encodes the same objects (`dcuav.common.net.wire`), so the two
+give
 the same outcome. Fields are only str, int, float, bool, None, float64 numpy arrays (shape in
 each field's ``metadata["wire"]["shape"]``, None = any length), tuples of those, Literal
 strings, or another message dataclass. Every message validates itself on construction
@@ -22,7 +23,8 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
 
 - `Conflict`: sim_time_s, step, obstacle_id, clearance_m, uav_position_m (3,),
   uav_velocity_mps (3,), obstacle_position_m (3,), obstacle_velocity_mps (3,).
-- `UavState`: uav_id, sim_time_s, state (12,) [layout of `common.model`], plan_id (the approved
+- `UavState`: uav_id, sim_time_s, state (12,) [layout of `dcuav.common.domain.model`], plan_id (the
+  approved
   plan being flown, -1: none), reached.
 - `PlanProposal`: uav_id, plan_id (per-UAV counter), sim_time_s (time of states[0]), dt_s,
   purpose ("goal" | "hold"), target_m (3,) (the end of the last leg), intermediate_goals_m (K, 3),
@@ -51,8 +53,8 @@ from typing import Any, Literal
 import numpy as np
 
 SCHEMA_VERSION = 1
-# What "reached" and "at rest" mean, the same for the UAV (`uav.agent`) and the GCU
-# (`gcu.supervisor`): at rest within GOAL_TOLERANCE_M of the goal.
+# What "reached" and "at rest" mean, the same for the UAV (`dcuav.uav.agent`) and the GCU
+# (`dcuav.gcu.supervisor`): at rest within GOAL_TOLERANCE_M of the goal.
 GOAL_TOLERANCE_M = 0.1  # a UAV within this of its goal (at rest) has reached it
 REST_SPEED_MPS = 1e-6  # a UAV at most this fast is at rest (the planner ends legs at 0 m/s)
 DECISIONS = ("approved", "intermediate_goals", "hold", "continue")

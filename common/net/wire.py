@@ -24,7 +24,7 @@ key                                 message           from       meaning
 ``dcuav/<run>/alive/recorder``      token             logger     it is up and subscribed
 ==================================  ================  =========  ===================================
 
-One tick, lockstep (the order of `gcu.sim.fly`, which both runtimes run, so they give the same
+One tick, lockstep (the order of `dcuav.gcu.sim.fly`, which both runtimes run, so they give the same
 outcome): ``Tick`` -> every ``UavState`` -> (GCU: ``on_state`` in sorted id order, ``done``,
 ``monitor``) -> ``Turn`` round 0 to every UAV -> every ``Answer`` round 0 (the first proposals
 are planned in parallel: they depend on nothing the GCU decides later) -> per UAV in sorted id
@@ -69,8 +69,8 @@ from typing import Any, Literal
 import msgpack
 import numpy as np
 
-from common import messages
-from common.scenario import NAME_PATTERN, NAME_RE
+from dcuav.common.domain import messages
+from dcuav.common.domain.scenario import NAME_PATTERN, NAME_RE
 
 SCHEMA_VERSION = messages.SCHEMA_VERSION  # one version for the domain and protocol messages
 ARRAY_EXT = 1
@@ -129,7 +129,7 @@ def spec(
 # ---------------------------------------------------------------------------------------------
 # Key space
 def check_name(kind: str, value: str) -> str:
-    """A run or UAV id usable as one key chunk: `common.scenario.NAME_PATTERN`."""
+    """A run or UAV id usable as one key chunk: `dcuav.common.domain.scenario.NAME_PATTERN`."""
     if not isinstance(value, str) or not NAME_RE.fullmatch(value):
         raise WireError(kind, f"must match {NAME_PATTERN}", value)
     return value
@@ -255,7 +255,7 @@ class Keys:
 
 
 # ---------------------------------------------------------------------------------------------
-# Messages of the runtime protocol itself (the domain messages are in common.messages).
+# Messages of the runtime protocol itself (the domain messages are in dcuav.common.domain.messages).
 def _need(ok: bool, message: str) -> None:
     if not ok:
         raise ValueError(message)
@@ -804,7 +804,8 @@ def _array(value: Any, path: str, meta: Mapping[str, Any]) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
-# The codec of the runtime: the protocol messages above and every message of common.messages.
+# The codec of the runtime: the protocol messages above and every message of
+# dcuav.common.domain.messages.
 _PER_UAV = {"state": (messages.UavState,), "verdict": (Turn,), "plan": (Answer,)}  # Keys
 CODEC = Codec(Tick, Turn, Answer, RunEvent, RunDone, *messages.MESSAGE_TYPES)
 

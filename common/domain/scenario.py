@@ -15,7 +15,7 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     seed = 0                    # optional, int >= 0 (for anything random a run does)
     steps = 10                  # N per (sub-)trajectory, int >= 4
     dt_s = 1.0                  # planner step
-    params = "paper"            # a parameter set of common.model.PARAM_SETS
+    params = "paper"            # a parameter set of dcuav.common.domain.model.PARAM_SETS
     duration_s = 120            # bound on simulated time
     safety_radius_m = 0.5       # required clearance: UAV centre to every obstacle surface
 
@@ -64,9 +64,9 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from common.model import PARAM_SETS
+from dcuav.common.domain.model import PARAM_SETS
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"  # dcuav.scenarios
 NAME_PATTERN = "[A-Za-z0-9_-]{1,64}"  # scenario, UAV and run names: one Zenoh key chunk each
 NAME_RE = re.compile(NAME_PATTERN)
 Vec3 = tuple[float, float, float]

@@ -1,8 +1,9 @@
 """The model's equations and their derivatives, compiled (numba), one stage at a time.
 
-`common.model` is the model's public face (layout, parameters, `dynamics`, `euler_step`,
+`dcuav.common.domain.model` is the model's public face (layout, parameters, `dynamics`,
+`euler_step`,
 `jacobians`, ...); every one of them evaluates the equations here, and the planner's Newton
-iteration (`uav.planner_kernel`) calls `stage_terms` straight from its own compiled loop, so
+iteration (`dcuav.uav.planner_kernel`) calls `stage_terms` straight from its own compiled loop, so
 the equations exist once. Why compiled: the planner evaluates them for 10-50 stages some ten
 times per plan, and as numpy array expressions that costs ~60 calls of a few microseconds
 each per evaluation, whatever the stage count; compiled scalar code does one stage in well
@@ -14,7 +15,7 @@ clipped), a zero one an infinite slope (``error_model="numpy"``: no exception on
 zero); the planner rejects such a step.
 
 `consts` is the float64 vector of `model_constants` (below); the formulas are those of the
-`common.model` docstring, with c1 = (Iy - Iz)/Ix, c2 = (Iz - Ix)/Iy, c3 = (Ix - Iy)/Iz.
+`dcuav.common.domain.model` docstring, with c1 = (Iy - Iz)/Ix, c2 = (Iz - Ix)/Iy, c3 = (Ix - Iy)/Iz.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-# Layout of the constants vector (see `common.model.model_constants`).
+# Layout of the constants vector (see `dcuav.common.domain.model.model_constants`).
 C_M, C_G, C_C1, C_C2, C_C3, C_IIX, C_IIY, C_IIZ, C_GYRO_X, C_GYRO_Y = range(10)
 C_ROTOR = 10  # 16 entries: G (4, 4) row-major, w_i^2 = (G @ u)_i
 N_CONSTS = C_ROTOR + 16

@@ -1,6 +1,7 @@
 """Zenoh plumbing: configuration from explicit arguments, sessions, counted publishers, receivers.
 
-Topology used by the runtime (see `common.launch`): the GCU is the hub, a ``peer`` that listens
+Topology used by the runtime (see `dcuav.common.runtime.launch`): the GCU is the hub, a ``peer``
+that listens
 on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by default, or
 ``tcp/127.0.0.1:<port>``); every UAV and the logger are ``client``s connecting to it, so the hub
 routes every sample and a logger sees all traffic. Multicast scouting is always off; nothing
@@ -38,7 +39,7 @@ from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-from common import wire
+from dcuav.common.net import wire
 
 log = logging.getLogger("dcuav.bus")
 

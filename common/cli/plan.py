@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from common.cli import CliError
-from common.model import CONTROL_NAMES, PARAM_SETS, ROTOR_NAMES, STATE_NAMES
+from dcuav.common.domain.model import CONTROL_NAMES, PARAM_SETS, ROTOR_NAMES, STATE_NAMES
+from dcuav.common.runtime.process import CliError
 
 
 def register(sub) -> None:
@@ -52,8 +52,8 @@ def parse_vector(text: str, name: str) -> np.ndarray:
 
 
 def run_plan(args) -> int:
-    from uav.planner import COORDINATORS, plan
-    from uav.planner_kernel import compile_kernels
+    from dcuav.uav.planner import COORDINATORS, plan
+    from dcuav.uav.planner_kernel import compile_kernels
 
     start = parse_vector(args.start, "start")
     goal = parse_vector(args.goal, "goal")

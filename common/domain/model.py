@@ -1,8 +1,9 @@
 """The quadrotor model of the paper (SPEC section 1), written once for every user.
 
-The planner (`uav.planner`), the simulator and the GCU all import this module. Everything is
+The planner (`dcuav.uav.planner`), the simulator and the GCU all import this module. Everything is
 vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`. The equations below are
-evaluated by compiled code, one stage at a time (`common.model_kernel`, numba, loaded on first
+evaluated by compiled code, one stage at a time (`dcuav.common.domain.model_kernel`, numba, loaded
+on first
 use so that processes which only need the layout, the parameters or the hover linearisation
 never import numba).
 
@@ -208,7 +209,7 @@ def jacobians(x: np.ndarray, u: np.ndarray, p: Params) -> tuple[np.ndarray, np.n
 
 def hover_jacobians(p: Params) -> tuple[np.ndarray, np.ndarray]:
     """`jacobians` at hover (x = 0, u = [m g, 0, 0, 0]) in closed form, without the compiled
-    equations (the GCU's `gcu.response` needs only these, and so never loads numba).
+    equations (the GCU's `dcuav.gcu.response` needs only these, and so never loads numba).
 
     At hover the rotor speeds are equal, so Omega = 0 and every gyroscopic and inertia-coupling
     term vanishes with the rates: the position and angle rows integrate the velocities and the
@@ -237,10 +238,11 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
 
 @functools.lru_cache(maxsize=32)
 def model_constants(p: Params) -> np.ndarray:
-    """The float64 constants vector the compiled equations read (`common.model_kernel`):
+    """The float64 constants vector the compiled equations read
+    (`dcuav.common.domain.model_kernel`):
     m, g, the inertia ratios c1..c3, 1/Ix, 1/Iy, 1/Iz, the gyroscopic factors -Ir/Ix and
     Ir/Iy (of dtheta Omega and dphi Omega), then the rotor matrix G (row-major). Read-only."""
-    from common import model_kernel as mk
+    from dcuav.common.domain import model_kernel as mk
 
     c = np.empty(mk.N_CONSTS)
     c[mk.C_M], c[mk.C_G] = p.m, p.g
@@ -258,7 +260,7 @@ def _terms(x, u, p: Params, lam, order: int, dt: float | None = None):
     """(x_dot, df/dx, df/du, Hessian blocks of lam . f) up to `order` (None beyond it), of
     the continuous dynamics, or of the Euler step F = x + dt f when `dt` is given. Inputs
     broadcast over leading axes; the compiled kernel sees them flattened to (n, 12)."""
-    from common.model_kernel import batch_terms  # numba: loaded on first use only
+    from dcuav.common.domain.model_kernel import batch_terms  # numba: loaded on first use only
 
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)

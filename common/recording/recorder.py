@@ -3,7 +3,7 @@
 A `Recorder` wraps a ready `rr.RecordingStream` that the caller opened (never a global) and
 turns the run's data into Rerun entities. It is not thread-safe: Rerun's `set_time` is sticky
 per thread, so exactly one thread owns the recorder (the logger's main thread records what
-its node has queued, `common.logger`).
+its node has queued, `dcuav.common.runtime.logger`).
 
 Timelines
     ``sim_time``      simulated time (a duration timeline, seconds); everything in the world.
@@ -39,7 +39,8 @@ Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
     /events                                 TextLog: GCU verdicts and run events
     /scenario                               TextDocument: the resolved scenario (JSON)   static
 
-Names carry units where a quantity leaves the numerics (`common.model` names the controls and
+Names carry units where a quantity leaves the numerics (`dcuav.common.domain.model` names the
+controls and
 rotor speeds once; they are reused here).
 """
 
@@ -56,7 +57,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from common.model import ANG, CONTROL_NAMES, POS, ROTOR_NAMES, Params, rotor_speeds
+from dcuav.common.domain.model import ANG, CONTROL_NAMES, POS, ROTOR_NAMES, Params, rotor_speeds
 
 SIM_TIME = "sim_time"
 DC_ITERATION = "dc_iteration"
@@ -591,10 +592,11 @@ class Recorder:
     def for_scenario(
         cls, rec: rr.RecordingStream, scenario, *, flush_every_s: float = FLUSH_EVERY_S
     ) -> Recorder:
-        """A recorder with the world, the UAVs and the rotor model of a `common.scenario.Scenario`
+        """A recorder with the world, the UAVs and the rotor model of a
+        `dcuav.common.domain.scenario.Scenario`
         already logged (what both the in-process run and the logger process start with);
         per-step data goes out every `flush_every_s` of wall time (and on `flush`)."""
-        from common.model import get_params
+        from dcuav.common.domain.model import get_params
 
         recorder = cls(rec, params=get_params(scenario.params), flush_every_s=flush_every_s)
         recorder.log_world(scenario.bounds_min_m, scenario.bounds_max_m)
@@ -613,8 +615,10 @@ class Recorder:
         return recorder
 
     def record(self, msg) -> None:
-        """Record one message of the run (the objects of `common.messages` and the runtime
-        messages of `common.wire`), whatever carried it: the in-process loop calls this with
+        """Record one message of the run (the objects of `dcuav.common.domain.messages` and the
+        runtime
+        messages of `dcuav.common.net.wire`), whatever carried it: the in-process loop calls this
+        with
         the objects it exchanges, the logger process with what it decoded.
 
         Dispatch is on the class name; a message that wraps others (a dataclass with message
@@ -887,7 +891,7 @@ def default_blueprint(uav_ids: Sequence[str], *, bounds_m=None) -> rrb.Blueprint
 
 
 def blueprint_for_scenario(scenario) -> rrb.Blueprint:
-    """`default_blueprint` for a `common.scenario.Scenario`."""
+    """`default_blueprint` for a `dcuav.common.domain.scenario.Scenario`."""
     return default_blueprint(
         [u.id for u in scenario.uavs],
         bounds_m=(scenario.bounds_min_m, scenario.bounds_max_m),

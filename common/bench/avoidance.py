@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from common.scenario import Scenario
-from gcu.response import ResponseModel
-from gcu.sim import run_scenario
-from gcu.world import Motion, Obstacle, World
+from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.response import ResponseModel
+from dcuav.gcu.sim import run_scenario
+from dcuav.gcu.world import Motion, Obstacle, World
 
 ROOM_M = (40.0, 40.0, 25.0)
 SAFETY_M = 0.5
@@ -66,7 +66,7 @@ def random_scene(seed: int, index: int) -> Scenario:
     data = {
         "scenario": {
             "name": f"bench-{seed}-{index}",
-            "description": "random avoidance scene (gcu.bench.random_scene)",
+            "description": "random avoidance scene (dcuav.common.bench.avoidance.random_scene)",
             "seed": int(seed),
             "steps": STEPS,
             "dt_s": DT_S,
@@ -78,7 +78,9 @@ def random_scene(seed: int, index: int) -> Scenario:
         "uav": [{"id": "uav1", "start_m": start.tolist(), "goal_m": goal.tolist()}],
         "obstacle": obstacles,
     }
-    return Scenario.from_dict(data, source=f"gcu.bench.random_scene({seed}, {index})")
+    return Scenario.from_dict(
+        data, source=f"dcuav.common.bench.avoidance.random_scene({seed}, {index})"
+    )
 
 
 def _random_obstacle(rng, oid: str, nominal: np.ndarray, cruise: float, t_range=None) -> dict:
@@ -214,7 +216,7 @@ def report(fig: dict) -> list[str]:
 
 
 def _cmd_avoidance(args) -> int:
-    from common.cli import CliError
+    from dcuav.common.runtime.process import CliError
 
     if args.count < 1:
         raise CliError(f"--count must be >= 1, got {args.count}")

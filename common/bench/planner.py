@@ -1,12 +1,12 @@
 """`dcuav bench planner`: the DC planner against CasADi + IPOPT, timed in the same run.
 
 For each horizon N (default 10, 20, 50; dt = 1 s, the paper's) it plans Case 1 and a seeded
-random set of start/goal pairs (`uav.reference.random_pair`, a 50 m box) with
+random set of start/goal pairs (`dcuav.uav.reference.random_pair`, a 50 m box) with
 
 - the DC planner's default coordinator ``newton``,
 - the paper's ``gradient`` coordinator, slow: a bounded iteration budget (``--gradient-iter``)
   and one timed run per problem; its KKT residual at stop is reported,
-- the reference: CasADi SX + IPOPT (`uav.reference`), the solver built once per N (its build
+- the reference: CasADi SX + IPOPT (`dcuav.uav.reference`), the solver built once per N (its build
   time is reported apart and not counted), cold start from the straight-line guess.
 
 The DC planner's compiled kernels are likewise made ready (loaded from numba's cache, or
@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from common.bench import median_time_s
+from dcuav.common.bench import median_time_s
 
 METHODS = ("newton", "gradient", "ipopt")
 DEFAULT_STEPS = (10, 20, 50)
@@ -69,7 +69,7 @@ def register_bench(sub) -> None:
 
 
 def _main(args: argparse.Namespace) -> int:
-    from common.cli import CliError
+    from dcuav.common.runtime.process import CliError
 
     try:
         steps = tuple(int(s) for s in str(args.steps).split(","))
@@ -89,7 +89,7 @@ def _main(args: argparse.Namespace) -> int:
         raise CliError(f"--steps must all be >= 1, got {args.steps!r}")
     if not (np.isfinite(args.dt) and args.dt > 0):
         raise CliError(f"--dt must be finite and > 0, got {args.dt}")
-    from common.model import PARAM_SETS
+    from dcuav.common.domain.model import PARAM_SETS
 
     if args.params not in PARAM_SETS:
         raise CliError(f"--params: unknown parameter set {args.params!r}")
@@ -113,7 +113,7 @@ def _main(args: argparse.Namespace) -> int:
 
 def problems(count: int, seed: int, horizon_s: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """Case 1 then `count` random pairs: (label, start (3,), goal (3,))."""
-    from uav.reference import CASE1_GOAL, CASE1_START, random_pair
+    from dcuav.uav.reference import CASE1_GOAL, CASE1_START, random_pair
 
     out = [("case1", np.array(CASE1_START), np.array(CASE1_GOAL))]
     for s in range(seed, seed + count):
@@ -134,7 +134,7 @@ def _timed(fn, repeats: int):
 
 def _measure(method, solver, coordinators, start, goal, N, dt, params, repeats) -> dict:
     """Time one method on one problem; its record (times, J1, convergence)."""
-    from uav.planner import plan
+    from dcuav.uav.planner import plan
 
     if method == "ipopt":
         samples, r = _timed(lambda: solver.solve(start, goal), repeats)
@@ -181,10 +181,10 @@ def run(
         progress = sys.stderr  # looked up now: a default bound at import outlives a redirect
     import casadi
 
-    from common.model import get_params
-    from uav.planner import GradientCoordinator, NewtonCoordinator
-    from uav.planner_kernel import compile_kernels
-    from uav.reference import box_side_m, reference_solver
+    from dcuav.common.domain.model import get_params
+    from dcuav.uav.planner import GradientCoordinator, NewtonCoordinator
+    from dcuav.uav.planner_kernel import compile_kernels
+    from dcuav.uav.reference import box_side_m, reference_solver
 
     kernels_s = compile_kernels()  # the DC side of "solver built once": not timed below
 

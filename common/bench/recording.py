@@ -7,7 +7,7 @@ Two measurements, each against a baseline timed in the same process:
   ``multiprocess`` times: the command ``dcuav run`` with and without the logger process
   (``--no-record``), start to exit, what a user waits for. Shown beside it, not judged: the
   flight alone of those runs (the GCU's ticks, without the processes' start-up), and the
-  other sources: ``in-process`` times `gcu.sim.run_scenario` with and without a recording of
+  other sources: ``in-process`` times `dcuav.gcu.sim.run_scenario` with and without a recording of
   it, ``synthetic`` a synthetic flight with a fixed CPU load per step. Each overhead comes
   with a bootstrap confidence interval (`overhead_ci`); the target counts as met only when
   the whole interval is under it.
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.model import rotor_speeds
+from dcuav.common.domain.model import rotor_speeds
 
 MAX_OVERHEAD_PCT = 10.0  # issue 5: recording slows a run by no more than 10 %
 MAX_PER_STEP_RATIO = 1.5  # bytes per step, longest run over shortest: flat means linear
@@ -197,7 +197,7 @@ def synthetic_flight(
 
 
 def _params():
-    from common.model import get_params
+    from dcuav.common.domain.model import get_params
 
     return get_params("paper")
 
@@ -230,7 +230,7 @@ def _synthetic_recording(path: Path | None, steps: int, n_uavs: int, n_obstacles
     """One synthetic flight, recorded to `path` (or not recorded when None); wall time."""
     import rerun as rr
 
-    from common.recorder import FLUSH_EVERY_S, Recorder, default_blueprint
+    from dcuav.common.recording.recorder import FLUSH_EVERY_S, Recorder, default_blueprint
 
     t0 = time.perf_counter()
     if path is None:
@@ -348,7 +348,7 @@ def _overhead_row(
 
 def _load(name: str, tmp: Path):
     """A scenario by name: shipped, or ``swarmN`` (generated); with a TOML path for `dcuav`."""
-    from common.scenario import Scenario, to_toml
+    from dcuav.common.domain.scenario import Scenario, to_toml
 
     if name.startswith("swarm") and name[5:].isdigit():
         data = swarm_scenario(int(name[5:]))
@@ -359,10 +359,10 @@ def _load(name: str, tmp: Path):
 
 
 def overhead_in_process(name: str, repeats: int) -> dict:
-    """Median wall time of `gcu.sim.run_scenario` alone and with a recording of it (the
+    """Median wall time of `dcuav.gcu.sim.run_scenario` alone and with a recording of it (the
     recording stream, its layout and the final flush included; imports warmed up first)."""
-    from common.logger import run_recording
-    from gcu.sim import run_scenario
+    from dcuav.common.runtime.logger import run_recording
+    from dcuav.gcu.sim import run_scenario
 
     with tempfile.TemporaryDirectory() as tmp:
         sc, _ = _load(name, Path(tmp))
@@ -393,7 +393,7 @@ def overhead_multiprocess(name: str, repeats: int, rate_hz: float | None = None)
     start-up."""
     import subprocess
 
-    from common.bench_runtime import alternated
+    from dcuav.common.bench.runtime import alternated
 
     with tempfile.TemporaryDirectory() as tmp:
         _, arg = _load(name, Path(tmp))
@@ -403,7 +403,8 @@ def overhead_multiprocess(name: str, repeats: int, rate_hz: float | None = None)
             for record, samples in alternated(i, ((False, without), (True, with_rec))):
                 out = Path(tmp) / f"{i}-{int(record)}"
                 cmd = [
-                    sys.executable, "-m", "common.cli", "run", arg, "--out", str(out), "--quiet",
+                    sys.executable, "-m", "dcuav.common.cli", "run", arg,
+                    "--out", str(out), "--quiet",
                     *([] if record else ["--no-record"]),
                     *(["--rate", str(rate_hz)] if rate_hz else []),
                 ]  # fmt: skip

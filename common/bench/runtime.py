@@ -1,7 +1,7 @@
 """`dcuav bench runtime`: what the Zenoh runtime costs, against the in-process loop.
 
 For Case 2 and a 10-UAV crossing grid (`grid_scenario`), each run `--repeats` times in
-lockstep with one OS process per role (`common.launch.run_multiprocess`, no logger):
+lockstep with one OS process per role (`dcuav.common.runtime.launch.run_multiprocess`, no logger):
 
 - replanning latency: the wall time from the GCU detecting a conflict (a verdict asking for
   another plan, from monitoring or from a review) to the UAV acknowledging the approval of
@@ -12,9 +12,9 @@ lockstep with one OS process per role (`common.launch.run_multiprocess`, no logg
   starting every process, the flight, the end; the CLI's own start-up is not in it), and
   of the flight alone (the GCU's loop from the first tick to the summary, from run.json),
   medians;
-- the baselines, timed in the same invocation: the in-process loop (`gcu.sim.run_scenario`),
+- the baselines, timed in the same invocation: the in-process loop (`dcuav.gcu.sim.run_scenario`),
   and the same multiprocess run with every process started as a fresh interpreter instead
-  of forked from the fork server (`common.forkserver`);
+  of forked from the fork server (`dcuav.common.runtime.forkserver`);
 - memory: the peak of the summed proportional set size (PSS: shared pages divided among the
   processes that share them) of the run's processes (this process, the launcher, left out),
   sampled every 50 ms in one more run of each kind.
@@ -71,7 +71,7 @@ def grid_scenario_dict(per_side: int = 5) -> dict:
 
 def grid_scenario_toml(per_side: int = 5) -> str:
     """`grid_scenario_dict` as a TOML file's text (what the UAV processes load)."""
-    from common.scenario import to_toml
+    from dcuav.common.domain.scenario import to_toml
 
     return to_toml(grid_scenario_dict(per_side))
 
@@ -109,7 +109,7 @@ def peak_pss_mb(scenario: str, *, fork: bool, reference: dict | None = None) -> 
     import os
     import threading
 
-    from common.launch import run_multiprocess
+    from dcuav.common.runtime.launch import run_multiprocess
 
     if not Path("/proc/self/smaps_rollup").exists():
         return float("nan")
@@ -139,9 +139,9 @@ def _percentile(samples: list[float], q: float) -> float:
 
 def bench_scene(scenario: str, repeats: int) -> dict:
     """Medians of `repeats` in-process and multiprocess runs of `scenario` (name or path)."""
-    from common.launch import run_multiprocess
-    from common.scenario import Scenario
-    from gcu.sim import run_scenario
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.runtime.launch import run_multiprocess
+    from dcuav.gcu.sim import run_scenario
 
     sc = Scenario.load(scenario)
     base, total, fresh, flight, latencies = [], [], [], [], []
@@ -180,7 +180,7 @@ def bench_scene(scenario: str, repeats: int) -> dict:
 
 
 def run_bench(args) -> int:
-    from common.cli import CliError
+    from dcuav.common.runtime.process import CliError
 
     if args.repeats < 1:
         raise CliError(f"--repeats must be >= 1, got {args.repeats}")

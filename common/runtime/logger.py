@@ -1,9 +1,11 @@
 """The logger process: `dcuav record SCENARIO`, one `.rrd` recording per run (issue 5).
 
 `LoggerNode` subscribes to the whole key space of one run (``dcuav/<run>/**``, see
-`common.wire`) into a FIFO held by zenoh, decodes every sample at the edge (`common.wire`: an
+`dcuav.common.net.wire`) into a FIFO held by zenoh, decodes every sample at the edge
+(`dcuav.common.net.wire`: an
 invalid message is dropped, counted and logged with its reason; the node keeps running) and
-feeds what arrived, on its own thread, to a `common.recorder.Recorder`. Its liveliness token
+feeds what arrived, on its own thread, to a `dcuav.common.recording.recorder.Recorder`. Its
+liveliness token
 ``dcuav/<run>/alive/recorder`` is declared once the subscriber is, while rerun is still being
 imported on a thread of its own, so a GCU that waits for it before starting the clock loses
 nothing and waits for nobody's start-up but the bus's. The run ends on its `RunDone`, on SIGINT
@@ -13,11 +15,11 @@ token disappeared with no `RunDone` (``dcuav record`` bounds both by default: `J
 `GONE_TIMEOUT_S`, so it never waits forever for a run that is not coming). Then the node leaves
 the bus at once (the GCU, which waits for its token to go, is not held up by the recording),
 records what it has received and flushes the file, in every case; the process exits once the
-file is complete, which is what `common.launch` waits for.
+file is complete, which is what `dcuav.common.runtime.launch` waits for.
 
 Run it as ``dcuav record ...`` (`dcuav run` forks it from its fork server, which has
 imported this module, not rerun; with ``fork=False`` it starts the command in a fresh
-interpreter) or ``python -m common.logger record ...``.
+interpreter) or ``python -m dcuav.common.runtime.logger record ...``.
 
 Viewers (never started by the tests):
 
@@ -313,7 +315,7 @@ def run_recording(
 
     ports: viewer_port, grpc_port, web_port (defaults 9876, 9877, 9090).
     """
-    from common.recorder import Recorder, blueprint_for_scenario
+    from dcuav.common.recording.recorder import Recorder, blueprint_for_scenario
 
     with (
         _viewers_kept_on_success(viewer, serve, ports, announce) as urls,
@@ -362,7 +364,8 @@ class LoggerNode:
     and while this process is busy (rerun's start-up, a burst of recording) zenoh's receive
     thread would wait for it and, with the BLOCK congestion control of the runtime, hold back
     the GCU and the UAVs. The thread that calls `receive` and `run` moves them to a backlog,
-    decoded (`common.wire`, at the edge: an invalid sample is dropped, counted and logged), and
+    decoded (`dcuav.common.net.wire`, at the edge: an invalid sample is dropped, counted and
+    logged), and
     owns the recorder's stream.
 
     Reception and recording are apart: `receive` queues what arrives while the recorder
@@ -373,7 +376,7 @@ class LoggerNode:
     """
 
     def __init__(self, session: Any, run: str, on_end: Callable[[], None] | None = None) -> None:
-        from common import bus, wire
+        from dcuav.common.net import bus, wire
 
         self.session = session
         self.on_end = on_end  # called once, when the node leaves the bus (the run has ended)
@@ -418,7 +421,7 @@ class LoggerNode:
         and, on a UAV's key, only as that UAV's message: a `RunDone` elsewhere than on ``done``
         does not end the recording, a `UavState` on another UAV's key is not drawn as it.
         """
-        from common import bus, wire
+        from dcuav.common.net import bus, wire
 
         while (sample := self._sub.try_recv()) is not None:
             try:
@@ -531,7 +534,7 @@ class LoggerNode:
 
     def handle(self, msg: Any) -> None:
         """Record one decoded message; a message the recorder refuses is counted, not fatal."""
-        from common.recorder import RecordingError
+        from dcuav.common.recording.recorder import RecordingError
 
         name = type(msg).__name__
         self.drops.count(True)
@@ -617,7 +620,7 @@ def run_logger(
 ) -> LoggerStats:
     """Record run `run` of `scenario` (a `Scenario`) from the bus into `out` (an .rrd path).
 
-    bus: the `common.bus.BusConfig` to join with. viewer / serve: also stream to a native
+    bus: the `dcuav.common.net.bus.BusConfig` to join with. viewer / serve: also stream to a native
     viewer / a loopback web viewer (see the module docstring). on_ready: called once the
     subscriber and the liveliness token are declared; on_end: once the run has ended (the
     node leaves the bus), before the rest of what arrived is recorded. idle_timeout_s,
@@ -636,7 +639,7 @@ def run_logger(
 
 
 def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, bounds) -> LoggerStats:
-    from common import bus as bus_mod
+    from dcuav.common.net import bus as bus_mod
 
     # rerun's start-up (~0.4 s of CPU, measured) overlaps joining the bus and the run itself:
     # the token goes up first, what arrives meanwhile is queued (`LoggerNode.receive`), and a
@@ -692,7 +695,7 @@ class _RerunLoader:
         if self._error is not None:
             raise LoggerError(f"cannot start rerun: {self._error}") from None
         try:
-            from common.recorder import Recorder, blueprint_for_scenario
+            from dcuav.common.recording.recorder import Recorder, blueprint_for_scenario
         except ImportError as exc:
             raise LoggerError(f"cannot start rerun: {exc}") from None
         return Recorder, blueprint_for_scenario(scenario)
@@ -809,7 +812,7 @@ def refuse_pandas() -> None:
 # ---------------------------------------------------------------------------------------------
 # `dcuav record`
 def register(sub) -> None:
-    from common.services import add_bus_flags
+    from dcuav.common.runtime.services import add_bus_flags
 
     p = sub.add_parser(
         "record",
@@ -861,17 +864,14 @@ def register(sub) -> None:
 
 
 def cmd_record(args: argparse.Namespace) -> int:
-    from common.cli import CliError
+    from dcuav.common.runtime.process import CliError
 
     if not 0 <= args.nice <= 19:
         raise CliError(f"--nice must be within 0..19, got {args.nice}")
     refuse_pandas()  # this process is the logger (`dcuav record`)
-    from common.bus import BusError
-    from common.services import (
-        EXIT_FAILED,
-        EXIT_NOT_OK,
-        EXIT_OK,
-        EXIT_STOPPED,
+    from dcuav.common.net.bus import BusError
+    from dcuav.common.runtime.process import EXIT_FAILED, EXIT_NOT_OK, EXIT_OK, EXIT_STOPPED
+    from dcuav.common.runtime.services import (
         bus_config,
         load_scenario,
         run_id,
@@ -924,7 +924,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     return EXIT_STOPPED if stop.is_set() else EXIT_NOT_OK
 
 
-if __name__ == "__main__":  # ``python -m common.logger record ...``, as ``dcuav record ...``
-    from common import cli
+if __name__ == "__main__":  # ``python -m dcuav.common.runtime.logger record ...``
+    from dcuav.common.runtime import process
 
-    cli.exit_without_teardown(cli.main())
+    process.exit_without_teardown(process.main())

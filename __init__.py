@@ -1,0 +1,1 @@
+"""dcuav: safe trajectory planning for quadrotor UAVs with the decomposition-coordination method."""
