@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/python -m dcuav.uav.planner_kernel
+	$(BIN)/python -m dcuav.uav.planner
 	touch $(STAMP)
 
 run: $(STAMP)

@@ -1,6 +1,6 @@
 """Suite-wide set-up."""
 
-from dcuav.uav.planner_kernel import compile_kernels
+from dcuav.uav.planner import compile_kernels
 
 
 def pytest_sessionstart(session) -> None:

@@ -41,8 +41,8 @@ class UavAgent:
     def __init__(self, scenario: Scenario, uav_id: str, *, planner: Callable | None = None):
         spec = scenario.uav(uav_id)
         if planner is None:
+            from dcuav.uav.planner import compile_kernels
             from dcuav.uav.planner import plan as planner
-            from dcuav.uav.planner_kernel import compile_kernels
 
             compile_kernels()  # now, at start-up, rather than inside the first plan
         self.uav_id = uav_id

@@ -38,6 +38,7 @@ objectives lies where they are equal on the Pareto front).
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -548,3 +549,33 @@ def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
             hi = s_mid
     X, U, Lam, reason = out[:4]
     return prob, (X, U, Lam, reason, np.array(hist), np.array(lams), out[6])
+
+
+# ---------------------------------------------------------------------------------------------
+def compile_kernels() -> float:
+    """Compile every kernel of the model and the planner, or load them from numba's on-disk
+    cache, by evaluating the model at each derivative order and planning two small problems
+    (hard and soft terminal); once per process (later calls return at once). Returns the
+    seconds it took: ~10 s when compiling, ~0.05 s from the cache. `make` and the Dockerfile
+    run it after installing (``python -m dcuav.uav.planner``) and the test suite at its
+    start, so that no process pays the compilation in the middle of a run."""
+    t0 = time.perf_counter()
+    _warm_up()
+    return time.perf_counter() - t0
+
+
+@functools.cache
+def _warm_up() -> None:
+    from dcuav.common.domain.model import PARAM_SETS, discrete_derivatives, dynamics, jacobians
+
+    p = PARAM_SETS["paper"]
+    x, u = np.zeros(NX), np.array([p.hover_thrust_N, 0.0, 0.0, 0.0])
+    dynamics(x, u, p)
+    jacobians(x, u, p)
+    discrete_derivatives(x, u, x, 0.1, p, 2)
+    plan([0, 0, 0], [1, 1, 1], steps=2)
+    plan([0, 0, 0], [1, 1, 1], steps=2, terminal="soft")
+
+
+if __name__ == "__main__":  # ``python -m dcuav.uav.planner``: compile the kernels ahead of use
+    print(f"dcuav: model and planner kernels ready in {compile_kernels():.1f} s")

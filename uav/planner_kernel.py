@@ -23,8 +23,6 @@ microsecond and threads would cost more than they save.
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from numba import njit
 
@@ -312,35 +310,3 @@ def back_substitute(sol, RinvS, RinvBT, Rru):
                 s += RinvS[k, r, c] * dX[k, c] + RinvBT[k, r, c] * dLam[k, c]
             dU[k, r] = -s
     return dX, dU, dLam
-
-
-def compile_kernels() -> float:
-    """Compile every kernel of the model and the planner, or load them from numba's on-disk
-    cache, by evaluating the model at each derivative order and planning two small problems
-    (hard and soft terminal); once per process (later calls return at once). Returns the
-    seconds it took: ~10 s when compiling, ~0.05 s from the cache. `make` and the Dockerfile
-    run it after installing (``python -m dcuav.uav.planner_kernel``) and the test suite at its
-    start, so that no process pays the compilation in the middle of a run."""
-    import time
-
-    t0 = time.perf_counter()
-    _warm_up()
-    return time.perf_counter() - t0
-
-
-@functools.cache
-def _warm_up() -> None:
-    from dcuav.common.domain.model import PARAM_SETS, discrete_derivatives, dynamics, jacobians
-    from dcuav.uav.planner import plan
-
-    p = PARAM_SETS["paper"]
-    x, u = np.zeros(NX), np.array([p.hover_thrust_N, 0.0, 0.0, 0.0])
-    dynamics(x, u, p)
-    jacobians(x, u, p)
-    discrete_derivatives(x, u, x, 0.1, p, 2)
-    plan([0, 0, 0], [1, 1, 1], steps=2)
-    plan([0, 0, 0], [1, 1, 1], steps=2, terminal="soft")
-
-
-if __name__ == "__main__":
-    print(f"dcuav: model and planner kernels ready in {compile_kernels():.1f} s")

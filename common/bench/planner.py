@@ -182,8 +182,7 @@ def run(
     import casadi
 
     from dcuav.common.domain.model import get_params
-    from dcuav.uav.planner import GradientCoordinator, NewtonCoordinator
-    from dcuav.uav.planner_kernel import compile_kernels
+    from dcuav.uav.planner import GradientCoordinator, NewtonCoordinator, compile_kernels
     from dcuav.uav.reference import box_side_m, reference_solver
 
     kernels_s = compile_kernels()  # the DC side of "solver built once": not timed below

@@ -52,8 +52,7 @@ def parse_vector(text: str, name: str) -> np.ndarray:
 
 
 def run_plan(args) -> int:
-    from dcuav.uav.planner import COORDINATORS, plan
-    from dcuav.uav.planner_kernel import compile_kernels
+    from dcuav.uav.planner import COORDINATORS, compile_kernels, plan
 
     start = parse_vector(args.start, "start")
     goal = parse_vector(args.goal, "goal")

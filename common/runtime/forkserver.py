@@ -401,7 +401,7 @@ def _load_planner() -> str:
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCHLD})
     try:
         from dcuav.uav import node  # noqa: F401
-        from dcuav.uav.planner_kernel import compile_kernels
+        from dcuav.uav.planner import compile_kernels
 
         compile_kernels()
         return ""
