@@ -15,13 +15,18 @@ Each tick at t = k dt_s (k = 0, 1, ..., bounded by duration_s / dt_s)::
 are processes that receive a turn and answer, so both runtimes call the supervisor in the same
 order with the same messages (`dcuav.common.domain.messages`) and give the same summary.
 
-Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of issue 3) and
-``run.json`` (the resolved scenario that ran, the GCU's event log, interventions, and the
-planner's wall times, which are not deterministic and so stay out of the summary).
+Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of issue 3),
+``flown.csv`` (one row per UAV and sample of the summary's ``flown``: the full state, the
+controls being flown and the rotor speeds, `FLOWN_COLUMNS`) and ``run.json`` (the resolved
+scenario that ran, the GCU's event log, interventions, the convergence history of every
+approved plan, and the planner's wall times, which are not deterministic and so stay out of
+the summary). All of it comes from the supervisor, which both runtimes drive the same way, so
+both write the same summary.json and flown.csv.
 """
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 import time
@@ -30,16 +35,25 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
+
 from dcuav.common.domain.messages import PlanProposal, UavState, Verdict
+from dcuav.common.domain.model import CONTROL_NAMES, ROTOR_NAMES, STATE_NAMES
 from dcuav.common.domain.scenario import Scenario
-from dcuav.gcu.supervisor import Supervisor
+from dcuav.gcu.supervisor import FlownTrack, Supervisor
+
+# The columns of flown.csv: the UAV, the sample's time, its full state, the controls flown
+# from it, the rotor speeds they need, and the id of the plan flown from it (-1: none).
+FLOWN_COLUMNS = ("uav_id", "t_s", *STATE_NAMES, *CONTROL_NAMES, *ROTOR_NAMES, "plan_id")
 
 
 @dataclass(frozen=True)
 class RunResult:
     """The outcome of one run: `summary` (the contract), `scenario` (resolved, plain dict),
     the GCU's `events`, `interventions` per UAV, planner `solve_times_s` per UAV (wall
-    times), `ticks` simulated and the `wall_time_s` of the whole run."""
+    times), `flown` per UAV (`FlownTrack`: states, controls and rotor speeds at the summary's
+    samples), `plans` per UAV (every approved plan with its convergence history, plain, as
+    `plan_record` gives it), `ticks` simulated and the `wall_time_s` of the whole run."""
 
     summary: dict
     scenario: dict
@@ -47,6 +61,8 @@ class RunResult:
     interventions: dict
     solve_times_s: dict
     failed_plans: dict
+    flown: dict[str, FlownTrack]
+    plans: dict[str, list[dict]]
     ticks: int
     wall_time_s: float
 
@@ -68,9 +84,30 @@ class RunResult:
             interventions=sup.interventions(),
             solve_times_s={uid: list(u.solve_times_s) for uid, u in uavs.items()},
             failed_plans={uid: u.failed_plans for uid, u in uavs.items()},
+            flown=sup.flown_tracks(),
+            plans={
+                uid: [plan_record(p) for p in plans] for uid, plans in sup.approved_plans().items()
+            },
             ticks=ticks,
             wall_time_s=wall_time_s,
         )
+
+
+def plan_record(p: PlanProposal) -> dict:
+    """An approved plan as run.json keeps it: when and what it was, and the planner's
+    convergence over its DC iterations (`residual_history` (I+1,): max-abs KKT residual;
+    `lambda_history` (I,): coordination step length; both concatenated over the legs)."""
+    return {
+        "plan_id": p.plan_id,
+        "sim_time_s": p.sim_time_s,
+        "purpose": p.purpose,
+        "legs": len(p.leg_ends),
+        "intermediate_goals_m": p.intermediate_goals_m.tolist(),
+        "converged": p.converged,
+        "iterations": len(p.lambda_history),
+        "residual_history": p.residual_history.tolist(),
+        "lambda_history": p.lambda_history.tolist(),
+    }
 
 
 def max_rounds(scenario: Scenario) -> int:
@@ -302,12 +339,13 @@ def _fmt(p) -> str:
 def write_outputs(
     result: RunResult, out_dir: str | Path, *, runtime: str = "in-process", extra=None
 ) -> Path:
-    """Write ``summary.json`` and ``run.json`` (which says which `runtime` ran, plus the
-    runtime's own `extra` fields) into out_dir; returns the summary's path."""
+    """Write ``summary.json``, ``flown.csv`` and ``run.json`` (which says which `runtime`
+    ran, plus the runtime's own `extra` fields) into out_dir; returns the summary's path."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "summary.json"
     path.write_text(json.dumps(result.summary, indent=1, allow_nan=False) + "\n")
+    write_flown_csv(out / "flown.csv", result.flown)
     run = {
         "scenario": result.scenario,
         "runtime": runtime,
@@ -316,8 +354,24 @@ def write_outputs(
         "interventions": result.interventions,
         "failed_plans": result.failed_plans,
         "solve_times_s": result.solve_times_s,
+        "plans": result.plans,
         "events": result.events,
         **(extra or {}),
     }
     (out / "run.json").write_text(json.dumps(run, indent=1, allow_nan=False) + "\n")
     return path
+
+
+def write_flown_csv(path: str | Path, flown: Mapping[str, FlownTrack]) -> None:
+    """`FLOWN_COLUMNS`, one row per UAV (sorted ids) and sample, numbers as repr writes them
+    (they read back exactly; ``nan``: a rotor speed the rotors cannot produce)."""
+    with open(path, "w", newline="") as f:
+        out = csv.writer(f, lineterminator="\n")
+        out.writerow(FLOWN_COLUMNS)
+        for uid in sorted(flown):
+            tr = flown[uid]
+            numbers = np.column_stack(
+                [tr.times_s, tr.states, tr.controls, tr.rotor_speeds_radps]
+            ).tolist()
+            for row, plan_id in zip(numbers, tr.plan_ids.tolist(), strict=True):
+                out.writerow([uid, *row, plan_id])

@@ -9,7 +9,10 @@ It talks only in the messages of `dcuav.common.domain.messages`:
   GCU knows now; a new conflict starts a negotiation (an "intermediate_goals" or "hold"
   verdict the UAV answers with a `PlanProposal`);
 - `review(PlanProposal) -> Verdict`: approve it, or ask for another plan;
-- `done(t_s)`, `summary()`: the end of the run and its summary (the contract of issue 3).
+- `done(t_s)`, `summary()`: the end of the run and its summary (the contract of issue 3);
+  `flown_tracks()` and `approved_plans()`: what each UAV flew (full states and the controls
+  of the approved plans, at the summary's samples) and every plan approved (flown.csv and
+  run.json, `dcuav.gcu.sim.write_outputs`).
 
 What a check covers. A proposal is checked from its first state to its last, then hovering at
 its end for `hold_horizon_s` (a UAV at rest cannot dodge at once), against the obstacles the
@@ -81,7 +84,7 @@ from dcuav.common.domain.messages import (
     UavState,
     Verdict,
 )
-from dcuav.common.domain.model import ANG, POS, RATE, VEL
+from dcuav.common.domain.model import ANG, NU, NX, POS, RATE, VEL, get_params, rotor_speeds
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.response import ResponseModel
 from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
@@ -318,6 +321,9 @@ class _Uav:
     state: np.ndarray
     t_s: float = 0.0
     flown: list = field(default_factory=list)  # [t_s, x, y, z]
+    states: list = field(default_factory=list)  # the full state (12,) at each sample of flown
+    flown_plans: list = field(default_factory=list)  # the plan id each sample reports flying
+    plans: dict = field(default_factory=dict)  # every approved PlanProposal by plan_id, in order
     approved: PlanProposal | None = None
     approved_safe: bool = True
     reached: bool = False
@@ -327,6 +333,27 @@ class _Uav:
     negotiation: _Negotiation | None = None
     last_rest_m: np.ndarray | None = None
     retired: bool = False  # lost: not monitored any more, still traffic for the others
+
+
+@dataclass(frozen=True)
+class FlownTrack:
+    """What one UAV flew, sample by sample: the samples of the summary's `flown` (one per
+    tick it reported; a UAV lost before its first report: its start at t = 0).
+
+    times_s: (S,); states: (S, 12) as the UAV reported them (layout of
+    `dcuav.common.domain.model`); controls: (S, 4) the controls flown from each sample on: the
+    step of the plan the UAV reports flying at its next sample (at its last sample, of the
+    plan the GCU approved last), and hover thrust [m g, 0, 0, 0] where no step of a plan
+    applies (no plan yet, or past its end: the UAV hovers, or coasts on hover thrust);
+    rotor_speeds_radps: (S, 4) signed, NaN where the rotors cannot produce the control;
+    plan_ids: (S,) the plan flown from each sample (-1: none).
+    """
+
+    times_s: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    rotor_speeds_radps: np.ndarray
+    plan_ids: np.ndarray
 
 
 class Supervisor:
@@ -372,6 +399,8 @@ class Supervisor:
         self.t_s = max(self.t_s, u.t_s)
         if not u.flown or msg.sim_time_s > u.flown[-1][0]:
             u.flown.append([float(msg.sim_time_s), *map(float, msg.state[0:3])])
+            u.states.append(u.state.copy())
+            u.flown_plans.append(int(msg.plan_id))
         at_rest = np.linalg.norm(u.state[3:6]) <= REST_SPEED_MPS
         if at_rest:
             u.last_rest_m = u.state[0:3].copy()
@@ -544,6 +573,41 @@ class Supervisor:
             "uavs": uavs,
         }
 
+    def flown_tracks(self) -> dict[str, FlownTrack]:
+        """What every UAV flew, at the samples of the summary's `flown` (`FlownTrack`)."""
+        p = get_params(self.settings.params)
+        hover = np.array([p.hover_thrust_N, 0.0, 0.0, 0.0])
+        out = {}
+        for u in self._uavs.values():
+            if u.states:
+                times = np.array([row[0] for row in u.flown])
+                states = np.array(u.states)
+                reported = u.flown_plans
+            else:  # lost before its first report: at its start at t = 0 (as in the summary)
+                times, states, reported = np.zeros(1), np.zeros((1, NX)), [-1]
+                states[0, POS] = u.start_m
+            # The plan flown from sample j is the one the UAV reports at sample j + 1; from
+            # the last, the one the GCU approved last.
+            last = u.approved.plan_id if u.approved is not None else -1
+            flying = [*reported[1:], last]
+            controls = np.empty((len(times), NU))
+            for j, (t, pid) in enumerate(zip(times, flying, strict=True)):
+                plan = u.plans.get(pid)
+                i = -1 if plan is None else int(round((t - plan.sim_time_s) / plan.dt_s))
+                controls[j] = plan.controls[i] if 0 <= i < len(plan.controls) else hover
+            out[u.uav_id] = FlownTrack(
+                times_s=times,
+                states=states,
+                controls=controls,
+                rotor_speeds_radps=rotor_speeds(controls, p, strict=False),
+                plan_ids=np.array(flying, dtype=int),
+            )
+        return out
+
+    def approved_plans(self) -> dict[str, list[PlanProposal]]:
+        """Every plan the GCU approved, per UAV, in the order of approval."""
+        return {u.uav_id: list(u.plans.values()) for u in self._uavs.values()}
+
     def interventions(self) -> dict[str, int]:
         """Conflicts the GCU found (in proposals and by monitoring), per UAV."""
         return {u.uav_id: u.interventions for u in self._uavs.values()}
@@ -677,6 +741,7 @@ class Supervisor:
         attempts = 0 if neg is None else neg.attempts + neg.hold_attempts
         u.approved = p
         u.approved_safe = safe
+        u.plans[p.plan_id] = p
         u.negotiation = None
         if p.purpose == "goal":
             for g in p.intermediate_goals_m:

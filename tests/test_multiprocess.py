@@ -59,10 +59,16 @@ def grid_toml(path: Path, per_side: int = 5) -> Path:
 @pytest.mark.slow
 @pytest.mark.parametrize("name", shipped())
 def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path):
+    from dcuav.gcu.sim import run_scenario, write_outputs
+
     res = dcuav("run", name, "--out", str(tmp_path), "--no-record", "--quiet")
     summary = json.loads((tmp_path / "summary.json").read_text())
     assert res.returncode == (0 if summary["ok"] else 1), res.stderr
-    assert summary == in_process_summary(name)
+    write_outputs(run_scenario(Scenario.load(name)), tmp_path / "in-process")
+    for written in ("summary.json", "flown.csv"):  # the same bytes, both runtimes
+        assert (tmp_path / written).read_bytes() == (
+            tmp_path / "in-process" / written
+        ).read_bytes(), written
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["runtime"] == "zenoh-lockstep"
     assert run["dropped_messages"]["dropped"] == 0

@@ -21,6 +21,7 @@ from dcuav.common.runtime.process import SERVICE_COMMANDS, dispatch
 COMMANDS = {
     "run": "dcuav.common.cli.run",
     "plan": "dcuav.common.cli.plan",
+    "report": "dcuav.common.cli.report",
     **SERVICE_COMMANDS,  # gcu, uav, record: the processes of a run
     "bench": "dcuav.common.bench",  # bench planner | avoidance | runtime | recording
 }
