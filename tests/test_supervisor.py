@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+import safety_oracle as oracle
 
 from dcuav.common.domain.messages import (
     MESSAGE_TYPES,
@@ -58,6 +59,29 @@ def sphere(oid, pos, r=1.5, vel=(0, 0, 0), **kw):
     }
 
 
+def plan_with_tail(p, hold_s=10.0):
+    """A plan's path and its hover tail, as the supervisor checks it (its module doc)."""
+    return (
+        np.append(p.times_s, p.times_s[-1] + hold_s),
+        np.vstack([p.positions_m, p.positions_m[-1:]]),
+    )
+
+
+def assert_flown_safe(summary: dict, sc: Scenario) -> None:
+    """Judged by the independent oracle (tests/safety_oracle.py): no sample of any flown path
+    comes closer than the safety radius (a sample below it would prove a violation), the
+    certified lower bound is within the oracle's bound (<= 1e-3 m) of it, no collision
+    episode, and the summary's own figures agree with the oracle's."""
+    s = sc.safety_radius_m
+    for uid, u in summary["uavs"].items():
+        clr = oracle.flown_clearance(summary, sc, uid)
+        assert clr.min_sampled_m >= s, (uid, clr.closest_id)
+        assert clr.min_lower_m >= s - clr.max_bound_m - oracle.FLOAT_M
+        assert clr.episodes(s) == (0, 0) and u["collisions"] == 0
+        assert clr.min_lower_m - oracle.FLOAT_M <= u["min_clearance_m"]
+        assert u["min_clearance_m"] <= clr.min_sampled_m + oracle.FLOAT_M
+
+
 def tick0(sc: Scenario):
     sup = Supervisor(sc)
     agents = {u: UavAgent(sc, u) for u in sorted(sc.uav_ids)}
@@ -74,6 +98,8 @@ def test_a_safe_plan_is_approved_as_proposed():
     v = sup.review(p)
     assert v.decision == "approved" and v.safe and v.plan_id == p.plan_id
     assert v.min_clearance_m >= 0.5
+    clr = oracle.clearance(*plan_with_tail(p), oracle.scene_from_scenario(sup.scenario))
+    assert clr.min_lower_m >= 0.5  # proven by the oracle: free space, 5 m from the floor
     assert a.on_verdict(v) is None
     assert a.approved is p
 
@@ -96,11 +122,10 @@ def test_a_conflict_gets_an_intermediate_goal_and_the_replan_is_safe():
     assert p.leg_ends == (10, 20) and p.states.shape == (21, 12)
     v2 = sup.review(p)
     assert v2.decision == "approved" and v2.safe
-    # The approved flight, checked independently, keeps the safety radius all along.
-    world = sup._world_for("uav1")
-    t = np.append(p.times_s, p.times_s[-1] + 10.0)
-    x = np.vstack([p.positions_m, p.positions_m[-1:]])
-    assert world.check(t, x, 0.5).min_clearance_m >= 0.5
+    # The approved flight, checked independently (the oracle, not the GCU's own world), keeps
+    # the safety radius all along: the certified lower bound is >= 0.5 m, a proof.
+    clr = oracle.clearance(*plan_with_tail(p), oracle.scene_from_scenario(sup.scenario))
+    assert clr.min_lower_m >= 0.5
 
 
 def _conflict(p, v, c, uav_v, vo=(0, 0, 0), oid="o"):
@@ -178,6 +203,7 @@ def test_hold_fallback_is_checked_when_the_goal_is_blocked():
     u = res.summary["uavs"]["uav1"]
     assert not u["reached"] and not res.summary["ok"]
     assert u["collisions"] == 0 and u["min_clearance_m"] >= 0.5
+    assert_flown_safe(res.summary, sc)
     assert np.allclose([row[1:] for row in u["flown"]], [5.0, 5.0, 5.0], atol=1e-9)  # held
 
 
@@ -191,12 +217,13 @@ def test_an_unsafe_hold_is_replaced_by_a_retreat():
         ],
         duration_s=30.0,
     )
-    sup = Supervisor(sc)
-    stay = sup.world.check([0.0, 30.0], [[5, 5, 5], [5, 5, 5]], 0.5)
-    assert stay.conflict is not None and stay.conflict.obstacle_id == "comer"
+    stay = oracle.clearance([0.0, 30.0], [[5, 5, 5], [5, 5, 5]], oracle.scene_from_scenario(sc))
+    assert stay.below(0.5)[0][0, stay.column("comer")]  # hovering at the start: certainly hit
+    assert stay.closest_id == "comer"
     res = run_scenario(sc)
     u = res.summary["uavs"]["uav1"]
     assert u["min_clearance_m"] >= 0.5 and u["collisions"] == 0
+    assert_flown_safe(res.summary, sc)
     assert any(np.linalg.norm(np.subtract(row[1:], [5, 5, 5])) > 1.0 for row in u["flown"])
     assert any(e["kind"] == "hold" and "hold here" not in e["text"] for e in res.events)
 
@@ -239,8 +266,11 @@ def test_deconfliction_keeps_uav_centres_two_safety_radii_apart():
     sc = scene(uavs=uavs)
     off = run_scenario(sc, gcu_enabled=False).summary
     assert off["uavs"]["a"]["min_clearance_m"] < 0.5  # head-on: they would meet
+    head_on = oracle.flown_clearance(off, sc, "a")
+    assert head_on.min_sampled_m < 0.5 and head_on.closest_id == "uav:b"  # proven, by the oracle
     res = run_scenario(sc)
     assert res.ok
+    assert_flown_safe(res.summary, sc)
     fa = np.array(res.summary["uavs"]["a"]["flown"])
     fb = np.array(res.summary["uavs"]["b"]["flown"])
     n = min(len(fa), len(fb))

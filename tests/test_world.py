@@ -1,13 +1,17 @@
-"""The continuous-time clearance of `dcuav.gcu.world` against brute-force dense sampling, an
-independent minimiser, and properties that must hold for any motion."""
+"""The continuous-time clearance of `dcuav.gcu.world` against brute-force dense sampling (the
+independent oracle of tests/safety_oracle.py for whole paths: obstacle motion evaluated from
+the data, not by `Motion`), an independent minimiser, and properties that must hold for any
+motion."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import safety_oracle as oracle
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from dcuav.common.domain.scenario import ObstacleSpec
 from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
 
 DENSE = 20001  # samples per interval for the brute-force references
@@ -104,62 +108,54 @@ def test_box_minimum_agrees_with_an_independent_minimiser():
 
 # ---------------------------------------------------------------------------------------------
 # Whole paths against whole moving worlds.
-def dense_clearance(world: World, times, positions, n_per_step=4001):
-    """Brute force: sample every segment densely, measure every obstacle directly."""
-    times, positions = np.asarray(times, float), np.asarray(positions, float)
-    out = []
-    for k in range(len(times) - 1):
-        t = np.linspace(times[k], times[k + 1], n_per_step)
-        s = (t - times[k]) / (times[k + 1] - times[k])
-        p = positions[k] + s[:, None] * (positions[k + 1] - positions[k])
-        cols = []
-        for ob in world.obstacles:
-            c = ob.motion.position(t)
-            if ob.shape == "sphere":
-                cols.append(np.linalg.norm(p - c, axis=-1) - ob.radius_m)
-            else:
-                rel = p - c
-                cy, sy = np.cos(ob.yaw_rad), np.sin(ob.yaw_rad)
-                q = np.stack(
-                    [cy * rel[:, 0] + sy * rel[:, 1], -sy * rel[:, 0] + cy * rel[:, 1], rel[:, 2]],
-                    -1,
-                )
-                cols.append(box_distance_reference(q, np.asarray(ob.half_size_m)))
-        cols += [p[:, i] - world.bounds_min_m[i] for i in range(3)]
-        cols += [world.bounds_max_m[i] - p[:, i] for i in range(3)]
-        out.append(np.min(np.stack(cols, -1), axis=0))
-    return np.array(out)  # (S, M+6)
-
-
-def moving_world() -> World:
-    return World(
-        (
-            Obstacle.sphere("ball", 1.2, Motion.constant_velocity([2, 8, 3], [1.5, -0.8, 0.2])),
-            Obstacle.box(
-                "crate",
-                [3.0, 1.0, 2.0],
-                Motion.path([0.0, 3.0, 5.5, 9.0], [[10, 0, 4], [6, 4, 5], [6, 9, 3], [0, 2, 4]]),
-                yaw_rad=0.7,
-            ),
-            Obstacle.sphere("still", 0.8, Motion.path([0.0], [[4, 4, 4]])),
-        ),
-        [-5, -5, 0],
-        [20, 20, 12],
+def both(obstacles, lo, hi):
+    """The product's World and the oracle's Scene from the same obstacle data (scenario
+    `ObstacleSpec` fields): the oracle never evaluates a `Motion`."""
+    specs = [ObstacleSpec(**o) for o in obstacles]
+    world = World(tuple(Obstacle.from_spec(o) for o in specs), lo, hi)
+    scene = oracle.Scene(
+        tuple(oracle.body_from_spec(o) for o in specs),
+        np.array(lo, dtype=float),
+        np.array(hi, dtype=float),
     )
+    return world, scene
+
+
+MOVING = [
+    dict(
+        id="ball",
+        shape="sphere",
+        radius_m=1.2,
+        position_m=(2, 8, 3),
+        velocity_mps=(1.5, -0.8, 0.2),
+    ),
+    dict(
+        id="crate",
+        shape="box",
+        size_m=(3.0, 1.0, 2.0),
+        yaw_rad=0.7,
+        waypoints=((0.0, 10, 0, 4), (3.0, 6, 4, 5), (5.5, 6, 9, 3), (9.0, 0, 2, 4)),
+    ),
+    dict(id="still", shape="sphere", radius_m=0.8, position_m=(4, 4, 4)),
+]
 
 
 def test_path_clearance_matches_dense_sampling_per_step():
-    world = moving_world()
+    """Per step and column: exact <= the oracle's least sample, and at most its certified
+    bound below it (the oracle's proof: sampling error <= relative speed x spacing / 2;
+    asked for 1e-4 m here)."""
+    world, scene = both(MOVING, [-5, -5, 0], [20, 20, 12])
     times = np.arange(0.0, 11.0)
     rng = np.random.default_rng(3)
     for _ in range(5):
         pos = np.cumsum(rng.normal(size=(11, 3)) * 2.0, axis=0) + [4, 4, 4]
-        exact = world.check(times, pos, 0.5).step_clearance_m
-        brute = dense_clearance(world, times, pos)
-        steps = np.linalg.norm(np.diff(pos, axis=0), axis=1) + 10.0  # relative speed bound
-        gap = steps[:, None] / (2 * 4000)
-        assert np.all(exact <= brute + 1e-9)
-        assert np.all(brute - exact <= gap + 1e-9)
+        chk = world.check(times, pos, 0.5)
+        clr = oracle.clearance(times, pos, scene, tol_m=1e-4)
+        assert chk.ids == clr.ids
+        exact = chk.step_clearance_m
+        assert np.all(exact <= clr.sampled_m + 1e-9)
+        assert np.all(clr.sampled_m - exact <= clr.bound_m + 1e-9)
+        assert clr.max_bound_m <= 1e-4 * (1 + 1e-12)
 
 
 @settings(max_examples=60, deadline=None)
@@ -171,20 +167,29 @@ def test_path_clearance_matches_dense_sampling_per_step():
     st.floats(-3.2, 3.2),
 )
 def test_properties_of_path_checks(points, dt, c0, v, yaw):
-    """Exact minimum <= every sampled clearance; a safe path is safe at every instant; the
-    batch check agrees with the single one; the reported conflict is real."""
+    """Exact minimum <= every sampled clearance, and within the oracle's certified bound of
+    them; a safe path is safe at every instant; the batch check agrees with the single one;
+    the reported conflict is real."""
     pos = np.array(points, dtype=float)
     times = dt * np.arange(len(pos))
-    world = World(
-        (
-            Obstacle.sphere("s", 1.0, Motion.constant_velocity(c0, v)),
-            Obstacle.box("b", [2.0, 0.5, 1.0], Motion.constant_velocity(-c0, -v), yaw_rad=yaw),
-        ),
+    world, scene = both(
+        [
+            dict(id="s", shape="sphere", radius_m=1.0, position_m=tuple(c0), velocity_mps=tuple(v)),
+            dict(
+                id="b",
+                shape="box",
+                size_m=(2.0, 0.5, 1.0),
+                yaw_rad=yaw,
+                position_m=tuple(-c0),
+                velocity_mps=tuple(-v),
+            ),
+        ],
         *BIG,
     )
     chk = world.check(times, pos, 0.5)
-    brute = dense_clearance(world, times, pos, n_per_step=501)
-    assert np.all(chk.step_clearance_m <= brute + 1e-9)
+    clr = oracle.clearance(times, pos, scene)
+    assert np.all(chk.step_clearance_m <= clr.sampled_m + 1e-9)
+    assert np.all(clr.sampled_m - chk.step_clearance_m <= clr.bound_m + 1e-9)
     assert chk.min_clearance_m == pytest.approx(chk.step_clearance_m.min())
     assert chk.safe == (chk.min_clearance_m >= 0.5)
     batch = world.check_batch(times, np.stack([pos, pos + 100.0]), 0.5)
@@ -193,15 +198,20 @@ def test_properties_of_path_checks(points, dt, c0, v, yaw):
         c = chk.conflict
         assert batch.first_conflict_s[0] == pytest.approx(c.sim_time_s)
         assert times[c.step] <= c.sim_time_s <= times[c.step + 1]
-        # The reported positions are the UAV's and the obstacle's at that time.
+        # The reported positions are the UAV's and the obstacle's at that time (the
+        # obstacle's from the data, by the oracle), and the reported clearance is the
+        # clearance there.
         k = c.step
         frac = (c.sim_time_s - times[k]) / dt
         assert np.allclose(c.uav_position_m, pos[k] + frac * (pos[k + 1] - pos[k]))
-        ob = world.obstacle(c.obstacle_id)
-        assert np.allclose(c.obstacle_position_m, ob.motion.position(c.sim_time_s))
+        body = next(b for b in scene.bodies if b.id == c.obstacle_id)
+        assert np.allclose(c.obstacle_position_m, body.motion.at(np.array([c.sim_time_s]))[0])
+        at = oracle.clearance_at(c.sim_time_s, c.uav_position_m, body)
+        assert at == pytest.approx(c.clearance_m, abs=1e-9)
         assert c.clearance_m < 0.5
         # Nothing earlier: every segment before the conflict's is clear.
         assert np.all(chk.step_clearance_m[:k] >= 0.5)
+        assert not clr.below(0.5)[0][:k].any()  # nor certainly below, by the oracle
 
 
 def test_a_whole_obstacle_between_two_samples_is_caught():
