@@ -7,7 +7,15 @@ and photographs it with headless Chromium driven over the DevTools protocol on a
 network port, standard library only). Needs a ``chromium`` binary (Debian: ``apt-get install
 chromium``); WebGL comes from SwiftShader, so no GPU is needed.
 
-    .venv/bin/python docs/rerun_screenshot.py [--scenario case2] [--out docs/rerun-layout.png]
+The viewer opens a finished recording at its end, where the UAV sits on its goal and the
+flown path hides the plan; the picture is taken mid-flight (`--at`, simulated seconds): a
+click on the collapsed time panel's scrubber moves the time cursor there (the blueprint has
+no field for the cursor, and the web viewer ignores a ``#when=`` fragment on a proxy URL).
+The click's place is computed from the viewer's layout; the viewer may play on from there
+until the picture is taken, a few seconds later (with the software rasterizer, a fraction
+of a simulated second): check the time at the bottom right of the picture.
+
+    .venv/bin/python docs/rerun_screenshot.py [--scenario case2] [--at 20] [--out FILE.png]
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import sys
 import tempfile
 import time
 import urllib.parse
+from collections.abc import Sequence
 from pathlib import Path
 
 CHROMIUM_FLAGS = (
@@ -39,7 +48,8 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def record(scenario: str, path: Path) -> None:
+def record(scenario: str, path: Path) -> float:
+    """Record `scenario` in process into `path`; the simulated time the run ended at."""
     from dcuav.common.domain.scenario import Scenario
     from dcuav.common.runtime.logger import run_recording
     from dcuav.gcu.sim import run_scenario
@@ -48,6 +58,22 @@ def record(scenario: str, path: Path) -> None:
     with run_recording(sc, path) as recorder:
         result = run_scenario(sc, observer=recorder.record)
         recorder.log_summary(result.summary)
+    return float(result.summary["sim_time_s"])
+
+
+# The scrubber of the collapsed time panel, in CSS pixels of the page: it starts after the
+# play controls and the timeline's name and ends before the current time's field, spanning
+# the recording's whole time range (measured on rerun 0.41's web viewer).
+SCRUBBER_LEFT_PX = 294
+SCRUBBER_RIGHT_MARGIN_PX = 211
+TIME_PANEL_FROM_BOTTOM_PX = 15
+
+
+def scrubber_point(t_s: float, t_end_s: float, width: int, height: int) -> tuple[float, float]:
+    """Where on the page a click puts the time cursor at `t_s` of a run ending at `t_end_s`."""
+    span = width - SCRUBBER_RIGHT_MARGIN_PX - SCRUBBER_LEFT_PX
+    frac = min(max(t_s / t_end_s, 0.0), 1.0) if t_end_s > 0 else 1.0
+    return SCRUBBER_LEFT_PX + frac * span, height - TIME_PANEL_FROM_BOTTOM_PX
 
 
 class DevTools:
@@ -105,7 +131,17 @@ class DevTools:
         os.close(self._out)
 
 
-def screenshot(url: str, out: Path, *, width: int, height: int, wait_s: float, log: Path) -> None:
+def screenshot(
+    url: str,
+    out: Path,
+    *,
+    width: int,
+    height: int,
+    wait_s: float,
+    log: Path,
+    clicks: Sequence[tuple[float, float]] = (),
+) -> None:
+    """Load `url`, wait `wait_s`, click at each of `clicks` (CSS pixels), photograph."""
     chromium = shutil.which("chromium") or shutil.which("chromium-browser")
     if chromium is None:
         raise SystemExit("no chromium binary (apt-get install chromium)")
@@ -119,6 +155,11 @@ def screenshot(url: str, out: Path, *, width: int, height: int, wait_s: float, l
         dt.call("Emulation.setDeviceMetricsOverride", metrics, session=sid)
         dt.call("Page.navigate", {"url": url}, session=sid)
         time.sleep(wait_s)  # the viewer (wasm) loads, streams the file in and renders
+        for x, y in clicks:
+            for kind in ("mouseMoved", "mousePressed", "mouseReleased"):
+                event = {"type": kind, "x": x, "y": y, "button": "left", "clickCount": 1}
+                dt.call("Input.dispatchMouseEvent", event, session=sid)
+            time.sleep(min(3.0, wait_s / 4))  # the software rasterizer draws what changed
         data = dt.call("Page.captureScreenshot", {"format": "png"}, session=sid)["data"]
         out.write_bytes(base64.b64decode(data))
     finally:
@@ -130,29 +171,36 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--scenario", default="case2")
     parser.add_argument("--out", type=Path, default=Path(__file__).with_name("rerun-layout.png"))
     parser.add_argument("--size", default="1600x1000", help="WIDTHxHEIGHT in pixels")
-    parser.add_argument("--wait", type=float, default=40.0, help="seconds to let it render")
+    parser.add_argument("--wait", type=float, default=60.0, help="seconds to let it render")
+    parser.add_argument(
+        "--at", type=float, default=20.0, help="simulated seconds to show (negative: the end)"
+    )
     args = parser.parse_args(argv)
     width, height = (int(v) for v in args.size.split("x"))
     from dcuav.common.runtime.logger import _rerun_cli, _wait_listening
 
     with tempfile.TemporaryDirectory(prefix="dcuav-shot-") as tmp:
         rrd = Path(tmp) / "recording.rrd"
-        record(args.scenario, rrd)
+        t_end = record(args.scenario, rrd)
         grpc, web = free_port(), free_port()
+        server_log = open(Path(tmp) / "rerun.log", "w+b")  # noqa: SIM115 - closed below
         server = subprocess.Popen(
             [*_rerun_cli(), "--serve-web", "--bind", "127.0.0.1", "--port", str(grpc),
              "--web-viewer-port", str(web), str(rrd)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=server_log,
         )  # fmt: skip
         try:
-            _wait_listening(web, 30.0, server)
+            _wait_listening(web, 30.0, server, server_log)
             proxy = urllib.parse.quote(f"rerun+http://127.0.0.1:{grpc}/proxy", safe="")
             url = f"http://127.0.0.1:{web}/?url={proxy}"
+            # Twice: a viewer still taking the file in follows its end and moves away again.
+            clicks = [] if args.at < 0 else [scrubber_point(args.at, t_end, width, height)] * 2
             screenshot(url, args.out, width=width, height=height, wait_s=args.wait,
-                       log=Path(tmp) / "chromium.log")  # fmt: skip
+                       log=Path(tmp) / "chromium.log", clicks=clicks)  # fmt: skip
         finally:
             server.terminate()
             server.wait(10)
+            server_log.close()
     print(f"wrote {args.out}")
     return 0
 

@@ -14,12 +14,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rerun as rr
+import rerun.blueprint as rrb
 from rerun.chunk import RrdReader
 
 from dcuav.common.bench.recording import file_growth, synthetic_flight
 from dcuav.common.domain.model import get_params, rotor_speeds
 from dcuav.common.domain.scenario import to_toml
 from dcuav.common.recording.recorder import (
+    BODY_SCALE,
     DC_ITERATION,
     SIM_TIME,
     Recorder,
@@ -127,8 +129,8 @@ def test_entity_paths(synthetic):
     for ob in flight.obstacles:
         expected.add(f"/world/obstacles/{ob.id}")
     for u in flight.starts:
-        for leaf in ("body", "body/safety", "flown", "plan", "rejected", "start", "goal",
-                     "intermediate_goals"):  # fmt: skip
+        for leaf in ("body", "body/safety", "flown", "plan", "rejected", "proposal", "start",
+                     "goal", "intermediate_goals"):  # fmt: skip
             expected.add(f"/world/uavs/{u}/{leaf}")
         for entity in ("controls/u1_N", "controls/u2_u4_Nm", "rotors/w1_w4_radps"):
             expected.add(f"/uavs/{u}/{entity}")
@@ -239,6 +241,122 @@ def test_events_and_static_scene(synthetic):
     np.testing.assert_allclose(bounds["Boxes3D:centers"][0], (flight.bounds_max_m) / 2)
     start = rows["/world/uavs/uav1/start"][0]
     np.testing.assert_allclose(start["Points3D:positions"][0], flight.starts["uav1"])
+
+
+def _unpack(rgba: int) -> tuple[int, int, int, int]:
+    return (rgba >> 24) & 255, (rgba >> 16) & 255, (rgba >> 8) & 255, rgba & 255
+
+
+def test_every_series_has_one_style_one_name_and_its_own_colour(synthetic):
+    """Issue 12: each series of a plot has its own colour and a readable name with its unit,
+    and one style only (a SeriesLines beside a nameless SeriesPoints made a second legend
+    entry); the colours of a series are the same for every UAV, the thrust takes the UAV's."""
+    _, flight, rows = synthetic
+    colors = {}
+    for u in flight.starts:
+        for entity, n, unit in (
+            ("controls/u1_N", 1, "(N)"),
+            ("controls/u2_u4_Nm", 3, "(N m)"),
+            ("rotors/w1_w4_radps", 4, "(rad/s)"),
+            ("convergence/log10_residual", 1, "residual"),
+            ("convergence/lambda", 1, "lambda"),
+            ("planner/iterations", 1, "iterations"),
+            ("planner/log10_max_residual", 1, "residual"),
+        ):
+            (style,) = [r for r in rows[f"/uavs/{u}/{entity}"] if r["static"]]
+            kinds = [k for k in ("SeriesLines", "SeriesPoints") if f"{k}:names" in style]
+            assert len(kinds) == 1, (u, entity, kinds)
+            names, rgba = style[f"{kinds[0]}:names"], style[f"{kinds[0]}:colors"]
+            assert len(names) == len(set(names)) == n and len(set(rgba)) == len(rgba) == n
+            assert all(name.startswith(f"{u} ") and unit in name for name in names)
+            colors[u, entity] = rgba
+    for entity in ("controls/u2_u4_Nm", "rotors/w1_w4_radps"):
+        assert colors["uav1", entity] == colors["uav2", entity]
+    for u in flight.starts:  # the thrust in the UAV's colour, that of its flown path
+        (flown,) = [r for r in rows[f"/world/uavs/{u}/flown"] if r["static"]]
+        assert colors[u, "controls/u1_N"] == flown["LineStrips3D:colors"]
+    assert colors["uav1", "controls/u1_N"] != colors["uav2", "controls/u1_N"]
+
+
+def test_flown_path_and_plan_look_different(synthetic):
+    """The flown path and the current plan overlap where the plan was flown: different colours
+    and a thicker flown line (radii in UI points, negative)."""
+    _, _, rows = synthetic
+    (flown,) = [r for r in rows["/world/uavs/uav1/flown"] if r["static"]]
+    (plan,) = [r for r in rows["/world/uavs/uav1/plan"] if r["static"]]
+    (rejected,) = [r for r in rows["/world/uavs/uav1/rejected"] if r["static"]]
+    lines = [r["LineStrips3D:colors"][0] for r in (flown, plan, rejected)]
+    assert len(set(lines)) == 3
+    assert flown["LineStrips3D:radii"][0] < plan["LineStrips3D:radii"][0] < 0
+    assert flown["Points3D:colors"] != plan["Points3D:colors"]
+    # The plan is a light tint of the UAV's colour: every channel at least as bright.
+    assert all(p >= f for p, f in zip(_unpack(lines[1]), _unpack(lines[0]), strict=True))
+
+
+def test_rotor_speeds_are_magnitudes(synthetic):
+    """Signed speeds alternate by spin (two of four below zero): the plot shows |w_i|."""
+    _, _, rows = synthetic
+    w = with_component(rows["/uavs/uav1/rotors/w1_w4_radps"], "Scalars:scalars")
+    assert w and all(v > 0 for r in w for v in r["Scalars:scalars"])
+
+
+def test_intermediate_goals_are_labelled(synthetic):
+    _, flight, rows = synthetic
+    for u, goals in flight.intermediate_goals.items():
+        rows_u = with_component(rows[f"/world/uavs/{u}/intermediate_goals"], "Points3D:labels")
+        assert [r["Points3D:labels"] for r in rows_u] == [
+            [f"{u} IG{n} t=0 s"] for n in range(1, len(goals) + 1)
+        ]
+
+
+def test_the_body_is_drawn_to_the_world_scale_and_only_with_a_pose(synthetic):
+    """Issue 12: the body is sized from the world bounds, not a 1 m glyph; and its drawing
+    (and its safety sphere) has no static geometry and no row before its first pose on any
+    timeline: a drawing without a transform is drawn at the origin."""
+    _, flight, rows = synthetic
+    span = float(np.max(flight.bounds_max_m - flight.bounds_min_m))
+    for u in flight.starts:
+        body = rows[f"/world/uavs/{u}/body"]
+        drawn = with_component(body, "Boxes3D:half_sizes")
+        assert drawn and not any(r["static"] for r in drawn)
+        arm = max(h[0] for r in drawn for h in r["Boxes3D:half_sizes"])
+        assert arm == pytest.approx(BODY_SCALE * span, rel=1e-6)  # float32
+        assert not any(r["static"] for r in with_component(body, "Ellipsoids3D:half_sizes"))
+        safety = with_component(rows[f"/world/uavs/{u}/body/safety"], "Ellipsoids3D:half_sizes")
+        assert safety and not any(r["static"] for r in safety)
+        poses = with_component(body, "Transform3D:translation")
+        for timeline in (SIM_TIME, DC_ITERATION):
+            first_pose = min((r[timeline] for r in poses if r[timeline] is not None), default=None)
+            for r in drawn + safety:
+                if r[timeline] is not None:
+                    assert first_pose is not None and r[timeline] >= first_pose, (u, timeline)
+
+
+def test_no_wall_clock_timeline(synthetic):
+    """Only sim_time and dc_iteration: on a log_time timeline the 3D view showed half the data
+    (what `log` stamped) and bodies without a pose."""
+    _, _, rows = synthetic
+    assert not any("log_time" in r for e, rs in rows.items() for r in rs if e != "/__properties")
+
+
+def test_convergence_is_outside_the_3d_view():
+    """The 3D view shows /world only; the series (convergence and the controls) live under
+    /uavs, so picking dc_iteration leaves the 3D view with what /world holds on it."""
+    bp = default_blueprint(["uav1", "uav2"], bounds_m=([0, 0, 0], [30, 50, 60]))
+    (world,) = [v for v in _views(bp.root_container) if isinstance(v, rrb.Spatial3DView)]
+    assert str(world.origin) == "/world" and world.contents == "$origin/**"
+    plots = [v for v in _views(bp.root_container) if isinstance(v, rrb.TimeSeriesView)]
+    assert len(plots) == 2 * 4  # per UAV: thrust, torques, rotors, planner (in tabs)
+    for v in plots:
+        assert all(str(c).startswith("+ /uavs/") for c in v.contents), v.contents
+
+
+def _views(container):
+    for part in container.contents:
+        if isinstance(part, rrb.Container):
+            yield from _views(part)
+        else:
+            yield part
 
 
 def test_blueprint_is_in_the_file(synthetic):
@@ -409,8 +527,8 @@ def check_message_recording(path: Path, flown_plan) -> None:
     w = with_component(rows["/uavs/uav1/rotors/w1_w4_radps"], "Scalars:scalars")
     p = get_params(SCENARIO["scenario"]["params"])
     np.testing.assert_allclose(
-        w[0]["Scalars:scalars"], rotor_speeds(flown_plan.controls[1], p), rtol=1e-12
-    )  # float64 all the way: only round-off
+        w[0]["Scalars:scalars"], np.abs(rotor_speeds(flown_plan.controls[1], p)), rtol=1e-12
+    )  # magnitudes (signs alternate by spin); float64 all the way: only round-off
     assert len(w) == 3
     # The sphere moves, the box is static: logged once, at the first tick.
     ball = with_component(rows["/world/obstacles/ball1"], "Ellipsoids3D:centers")
@@ -419,8 +537,10 @@ def check_message_recording(path: Path, flown_plan) -> None:
         latest_at(ball, "Ellipsoids3D:centers", 2.5)["Ellipsoids3D:centers"][0], [7, 16, 18]
     )
     box = with_component(rows["/world/obstacles/box1"], "Boxes3D:centers")
-    assert len(box) == 1
+    assert len(box) == 1 and box[0]["static"]  # fixed in the scenario: on every timeline
     np.testing.assert_allclose(box[0]["Boxes3D:half_sizes"][0], [1.0, 0.5, 1.5])
+    ig_labels = [r["Points3D:labels"] for r in ig]
+    assert ig_labels == [["uav1 IG1 t=0 s"]]
     texts = [r["TextLog:text"][0] for r in with_component(rows["/events"], "TextLog:text")]
     assert any("intermediate goals" in t for t in texts)
     assert any("approved" in t for t in texts)
@@ -446,6 +566,161 @@ def test_verdict_before_its_proposal(tmp_path):
     rec.flush()
     rec.disconnect()
     assert recorder.counts() == {"uav1": {"plans": 1, "rejected": 0}}
+
+
+def _record_messages(path: Path, msgs, sc=None) -> Recorder:
+    rec = rr.RecordingStream("dcuav", recording_id=path.stem)
+    rec.save(path)
+    recorder = Recorder.for_scenario(rec, sc or scenario())
+    for msg in msgs:
+        recorder.record(msg)
+    recorder.flush()
+    rec.flush()
+    rec.disconnect()
+    return recorder
+
+
+def _texts(path: Path) -> list[str]:
+    return [
+        r["TextLog:text"][0] for r in with_component(read_rows(path)["/events"], "TextLog:text")
+    ]
+
+
+def test_each_decision_is_logged_once(tmp_path):
+    """Issue 12: over the bus the GCU also reports its decisions as run events (`dcuav run`
+    recorded each twice, in two wordings); the verdict is the one line of each decision.
+    Other run events (a UAV reached its goal) stay."""
+    from dcuav.common.net import wire
+
+    msgs, _ = run_messages(scenario())
+    gcu_events = [
+        wire.RunEvent(0.0, "uav1", "rejected", "plan 0 (goal): test conflict"),
+        wire.RunEvent(0.0, "uav1", "intermediate_goals", "[[6, 13, 20]] (behind +0 deg x1)"),
+        wire.RunEvent(0.0, "uav1", "approved", "plan 1 (goal, 0 intermediate goals): safe"),
+        wire.RunEvent(0.0, "uav1", "conflict", "monitoring: conflict with ball1"),
+        wire.RunEvent(4.0, "uav1", "reached", "reached its goal at t = 4 s"),
+    ]
+    done = msgs.index(next(m for m in msgs if type(m).__name__ == "RunDone"))
+    path = tmp_path / "r.rrd"
+    _record_messages(path, msgs[:done] + gcu_events + msgs[done:])
+    texts = _texts(path)
+    assert [t for t in texts if "plan 0" in t] == [
+        "uav1: plan 0 refused -> intermediate goals IG1 [6.0, 13.0, 20.0]: test conflict"
+    ]
+    assert [t for t in texts if "plan 1" in t] == ["uav1: plan 1 approved, min clearance 1.70 m"]
+    assert "[uav1] reached: reached its goal at t = 4 s" in texts
+    assert not any("conflict with ball1" in t for t in texts)
+    assert sum(t.startswith("run ended") for t in texts) == 1
+
+
+def test_goals_keep_their_number_and_are_drawn_once(tmp_path):
+    """A later route keeps the goals it still has to pass: the goal already drawn keeps its
+    label (IG1, when it was sent), the new one is IG2; the event names both; a verdict on the
+    plan being flown says so; a "continue" is logged too."""
+    from dcuav.common.domain.messages import Conflict, Verdict
+
+    msgs, flown_plan = run_messages(scenario())
+    done = msgs.index(next(m for m in msgs if type(m).__name__ == "RunEvent"))
+    z = np.zeros(3)
+    conflict = Conflict(6.0, 4, "ball1", -0.3, z, z, z, z)
+    later = [
+        Verdict("uav1", 1, 2.0, "intermediate_goals", safe=False, conflict=conflict,
+                intermediate_goals_m=np.array([[6, 13, 20.0], [8, 20, 30.0]])),
+        Verdict("uav1", 1, 3.0, "continue", safe=False, reason="no safe route; keep plan 1"),
+    ]  # fmt: skip
+    path = tmp_path / "r.rrd"
+    _record_messages(path, msgs[:done] + later + msgs[done:])
+    rows = read_rows(path)
+    goals = with_component(rows["/world/uavs/uav1/intermediate_goals"], "Points3D:labels")
+    assert [(r[SIM_TIME], r["Points3D:labels"]) for r in goals] == [
+        (0.0, ["uav1 IG1 t=0 s"]),
+        (2.0, ["uav1 IG2 t=2 s"]),
+    ]
+    np.testing.assert_allclose(goals[1]["Points3D:positions"][0], [8, 20, 30], atol=POS_ATOL_M)
+    texts = _texts(path)
+    assert (
+        "uav1: flown plan 1 in conflict -> intermediate goals IG1 [6.0, 13.0, 20.0], "
+        "IG2 [8.0, 20.0, 30.0]: conflict with ball1 at t=6.0 s (clearance -0.30 m)"
+    ) in texts
+    assert "uav1: keeps flying plan 1: no safe route; keep plan 1" in texts
+
+
+def test_plans_on_the_dc_iteration_timeline(tmp_path):
+    """On dc_iteration the 3D view shows each UAV where it planned (its pose at the plan's
+    first state) and the path it proposed, from the plan's first iteration on; the drawing of
+    the body is there from the first of them, never before a pose."""
+    import dataclasses
+
+    msgs, _ = run_messages(scenario())
+    sent, plans = [], []
+    for m in msgs:
+        if type(m).__name__ == "PlanProposal" and m.plan_id not in [p.plan_id for p in plans]:
+            n = 3 + m.plan_id  # iterations of this plan
+            states = m.states.copy()
+            states[0, 6:9] = [0.1 * m.plan_id, -0.05, 0.3]  # an attitude to see
+            m = dataclasses.replace(
+                m, states=states, residual_history=10.0 ** -np.arange(n + 1.0),
+                lambda_history=np.ones(n),
+            )  # fmt: skip
+            plans.append(m)
+        sent.append(m)
+    path = tmp_path / "r.rrd"
+    _record_messages(path, sent)
+    rows = read_rows(path)
+    first_iterations = [0, 3 + 1]  # plan 0 has 3 iterations, 4 residuals
+    proposals = entries(rows["/world/uavs/uav1/proposal"], "LineStrips3D:strips")
+    assert [(r[DC_ITERATION], r[SIM_TIME]) for r in proposals] == [
+        (i, None) for i in first_iterations
+    ]
+    assert [r["LineStrips3D:labels"] for r in proposals] == [
+        ["plan 0 proposed"],
+        ["plan 1 proposed"],
+    ]
+    body = rows["/world/uavs/uav1/body"]
+    poses = [
+        r for r in with_component(body, "Transform3D:translation") if r[DC_ITERATION] is not None
+    ]
+    assert [r[DC_ITERATION] for r in poses] == first_iterations
+    for pose, proposal, plan in zip(poses, proposals, plans, strict=True):
+        np.testing.assert_allclose(
+            pose["Transform3D:translation"][0], plan.states[0, :3], atol=POS_ATOL_M
+        )
+        np.testing.assert_allclose(
+            pose["Transform3D:quaternion"][0], euler_to_quaternion_xyzw(*plan.states[0, 6:9]),
+            atol=1e-7,
+        )  # fmt: skip
+        np.testing.assert_allclose(
+            proposal["LineStrips3D:strips"][0], plan.states[:, :3], atol=POS_ATOL_M
+        )
+    drawn = [r for r in with_component(body, "Boxes3D:half_sizes") if r[DC_ITERATION] is not None]
+    assert [r[DC_ITERATION] for r in drawn] == [0] and drawn[0][SIM_TIME] is None
+
+
+def test_a_fixed_obstacle_that_moves_is_refused(tmp_path):
+    """An obstacle the scenario never moves is drawn static from the scenario; a state that
+    puts it elsewhere (another scenario's run) is refused, the others still recorded."""
+    from dcuav.common.domain.messages import ObstacleStates
+
+    path = tmp_path / "r.rrd"
+    rec = rr.RecordingStream("dcuav", recording_id="fixed")
+    rec.save(path)
+    recorder = Recorder.for_scenario(rec, scenario())
+    moved = ObstacleStates(
+        sim_time_s=1.0, ids=("ball1", "box1"), shapes=("sphere", "box"),
+        positions_m=np.array([[7, 15.5, 18], [21, 30, 30]], dtype=float),
+        velocities_mps=np.zeros((2, 3)),
+        half_sizes_m=np.array([[1.5] * 3, [1.0, 0.5, 1.5]]), yaw_rad=np.array([0.0, 0.3]),
+    )  # fmt: skip
+    with pytest.raises(RecordingError, match=r"box1 at \[21.0, 30.0, 30.0\]"):
+        recorder.record(moved)
+    recorder.flush()
+    rec.flush()
+    rec.disconnect()
+    rows = read_rows(path)
+    ball = with_component(rows["/world/obstacles/ball1"], "Ellipsoids3D:centers")
+    assert [r[SIM_TIME] for r in ball] == [1.0]
+    box = with_component(rows["/world/obstacles/box1"], "Boxes3D:centers")
+    assert [(r["static"], r["Boxes3D:centers"][0]) for r in box] == [(True, [20.0, 30.0, 30.0])]
 
 
 @pytest.fixture

@@ -1,47 +1,68 @@
-"""Recording a run in Rerun: what is logged where, and the default layout (issue 5).
+"""Recording a run in Rerun: what is logged where, and the default layout (issues 5, 12).
 
 A `Recorder` wraps a ready `rr.RecordingStream` that the caller opened (never a global) and
 turns the run's data into Rerun entities. It is not thread-safe: Rerun's `set_time` is sticky
 per thread, so exactly one thread owns the recorder (the logger's main thread records what
-its node has queued, `dcuav.common.runtime.logger`).
+its node has queued, `dcuav.common.runtime.logger`). It turns the stream's wall-clock
+``log_time`` timeline off: a run is read on its simulated time, and a third timeline would
+show the 3D view with half its data.
 
 Timelines
     ``sim_time``      simulated time (a duration timeline, seconds); everything in the world.
     ``dc_iteration``  the decomposition-coordination iterations of every plan of one UAV,
-                      counted on from plan to plan (paper Fig. 15). Only convergence data lives
-                      on it; it is written with `send_columns` and never made sticky.
+                      counted on from plan to plan (paper Fig. 15): the convergence series,
+                      and in the 3D view each UAV where it planned and the path it proposed
+                      (at the plan's first iteration). Obstacles that move are on sim_time
+                      only (the counters of two UAVs are not one clock), so on dc_iteration
+                      the 3D view shows the fixed world: bounds, starts, goals and the
+                      obstacles the scenario never moves. Written with `send_columns`, never
+                      made sticky.
 
 Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
 
     /world                                  ViewCoordinates RIGHT_HAND_Z_UP           static
     /world/bounds                           Boxes3D wireframe of the world bounds      static
     /world/obstacles/{obstacle}             Ellipsoids3D (sphere) | Boxes3D (yawed box)
-                                            at each step; static if it never moves
-    /world/uavs/{uav}/body                  Transform3D (position, attitude) per step; the
-                                            body drawing and the safety sphere are static
+                                            at each step; static if it never moves (and is
+                                            known from the start)
+    /world/uavs/{uav}/body                  Transform3D (position, attitude) per step, and
+                                            per plan on dc_iteration; the body drawn to the
+                                            scale of the world (Boxes3D arms and hub,
+                                            Ellipsoids3D rotors, Arrows3D thrust axis,
+                                            Points3D: the id above it) with the first pose
+    /world/uavs/{uav}/body/safety           Ellipsoids3D wireframe: the safety sphere
     /world/uavs/{uav}/flown                 Points3D + LineStrips3D: the point reached and
                                             the segment flown, one row per step (the view
-                                            shows their history: the file grows linearly)
+                                            shows their history: the file grows linearly);
+                                            solid, in the UAV's colour
     /world/uavs/{uav}/plan                  LineStrips3D + Points3D: the approved plan,
-                                            one row per approval (latest = current plan)
+                                            one row per approval (latest = current plan);
+                                            thin, in a light tint of the UAV's colour
     /world/uavs/{uav}/rejected              LineStrips3D: one row per rejected plan, shown
                                             until the UAV's next state (then an empty row)
+    /world/uavs/{uav}/proposal              LineStrips3D on dc_iteration only: the path of
+                                            each proposal, at its first iteration
     /world/uavs/{uav}/start, .../goal       Points3D                                   static
-    /world/uavs/{uav}/intermediate_goals    Points3D, one row per intermediate goal
+    /world/uavs/{uav}/intermediate_goals    Points3D, one row per intermediate goal, labelled
+                                            "{uav} IG{n} t={t} s" (n counts the UAV's goals)
     /uavs/{uav}/controls/u1_N               Scalars: thrust applied from each step (Fig. 6)
     /uavs/{uav}/controls/u2_u4_Nm           Scalars (3 series): the torques u2, u3, u4
-    /uavs/{uav}/rotors/w1_w4_radps          Scalars (4 series): rotor speeds (Fig. 7; NaN,
-                                            a gap, where the command is infeasible)
+    /uavs/{uav}/rotors/w1_w4_radps          Scalars (4 series): rotor speed magnitudes |w_i|
+                                            in rad/s (Fig. 7; NaN, a gap, where the command
+                                            is infeasible)
     /uavs/{uav}/convergence/log10_residual  Scalars on dc_iteration: max-abs KKT residual
     /uavs/{uav}/convergence/lambda          Scalars on dc_iteration: coordination step
     /uavs/{uav}/planner/iterations          Scalars on sim_time: iterations of each plan
     /uavs/{uav}/planner/log10_max_residual  Scalars on sim_time: final residual of each proposal
-    /events                                 TextLog: GCU verdicts and run events
+    /events                                 TextLog: one line per GCU decision, run events
     /scenario                               TextDocument: the resolved scenario (JSON)   static
 
-Names carry units where a quantity leaves the numerics (`dcuav.common.domain.model` names the
-controls and
-rotor speeds once; they are reused here).
+Every series is styled once (static `SeriesLines` / `SeriesPoints`, never both: two styles
+make two legend entries): one name and one colour per series, the same colours for every UAV
+(`SERIES_COLORS`; the thrust in the UAV's own colour, that of its flown path). The entity
+paths carry the model's names with units (`dcuav.common.domain.model` names the controls
+once), the legends readable names with units (`SERIES_LABELS`). The default layout
+(`default_blueprint`) gives each UAV its plots, in a tab of their own when there are several.
 """
 
 from __future__ import annotations
@@ -50,30 +71,61 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Iterable, Sequence
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from dcuav.common.domain.model import ANG, CONTROL_NAMES, POS, ROTOR_NAMES, Params, rotor_speeds
+from dcuav.common.domain.model import ANG, CONTROL_NAMES, POS, Params, rotor_speeds
 
 SIM_TIME = "sim_time"
 DC_ITERATION = "dc_iteration"
 EVENTS = "/events"
 SCENARIO = "/scenario"
 
-# Drawing scale of the quadrotor body: the real arm is 0.2 m, invisible in a 50 m world.
-BODY_ARM_DRAWN_M = 1.0
+# The quadrotor body is drawn with arms this fraction of the world's largest side (at least
+# its real arm): the real 0.2 m arm is invisible in a 50 m world.
+BODY_SCALE = 0.04
+BODY_ARM_DEFAULT_M = 1.0  # without world bounds
 
-# The time series of one UAV (paper Figs. 6, 7): entity (under /uavs/{uav}) -> series names.
-# Thrust and torques differ by three orders of magnitude, hence two plots; one entity carries
-# several series so that a step costs one log call per plot.
+# The time series of one UAV (paper Figs. 6, 7, 15), entities under /uavs/{uav}. Thrust and
+# torques differ by three orders of magnitude, hence two plots; one entity carries several
+# series (u2..u4, w1..w4) so that a step costs one log call per plot.
 THRUST = ("controls", CONTROL_NAMES[0])
 TORQUES = ("controls", "u2_u4_Nm")
 ROTORS = ("rotors", "w1_w4_radps")
-SERIES = {THRUST: CONTROL_NAMES[:1], TORQUES: CONTROL_NAMES[1:], ROTORS: ROTOR_NAMES}
+RESIDUAL = ("convergence", "log10_residual")
+LAMBDA = ("convergence", "lambda")
+ITERATIONS = ("planner", "iterations")
+MAX_RESIDUAL = ("planner", "log10_max_residual")
+# What the legends say (after the UAV's id), with units.
+SERIES_LABELS = {
+    THRUST: ("u1 thrust (N)",),
+    TORQUES: ("u2 roll torque (N m)", "u3 pitch torque (N m)", "u4 yaw torque (N m)"),
+    ROTORS: tuple(f"|w{i}| rotor speed (rad/s)" for i in range(1, 5)),
+    RESIDUAL: ("log10 residual (per iteration)",),
+    LAMBDA: ("lambda step (per iteration)",),
+    ITERATIONS: ("iterations (per plan)",),
+    MAX_RESIDUAL: ("log10 final residual (per plan)",),
+}
+# One colour per series, the same for every UAV (Okabe-Ito: told apart with colour-blindness
+# too); None: the UAV's own colour (thrust, one series per UAV, as in the 3D view).
+_VERMILION, _GREEN, _SKY, _ORANGE = (213, 94, 0), (0, 158, 115), (86, 180, 233), (230, 159, 0)
+_BLUE, _PURPLE = (0, 114, 178), (204, 121, 167)
+SERIES_COLORS = {
+    THRUST: (None,),
+    TORQUES: (_VERMILION, _GREEN, _SKY),
+    ROTORS: (_ORANGE, _BLUE, _GREEN, _PURPLE),
+    RESIDUAL: (_BLUE,),
+    LAMBDA: (_ORANGE,),
+    ITERATIONS: (_GREEN,),
+    MAX_RESIDUAL: (_BLUE,),
+}
+# Line widths (UI points). The four rotor speeds nearly coincide (the torques are ~1e-4 of
+# the thrust): drawn from widest (w1) to thinnest (w4), each stays visible inside the last.
+SERIES_WIDTHS = {ROTORS: [5.0, 3.5, 2.0, 0.75]}
 
 _PALETTE = (
     (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -82,6 +134,18 @@ _PALETTE = (
 _OBSTACLE_COLOR = (200, 60, 60, 150)
 _REJECTED_COLOR = (230, 40, 40)
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
+# Line and point sizes in UI points (the same on screen at any zoom and world size).
+_FLOWN_LINE, _FLOWN_POINT = rr.components.Radius.ui_points(2.5), rr.components.Radius.ui_points(3)
+_PLAN_LINE, _PLAN_POINT = rr.components.Radius.ui_points(1.0), rr.components.Radius.ui_points(2)
+_REJECTED_LINE = rr.components.Radius.ui_points(1.5)
+_MARKER = rr.components.Radius.ui_points(6)  # start, goal, intermediate goals
+
+# Kinds of the GCU's own run events (`dcuav.gcu.supervisor` events) that tell of a decision:
+# the recorder logs each decision once, from its `Verdict` (which every runtime carries and
+# which says more), and leaves these out of the event log.
+GCU_DECISION_KINDS = frozenset(
+    ("approved", "rejected", "intermediate_goals", "hold", "continue", "conflict")
+)
 
 # Per-step rows held back (see `Recorder`): `for_scenario` sends them every this much wall
 # time, a live viewer lagging by as much at most, and at the latest once this many are held.
@@ -102,6 +166,19 @@ def _rgba(*colors: tuple[int, ...]) -> np.ndarray:
         r, g, b, a = (*c, 255) if len(c) == 3 else c
         out[i] = (r << 24) | (g << 16) | (b << 8) | a
     return out
+
+
+def _tint(color: tuple[int, int, int], white: float) -> tuple[int, int, int]:
+    """`color` mixed with a fraction `white` of white (0: itself, 1: white)."""
+    return tuple(round(c + (255 - c) * white) for c in color)
+
+
+def _duration_ns(times_s) -> np.ndarray:
+    """Seconds as the nanoseconds of a duration timeline, rounded as `set_time` rounds them
+    (rerun truncates float arrays), as one array rather than converted one time at a time."""
+    return (
+        np.round(np.asarray(times_s, dtype=float) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+    )
 
 
 def _part(name: str) -> str:
@@ -132,6 +209,11 @@ def _states_xyz(states, name: str) -> np.ndarray:
     return arr[:, POS] if arr.shape[1] == 12 else arr
 
 
+def _attitude(state: np.ndarray) -> list[float]:
+    """The quaternion of a (12,) state's attitude; level for a (3,) position."""
+    return euler_to_quaternion_xyzw(*state[ANG]) if state.shape == (12,) else [0.0, 0.0, 0.0, 1.0]
+
+
 def euler_to_quaternion_xyzw(phi: float, theta: float, psi: float) -> list[float]:
     """Quaternion (x, y, z, w) of R = Rz(psi) Ry(theta) Rx(phi), the model's body-to-earth map."""
     cr, sr = math.cos(phi / 2), math.sin(phi / 2)
@@ -148,11 +230,15 @@ def euler_to_quaternion_xyzw(phi: float, theta: float, psi: float) -> list[float
 @dataclass
 class _UavTrack:
     color: tuple[int, int, int]
+    arm_m: float  # drawn arm length of the body
+    safety_radius_m: float = 0.0
     last_point: np.ndarray | None = None
     dc_iterations: int = 0  # next free index on the dc_iteration timeline
     plans: int = 0
     rejected: int = 0
     rejected_shown_at: float | None = None  # time of the rejected plans on display
+    body_drawn_on: set[str] = field(default_factory=set)  # timelines holding the drawing
+    goals: dict[tuple[float, ...], int] = field(default_factory=dict)  # goal -> its number
 
 
 class _Columns:
@@ -199,10 +285,8 @@ class _Columns:
         if self.widths:
             (width,) = set(self.widths.values())
             columns = columns.partition([width] * n)
-        # Nanoseconds rounded as `set_time` rounds them (rerun truncates float arrays), given
-        # as one array rather than converted one time at a time.
-        ns = np.round(np.asarray(self.times) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-        rec.send_columns(entity, indexes=[rr.TimeColumn(SIM_TIME, duration=ns)], columns=columns)
+        index = rr.TimeColumn(SIM_TIME, duration=_duration_ns(self.times))
+        rec.send_columns(entity, indexes=[index], columns=columns)
         self.times = []
         self.fields = {}
 
@@ -249,11 +333,14 @@ class Recorder:
         self._proposals: dict[tuple[str, int], object] = {}
         self._approved: dict[str, object] = {}
         self._last_obstacle: dict[str, tuple] = {}
+        # Obstacles drawn static (`for_scenario`): id -> (center, half sizes, yaw).
+        self._fixed_obstacles: dict[str, np.ndarray] = {}
         self._seen_states: set[tuple[str, float]] = set()
         self._seen_verdicts: set[tuple] = set()
         self._decided: set[tuple[str, int]] = set()
         self._early_verdicts: dict[tuple[str, int], object] = {}
-        self._goals_sent: dict[str, set[tuple[float, ...]]] = {}
+        self._arm_m = BODY_ARM_DEFAULT_M
+        self.rec.set_log_time_enabled(False)  # simulated time only (module docstring)
         self.rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
     # -- set-up --------------------------------------------------------------------------------
@@ -263,6 +350,8 @@ class Recorder:
         hi = _vec3(bounds_max_m, "bounds_max_m")
         if np.any(hi <= lo):
             raise RecordingError(f"bounds_max_m {hi.tolist()} must exceed bounds_min_m")
+        real_arm = self.params.l if self.params is not None else 0.0
+        self._arm_m = max(BODY_SCALE * float(np.max(hi - lo)), real_arm)
         self.rec.log(
             "/world/bounds",
             rr.Boxes3D(
@@ -276,84 +365,88 @@ class Recorder:
         )
 
     def add_uav(self, uav_id: str, start_m, goal_m, *, safety_radius_m: float = 0.0) -> None:
-        """Register a UAV: its colour, start, goal, body drawing and the series styles."""
+        """Register a UAV: its colour, start, goal, the styles of its body, paths and series.
+
+        The body is drawn with arms `BODY_SCALE` of the world's largest side (`log_world`
+        first) and shown with its first pose (`log_uav_state`), never without one.
+        """
         color = _PALETTE[len(self._uavs) % len(_PALETTE)]
-        self._uavs[uav_id] = _UavTrack(color=color)
-        rgba = _rgba(color)
+        self._uavs[uav_id] = _UavTrack(
+            color=color, arm_m=self._arm_m, safety_radius_m=float(safety_radius_m)
+        )
+        rgba, light, dark = _rgba(color), _tint(color, 0.55), tuple(c * 3 // 5 for c in color)
         start, goal = _vec3(start_m, "start_m"), _vec3(goal_m, "goal_m")
         log = self.rec.log
         log(
             world_path("uavs", uav_id, "start"),
-            rr.Points3D([start], radii=[0.4], colors=rgba, labels=[f"{uav_id} start"]),
+            rr.Points3D([start], radii=[_MARKER], colors=rgba, labels=[f"{uav_id} start"]),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "goal"),
-            rr.Points3D([goal], radii=[0.6], colors=rgba, labels=[f"{uav_id} goal"]),
+            rr.Points3D([goal], radii=[_MARKER], colors=rgba, labels=[f"{uav_id} goal"]),
             static=True,
         )
-        arm = BODY_ARM_DRAWN_M
+        # The body's style; its geometry goes with its first pose on each timeline (a static
+        # drawing would sit at the origin wherever its transform has no row).
         log(
             world_path("uavs", uav_id, "body"),
-            rr.LineStrips3D(
-                [[[-arm, 0, 0], [arm, 0, 0]], [[0, -arm, 0], [0, arm, 0]]],
-                colors=rgba,
-                radii=[0.08],
+            rr.Boxes3D.from_fields(colors=_rgba(dark), fill_mode="Solid"),
+            rr.Ellipsoids3D.from_fields(  # rotor 1 (+x, the front) dark, the others lighter
+                colors=_rgba(dark, *[(*color, 210)] * 3), fill_mode="Solid"
             ),
-            rr.Arrows3D(vectors=[[0, 0, arm]], colors=rgba),
+            rr.Arrows3D.from_fields(colors=_rgba(dark)),
+            rr.Points3D.from_fields(  # the name, above the body
+                colors=_rgba(dark), radii=[0.0], labels=[uav_id], show_labels=True
+            ),
             static=True,
         )
         if safety_radius_m > 0:
             log(
                 world_path("uavs", uav_id, "body", "safety"),
-                rr.Ellipsoids3D(
-                    half_sizes=[[safety_radius_m] * 3],
-                    colors=_rgba((*color, 60)),
-                    fill_mode="MajorWireframe",
-                ),
+                rr.Ellipsoids3D.from_fields(colors=_rgba((*color, 60)), fill_mode="MajorWireframe"),
                 static=True,
             )
         log(
             world_path("uavs", uav_id, "flown"),
-            rr.Points3D.from_fields(radii=[0.12], colors=rgba),
-            rr.LineStrips3D.from_fields(radii=[0.08], colors=rgba),
+            rr.Points3D.from_fields(radii=[_FLOWN_POINT], colors=rgba),
+            rr.LineStrips3D.from_fields(radii=[_FLOWN_LINE], colors=rgba),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "plan"),
-            rr.LineStrips3D.from_fields(colors=rgba, radii=[0.06]),
+            rr.LineStrips3D.from_fields(colors=_rgba(light), radii=[_PLAN_LINE]),
+            rr.Points3D.from_fields(colors=_rgba(light), radii=[_PLAN_POINT]),
+            static=True,
+        )
+        log(
+            world_path("uavs", uav_id, "proposal"),
+            rr.LineStrips3D.from_fields(colors=_rgba(light), radii=[_PLAN_LINE]),
             static=True,
         )
         log(
             world_path("uavs", uav_id, "rejected"),
-            rr.LineStrips3D.from_fields(colors=_rgba(_REJECTED_COLOR), radii=[0.05]),
-            static=True,
-        )
-        for entity, names in SERIES.items():
-            log(
-                uav_path(uav_id, *entity),
-                rr.SeriesLines(
-                    colors=_rgba(*[color] * len(names)), names=[f"{uav_id} {n}" for n in names]
-                ),
-                static=True,
-            )
-        for name in ("log10_residual", "lambda"):
-            log(
-                uav_path(uav_id, "convergence", name),
-                rr.SeriesLines(colors=rgba, names=[f"{uav_id} {name}"]),
-                rr.SeriesPoints(colors=rgba, marker_sizes=[2.0]),
-                static=True,
-            )
-        log(
-            uav_path(uav_id, "planner", "iterations"),
-            rr.SeriesPoints(colors=rgba, names=[f"{uav_id} iterations"]),
+            rr.LineStrips3D.from_fields(colors=_rgba(_REJECTED_COLOR), radii=[_REJECTED_LINE]),
             static=True,
         )
         log(
-            uav_path(uav_id, "planner", "log10_max_residual"),
-            rr.SeriesPoints(colors=rgba, names=[f"{uav_id} log10 max residual"], markers=["cross"]),
+            world_path("uavs", uav_id, "intermediate_goals"),
+            rr.Points3D.from_fields(colors=_rgba((*color, 160)), radii=[_MARKER]),
             static=True,
         )
+        for entity, labels in SERIES_LABELS.items():
+            colors = _rgba(*(color if c is None else c for c in SERIES_COLORS[entity]))
+            names = [f"{uav_id} {label}" for label in labels]
+            if entity in (ITERATIONS, MAX_RESIDUAL):  # one point per plan
+                marker = "circle" if entity == ITERATIONS else "cross"
+                style = rr.SeriesPoints(
+                    colors=colors, names=names, markers=[marker], marker_sizes=[5.0]
+                )
+            else:
+                style = rr.SeriesLines(
+                    colors=colors, names=names, widths=SERIES_WIDTHS.get(entity, [1.5])
+                )
+            log(uav_path(uav_id, *entity), style, static=True)
 
     @property
     def uav_ids(self) -> list[str]:
@@ -461,9 +554,14 @@ class Recorder:
         if x.shape not in ((12,), (3,)) or not np.all(np.isfinite(x)):
             raise RecordingError(f"{uav_id} state must be 12 (or 3) finite numbers, got {x.shape}")
         pos = x[POS]
-        quat = euler_to_quaternion_xyzw(*x[ANG]) if x.shape == (12,) else [0.0, 0.0, 0.0, 1.0]
+        quat = _attitude(x)
         self._row(world_path("uavs", uav_id, "body"), rr.Transform3D, t_s,
                   translation=pos, quaternion=quat)  # fmt: skip
+        if SIM_TIME not in track.body_drawn_on:
+            # The first pose goes out before the drawing: a viewer never draws the body
+            # without it (at the origin), neither live nor while it loads the file.
+            self.flush()
+            self._draw_body(uav_id, track, rr.TimeColumn(SIM_TIME, duration=_duration_ns([t_s])))
         # One point and one segment per step (styles are static, see add_uav).
         flown = world_path("uavs", uav_id, "flown")
         self._row(flown, rr.Points3D, t_s, positions=pos)
@@ -477,8 +575,36 @@ class Recorder:
             self.rec.log(world_path("uavs", uav_id, "rejected"), rr.LineStrips3D([]))
             track.rejected_shown_at = None
 
+    def _draw_body(self, uav_id: str, track: _UavTrack, index: rr.TimeColumn) -> None:
+        """The geometry of the body (styled in `add_uav`) and of its safety sphere, in the
+        body frame, at one time of one timeline: with the first pose there."""
+        a = track.arm_m
+        arms = [[a, 0.06 * a, 0.04 * a], [0.06 * a, a, 0.04 * a], [0.22 * a, 0.22 * a, 0.1 * a]]
+        # Rotors 1..4 at +x, -y, -x, +y: u2 = l k (w4^2 - w2^2) rolls about +x, u3 = l k
+        # (w3^2 - w1^2) pitches about +y (dcuav.common.domain.model).
+        hubs = [[a, 0, 0.06 * a], [0, -a, 0.06 * a], [-a, 0, 0.06 * a], [0, a, 0.06 * a]]
+        columns = [
+            *rr.Boxes3D.columns(half_sizes=arms, centers=np.zeros((3, 3))).partition([3]),
+            *rr.Ellipsoids3D.columns(
+                half_sizes=[[0.35 * a, 0.35 * a, 0.02 * a]] * 4, centers=hubs
+            ).partition([4]),
+            *rr.Arrows3D.columns(vectors=[[0, 0, 1.2 * a]], origins=[[0, 0, 0]]).partition([1]),
+            *rr.Points3D.columns(positions=[[0, 0, 1.6 * a]]).partition([1]),
+        ]
+        body = world_path("uavs", uav_id, "body")
+        self.rec.send_columns(body, indexes=[index], columns=columns)
+        if track.safety_radius_m > 0:
+            self.rec.send_columns(
+                world_path("uavs", uav_id, "body", "safety"),
+                indexes=[index],
+                columns=rr.Ellipsoids3D.columns(half_sizes=[[track.safety_radius_m] * 3]),
+            )
+        track.body_drawn_on.add(index.timeline_name())
+
     def log_controls(self, uav_id: str, t_s: float, controls, rotor_speeds=None) -> None:
-        """Controls u1..u4 applied from `t_s` on, and the rotor speeds w1..w4 (rad/s)."""
+        """Controls u1..u4 applied from `t_s` on, and the rotor speeds w1..w4 (rad/s, signed
+        as `dcuav.common.domain.model.rotor_speeds` gives them): their magnitudes are plotted
+        (the signs only tell the spin, and two of four would sit below zero)."""
         self._track(uav_id)
         u = np.asarray(controls, dtype=float)
         if u.shape != (4,):
@@ -490,7 +616,7 @@ class Recorder:
             if w.shape != (4,):
                 raise RecordingError(f"{uav_id} rotor speeds must be 4 numbers, got {w.shape}")
             # NaN marks an infeasible command (model.rotor_speeds): a gap in the plot.
-            self._row(uav_path(uav_id, *ROTORS), rr.Scalars, t_s, {"scalars": 4}, scalars=w)
+            self._row(uav_path(uav_id, *ROTORS), rr.Scalars, t_s, {"scalars": 4}, scalars=np.abs(w))
 
     # -- plans and the GCU ---------------------------------------------------------------------
     def log_plan(self, uav_id: str, t_s: float, states, *, approved: bool, label: str = "") -> None:
@@ -506,7 +632,7 @@ class Recorder:
             self.rec.log(
                 world_path("uavs", uav_id, "plan"),
                 rr.LineStrips3D([xyz], labels=[label] if label else None),
-                rr.Points3D(xyz, radii=[0.1], colors=_rgba(track.color)),
+                rr.Points3D(xyz),
             )
         else:
             track.rejected += 1
@@ -516,15 +642,18 @@ class Recorder:
                 rr.LineStrips3D([xyz], labels=[label] if label else None),
             )
 
-    def log_intermediate_goal(self, uav_id: str, t_s: float, point_m) -> None:
-        """An intermediate goal p_{k,n} the GCU sent to `uav_id` at `t_s`."""
+    def log_intermediate_goal(self, uav_id: str, t_s: float, point_m) -> str:
+        """An intermediate goal p_{k,n} the GCU sent to `uav_id` at `t_s`, labelled
+        "{uav} IG{n} t={t} s" (n counts this UAV's goals from 1); its name (``IG{n}``)."""
         track = self._track(uav_id)
         p = _vec3(point_m, f"{uav_id} intermediate goal")
+        n = track.goals[tuple(p.tolist())] = len(track.goals) + 1
         self._at(t_s)
         self.rec.log(
             world_path("uavs", uav_id, "intermediate_goals"),
-            rr.Points3D([p], radii=[0.5], colors=_rgba((*track.color, 160))),
+            rr.Points3D([p], labels=[f"{uav_id} IG{n} t={t_s:g} s"]),
         )
+        return f"IG{n}"
 
     def log_event(self, t_s: float, text: str, *, level: str = "INFO") -> None:
         """A line in the event log (GCU verdicts, interventions, the end of the run)."""
@@ -535,13 +664,24 @@ class Recorder:
         self.rec.log(EVENTS, rr.TextLog(text, level=level))
 
     def log_convergence(
-        self, uav_id: str, t_s: float, residual_history, lambda_history, *, label: str = ""
+        self,
+        uav_id: str,
+        t_s: float,
+        residual_history,
+        lambda_history,
+        *,
+        label: str = "",
+        states=None,
     ) -> None:
         """The coordination residuals and step lengths of one plan (paper Fig. 15).
 
         residual_history: (iterations+1,) max-abs residual after each coordination step (entry
         0 is the initial guess); lambda_history: (iterations,) step length of each step. Both
-        go on the `dc_iteration` timeline, continuing where this UAV's previous plan ended.
+        go on the `dc_iteration` timeline, continuing where this UAV's previous plan ended;
+        the number of iterations also goes on sim_time at `t_s` (one point per plan).
+        states: the plan's (N+1, 12) or (N+1, 3) states, or None: when given, the 3D view on
+        dc_iteration shows the UAV at states[0] and the proposed path, from the plan's first
+        iteration on.
         """
         track = self._track(uav_id)
         res = np.asarray(residual_history, dtype=float).reshape(-1)
@@ -551,21 +691,24 @@ class Recorder:
                 f"{uav_id}: residual_history ({len(res)}) and lambda_history ({len(lam)}) must "
                 "have n+1 and n entries"
             )
+        xyz = None if states is None else _states_xyz(states, f"{uav_id} plan states")
         start = track.dc_iterations
         idx = np.arange(start, start + len(res))
         with np.errstate(divide="ignore"):
             log_res = np.log10(np.maximum(np.abs(res), 1e-300))
         self.rec.send_columns(
-            uav_path(uav_id, "convergence", "log10_residual"),
+            uav_path(uav_id, *RESIDUAL),
             indexes=[rr.TimeColumn(DC_ITERATION, sequence=idx)],
             columns=rr.Scalars.columns(scalars=log_res),
         )
         if len(lam):
             self.rec.send_columns(
-                uav_path(uav_id, "convergence", "lambda"),
+                uav_path(uav_id, *LAMBDA),
                 indexes=[rr.TimeColumn(DC_ITERATION, sequence=idx[len(res) - len(lam) :])],
                 columns=rr.Scalars.columns(scalars=lam),
             )
+        if xyz is not None:
+            self._log_proposal_pose(uav_id, track, start, np.asarray(states, float), xyz, label)
         what = f" ({label})" if label else ""
         self.log_event(
             t_s,
@@ -573,8 +716,27 @@ class Recorder:
             f"{res[-1]:.2g} ({DC_ITERATION} {start}..{start + len(res) - 1})",
             level="DEBUG",
         )
-        self.rec.log(uav_path(uav_id, "planner", "iterations"), rr.Scalars(float(len(lam))))
+        self._at(t_s)
+        self.rec.log(uav_path(uav_id, *ITERATIONS), rr.Scalars(float(len(lam))))
         track.dc_iterations = start + len(res)
+
+    def _log_proposal_pose(self, uav_id, track, index: int, states, xyz, label: str) -> None:
+        """On dc_iteration at `index`: the UAV's pose at states[0] and the proposed path."""
+        at = rr.TimeColumn(DC_ITERATION, sequence=[index])
+        if DC_ITERATION not in track.body_drawn_on:
+            self._draw_body(uav_id, track, at)
+        self.rec.send_columns(
+            world_path("uavs", uav_id, "body"),
+            indexes=[at],
+            columns=rr.Transform3D.columns(translation=[xyz[0]], quaternion=[_attitude(states[0])]),
+        )
+        self.rec.send_columns(
+            world_path("uavs", uav_id, "proposal"),
+            indexes=[at],
+            columns=rr.LineStrips3D.columns(
+                strips=[xyz], labels=[f"{label} proposed" if label else "proposed"]
+            ).partition([1]),
+        )
 
     # -- helpers -------------------------------------------------------------------------------
     def _track(self, uav_id: str) -> _UavTrack:
@@ -604,6 +766,19 @@ class Recorder:
             recorder.add_uav(
                 uav.id, uav.start_m, uav.goal_m, safety_radius_m=scenario.safety_radius_m
             )
+        for ob in scenario.obstacles:
+            # Obstacles that never move and are known from the start: static, so the 3D view
+            # shows them on every timeline (their states in the messages are then checked).
+            if ob.waypoints is None and ob.known_from_s <= 0 and not any(ob.velocity_mps):
+                sphere = ob.shape == "sphere"
+                recorder.log_obstacle(
+                    None, ob.id, ob.shape, ob.position_m, radius_m=ob.radius_m,
+                    size_m=ob.size_m, yaw_rad=ob.yaw_rad,
+                )  # fmt: skip
+                half = [ob.radius_m] * 3 if sphere else np.asarray(ob.size_m, float) / 2
+                recorder._fixed_obstacles[ob.id] = np.array(
+                    [*ob.position_m, *half, 0.0 if sphere else ob.yaw_rad]
+                )
         resolved = json.dumps(scenario.to_dict(), indent=1)
         rec.log(
             SCENARIO,
@@ -640,11 +815,17 @@ class Recorder:
         raise RecordingError(f"cannot record a {type(msg).__name__}")
 
     def _on_ObstacleStates(self, msg) -> None:  # noqa: N802 - named after the message class
+        moved = []
         for i, oid in enumerate(msg.ids):
             shape = msg.shapes[i]
             center = msg.positions_m[i]
             half = msg.half_sizes_m[i]
-            yaw = float(msg.yaw_rad[i])
+            yaw = float(msg.yaw_rad[i]) if shape == "box" else 0.0
+            fixed = self._fixed_obstacles.get(oid)
+            if fixed is not None:  # drawn static: only checked
+                if not np.allclose(fixed, [*center, *half, yaw], rtol=0, atol=1e-9):
+                    moved.append(f"{oid} at {center.tolist()}")
+                continue
             key = (shape, *center.tolist(), *half.tolist(), yaw)
             if self._last_obstacle.get(oid) == key:
                 continue  # unchanged (a static obstacle): the viewer keeps showing the last row
@@ -653,6 +834,11 @@ class Recorder:
                 self.log_obstacle(msg.sim_time_s, oid, shape, center, radius_m=float(half[0]))
             else:
                 self.log_obstacle(msg.sim_time_s, oid, shape, center, size_m=2 * half, yaw_rad=yaw)
+        if moved:
+            raise RecordingError(
+                f"obstacles the scenario never moves were reported elsewhere at "
+                f"t={msg.sim_time_s:g} s: {', '.join(moved)} (a recording of another scenario?)"
+            )
 
     def _on_UavState(self, msg) -> None:  # noqa: N802
         key = (msg.uav_id, float(msg.sim_time_s))
@@ -685,10 +871,11 @@ class Recorder:
                 history,
                 msg.lambda_history,
                 label=f"plan {msg.plan_id}",
+                states=msg.states,
             )
         self._at(msg.sim_time_s)
         self.rec.log(
-            uav_path(msg.uav_id, "planner", "log10_max_residual"),
+            uav_path(msg.uav_id, *MAX_RESIDUAL),
             rr.Scalars(math.log10(max(float(msg.max_residual), 1e-300))),
         )
         verdict = self._early_verdicts.pop(key, None)
@@ -712,44 +899,36 @@ class Recorder:
         if key in self._seen_verdicts:
             return
         self._seen_verdicts.add(key)
-        self._track(uav)
+        track = self._track(uav)
+        flown = self._approved.get(uav)
+        # A verdict on the plan being flown comes from monitoring (or keeps that plan).
+        on_flown = flown is not None and flown.plan_id == msg.plan_id and decision != "approved"
         if decision == "continue":
             # The GCU found no safe route and keeps the plan being flown: every proposal of
             # this UAV still under negotiation was refused.
             for pkey, proposal in list(self._proposals.items()):
                 if pkey[0] == uav and pkey not in self._decided and pkey[1] != msg.plan_id:
                     self._decide(proposal, msg)
-            return
-        plan_key = (uav, msg.plan_id)
-        if plan_key not in self._decided:
-            proposal = self._proposals.get(plan_key)
-            if proposal is not None:
-                self._decide(proposal, msg)
-            elif msg.plan_id >= 0:
-                self._early_verdicts[plan_key] = msg
-        label = f"plan {msg.plan_id}"
-        if decision == "approved":
-            text = f"{uav}: {label} approved (min clearance {msg.min_clearance_m:.2f} m)"
-            self.log_event(t, f"{text} {msg.reason}".rstrip())
-            return
-        sent = self._goals_sent.setdefault(uav, set())
-        for goal in msg.intermediate_goals_m:
-            key = tuple(float(x) for x in goal)
-            if key not in sent:  # a route keeps the goals it still has to pass: draw each once
-                sent.add(key)
-                self.log_intermediate_goal(uav, t, goal)
-        if decision == "hold":
-            what = f"hold at {np.round(msg.hold_target_m, 2).tolist()}"
         else:
-            what = f"intermediate goals {np.round(msg.intermediate_goals_m, 2).tolist()}"
-        c = msg.conflict
-        why = (
-            ""
-            if c is None
-            else f"; conflict with {c.obstacle_id} at t={c.sim_time_s:.1f} s "
-            f"(clearance {c.clearance_m:.2f} m)"
+            plan_key = (uav, msg.plan_id)
+            if plan_key not in self._decided:
+                proposal = self._proposals.get(plan_key)
+                if proposal is not None:
+                    self._decide(proposal, msg)
+                elif msg.plan_id >= 0:
+                    self._early_verdicts[plan_key] = msg
+        names = []
+        for goal in msg.intermediate_goals_m:
+            point = tuple(float(x) for x in goal)
+            if point in track.goals:  # a route keeps the goals it still has to pass: drawn once
+                names.append(f"IG{track.goals[point]}")
+            else:
+                names.append(self.log_intermediate_goal(uav, t, goal))
+        self.log_event(
+            t,
+            _verdict_text(msg, names, on_flown),
+            level="INFO" if decision == "approved" and msg.safe else "WARN",
         )
-        self.log_event(t, f"{uav}: {label} -> {what}{why} {msg.reason}".rstrip(), level="WARN")
 
     def _on_Conflict(self, msg) -> None:  # noqa: N802
         self.log_event(
@@ -763,6 +942,8 @@ class Recorder:
 
     def _on_RunEvent(self, msg) -> None:  # noqa: N802
         kind = msg.kind.lower()
+        if kind in GCU_DECISION_KINDS:
+            return  # logged from its Verdict, once
         level = (
             "ERROR"
             if any(w in kind for w in ("error", "collision", "lost", "fail"))
@@ -772,11 +953,15 @@ class Recorder:
         )
         self.log_event(msg.sim_time_s, f"[{msg.source}] {msg.kind}: {msg.text}", level=level)
 
-    def log_summary(self, summary: dict) -> None:
-        """The end of the run in the event log: the outcome per UAV (issue 3's summary)."""
+    def log_summary(self, summary: dict, *, reason: str = "") -> None:
+        """The end of the run in the event log (why it ended, when given): the outcome per UAV
+        (issue 3's summary)."""
         t = float(summary.get("sim_time_s", 0.0))
         ok = bool(summary.get("ok"))
-        self.log_event(t, f"run ended: {'ok' if ok else 'NOT ok'}", level="INFO" if ok else "ERROR")
+        why = f" ({reason})" if reason else ""
+        self.log_event(
+            t, f"run ended{why}: {'ok' if ok else 'NOT ok'}", level="INFO" if ok else "ERROR"
+        )
         for uav, u in summary.get("uavs", {}).items():
             fine = u.get("reached") and not u.get("collisions")
             self.log_event(
@@ -795,14 +980,49 @@ class Recorder:
         except ValueError:
             summary = None
         if isinstance(summary, dict) and "uavs" in summary:
-            self.log_event(msg.sim_time_s, f"run ended ({msg.reason})")
-            self.log_summary(summary)
+            self.log_summary(summary, reason=msg.reason)
             return
         self.log_event(
             msg.sim_time_s,
             f"run ended ({msg.reason}): {'ok' if msg.ok else 'NOT ok'}",
             level="INFO" if msg.ok else "ERROR",
         )
+
+
+def _verdict_text(msg, goal_names: Sequence[str], on_flown: bool) -> str:
+    """One event-log line for a GCU decision: what was decided on which plan, and why.
+
+    goal_names: the names (``IG{n}``) of the verdict's intermediate goals, in order.
+    on_flown: the verdict is about the plan being flown (monitoring), not a proposal.
+    """
+    plan = f"plan {msg.plan_id}"
+    c = msg.conflict
+    conflict = (
+        ""
+        if c is None
+        else f"conflict with {c.obstacle_id} at t={c.sim_time_s:.1f} s "
+        f"(clearance {c.clearance_m:.2f} m)"
+    )
+    why = msg.reason or conflict  # the GCU's reason describes the conflict when there is one
+    if msg.decision == "approved":
+        clearance = (
+            f", min clearance {msg.min_clearance_m:.2f} m"
+            if math.isfinite(msg.min_clearance_m)
+            else ""
+        )
+        return f"{msg.uav_id}: {plan} approved{clearance}" + (f" ({why})" if why else "")
+    if msg.decision == "continue":
+        what = f"keeps flying {plan}" if msg.plan_id >= 0 else "has no plan to keep flying"
+        return f"{msg.uav_id}: {what}" + (f": {why}" if why else "")
+    if msg.decision == "hold":
+        what = f"hold at {np.round(msg.hold_target_m, 2).tolist()}"
+    else:
+        goals = np.round(msg.intermediate_goals_m, 2).tolist()
+        what = "intermediate goals " + ", ".join(
+            f"{n} {g}" for n, g in zip(goal_names, goals, strict=True)
+        )
+    subject = f"flown {plan} in conflict" if on_flown else f"{plan} refused"
+    return f"{msg.uav_id}: {subject} -> {what}" + (f": {why}" if why else "")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -838,11 +1058,16 @@ def _history(timeline: str = SIM_TIME, window_s: float | None = None) -> rrb.Vis
     return rrb.VisibleTimeRange(timeline, start=start, end=rrb.TimeRangeBoundary.cursor_relative())
 
 
-def default_blueprint(uav_ids: Sequence[str], *, bounds_m=None) -> rrb.Blueprint:
-    """The layout a recording opens with: the 3D world with its history, the controls and
-    rotor speeds (paper Figs. 6, 7), the convergence (Fig. 15) and the event log.
+def default_blueprint(
+    uav_ids: Sequence[str], *, bounds_m=None, params_name: str | None = None
+) -> rrb.Blueprint:
+    """The layout a recording opens with: the 3D world with its history, per UAV its controls
+    and rotor speeds (paper Figs. 6, 7) and its convergence (Fig. 15), and the event log.
+    With several UAVs, each UAV's plots are a tab of their own.
 
     bounds_m: (bounds_min_m, bounds_max_m) of the world, to place the 3D camera outside it.
+    params_name: the parameter set of the model, named in the rotor plot (the set "paper"
+    takes k and d as printed, which gives rotor speeds of ~0.6 rad/s).
     """
     entity_ranges: dict[str, rrb.VisibleTimeRange] = {}
     for uav in uav_ids:
@@ -855,35 +1080,64 @@ def default_blueprint(uav_ids: Sequence[str], *, bounds_m=None) -> rrb.Blueprint
         lo, hi = (np.asarray(b, dtype=float) for b in bounds_m)
         center, span = (lo + hi) / 2, hi - lo
         eye = rrb.EyeControls3D(
-            position=center + np.array([1.3, -1.1, 0.5]) * span.max(),
+            position=center + np.array([1.1, -0.95, 0.4]) * span.max(),
             look_target=center,
             eye_up=[0.0, 0.0, 1.0],
         )
     world = _Spatial3DViewWithEntityRanges(
         name="World", origin="/world", entity_ranges=entity_ranges, eye_controls=eye
     )
+    params = f", params '{params_name}'" if params_name else ""
+    # The whole run on the x axis, also where a view holds only a few points (one per plan).
+    whole_run = rrb.TimeAxis(
+        view_range=rrb.TimeRange(
+            start=rrb.TimeRangeBoundary.infinite(), end=rrb.TimeRangeBoundary.infinite()
+        )
+    )
 
-    def contents(*parts: Iterable[str]) -> list[str]:
-        return [f"+ {uav_path(uav, *p)}" for uav in uav_ids for p in parts]
+    def plots(uav: str) -> rrb.Container:
+        def view(name: str, *entities: tuple[str, str], **kwargs) -> rrb.TimeSeriesView:
+            return rrb.TimeSeriesView(
+                name=name,
+                origin=uav_path(uav),
+                contents=[f"+ {uav_path(uav, *e)}" for e in entities],
+                **kwargs,
+            )
 
-    thrust = rrb.TimeSeriesView(name="Thrust u1 (N)", origin="/uavs", contents=contents(THRUST))
-    torques = rrb.TimeSeriesView(
-        name="Torques u2..u4 (N m)", origin="/uavs", contents=contents(TORQUES)
+        return rrb.Vertical(
+            rrb.Horizontal(
+                view(f"{uav} thrust u1 (N)", THRUST),
+                view(f"{uav} torques u2, u3, u4 (N m)", TORQUES),
+            ),
+            view(f"{uav} rotor speeds |w1|..|w4| (rad/s{params})", ROTORS),
+            view(
+                f"{uav} planner: per plan on {SIM_TIME}, per iteration on {DC_ITERATION}",
+                ITERATIONS,
+                MAX_RESIDUAL,
+                RESIDUAL,
+                LAMBDA,
+                axis_x=whole_run,
+                plot_legend=rrb.PlotLegend(corner="RightTop"),
+            ),
+            name=uav,
+        )
+
+    per_uav = [plots(u) for u in uav_ids]
+    events = rrb.TextLogView(
+        name="Events",
+        origin=EVENTS,
+        columns=rrb.TextLogColumns(
+            text_log_columns=[
+                rrb.encodings.TextLogColumn(kind, visible=kind != "EntityPath")
+                for kind in ("EntityPath", "LogLevel", "Body")
+            ]
+        ),
     )
-    rotors = rrb.TimeSeriesView(
-        name="Rotor speeds w1..w4 (rad/s)", origin="/uavs", contents=contents(ROTORS)
-    )
-    convergence = rrb.TimeSeriesView(
-        name="Convergence (timeline dc_iteration: log10 residual, lambda)",
-        origin="/uavs",
-        contents=contents(("convergence", "**"), ("planner", "**")),
-    )
-    events = rrb.TextLogView(name="Events", origin=EVENTS)
-    plots = rrb.Vertical(
-        rrb.Horizontal(thrust, torques), rotors, convergence, events, row_shares=[1, 1, 1, 1]
-    )
+    uav_plots = per_uav[0] if len(per_uav) == 1 else rrb.Tabs(*per_uav)
     return rrb.Blueprint(
-        rrb.Horizontal(world, plots, column_shares=[3, 2]),
+        rrb.Horizontal(
+            world, rrb.Vertical(uav_plots, events, row_shares=[3, 1]), column_shares=[3, 2]
+        ),
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
         rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
@@ -895,4 +1149,5 @@ def blueprint_for_scenario(scenario) -> rrb.Blueprint:
     return default_blueprint(
         [u.id for u in scenario.uavs],
         bounds_m=(scenario.bounds_min_m, scenario.bounds_max_m),
+        params_name=scenario.params if isinstance(scenario.params, str) else None,
     )
