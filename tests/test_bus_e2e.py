@@ -108,10 +108,44 @@ def test_from_env_precedence():
         bus.BusConfig.from_env({bus.ENV_LEASE: "soon"})
 
 
-def test_client_without_hub_fails_with_bus_error(endpoint):
+def test_remote_endpoints_name_the_flag_and_where_they_came_from():
+    # The flag that permits them, and the setting that gave the endpoint: a flag or a variable.
+    remote = "tcp/10.0.0.1:7447"
+    for env, overrides, source in [
+        ({bus.ENV_CONNECT: remote}, {}, bus.ENV_CONNECT),
+        ({bus.ENV_CONNECT: "tcp/127.0.0.1:1"}, {"connect": (remote,)}, "--connect"),
+        ({bus.ENV_LISTEN: remote}, {}, bus.ENV_LISTEN),
+        ({}, {"listen": (remote,)}, "--listen"),
+    ]:
+        with pytest.raises(bus.BusError) as err:
+            bus.BusConfig.from_env(env, default_mode="peer", **overrides)
+        assert str(err.value).startswith(f"{source}: {remote!r} is not a loopback address")
+        assert "pass --allow-remote" in str(err.value)
+    cfg = bus.BusConfig.from_env({bus.ENV_CONNECT: remote}, mode="client", allow_remote=True)
+    assert cfg.connect == (remote,)
+
+
+def test_zenoh_errors_lose_their_source_locations():
+    text = (
+        "Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: Address "
+        "already in use (os error 98) at /root/.cargo/git/checkouts/zenoh-9c/cc83980/io/zenoh-"
+        "link-commons/src/tcp.rs:61.] at /root/.cargo/git/checkouts/zenoh-9c/cc83980/io/zenoh-"
+        "links/zenoh-link-tcp/src/unicast.rs:338."
+    )
+    assert bus.zenoh_reason(RuntimeError(text)) == (
+        "Can not create a new TCP listener bound to tcp/127.0.0.1:7447: [127.0.0.1:7447: "
+        "Address already in use (os error 98)]"
+    )
+
+
+def test_client_without_hub_fails_with_bus_error_in_its_timeout(endpoint):
     cfg = bus.BusConfig(mode="client", connect=(endpoint,), connect_timeout_ms=300)
-    with pytest.raises(bus.BusError, match="cannot open"), bus.open_session(cfg):
+    started = time.monotonic()
+    with pytest.raises(bus.BusUnreachable) as err, bus.open_session(cfg):
         pass
+    assert time.monotonic() - started < 0.3 + 2.0  # zenoh gives up on time (a few ms late)
+    assert str(err.value) == f"nothing accepted a connection at {endpoint} within 0.3 s"
+    assert err.value.endpoints == (endpoint,)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -613,6 +647,26 @@ def test_a_uav_without_a_gcu_gives_up_after_its_join_timeout(endpoint):
         finally:
             node.shutdown()
     assert UavNode(Scenario.load("case2"), "uav1", run="x", bus=client_cfg).join_timeout_s == 120
+
+
+def test_a_uav_without_a_hub_gives_up_within_its_join_timeout(endpoint):
+    # Nothing listens: reaching the hub is part of joining, so the join timeout bounds it
+    # (not zenoh's connect timeout of the bus settings, 10 s by default).
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.uav.node import NodeError, UavNode
+
+    _, client_cfg = bus.hub_and_client(endpoint)
+    assert client_cfg.connect_timeout_ms == 10_000
+    node = UavNode(Scenario.load("case2"), "uav1", run="e2e-nohub", bus=client_cfg,
+                   join_timeout_s=0.5)  # fmt: skip
+    try:
+        node.configure()
+        started = time.monotonic()
+        with pytest.raises(NodeError, match=f"no GCU within 0.5 s: .* at {endpoint}"):
+            node.activate()
+        assert time.monotonic() - started < 0.5 + 2.0
+    finally:
+        node.shutdown()
 
 
 @pytest.fixture

@@ -5,8 +5,10 @@ in test_planner_reference.py.)"""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -139,12 +141,13 @@ def test_bad_arguments_raise_errors_that_name_them(kwargs, message):
         plan(start, goal, **args)
 
 
-def _dcuav(*args: str) -> subprocess.CompletedProcess:
+def _dcuav(*args: str, env=None, timeout: float = 60) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "dcuav.common.cli", *args],
         capture_output=True,
         text=True,
-        timeout=60,
+        timeout=timeout,
+        env=env,
     )
 
 
@@ -163,10 +166,46 @@ def test_plan_command_json_carries_the_documented_fields():
     assert doc["cost"]["J1"] == pytest.approx(124.938, abs=5e-4)  # SPEC section 6
 
 
-def test_plan_command_prints_a_readable_table():
-    out = _dcuav("plan", "--start", "5,7,2", "--goal", "10,33,45", "--steps", "5", "--dt", "2")
+# The --json object's keys: other tools read them (extend this list, never rename one).
+PLAN_JSON_KEYS = {
+    "states", "controls", "rotor_speeds", "cost", "converged", "stop_reason", "iterations",
+    "solve_time_s", "residuals", "params", "params_name", "steps", "dt_s", "coordinator",
+    "terminal", "weights", "residual_history", "lambda_history", "layout", "kernels_load_s",
+}  # fmt: skip
+
+
+def test_plan_command_json_keeps_every_field_name():
+    out = _dcuav("plan", "--start", "5,7,2", "--goal", "10,33,45", "--json", "--steps", "4")
     assert out.returncode == 0, out.stderr
-    assert "J1 =" in out.stdout and "converged" in out.stdout and "u1_N" in out.stdout
+    doc = json.loads(out.stdout)
+    assert set(doc) == PLAN_JSON_KEYS
+    assert doc["layout"]["rotor_speeds"] == ["w1_radps", "w2_radps", "w3_radps", "w4_radps"]
+
+
+def test_plan_command_prints_a_readable_table():
+    from dcuav.common.cli.plan import TABLE_WIDTH
+    from dcuav.common.domain.model import CONTROL_NAMES, ROTOR_NAMES, STATE_NAMES
+
+    # Case 1; one far from the origin (wide numbers, and it does not converge in 80
+    # iterations: exit 1); a soft terminal.
+    cases = [
+        (0, "--start", "5,7,2", "--goal", "10,33,45", "--steps", "5", "--dt", "2"),
+        (1, "--start=-950,-7,2", "--goal", "990,-330,450", "--steps", "12"),
+        (0, "--start", "0,0,0", "--goal", "3,4,5", "--terminal", "soft"),
+    ]
+    for code, *args in cases:
+        out = _dcuav("plan", *args)
+        assert out.returncode == code, out.stderr
+        lines = out.stdout.splitlines()
+        assert max(map(len, lines)) <= TABLE_WIDTH, max(lines, key=len)
+        # Every column is named with its unit: the layout's names (x_m, vx_mps, u1_N, ...).
+        headers = [line.split() for line in lines if line.split()[:2] == ["k", "t_s"]]
+        assert [h[2:] for h in headers] == [list(STATE_NAMES[:9]), [*CONTROL_NAMES, *ROTOR_NAMES]]
+        assert all(name.rsplit("_", 1)[-1] in {"s", "m", "mps", "rad", "N", "Nm", "radps"}
+                   for h in headers for name in h[1:])  # fmt: skip
+        assert "J1 =" in out.stdout and "converged (converged)" not in out.stdout
+        outcome = "converged in" if code == 0 else "NOT converged (max_iterations) after"
+        assert outcome in out.stdout
 
 
 @pytest.mark.parametrize(
@@ -266,9 +305,161 @@ def test_every_kernel_is_compiled_for_one_signature_only():
     plan(start, (10, 33, 45), steps=3)
     plan(list(start) + [0] * 9, np.array([1, 2, 3]), steps=3, terminal="soft")
     plan(start, (10, 33, 45), steps=3, coordinator=GradientCoordinator(max_iter=5))
-    kernels = [model_kernel.batch_terms, planner_kernel.kkt_residual, planner_kernel.newton_step]
+    kernels = [model_kernel.batch_terms, planner_kernel.kkt_blocks, planner_kernel.newton_step]
     for kernel in kernels:
         assert len(kernel.signatures) == 1, (kernel.__name__, kernel.signatures)
+        # ... and that one is the signature `load_kernels` compiles ahead of use.
+        assert kernel.signatures[0] == planner_kernel.SIGNATURES[kernel.__name__]
+
+
+@pytest.mark.slow
+def test_the_first_plan_says_that_it_compiles_the_kernels(tmp_path):
+    # A cold cache of its own (NUMBA_CACHE_DIR): the first `dcuav plan` compiles every
+    # kernel and says so on stderr from the start, kernel by kernel; the second loads them
+    # from the cache and says nothing.
+    from dcuav.uav.planner_kernel import FIRST_USE, SIGNATURES
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    args = ["plan", "--start", "5,7,2", "--goal", "10,33,45", "--json"]
+    first = _dcuav(*args, env=env, timeout=600)
+    assert first.returncode == 0, first.stderr
+    lines = first.stderr.splitlines()
+    assert lines[0] == FIRST_USE, first.stderr
+    for name in SIGNATURES:
+        assert [line for line in lines if f"({name}" in line and line.endswith(" s")], lines
+    assert lines[-1].startswith("dcuav: kernels ready in"), lines
+    assert json.loads(first.stdout)["converged"] is True
+    second = _dcuav(*args, env=env)
+    assert second.returncode == 0 and second.stderr == ""
+    assert json.loads(second.stdout)["states"] == json.loads(first.stdout)["states"]
+
+
+_LOAD = """
+import sys
+from dcuav.uav import planner_kernel as k
+if sys.argv[1] == "broken":  # a helper that fails at once: this process must compile instead
+    import subprocess
+    k._start_helper = lambda: subprocess.Popen(
+        [sys.executable, "-c", "import sys; sys.exit('the helper broke (a test)')"],
+        stderr=subprocess.PIPE, text=True)
+k.load_kernels(helper=True)
+"""
+
+
+@pytest.mark.slow
+def test_the_newton_kernel_compiles_in_a_helper_process_or_here(tmp_path):
+    cache = tmp_path / "numba"
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(cache)}
+
+    def load(how: str) -> list[str]:
+        out = subprocess.run([sys.executable, "-c", _LOAD, how], env=env, capture_output=True,
+                             text=True, timeout=600)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return out.stderr.splitlines()
+
+    lines = load("helper")
+    assert any(line.startswith("dcuav:   the Newton step (newton_step, in a helper process): ")
+               for line in lines), lines  # fmt: skip
+    assert not any("(newton_step):" in line for line in lines), lines  # not compiled here too
+    assert load("helper") == []  # all cached, by both processes
+    # Without the residual's and the Newton step's entries (the rest stays cached), and a
+    # helper that fails: this process compiles the Newton step itself, and says so.
+    for name in ("kkt_blocks", "newton_step"):
+        for index in cache.rglob(f"planner_kernel.{name}-*.nbi"):
+            index.unlink()
+    lines = load("broken")
+    assert "dcuav:   the helper process failed (the helper broke (a test)): compiling here" in lines
+    assert any(line.startswith("dcuav:   the Newton step (newton_step): ") for line in lines)
+
+
+_STALE_PROBE = """
+import numpy as np
+from dcuav.common.domain.model import PARAM_SETS, dynamics, model_constants
+from dcuav.uav.planner_kernel import kkt_residual
+p = PARAM_SETS["paper"]
+X, U = np.zeros((3, 12)), np.tile([p.hover_thrust_N, 0.0, 0.0, 0.0], (2, 1))
+D = kkt_residual(X, U, np.zeros((2, 12)), np.zeros(12), 0.5, model_constants(p), 1.0, 0.0, False)[0]
+print(dynamics(X[0], U[0], p)[5], D[0, 5])
+"""
+
+
+@pytest.mark.slow
+def test_a_change_of_the_model_kernel_alone_reaches_the_planner(tmp_path):
+    # A copy of the package with a cache of its own; then its model_kernel.py alone changes
+    # (gravity doubled in vz_dot): the planner's residual must follow the model, not keep the
+    # machine code cached from the old file (what numba did when a planner kernel called the
+    # model's `stage_terms`: the defect stayed 0 while the model said -9.8 m/s^2).
+    import shutil
+
+    root = Path(__file__).resolve().parent.parent
+    pkg = tmp_path / "site" / "dcuav"
+    ignore = shutil.ignore_patterns("__pycache__", "*.rrd")
+    pkg.mkdir(parents=True)
+    shutil.copy(root / "__init__.py", pkg)
+    for part in ("common", "uav", "gcu", "scenarios"):
+        shutil.copytree(root / part, pkg / part, ignore=ignore)
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba"),
+           "PYTHONPATH": str(tmp_path / "site")}  # fmt: skip
+
+    def probe() -> list[float]:
+        out = subprocess.run([sys.executable, "-c", _STALE_PROBE], env=env, cwd=tmp_path,
+                             capture_output=True, text=True, timeout=600)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return [float(v) for v in out.stdout.split()]
+
+    assert probe() == [0.0, 0.0]  # hover: no vertical acceleration, no defect
+    kernel = pkg / "common" / "domain" / "model_kernel.py"
+    source = kernel.read_text()
+    assert source.count("xd[5] = u1m * cc - g\n") == 1
+    kernel.write_text(source.replace("xd[5] = u1m * cc - g\n", "xd[5] = u1m * cc - 2.0 * g\n"))
+    vz_dot, defect = probe()
+    assert vz_dot == pytest.approx(-P.g) and defect == pytest.approx(0.5 * -P.g)
+
+
+def test_the_helper_compiles_only_when_a_cpu_is_idle():
+    from dcuav.uav.planner_kernel import helper_wanted
+
+    assert helper_wanted(cpus=2, load=0.2) and helper_wanted(cpus=8, load=5.0)
+    assert not helper_wanted(cpus=2, load=5.0)  # these two cores, busy: it only slowed down
+    assert not helper_wanted(cpus=1, load=0.0)
+    assert isinstance(helper_wanted(), bool)
+
+
+def _foreign_calls(module) -> list[str]:
+    """The compiled functions of `module` that call a compiled function of another module."""
+    from numba.core.registry import CPUDispatcher
+
+    found = []
+    for name, obj in vars(module).items():
+        if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == module.__name__:
+            for ref in obj.py_func.__code__.co_names:
+                callee = obj.py_func.__globals__.get(ref)
+                home = getattr(getattr(callee, "py_func", None), "__module__", module.__name__)
+                if isinstance(callee, CPUDispatcher) and home != module.__name__:
+                    found.append(f"{name} -> {home}.{ref}")
+    return found
+
+
+def test_no_kernel_carries_another_files_code():
+    # numba checks a cached function against its own file only: a kernel that called a kernel
+    # of another file would keep that file's old machine code after it changed (stale cache).
+    import types
+
+    from dcuav.common.domain import model_kernel
+    from dcuav.uav import planner_kernel
+
+    assert _foreign_calls(planner_kernel) == [] and _foreign_calls(model_kernel) == []
+    # The check itself: a kernel calling the model's compiled stage is found.
+    fake = types.ModuleType("fake_kernels")
+    exec(
+        "from numba import njit\n"
+        "from dcuav.common.domain.model_kernel import stage_terms\n"
+        "@njit\n"
+        "def stage(x):\n"
+        "    return stage_terms(x)\n",
+        vars(fake),
+    )
+    assert _foreign_calls(fake) == ["stage -> dcuav.common.domain.model_kernel.stage_terms"]
 
 
 @pytest.mark.parametrize("n, kl, ku", [(1, 0, 0), (7, 2, 1), (60, 5, 5), (228, 17, 17)])

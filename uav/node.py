@@ -19,8 +19,11 @@ What it does with each message (the agent decides; the node only carries):
 - The GCU's token disappears: the UAV holds. It flies nothing more, not even its approved plan
   (time stands still for it: its state stays the last one the GCU saw) and ignores every tick
   and turn from then on; `run` returns False when stopped or after `orphan_timeout_s`.
-- No GCU at all: `run` raises `NodeError` once `join_timeout_s` (default 120 s, as the GCU
-  waits for its UAVs; None: wait until stopped) has passed without the GCU's token.
+- No GCU at all: `NodeError` once `join_timeout_s` (default 120 s, as the GCU waits for its
+  UAVs; None: wait until stopped) has passed without the GCU's token, counted from
+  ``activate()``: reaching the hub is part of it (``activate`` itself fails after that long
+  when nothing accepts the connection), so the wait ends within the timeout plus a few
+  milliseconds (``dcuav uav``: plus the process's start, about a second).
 
 An exception in the agent (a malformed verdict the dataclass accepted but the agent refuses)
 is logged, published as a `RunEvent`, counted, and answered with no proposal: the process
@@ -30,6 +33,7 @@ never dies of a message.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -82,6 +86,7 @@ class UavNode(bus.Node):
         self._last_state: UavState | None = None
         self._last_answer: wire.Answer | None = None
         self._held_since: float | None = None
+        self._join_started = 0.0  # monotonic time of `activate`: the join timeout runs from it
         self._token = None
 
     # -- lifecycle -----------------------------------------------------------------------------
@@ -94,8 +99,22 @@ class UavNode(bus.Node):
 
     def activate(self) -> None:
         self._require("configured")
+        self._join_started = time.monotonic()
+        config = self.bus_config
+        if self.join_timeout_s is not None:  # reaching the hub is part of joining
+            config = dataclasses.replace(
+                config, connect_timeout_ms=max(1, round(self.join_timeout_s * 1000))
+            )
         try:
-            inbox = self._open(self.bus_config)
+            try:
+                inbox = self._open(config)
+            except bus.BusUnreachable as exc:
+                if self.join_timeout_s is None:
+                    raise
+                raise NodeError(
+                    f"no GCU within {self.join_timeout_s:g} s: nothing accepted a connection "
+                    f"at {', '.join(exc.endpoints)} (is the GCU, or its router, up?)"
+                ) from None
             k = self.keys
             self._pub_state = self._publisher(k.uav_state(self.uav_id))
             self._pub_answer = self._publisher(k.uav_plan(self.uav_id))
@@ -122,10 +141,15 @@ class UavNode(bus.Node):
         """Answer the GCU until the run ends (True), or `stop` is set / the orphan timeout
         passes while holding (False); NodeError when no GCU appeared within `join_timeout_s`."""
         self._require("active")
-        join_by = None if self.join_timeout_s is None else time.monotonic() + self.join_timeout_s
+        join_by = None
+        if self.join_timeout_s is not None:  # counted from `activate`: connecting included
+            join_by = self._join_started + self.join_timeout_s
         while not (stop is not None and stop.is_set()):
             if not self.gcu_seen and join_by is not None and time.monotonic() > join_by:
-                raise NodeError(f"{self.uav_id}: no GCU after {self.join_timeout_s:g} s")
+                raise NodeError(
+                    f"no GCU after {self.join_timeout_s:g} s: connected, but no GCU of run "
+                    f"{self.keys.run!r} appeared (is it running, with the same --run?)"
+                )
             held = self._held_since is not None and self.orphan_timeout_s is not None
             if held and time.monotonic() - self._held_since >= self.orphan_timeout_s:
                 return False

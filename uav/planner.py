@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import functools
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -56,7 +57,7 @@ from dcuav.common.domain.model import (
     rotor_speeds,
     rotor_speeds_squared,
 )
-from dcuav.uav.planner_kernel import kkt_residual, newton_step
+from dcuav.uav.planner_kernel import kkt_residual, load_kernels, newton_step, stderr_line
 
 TERMINAL_MODES = ("hard", "soft")
 
@@ -552,14 +553,19 @@ def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
 
 
 # ---------------------------------------------------------------------------------------------
-def compile_kernels() -> float:
-    """Compile every kernel of the model and the planner, or load them from numba's on-disk
-    cache, by evaluating the model at each derivative order and planning two small problems
-    (hard and soft terminal); once per process (later calls return at once). Returns the
-    seconds it took: ~10 s when compiling, ~0.05 s from the cache. `make` and the Dockerfile
-    run it after installing (``python -m dcuav.uav.planner``) and the test suite at its
-    start, so that no process pays the compilation in the middle of a run."""
+def compile_kernels(progress: Callable[[str], None] | None = stderr_line) -> float:
+    """Make every kernel of the model and the planner ready: loaded from numba's on-disk cache
+    (~0.4 s, mostly numba's own start), or compiled and cached (15-20 s, announced through
+    `progress`, default stderr: `dcuav.uav.planner_kernel.load_kernels`), then checked by
+    evaluating the model and planning two small problems (hard and soft terminal); once per
+    process (later calls return at once). Returns the seconds it took. The Dockerfile runs it
+    after installing (``python -m dcuav.uav.planner``; `make` runs ``python -m
+    dcuav.uav.planner_kernel``), the test suite at its start, and the commands that plan
+    before they plan, so that no process pays the compilation in the middle of a run. The
+    import of this module evaluates the model: callers call `load_kernels` before it, so that
+    a compilation is announced from its start."""
     t0 = time.perf_counter()
+    load_kernels(progress)
     _warm_up()
     return time.perf_counter() - t0
 

@@ -1,10 +1,12 @@
-"""The compiled inner loops of the Newton coordination (`dcuav.uav.planner`), per stage.
+"""The compiled inner loops of the Newton coordination (`dcuav.uav.planner`), per stage, and
+how they are made ready (`load_kernels`).
 
 The kernels below, called from `dcuav.uav.planner._NewtonSolver`, which keeps the iteration logic
 and the line search in Python:
 
-* `kkt_residual`: every stage's Euler step and derivatives (`dcuav.common.domain.model_kernel`), the
-  residual blocks of the KKT conditions and the merit values.
+* `kkt_residual`: every stage's Euler step and derivatives (the model's own compiled batch,
+  `dcuav.common.domain.model_kernel.batch_terms`), then `kkt_blocks`: the residual blocks of
+  the KKT conditions and the merit values.
 * `condense`: the lower level. Each stage solves its own Newton system for its control
   (R_k du_k = -(ru_k + S_k dx_k + B_k^T dlam_k), R_k = Huu_k + cu I, a 4 x 4 LU with partial
   pivoting) and hands its sensitivities up as the blocks of the upper-level matrix, written
@@ -19,20 +21,58 @@ Python calls two of them per iteration: `kkt_residual` (also per line-search tri
 The stages are independent in `condense` and `back_substitute` (the decomposition of the
 method); they run one after another here because, compiled, a stage takes well under a
 microsecond and threads would cost more than they save.
+
+Compilation. numba compiles each kernel at its first use in a process unless its on-disk cache
+(``cache=True``: ``__pycache__`` beside the source, or ``$NUMBA_CACHE_DIR``) holds it; from the
+cache all of them load in ~0.4 s, mostly numba's own start. Compiling them took 30 s of CPU
+(numba 0.68; per kernel, medians of three cold caches: `batch_terms` 5.5 s, the old
+`kkt_residual` 5.5 s, `newton_step` 18.6 s) and takes 16 s now (4.2, `kkt_blocks` 1.6, 10.0 s):
+
+* A slice assignment of arrays (``RinvS[k] = local[:, :NX]``) makes numba compile the formatting
+  of its shape-mismatch message, ~7 s of `newton_step`'s 18.6 s. The kernels copy with loops.
+* numba keys a cached function by its own file's modification time and size only. The old
+  `kkt_residual` called `stage_terms`, so it carried its own copy of the model's equations: compiled
+  a second time, and stale when ``model_kernel.py`` alone changed (the planner kept the old
+  model's machine code). So `kkt_residual` is Python calling two kernels, the model's batch
+  and `kkt_blocks`, and no kernel calls another file's (``tests/test_planner.py`` checks both).
+  The second dispatch did not show in the plans' times (the two forms alternated in one
+  process: +2 %, -11 %, -3 % at N = 10 and 50 with the hard terminal, N = 10 soft).
+* Each kernel is compiled for the one signature its callers pass (`SIGNATURES`): a second one
+  would be a second compilation in the middle of a run.
+* `load_kernels` says on stderr that it compiles (first use), with each kernel's time, and
+  compiles `newton_step` (13 s of CPU with its interpreter's start) in a helper process while
+  this one compiles the rest (8 s) when a CPU is idle (`helper_wanted`): ~13 s instead of ~18
+  on two idle cores (the parts' CPU times; these cores were never idle to time it, and with
+  the load at 5 the helper made it slower, 32 s against 26 s, so it stays off then).
+* Not used: numba's ahead-of-time compiler (``numba.pycc``: pending deprecation in 0.68, no
+  replacement yet; it needs a C compiler at installation and makes the wheel platform-specific);
+  shipping the cache (numba keys it by the source files' modification times, which an
+  installation does not keep, and by the CPU's name and features); explicit signatures in the
+  decorators (they compile at import, the same work); inlining the helpers into
+  `newton_step` (``inline="always"``: no faster); a lower LLVM optimisation level
+  (``NUMBA_OPT=0`` saved a third of the time and made plans ~15 times slower: most of the time
+  is numba's own typing and lowering).
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import config as numba_config
+from numba.core import event
 
 from dcuav.common.domain.model import DPSI, NU, NX, PSI
-from dcuav.common.domain.model_kernel import stage_terms
+from dcuav.common.domain.model_kernel import BATCH_SIGNATURE, batch_terms
 
 _JIT = {"cache": True, "error_model": "numpy", "nogil": True}
 
 
-@njit(**_JIT)
 def kkt_residual(X, U, Lam, goal, dt, consts, cu, cT, soft):
     """KKT residual blocks at (X (N+1, 12), U (N, 4), Lam (N, 12)), lam_{k+1} = Lam[k].
 
@@ -42,18 +82,23 @@ def kkt_residual(X, U, Lam, goal, dt, consts, cu, cT, soft):
     derivatives of F and of lam_{k+1} . F), phi (squared 2-norm of all residuals), rmax
     (their max-abs)); phi = rmax = inf if anything is not finite.
     """
+    F, Fx, Fu, Hxx, Hux, Huu = batch_terms(X[:-1], U, Lam, dt, True, 2, consts)
+    D, ru, rx, rN, phi, rmax = kkt_blocks(X, U, Lam, goal, F, Fx, Fu, cu, cT, soft)
+    return D, ru, rx, rN, Fx, Fu, Hxx, Hux, Huu, phi, rmax
+
+
+@njit(**_JIT)
+def kkt_blocks(X, U, Lam, goal, F, Fx, Fu, cu, cT, soft):
+    """The residual blocks of `kkt_residual` from the stages' Euler steps F (N, 12) and
+    their derivatives Fx (N, 12, 12), Fu (N, 12, 4): (D, ru, rx, rN, phi, rmax)."""
     N = U.shape[0]
-    F = np.zeros((N, NX))
-    Fx, Fu = np.zeros((N, NX, NX)), np.zeros((N, NX, NU))
-    Hxx, Hux, Huu = np.zeros((N, NX, NX)), np.zeros((N, NU, NX)), np.zeros((N, NU, NU))
-    for k in range(N):
-        stage_terms(X[k], U[k], Lam[k], dt, True, 2, consts, F[k], Fx[k], Fu[k],
-                    Hxx[k], Hux[k], Huu[k])  # fmt: skip
-    D = F - X[1:]
+    D = np.empty((N, NX))
     ru = np.empty((N, NU))
     rx = np.empty((max(N - 1, 0), NX))
     rN = np.zeros(NX)
     for k in range(N):
+        for i in range(NX):
+            D[k, i] = F[k, i] - X[k + 1, i]
         for j in range(NU):
             s = cu * U[k, j]
             for i in range(NX):
@@ -77,7 +122,7 @@ def kkt_residual(X, U, Lam, goal, dt, consts, cu, cT, soft):
                 rmax = a
     if not np.isfinite(phi):
         phi, rmax = np.inf, np.inf
-    return D, ru, rx, rN, Fx, Fu, Hxx, Hux, Huu, phi, rmax
+    return D, ru, rx, rN, phi, rmax
 
 
 @njit(**_JIT)
@@ -167,9 +212,11 @@ def condense(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
             local[r, 2 * NX] = ru[k, r]
         if not _solve4(R, local):
             return ab, rhs, RinvS, RinvBT, Rru, False
-        RinvS[k] = local[:, :NX]
-        RinvBT[k] = local[:, NX : 2 * NX]
-        Rru[k] = local[:, 2 * NX]
+        for r in range(NU):  # element loops: a slice assignment compiles a shape check
+            for c in range(NX):
+                RinvS[k, r, c] = local[r, c]
+                RinvBT[k, r, c] = local[r, NX + c]
+            Rru[k, r] = local[r, 2 * NX]
         # Defect row block 2k: -P_k at lam_{k+1}; rhs -D_k + B_k R^-1 ru_k.
         for r in range(NX):
             s = -D[k, r]
@@ -298,10 +345,12 @@ def back_substitute(sol, RinvS, RinvBT, Rru):
     dX = np.zeros((N + 1, NX))
     dLam = np.empty((N, NX))
     for k in range(N):
-        dLam[k] = sol[NX * 2 * k : NX * (2 * k + 1)]
+        for i in range(NX):
+            dLam[k, i] = sol[NX * 2 * k + i]
     for j in range(1, N + 1):
         if 2 * j - 1 < nb:
-            dX[j] = sol[NX * (2 * j - 1) : NX * 2 * j]
+            for i in range(NX):
+                dX[j, i] = sol[NX * (2 * j - 1) + i]
     dU = np.empty((N, NU))
     for k in range(N):
         for r in range(NU):
@@ -310,3 +359,175 @@ def back_substitute(sol, RinvS, RinvBT, Rru):
                 s += RinvS[k, r, c] * dX[k, c] + RinvBT[k, r, c] * dLam[k, c]
             dU[k, r] = -s
     return dX, dU, dLam
+
+
+# ---------------------------------------------------------------------------------------------
+# Making the kernels ready: from numba's cache, or compiled (announced, in parallel).
+_F8 = types.float64
+_A1, _A2, _A3 = (types.Array(_F8, ndim, "C") for ndim in (1, 2, 3))
+# The one signature each kernel is called with: fresh, writable C arrays of float64 (the model's
+# constants read-only), Python floats, bools and ints (`dcuav.uav.planner._NewtonSolver`).
+SIGNATURES = {
+    "batch_terms": BATCH_SIGNATURE,
+    "kkt_blocks": (_A2, _A2, _A2, _A1, _A2, _A3, _A3, _F8, _F8, types.boolean),
+    "newton_step": (_A2, _A2, _A2, _A1, *(_A3,) * 5, _F8, _F8, types.boolean, _F8, types.int64),
+}
+_KERNELS = {"batch_terms": batch_terms, "kkt_blocks": kkt_blocks, "newton_step": newton_step}
+_WHAT = {
+    "batch_terms": "the model's equations",
+    "kkt_blocks": "the KKT residual",
+    "newton_step": "the Newton step",
+}
+HELPED = "newton_step"  # compiled in a helper process while this one compiles the others
+FIRST_USE = "dcuav: compiling the planner's kernels (first use, about 20 s; cached afterwards)..."
+HELPER_TIMEOUT_S = 600.0
+
+
+def stderr_line(text: str) -> None:
+    """The default progress of `load_kernels`: one line on stderr."""
+    print(text, file=sys.stderr, flush=True)
+
+
+class _Compiling(event.Listener):
+    """numba's ``numba:compile`` events while `load_kernels` runs (a compilation starts only on
+    a cache miss): announces the first one, starts the helper process, times each kernel."""
+
+    def __init__(self, progress: Callable[[str], None] | None, helper: bool) -> None:
+        self.progress = progress or (lambda text: None)
+        self.helper_allowed = helper
+        self.helper: subprocess.Popen | None = None
+        self.helper_started = 0.0
+        self.compiled = False  # some kernel was compiled (not loaded from the cache)
+        self._depth = 0
+        self._started = 0.0
+
+    def on_start(self, ev) -> None:
+        self._depth += 1
+        if self._depth > 1:
+            return  # a callee or one of numba's own implementations: part of the kernel
+        self._started = time.perf_counter()
+        if not self.compiled:
+            self.compiled = True
+            self.progress(FIRST_USE)
+            if self.helper_allowed:
+                self.helper = _start_helper()
+                self.helper_started = time.perf_counter()
+
+    def on_end(self, ev) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            name = ev.data["dispatcher"].py_func.__name__
+            seconds = time.perf_counter() - self._started
+            self.progress(f"dcuav:   {_WHAT.get(name, name)} ({name}): {seconds:.1f} s")
+
+    def wait_helper(self) -> None:
+        """Until the helper has compiled its kernel into the cache (or failed: then this
+        process compiles it, announced as any other)."""
+        helper, self.helper = self.helper, None
+        if helper is None:
+            return
+        try:
+            _, err = helper.communicate(timeout=HELPER_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            helper.kill()
+            _, err = helper.communicate()
+            err = f"no result after {HELPER_TIMEOUT_S:g} s"
+        except BaseException:
+            helper.kill()
+            helper.wait()
+            raise
+        seconds = time.perf_counter() - self.helper_started
+        if helper.returncode == 0:
+            what = _WHAT[HELPED]
+            self.progress(f"dcuav:   {what} ({HELPED}, in a helper process): {seconds:.1f} s")
+        else:
+            tail = err.strip().splitlines()[-1:] or ["no message"]
+            self.progress(f"dcuav:   the helper process failed ({tail[0]}): compiling here")
+
+
+def _start_helper() -> subprocess.Popen:
+    """``python -m dcuav.uav.planner_kernel --only newton_step``: compiles it into numba's
+    cache (the same one: the environment is inherited) and exits."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "dcuav.uav.planner_kernel", "--only", HELPED],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+
+
+def helper_wanted(cpus: int | None = None, load: float | None = None) -> bool:
+    """Whether a helper process would shorten a compilation: two CPUs or more for this
+    process (`cpus`, default its affinity) with one of them idle (`load`, default the
+    1-minute load average). On two cores busy with other work (load 5), the helper made the
+    compilation slower (a second interpreter to start, no CPU to run it on)."""
+    if cpus is None:
+        try:
+            cpus = len(os.sched_getaffinity(0))
+        except AttributeError:  # not Linux
+            cpus = os.cpu_count() or 1
+    if load is None:
+        try:
+            load = os.getloadavg()[0]
+        except OSError:  # unknown: assume idle
+            load = 0.0
+    return cpus >= 2 and load <= cpus - 1
+
+
+def load_kernels(
+    progress: Callable[[str], None] | None = stderr_line, *, helper: bool | None = None
+) -> float:
+    """Make every kernel of the model and the planner ready for the signatures they are called
+    with (`SIGNATURES`): loaded from numba's on-disk cache (~0.4 s in all, mostly numba's own
+    start), or compiled and cached (15-20 s); returns the seconds it took. Calls after the
+    first return at once. Call it before importing `dcuav.uav.planner` (whose import
+    evaluates the model).
+
+    progress: called with each line to show when something is compiled (default: stderr):
+    first `FIRST_USE`, then each kernel and its time. helper: compile `newton_step` in a helper
+    process meanwhile (default: `helper_wanted`)."""
+    t0 = time.perf_counter()
+    if helper is None:
+        helper = helper_wanted()
+    listener = _Compiling(progress, helper)
+    with event.install_listener("numba:compile", listener):
+        try:
+            for name, kernel in _KERNELS.items():
+                if name == HELPED:
+                    listener.wait_helper()
+                    listener.helper_allowed = False  # from here on, this process compiles it
+                kernel.compile(SIGNATURES[name])
+        finally:
+            if listener.helper is not None:  # interrupted: do not leave it behind
+                listener.helper.kill()
+                listener.helper.wait()
+    seconds = time.perf_counter() - t0
+    if listener.compiled:
+        where = numba_config.CACHE_DIR or "__pycache__ beside the sources"
+        listener.progress(f"dcuav: kernels ready in {seconds:.1f} s (cached in {where})")
+    return seconds
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m dcuav.uav.planner_kernel [--only NAME]``: make the kernels ready (all, or
+    the one named: the helper of `load_kernels`)."""
+    args = sys.argv[1:] if argv is None else argv
+    if args[:1] == ["--only"] and len(args) == 2 and args[1] in _KERNELS:
+        _KERNELS[args[1]].compile(SIGNATURES[args[1]])
+        return 0
+    if args:
+        print(f"usage: python -m dcuav.uav.planner_kernel [--only {'|'.join(_KERNELS)}]",
+              file=sys.stderr)  # fmt: skip
+        return 2
+    load_kernels()
+    return 0
+
+
+if __name__ == "__main__":
+    # Run as a script, this file is the module ``__main__``, not `dcuav.uav.planner_kernel`:
+    # the kernels compiled and cached must be the package's own (the same cache entries every
+    # process loads), so the work is done by the imported module.
+    from dcuav.uav import planner_kernel
+
+    sys.exit(planner_kernel.main())

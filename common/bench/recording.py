@@ -516,7 +516,11 @@ def verdict(rows: list[dict], growth: dict) -> tuple[bool, str]:
 
 
 def register_bench(sub) -> None:
-    p = sub.add_parser("recording", help="cost of recording a run: overhead and file growth")
+    p = sub.add_parser(
+        "recording",
+        help="cost of recording a run: overhead and file growth",
+        description=__doc__.split("\n\n")[0],
+    )
     p.add_argument(
         "--source",
         nargs="+",
@@ -540,7 +544,13 @@ def register_bench(sub) -> None:
     p.add_argument(
         "--rate", type=float, metavar="HZ", help="multiprocess: real-time mode (default lockstep)"
     )
-    p.add_argument("--lengths", type=int, nargs="+", default=[50, 100, 200, 400])
+    p.add_argument(
+        "--lengths",
+        type=int,
+        nargs="+",
+        default=[50, 100, 200, 400],
+        help="growth: steps of the synthetic flights (default 50 100 200 400)",
+    )
     p.add_argument("--steps", type=int, default=60, help="synthetic: steps of the run")
     p.add_argument("--obstacles", type=int, default=6, help="synthetic: obstacles")
     p.add_argument(

@@ -52,8 +52,6 @@ def parse_vector(text: str, name: str) -> np.ndarray:
 
 
 def run_plan(args) -> int:
-    from dcuav.uav.planner import COORDINATORS, compile_kernels, plan
-
     start = parse_vector(args.start, "start")
     goal = parse_vector(args.goal, "goal")
     if args.steps < 1:
@@ -62,10 +60,17 @@ def run_plan(args) -> int:
         raise CliError(f"--dt: must be a finite number > 0, got {args.dt}")
     if args.params not in PARAM_SETS:
         raise CliError(f"--params: unknown set {args.params!r} (known: {', '.join(PARAM_SETS)})")
+    # The kernels first (compiled on first use, announced on stderr), then the planner, whose
+    # import evaluates the model; apart from the plan, so that solve_time_s is the solve's.
+    from dcuav.uav.planner_kernel import load_kernels
+
+    kernels_s = load_kernels()
+    from dcuav.uav.planner import COORDINATORS, compile_kernels, plan
+
     if args.coordinator is not None and args.coordinator not in COORDINATORS:
         known = ", ".join(COORDINATORS)
         raise CliError(f"--coordinator: unknown {args.coordinator!r} (known: {known})")
-    kernels_s = compile_kernels()  # loaded (or compiled) apart, so solve_time_s is the solve's
+    kernels_s += compile_kernels()
     result = plan(
         start, goal, steps=args.steps, dt=args.dt, params=args.params,
         coordinator=args.coordinator, terminal=args.terminal,
@@ -74,7 +79,7 @@ def run_plan(args) -> int:
         print(json.dumps(result_to_json(result) | {"kernels_load_s": kernels_s}))
     else:
         print(format_table(result))
-        print(f"(compiled kernels made ready first in {kernels_s * 1e3:.0f} ms)")
+        print(f"(the compiled kernels were made ready first, in {kernels_s * 1e3:.0f} ms)")
     return 0 if result.converged else 1
 
 
@@ -105,28 +110,49 @@ def result_to_json(result) -> dict:
     }  # fmt: skip
 
 
+TABLE_WIDTH = 100  # columns `format_table` keeps within
+
+
+def _table(headers: tuple[str, ...], rows: list[list[str]]) -> list[str]:
+    """Right-aligned columns two spaces apart, each as wide as its header or widest cell."""
+    widths = [max([len(h)] + [len(r[i]) for r in rows]) for i, h in enumerate(headers)]
+    lines = ["  ".join(h.rjust(w) for h, w in zip(headers, widths, strict=True))]
+    lines.append("-" * len(lines[0]))
+    lines += ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True)) for r in rows]
+    return lines
+
+
 def format_table(result) -> str:
-    head = (f"{'k':>3} {'t_s':>6} {'x_m':>8} {'y_m':>8} {'z_m':>8} {'vx':>7} {'vy':>7} "
-            f"{'vz':>7} {'phi':>7} {'theta':>7} {'psi':>7} | {'u1_N':>7} {'u2_Nm':>9} "
-            f"{'u3_Nm':>9} {'u4_Nm':>9} | {'w1':>8} {'w2':>8} {'w3':>8} {'w4':>8}")  # fmt: skip
-    lines = [head, "-" * len(head)]
-    for k, (t, x) in enumerate(zip(result.times_s(), result.states, strict=True)):
-        row = f"{k:>3} {t:>6.2f} " + " ".join(f"{v:>8.3f}" for v in x[:3])
-        row += " " + " ".join(f"{v:>7.3f}" for v in x[3:9])
-        if k < result.steps:
-            u, w = result.controls[k], result.rotor_speeds[k]
-            row += f" | {u[0]:>7.3f} " + " ".join(f"{v:>9.2e}" for v in u[1:])
-            row += " | " + " ".join(f"{v:>8.3f}" for v in w)
-        lines.append(row)
+    """The plan as two tables within `TABLE_WIDTH` columns, every column named with its unit
+    (the model's layout names): the states p_0..p_N (positions, velocities, Euler angles; the
+    angular rates are in ``--json``), then the controls u_0..u_{N-1} with the rotor speeds
+    they need; then the settings, the costs and how the solve ended."""
+    times = result.times_s()
+    states = [
+        [str(k), f"{t:.2f}", *(f"{v:.3f}" for v in x[:6]), *(f"{v:.4f}" for v in x[6:9])]
+        for k, (t, x) in enumerate(zip(times, result.states, strict=True))
+    ]
+    controls = [
+        [str(k), f"{times[k]:.2f}", f"{u[0]:.3f}", *(f"{v:.2e}" for v in u[1:]),
+         *("nan" if math.isnan(w) else f"{w:.3f}" for w in ws)]
+        for k, (u, ws) in enumerate(zip(result.controls, result.rotor_speeds, strict=True))
+    ]  # fmt: skip
+    lines = ["states p_k"]
+    lines += _table(("k", "t_s", *STATE_NAMES[:9]), states)
+    lines += ["", "controls u_k (held from t_k to t_k+1) and the rotor speeds they need"]
+    lines += _table(("k", "t_s", *CONTROL_NAMES, *ROTOR_NAMES), controls)
     r = result.residuals
+    if result.converged:
+        outcome = f"converged in {result.iterations} iterations"
+    else:
+        outcome = f"NOT converged ({result.stop_reason}) after {result.iterations} iterations"
     lines += [
         "",
-        f"params {result.params.name}  coordinator {result.coordinator}  terminal "
-        f"{result.terminal}  N={result.steps} dt={result.dt:g} s",
+        f"params {result.params.name}, coordinator {result.coordinator}, terminal "
+        f"{result.terminal}, N = {result.steps} steps of dt = {result.dt:g} s",
         f"J1 = {result.J1:.6f}  J2 = {result.J2:.3e}  E = {result.E:.6f}",
-        f"{'converged' if result.converged else 'NOT converged'} ({result.stop_reason}) in "
-        f"{result.iterations} iterations, {result.solve_time_s * 1e3:.2f} ms",
-        f"residuals: dynamics {r['dynamics']:.1e}  coupling {r['coupling']:.1e}  "
+        f"{outcome}, {result.solve_time_s * 1e3:.2f} ms",
+        f"residuals (max-abs): dynamics {r['dynamics']:.1e}  coupling {r['coupling']:.1e}  "
         f"terminal {r['terminal']:.1e}  stationarity {r['stationarity']:.1e}",
     ]
     if not result.rotors_feasible:

@@ -4,21 +4,23 @@ Two runtimes, one summary contract (issue 3):
 
 - ``--in-process``: `dcuav.gcu.sim.run_scenario`, the GCU's `Supervisor` and one `UavAgent` per UAV
   in this process, in deterministic lockstep, recorded by a
-  `dcuav.common.recording.recorder.Recorder` fed the
-  same messages;
+  `dcuav.common.recording.recorder.Recorder` fed the same messages;
 - the default, multiprocess: `dcuav.common.runtime.launch.run_multiprocess` (issue 4: the GCU, one
-  process per
-  UAV and the logger as OS processes over Zenoh). It is called as
+  process per UAV and the logger as OS processes over Zenoh). It is called as
   ``run_multiprocess(SCENARIO, out_dir, record=..., rate_hz=..., progress=...) -> summary dict``
   (SCENARIO as given on the command line) and writes DIR/summary.json itself; it raises
   `CliError` for bad arguments or a failed process.
 
-Both print a short report; the exit code is 0 only if the summary is ``ok`` (1 otherwise, 2 for
-bad arguments).
+The output directory is checked (created, written to) before anything starts. Both runtimes
+print a short report and where the files are (the recording with the command that opens it);
+``--report`` then draws the figures (`dcuav.common.recording.report.draw_report`). The exit code
+is 0 only if the summary is ``ok`` (1 otherwise, 2 for bad arguments, an output directory that
+cannot be written, or a report that cannot be drawn).
 """
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -31,28 +33,39 @@ def register(sub) -> None:
         "exit 0 only if every UAV reached its goal with clearance >= safety_radius_m.",
     )
     p.add_argument("scenario", help="a shipped scenario name (case1, case2, ...) or a .toml path")
-    p.add_argument("--out", help="output directory (default runs/<scenario name>)")
+    p.add_argument("--out", metavar="DIR", help="output directory (default runs/<scenario name>)")
     p.add_argument(
         "--in-process",
         action="store_true",
         help="run the single-process lockstep loop (no network)",
     )
     p.add_argument(
-        "--no-gcu", action="store_true", help="approve every plan unchecked (a baseline)"
+        "--no-gcu",
+        action="store_true",
+        help="approve every plan unchecked (a baseline; with --in-process only)",
     )
     p.add_argument("--no-record", action="store_true", help="write no DIR/recording.rrd")
-    p.add_argument("--viewer", action="store_true", help="also show the run live in a Rerun viewer")
+    p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also show the run live in a native Rerun viewer (needs a display; else --serve)",
+    )
     p.add_argument(
         "--serve", action="store_true", help="also serve a Rerun web viewer on 127.0.0.1"
     )
     p.add_argument("--rate", type=float, metavar="HZ", help="multiprocess: real time at HZ steps/s")
+    p.add_argument(
+        "--report",
+        action="store_true",
+        help="at the end, draw the run's figures into DIR/report (as `dcuav report DIR`)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
 
 
 def _cmd_run(args) -> int:
     from dcuav.common.domain.scenario import Scenario, ScenarioError
-    from dcuav.common.runtime.process import CliError
+    from dcuav.common.runtime.process import CliError, check_out_dir
 
     try:
         scenario = Scenario.load(args.scenario)
@@ -60,7 +73,6 @@ def _cmd_run(args) -> int:
         raise CliError(str(exc)) from None
     if args.rate is not None and not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
-    out_dir = Path(args.out) if args.out else Path("runs") / scenario.name
     progress = None if args.quiet else (lambda line: print(line, flush=True))
     if args.no_record and (args.viewer or args.serve):
         raise CliError("--viewer and --serve show the recording: drop --no-record")
@@ -68,12 +80,24 @@ def _cmd_run(args) -> int:
         if not args.in_process:
             raise CliError("--no-gcu is only for --in-process runs")
         scenario = scenario.replace(enabled=False)
+    if args.in_process and args.rate is not None:
+        raise CliError("--rate applies to the multiprocess runtime, not --in-process")
+    if args.viewer:
+        from dcuav.common.runtime.logger import LoggerError, check_display
+
+        try:
+            check_display()
+        except LoggerError as exc:
+            raise CliError(str(exc)) from None
+    # Before anything starts: a bad --out fails now, not after the flight.
+    out_dir = check_out_dir(Path(args.out) if args.out else Path("runs") / scenario.name)
 
     if args.in_process:
+        from dcuav.uav.planner_kernel import load_kernels
+
+        load_kernels()  # compiled on first use (announced on stderr), not in the first plan
         from dcuav.gcu.sim import run_scenario, write_outputs
 
-        if args.rate is not None:
-            raise CliError("--rate applies to the multiprocess runtime, not --in-process")
         if args.no_record:
             result = run_scenario(scenario, progress=progress)
         else:
@@ -87,7 +111,7 @@ def _cmd_run(args) -> int:
                     recorder.log_summary(result.summary)
             except LoggerError as exc:
                 raise CliError(str(exc)) from None
-        path = write_outputs(result, out_dir)
+        write_outputs(result, out_dir)
         summary = result.summary
     else:
         from dcuav.common.runtime.launch import run_multiprocess
@@ -101,10 +125,53 @@ def _cmd_run(args) -> int:
             viewer=args.viewer,
             serve=args.serve,
         )
-        path = out_dir / "summary.json"
     print("\n".join(report_lines(summary)))
-    print(f"summary: {path}", file=sys.stderr if args.quiet else sys.stdout)
+    where = sys.stderr if args.quiet else sys.stdout
+    print("\n".join(output_lines(out_dir)), file=where)
+    if args.report:
+        for line in draw_report_lines(out_dir, progress):
+            print(line, file=where)
     return 0 if summary["ok"] else 1
+
+
+def output_lines(out_dir: Path) -> list[str]:
+    """Where the run's files are: the summary, flown.csv and the recording (with the command
+    that opens it) when they were written."""
+    lines = [f"summary:   {out_dir / 'summary.json'}"]
+    if (out_dir / "flown.csv").is_file():
+        lines.append(f"flown:     {out_dir / 'flown.csv'}")
+    recording = out_dir / "recording.rrd"
+    if recording.is_file():
+        lines.append(f"recording: {recording}  (view it: {rerun_command()} {recording})")
+    return lines
+
+
+def rerun_command() -> str:
+    """The ``rerun`` next to the running Python (relative to the current directory when it is
+    under it: ``.venv/bin/rerun``), else plain ``rerun``."""
+    beside = Path(sys.executable).parent / "rerun"
+    if not beside.is_file():
+        return "rerun"
+    with contextlib.suppress(ValueError):
+        return str(beside.relative_to(Path.cwd()))
+    return str(beside)
+
+
+def draw_report_lines(out_dir: Path, progress) -> list[str]:
+    """``--report``: the run's figures drawn into DIR/report; the lines that say where."""
+    from dcuav.common.runtime.process import CliError
+
+    try:
+        from dcuav.common.recording.report import ReportError, draw_report
+    except ImportError as exc:
+        raise CliError(f"--report: cannot draw the report: {exc}") from None
+    try:
+        paths = draw_report(out_dir, progress=progress)
+    except ReportError as exc:
+        raise CliError(f"--report: {exc}") from None
+    if not paths:
+        return ["report:    no figures"]
+    return [f"report:    {len(paths)} figures in {paths[0].parent}"]
 
 
 def report_lines(summary: dict) -> list[str]:

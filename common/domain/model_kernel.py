@@ -21,7 +21,7 @@ zero); the planner rejects such a step.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
 
 # Layout of the constants vector (see `dcuav.common.domain.model.model_constants`).
 C_M, C_G, C_C1, C_C2, C_C3, C_IIX, C_IIY, C_IIZ, C_GYRO_X, C_GYRO_Y = range(10)
@@ -30,6 +30,11 @@ N_CONSTS = C_ROTOR + 16
 OMEGA_SIGNS = (-1.0, -1.0, 1.0, 1.0)  # Omega = w2 + w3 - w1 - w4 over the rotor speeds
 
 _JIT = {"cache": True, "error_model": "numpy", "nogil": True}
+# The one signature `batch_terms` is called with: fresh writable C arrays (`dcuav.common.domain.
+# model._terms`, the planner's residual), the constants read-only (`model_constants`).
+_C2 = types.Array(types.float64, 2, "C")
+BATCH_SIGNATURE = (_C2, _C2, _C2, types.float64, types.boolean, types.int64,
+                   types.Array(types.float64, 1, "C", readonly=True))  # fmt: skip
 
 
 @njit(**_JIT)

@@ -6,7 +6,8 @@ on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by default, or
 ``tcp/127.0.0.1:<port>``); every UAV and the logger are ``client``s connecting to it, so the hub
 routes every sample and a logger sees all traffic. Multicast scouting is always off; nothing
 listens unless told to (zenoh's default peer listener ``tcp/[::]:0`` is replaced by the explicit
-list), and endpoints must be loopback unless ``allow_remote`` is set.
+list), and endpoints must be loopback unless ``allow_remote`` is set (``--allow-remote``).
+Zenoh's errors are reported without the Rust source locations they carry (`zenoh_reason`).
 
 Environment (read only by `BusConfig.from_env`, used by the service commands):
 ``DCUAV_ZENOH_MODE`` (peer | client | router), ``DCUAV_ZENOH_LISTEN`` and
@@ -55,6 +56,24 @@ class BusError(ValueError):
     """A bad bus setting (names the setting and the value) or a bus that is not there."""
 
 
+class BusUnreachable(BusError):
+    """Nothing accepted a connection at any of `endpoints` within the connect timeout."""
+
+    def __init__(self, endpoints: tuple[str, ...], timeout_s: float) -> None:
+        self.endpoints = endpoints
+        super().__init__(
+            f"nothing accepted a connection at {', '.join(endpoints)} within {timeout_s:g} s"
+        )
+
+
+_ZENOH_SOURCE = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")  # " at /root/.cargo/.../x.rs:388."
+
+
+def zenoh_reason(exc: BaseException) -> str:
+    """Zenoh's error message without the Rust source locations it carries."""
+    return _ZENOH_SOURCE.sub("", str(exc)).strip().rstrip(".") or type(exc).__name__
+
+
 def _check_endpoint(setting: str, endpoint: str, allow_remote: bool) -> str:
     if not isinstance(endpoint, str) or "/" not in endpoint:
         raise BusError(f"{setting}: endpoint must look like proto/address, got {endpoint!r}")
@@ -77,7 +96,8 @@ def _check_endpoint(setting: str, endpoint: str, allow_remote: bool) -> str:
             loopback = False
         if not loopback:
             raise BusError(
-                f"{setting}: {endpoint!r} is not a loopback address (use allow_remote to permit)"
+                f"{setting}: {endpoint!r} is not a loopback address; to permit non-loopback "
+                "endpoints pass --allow-remote (BusConfig(allow_remote=True) in Python)"
             )
     return endpoint
 
@@ -135,9 +155,12 @@ class BusConfig:
         """
         env = os.environ if env is None else env
         values: dict[str, Any] = {"mode": env.get(ENV_MODE, "").strip() or default_mode}
+        source = {"listen": "--listen", "connect": "--connect"}  # named in the errors
         for key, name in ((ENV_LISTEN, "listen"), (ENV_CONNECT, "connect")):
             if env.get(key, "").strip():
                 values[name] = tuple(e.strip() for e in env[key].split(",") if e.strip())
+                if overrides.get(name) is None:
+                    source[name] = key
         if env.get(ENV_LEASE, "").strip():
             try:
                 values["lease_ms"] = int(env[ENV_LEASE])
@@ -147,6 +170,10 @@ class BusConfig:
         if default_endpoint and not values.get("listen") and not values.get("connect"):
             side = "connect" if values["mode"] == "client" else "listen"
             values[side] = (default_endpoint,)
+        allow_remote = bool(values.get("allow_remote", False))
+        for name, label in source.items():  # checked here to name the flag or variable
+            for endpoint in values.get(name, ()):
+                _check_endpoint(label, endpoint, allow_remote)
         return cls(**values)
 
     def to_json(self) -> dict[str, Any]:
@@ -196,7 +223,10 @@ def open_session(config: BusConfig) -> Iterator[Any]:
     try:
         session = zenoh.open(config.to_zenoh())
     except zenoh.ZError as exc:
-        raise BusError(f"cannot open a zenoh session ({config.mode}, {exc})") from None
+        reason = zenoh_reason(exc)
+        if config.connect and "Unable to connect" in reason:
+            raise BusUnreachable(config.connect, config.connect_timeout_ms / 1000) from None
+        raise BusError(f"cannot open a zenoh session ({config.mode}): {reason}") from None
     try:
         yield session
     finally:
@@ -416,6 +446,7 @@ class Inbox:
 __all__ = [
     "BusConfig",
     "BusError",
+    "BusUnreachable",
     "CountedPublisher",
     "DropStats",
     "drop_reason",

@@ -396,10 +396,15 @@ def serve(sock_fd: int) -> int:
 def _load_planner() -> str:
     """Stage 2: the UAV service and the planner's compiled kernels (from numba's cache); ""
     once loaded, else what went wrong (the server goes on: its other children run on, and
-    every UAV request is refused with that error). SIGCHLD waits meanwhile: a child that
-    ends must not interrupt numba's compiler (~10 s on a cold cache)."""
+    every UAV request is refused with that error). The kernels come first, before the
+    planner's import evaluates the model: on a cold cache their compilation (15-20 s) is
+    announced on stderr, the launcher's. SIGCHLD waits meanwhile: a child that ends must not
+    interrupt numba's compiler."""
     signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGCHLD})
     try:
+        from dcuav.uav.planner_kernel import load_kernels
+
+        load_kernels()
         from dcuav.uav import node  # noqa: F401
         from dcuav.uav.planner import compile_kernels
 

@@ -59,7 +59,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from dcuav.common.runtime.forkserver import ForkedProcess, ForkServer, ForkServerError
-from dcuav.common.runtime.process import CliError, parse_status
+from dcuav.common.runtime.process import CliError, check_out_dir, parse_status
 
 READY_TIMEOUT_S = 30.0
 GRACE_S = 5.0
@@ -309,7 +309,8 @@ def run_multiprocess(
 ) -> dict[str, Any]:
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
 
-    out_dir: where ``summary.json`` (and ``recording.rrd``) go; None keeps them in a temporary
+    out_dir: where ``summary.json`` (and ``recording.rrd``) go, checked before anything starts
+    (`check_out_dir`: `CliError` if it cannot be written); None keeps them in a temporary
     directory that is removed afterwards. record: start the logger (viewer, serve: it also
     opens a live Rerun viewer, or serves a web viewer on loopback). rate_hz: real-time mode
     (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
@@ -325,6 +326,15 @@ def run_multiprocess(
         raise CliError(f"--rate must be > 0, got {rate_hz!r}")
     if (viewer or serve) and not record:
         raise CliError("--viewer and --serve show the recording: drop --no-record")
+    if viewer:
+        from dcuav.common.runtime.logger import LoggerError, check_display
+
+        try:
+            check_display()
+        except LoggerError as exc:
+            raise CliError(str(exc)) from None
+    if out_dir is not None:
+        check_out_dir(out_dir)  # before any process starts: not a crash after the flight
     tmp = Path(tempfile.mkdtemp(prefix="dcuav-"))
     out = Path(out_dir) if out_dir is not None else tmp / "out"
     out.mkdir(parents=True, exist_ok=True)

@@ -24,7 +24,8 @@ interpreter) or ``python -m dcuav.common.runtime.logger record ...``.
 Viewers (never started by the tests):
 
 - ``--viewer`` starts a native Rerun viewer (``rerun --bind 127.0.0.1 --port P``) and streams to
-  it live, besides the file;
+  it live, besides the file; it needs a display (on Linux ``DISPLAY`` or ``WAYLAND_DISPLAY``,
+  checked first), and a viewer that fails to start is reported with its last stderr lines;
 - ``--serve`` starts ``rerun --serve-web --bind 127.0.0.1`` (a gRPC proxy and the web viewer,
   both on loopback only; the SDK's own ``serve_grpc`` binds 0.0.0.0) and streams to it; open
   the printed ``http://127.0.0.1:...`` address in a browser.
@@ -50,10 +51,10 @@ import threading
 import time
 import urllib.parse
 from collections import Counter
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 log = logging.getLogger("dcuav.logger")
 
@@ -133,34 +134,74 @@ def _owns_port(pid: int, port: int) -> bool:
     return False
 
 
-def _wait_listening(port: int, timeout_s: float, proc: subprocess.Popen) -> None:
-    """Until `proc` itself listens on 127.0.0.1:`port` (alive, owning the socket)."""
+def check_display(env: Mapping[str, str] | None = None) -> None:
+    """A native viewer needs a display: on Linux, `LoggerError` (saying what to do instead)
+    when neither ``DISPLAY`` nor ``WAYLAND_DISPLAY`` is set."""
+    env = os.environ if env is None else env
+    if not sys.platform.startswith("linux") or env.get("DISPLAY") or env.get("WAYLAND_DISPLAY"):
+        return
+    raise LoggerError(
+        "--viewer needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set): use --serve "
+        "for a web viewer on 127.0.0.1, or open DIR/recording.rrd later with `rerun`"
+    )
+
+
+def _tail(log: IO[bytes] | None, lines: int = 3) -> str:
+    """The last `lines` non-empty lines of what a process wrote to `log`, on one line."""
+    if log is None:
+        return ""
+    with contextlib.suppress(OSError):
+        log.seek(0)
+        text = log.read()[-4096:].decode(errors="replace")
+        kept = [line.strip() for line in text.splitlines() if line.strip()][-lines:]
+        return " | ".join(kept)
+    return ""
+
+
+def _wait_listening(
+    port: int, timeout_s: float, proc: subprocess.Popen, log: IO[bytes] | None = None
+) -> None:
+    """Until `proc` itself listens on 127.0.0.1:`port` (alive, owning the socket); `log`, a
+    binary file holding its stderr, gives the last lines a failure quotes."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise LoggerError(f"rerun exited with code {proc.returncode} before listening")
+            said = _tail(log)
+            raise LoggerError(
+                f"rerun exited with code {proc.returncode} before listening"
+                + (f": {said}" if said else "")
+            )
         if _port_in_use(port) and proc.poll() is None and _owns_port(proc.pid, port):
             return
         time.sleep(0.05)
-    raise LoggerError(f"rerun did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s")
+    said = _tail(log)
+    raise LoggerError(
+        f"rerun did not listen on 127.0.0.1:{port} within {timeout_s:.0f} s"
+        + (f": {said}" if said else "")
+    )
 
 
 def _start_detached(cmd: list[str], *ports: int) -> subprocess.Popen:
-    """`cmd` in its own session, once it listens on every one of `ports`; stopped if not."""
+    """`cmd` in its own session, once it listens on every one of `ports`; stopped if not.
+    Its stderr goes to an anonymous temporary file (it outlives this process: a pipe would
+    break), read back only to say why it failed."""
+    import tempfile
+
     _check_ports_free(*ports)
-    proc = subprocess.Popen(
-        cmd,
-        stdin=subprocess.DEVNULL,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    try:
-        for port in ports:
-            _wait_listening(port, SERVER_START_TIMEOUT_S, proc)
-    except BaseException:
-        stop_viewers([proc])
-        raise
+    with tempfile.TemporaryFile() as log:
+        proc = subprocess.Popen(
+            cmd,
+            stdin=subprocess.DEVNULL,
+            stdout=subprocess.DEVNULL,
+            stderr=log,
+            start_new_session=True,
+        )
+        try:
+            for port in ports:
+                _wait_listening(port, SERVER_START_TIMEOUT_S, proc, log)
+        except BaseException:
+            stop_viewers([proc])
+            raise
     return proc
 
 
@@ -191,8 +232,11 @@ class ViewerProcess:
 def start_viewer(*, port: int = DEFAULT_VIEWER_PORT) -> ViewerProcess:
     """A native viewer listening on 127.0.0.1:`port` (detached: it outlives the run).
 
-    `LoggerError` when the port is taken already, or the viewer does not listen on it itself.
+    `LoggerError` when the port is taken already, there is no display (`check_display`), or
+    the viewer does not listen on the port itself (with the end of what it wrote on stderr).
     """
+    _check_ports_free(port)
+    check_display()
     proc = _start_detached(
         [*_rerun_cli(), "--bind", "127.0.0.1", "--port", str(port), "--expect-data-soon"], port
     )
@@ -822,11 +866,33 @@ def register(sub) -> None:
     )
     p.add_argument("scenario", help="shipped scenario name or TOML file")
     p.add_argument("--out", type=Path, required=True, help="the .rrd file to write")
-    p.add_argument("--viewer", action="store_true", help="also stream to a native Rerun viewer")
+    p.add_argument(
+        "--viewer",
+        action="store_true",
+        help="also stream to a native Rerun viewer (needs a display; else --serve)",
+    )
     p.add_argument("--serve", action="store_true", help="also serve a web viewer on loopback")
-    p.add_argument("--viewer-port", type=int, default=DEFAULT_VIEWER_PORT, metavar="PORT")
-    p.add_argument("--grpc-port", type=int, default=DEFAULT_GRPC_PORT, metavar="PORT")
-    p.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT, metavar="PORT")
+    p.add_argument(
+        "--viewer-port",
+        type=int,
+        default=DEFAULT_VIEWER_PORT,
+        metavar="PORT",
+        help=f"port of the --viewer on 127.0.0.1 (default {DEFAULT_VIEWER_PORT})",
+    )
+    p.add_argument(
+        "--grpc-port",
+        type=int,
+        default=DEFAULT_GRPC_PORT,
+        metavar="PORT",
+        help=f"--serve: port of the gRPC proxy on 127.0.0.1 (default {DEFAULT_GRPC_PORT})",
+    )
+    p.add_argument(
+        "--web-port",
+        type=int,
+        default=DEFAULT_WEB_PORT,
+        metavar="PORT",
+        help=f"--serve: port of the web viewer on 127.0.0.1 (default {DEFAULT_WEB_PORT})",
+    )
     p.add_argument(
         "--idle-timeout",
         type=float,
@@ -870,7 +936,13 @@ def cmd_record(args: argparse.Namespace) -> int:
         raise CliError(f"--nice must be within 0..19, got {args.nice}")
     refuse_pandas()  # this process is the logger (`dcuav record`)
     from dcuav.common.net.bus import BusError
-    from dcuav.common.runtime.process import EXIT_FAILED, EXIT_NOT_OK, EXIT_OK, EXIT_STOPPED
+    from dcuav.common.runtime.process import (
+        EXIT_FAILED,
+        EXIT_NOT_OK,
+        EXIT_OK,
+        EXIT_STOPPED,
+        check_out_dir,
+    )
     from dcuav.common.runtime.services import (
         bus_config,
         load_scenario,
@@ -881,6 +953,7 @@ def cmd_record(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     run = run_id(args, scenario)
+    check_out_dir(args.out.parent, "--out")  # now, not when the run is over
     emit = status_printer(args.status)
     priority = LowerPriority(args.nice)
 

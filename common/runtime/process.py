@@ -1,5 +1,6 @@
 """What every dcuav process shares: its exit codes, `CliError`, the command dispatcher, the
-status lines the launcher reads, and the fast exit of a service process.
+status lines the launcher reads, the check of an output directory (`check_out_dir`) and the
+fast exit of a service process.
 
 The commands register themselves (``register(subparsers)``, see `dcuav.common.cli`);
 `dispatch` parses a command line with the module of the command it names only, runs it and
@@ -17,6 +18,7 @@ import json
 import os
 import sys
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 EXIT_OK, EXIT_NOT_OK, EXIT_BAD_ARGUMENT, EXIT_FAILED, EXIT_CRASHED, EXIT_STOPPED = (
@@ -59,6 +61,33 @@ def parse_status(line: str) -> dict[str, Any] | None:
 
 class CliError(Exception):
     """A bad argument: printed as one line naming it, exit code 2."""
+
+
+def check_out_dir(path: str | Path, flag: str = "--out") -> Path:
+    """`path` as a directory this process can write files in, created (with its parents) if
+    need be; else `CliError`, one line naming the path and the problem. Runs call it before
+    anything starts, so a bad ``--out`` fails at once, not when the flight is over. Writing a
+    file is the test (as root, permission bits alone would pass a read-only mount or an
+    immutable directory)."""
+    import tempfile
+
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise CliError(f"{flag} {out}: exists and is not a directory") from None
+    except NotADirectoryError:
+        blocker = next((p for p in out.parents if p.exists() and not p.is_dir()), out.parent)
+        raise CliError(f"{flag} {out}: {blocker} is not a directory") from None
+    except OSError as exc:
+        raise CliError(f"{flag} {out}: cannot create the directory ({exc.strerror})") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".dcuav-write-test-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise CliError(f"{flag} {out}: cannot write in this directory ({exc.strerror})") from None
+    return out
 
 
 class _Parser(argparse.ArgumentParser):

@@ -14,8 +14,11 @@ The run id (``--run``, else ``$DCUAV_RUN``, else the scenario name) is used as g
 every source alike, so the GCU and the UAVs of one run always share one key space; it must
 match `dcuav.common.net.wire`'s name pattern (letters, digits, ``_``, ``-``).
 
-A UAV waits at most ``--join-timeout`` (default 120 s, like the GCU) for the GCU to appear,
-and, once the GCU has gone, holds at most ``--orphan-timeout`` (default: until stopped).
+A UAV waits at most ``--join-timeout`` (default 120 s, like the GCU) for the GCU to appear
+(connecting to its hub included: it exits with code 3 and one line within the timeout plus
+about a second), and, once the GCU has gone, holds at most ``--orphan-timeout`` (default: until
+stopped). Before it joins, it loads the planner's compiled kernels (compiling them on first
+use: `dcuav.uav.planner_kernel.load_kernels`). The GCU checks its ``--out`` before it starts.
 
 Exit codes:
 
@@ -49,6 +52,7 @@ from dcuav.common.runtime.process import (
     EXIT_OK,
     EXIT_STOPPED,
     CliError,
+    check_out_dir,
     status_line,
 )
 
@@ -153,7 +157,8 @@ def register(sub) -> None:
         type=float,
         default=120.0,
         metavar="S",
-        help="how long to wait for the GCU to appear before giving up, exit code 3 (s)",
+        help="how long to wait for the GCU to appear, connecting to the hub included, before "
+        "giving up with exit code 3 (s)",
     )
     add_bus_flags(uav)
     uav.set_defaults(func=cmd_uav)
@@ -261,6 +266,8 @@ def cmd_gcu(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.rate is not None and not args.rate > 0:
         raise CliError(f"--rate must be > 0, got {args.rate}")
+    if args.out is not None:
+        check_out_dir(args.out)  # now, not when the run is over
     emit = status_printer(args.status)
     stop = threading.Event()
     node = GcuNode(
@@ -291,13 +298,19 @@ def cmd_uav(args: argparse.Namespace) -> int:
         raise CliError(f"--id {args.uav_id!r} is not a UAV of {scenario.name} (known: {known})")
     if not args.join_timeout > 0:
         raise CliError(f"--join-timeout must be > 0, got {args.join_timeout}")
+    run, bus = run_id(args, scenario), bus_config(args, default_mode="client")
+    # The planner's kernels before joining (compiled on first use, announced on stderr; a
+    # child of the fork server has them already): not in the middle of the first step.
+    from dcuav.uav.planner_kernel import load_kernels
+
+    load_kernels()
     emit = status_printer(args.status)
     stop = threading.Event()
     node = UavNode(
         scenario,
         args.uav_id,
-        run=run_id(args, scenario),
-        bus=bus_config(args, default_mode="client"),
+        run=run,
+        bus=bus,
         orphan_timeout_s=args.orphan_timeout,
         join_timeout_s=args.join_timeout,
         on_status=emit,
