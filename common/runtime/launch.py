@@ -67,7 +67,11 @@ SERVICE_MODULE = (
     "dcuav.common.runtime.services"  # `python -m` of a fresh service: any dcuav command
 )
 RECORDER_COMMAND = "record"  # issue 5's logger process
-RECORDER_NICE = 19  # the logger yields the CPU to the GCU and the UAVs while the run lasts
+# The logger yields the CPU to the GCU and the UAVs while the run lasts. Not 19: a logger that
+# low, starved on a busy machine, lost a UAV's plan message the hub forwards (4 of 6 runs of
+# case2 at load 4; none of 8 at 10, none of 6 at 0; the cause, below zenoh's reliable BLOCK
+# delivery, is open: issue 14).
+RECORDER_NICE = 10
 
 
 class LaunchError(CliError):

@@ -923,7 +923,7 @@ def register(sub) -> None:
         metavar="N",
         help="once joined, until the run ends, run at a CPU priority N steps below the others "
         "(Linux: the nice value of this process's session group when it leads its session, "
-        "and of its threads); `dcuav run` passes 19",
+        "and of its threads); `dcuav run` passes 10",
     )
     add_bus_flags(p)
     p.set_defaults(func=cmd_record)
