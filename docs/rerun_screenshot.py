@@ -1,11 +1,11 @@
 """Regenerate docs/rerun-layout.png: the default Rerun layout of a recorded run, from a real viewer.
 
 Records SCENARIO in process (`dcuav.gcu.sim.run_scenario` feeding
-`dcuav.common.recording.recorder.Recorder`), serves
-the recording with Rerun's web viewer on loopback only (``rerun --serve-web --bind 127.0.0.1``)
-and photographs it with headless Chromium driven over the DevTools protocol on a pipe (no
-network port, standard library only). Needs a ``chromium`` binary (Debian: ``apt-get install
-chromium``); WebGL comes from SwiftShader, so no GPU is needed.
+`dcuav.common.recording.recorder.Recorder`), serves the recording with Rerun's web viewer on
+loopback only (``rerun --serve-web --bind 127.0.0.1``) and photographs it with headless Chromium
+driven over the DevTools protocol on a pipe (no network port, standard library only). Needs a
+``chromium`` binary (Debian: ``apt-get install chromium``); WebGL comes from SwiftShader, so no GPU
+is needed.
 
 The viewer opens a finished recording at its end, where the UAV sits on its goal and the
 flown path hides the plan; the picture is taken mid-flight (`--at`, simulated seconds): a

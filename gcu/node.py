@@ -6,16 +6,14 @@ subscribers, publishers and the liveliness token ``alive/gcu``; ``run(stop)`` wa
 UAV (and the logger if expected), drives the clock until the run ends and returns the summary;
 ``shutdown()`` undeclares everything and closes the session (always call it, in ``finally``).
 
-The clock. In lockstep (default) simulated time advances only when every UAV has answered:
-the node is the `UavLink` of `dcuav.gcu.sim.fly`, the tick sequence the in-process loop
+The clock. In lockstep (default) simulated time advances only when every UAV has answered: the node
+is the `UavLink` of `dcuav.gcu.sim.fly`, the tick sequence the in-process loop
 (`dcuav.gcu.sim.run_scenario`) runs too (its messages on the wire are in `dcuav.common.net.wire`),
-so the
-same scenario gives the same summary as ``dcuav run --in-process``. Deconfliction is the
-supervisor's: each approved plan is a moving obstacle (a sphere of radius safety_radius_m)
-for the others, so centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a
-tick starts every 1/rate_hz wall seconds; whatever a UAV has not answered by then is skipped
-for that tick (the UAV keeps flying its approved plan, or hovers), so that mode is not
-deterministic.
+so the same scenario gives the same summary as ``dcuav run --in-process``. Deconfliction is the
+supervisor's: each approved plan is a moving obstacle (a sphere of radius safety_radius_m) for the
+others, so centres stay 2 x safety_radius_m apart. In real-time mode (``rate_hz``) a tick starts
+every 1/rate_hz wall seconds; whatever a UAV has not answered by then is skipped for that tick (the
+UAV keeps flying its approved plan, or hovers), so that mode is not deterministic.
 
 A UAV whose liveliness token disappears, or that does not answer within `step_timeout_s`, is
 declared lost: the run goes on without it (`Supervisor.retire`: it is no longer monitored;

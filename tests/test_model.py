@@ -1,8 +1,7 @@
 """Tests of the quadrotor model `dcuav.common.domain.model` (SPEC section 1-2).
 
-Each numerical check is against something independent of the code under test: a closed form
-(hover, free fall), finite differences, or the CasADi transcription of `dcuav.uav.reference`, which
-is
+Each numerical check is against something independent of the code under test: a closed form (hover,
+free fall), finite differences, or the CasADi transcription of `dcuav.uav.reference`, which is
 written separately from the SPEC equations. Each tolerance says why it is what it is.
 """
 

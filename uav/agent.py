@@ -2,8 +2,7 @@
 flying only what the GCU approved.
 
 It talks only in the messages of `dcuav.common.domain.messages`: `state_report(t)` gives a
-`UavState`;
-`propose()` plans from the current full 12-state to the goal when it needs a plan;
+`UavState`; `propose()` plans from the current full 12-state to the goal when it needs a plan;
 `on_verdict(Verdict)` stores an approval or plans what the GCU asks (through intermediate
 goals, or to a hold point) and returns that `PlanProposal`; `advance(t_next)` flies one step.
 

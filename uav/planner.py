@@ -436,9 +436,9 @@ def plan(
 
     start, goal: 3-vectors (positions at rest) or 12-vectors (full states). steps: N;
     dt: step in s; params: a parameter-set name of `dcuav.common.domain.model.PARAM_SETS` or
-    `Params`;
-    coordinator: None (the default Newton coordination), "newton", "gradient" or a settings
-    object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2 J2);
+    `Params`; coordinator: None (the default Newton coordination), "newton", "gradient" or a
+    settings object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2
+    J2);
     weights: (w1, w2), w_i >= 0, summing to 1.
     """
     t_start = time.perf_counter()

@@ -2,8 +2,7 @@
 
 Both sides import this module. The in-process loop (`dcuav.gcu.sim`) hands these objects from one
 side to the other; the Zenoh runtime encodes the same objects (`dcuav.common.net.wire`), so the two
-give
-the same outcome. Fields are only str, int, float, bool, None, float64 numpy arrays (shape in
+give the same outcome. Fields are only str, int, float, bool, None, float64 numpy arrays (shape in
 each field's ``metadata["wire"]["shape"]``, None = any length), tuples of those, Literal
 strings, or another message dataclass. Every message validates itself on construction
 (`__post_init__`) and raises `MessageError` (a ValueError) naming the field and the value:

@@ -3,8 +3,7 @@
 The planner (`dcuav.uav.planner`), the simulator and the GCU all import this module. Everything is
 vectorised over leading axes: `x` is `(..., 12)`, `u` is `(..., 4)`. The equations below are
 evaluated by compiled code, one stage at a time (`dcuav.common.domain.model_kernel`, numba, loaded
-on first
-use so that processes which only need the layout, the parameters or the hover linearisation
+on first use so that processes which only need the layout, the parameters or the hover linearisation
 never import numba).
 
 State layout (earth frame, SI units, angles in rad)::
@@ -239,9 +238,9 @@ def discrete_derivatives(x, u, lam, dt: float, p: Params, order: int = 2):
 @functools.lru_cache(maxsize=32)
 def model_constants(p: Params) -> np.ndarray:
     """The float64 constants vector the compiled equations read
-    (`dcuav.common.domain.model_kernel`):
-    m, g, the inertia ratios c1..c3, 1/Ix, 1/Iy, 1/Iz, the gyroscopic factors -Ir/Ix and
-    Ir/Iy (of dtheta Omega and dphi Omega), then the rotor matrix G (row-major). Read-only."""
+    (`dcuav.common.domain.model_kernel`): m, g, the inertia ratios c1..c3, 1/Ix, 1/Iy, 1/Iz, the
+    gyroscopic factors -Ir/Ix and Ir/Iy (of dtheta Omega and dphi Omega), then the rotor matrix G
+    (row-major). Read-only."""
     from dcuav.common.domain import model_kernel as mk
 
     c = np.empty(mk.N_CONSTS)

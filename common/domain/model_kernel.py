@@ -1,14 +1,13 @@
 """The model's equations and their derivatives, compiled (numba), one stage at a time.
 
 `dcuav.common.domain.model` is the model's public face (layout, parameters, `dynamics`,
-`euler_step`,
-`jacobians`, ...); every one of them evaluates the equations here, and the planner's Newton
-iteration (`dcuav.uav.planner_kernel`) calls `stage_terms` straight from its own compiled loop, so
-the equations exist once. Why compiled: the planner evaluates them for 10-50 stages some ten
-times per plan, and as numpy array expressions that costs ~60 calls of a few microseconds
-each per evaluation, whatever the stage count; compiled scalar code does one stage in well
-under a microsecond. Compiled functions are cached on disk (numba ``cache=True``) so a new
-process loads them instead of compiling them again.
+`euler_step`, `jacobians`, ...); every one of them evaluates the equations here, and the planner's
+Newton iteration (`dcuav.uav.planner_kernel`) calls `stage_terms` straight from its own compiled
+loop, so the equations exist once. Why compiled: the planner evaluates them for 10-50 stages some
+ten times per plan, and as numpy array expressions that costs ~60 calls of a few microseconds each
+per evaluation, whatever the stage count; compiled scalar code does one stage in well under a
+microsecond. Compiled functions are cached on disk (numba ``cache=True``) so a new process loads
+them instead of compiling them again.
 
 A negative squared rotor speed gives NaN in Omega and in every term that involves it (never
 clipped), a zero one an infinite slope (``error_model="numpy"``: no exception on division by

@@ -1,8 +1,7 @@
 """Zenoh plumbing: configuration from explicit arguments, sessions, counted publishers, receivers.
 
 Topology used by the runtime (see `dcuav.common.runtime.launch`): the GCU is the hub, a ``peer``
-that listens
-on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by default, or
+that listens on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by default, or
 ``tcp/127.0.0.1:<port>``); every UAV and the logger are ``client``s connecting to it, so the hub
 routes every sample and a logger sees all traffic. Multicast scouting is always off; nothing
 listens unless told to (zenoh's default peer listener ``tcp/[::]:0`` is replaced by the explicit

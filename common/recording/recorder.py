@@ -755,8 +755,8 @@ class Recorder:
         cls, rec: rr.RecordingStream, scenario, *, flush_every_s: float = FLUSH_EVERY_S
     ) -> Recorder:
         """A recorder with the world, the UAVs and the rotor model of a
-        `dcuav.common.domain.scenario.Scenario`
-        already logged (what both the in-process run and the logger process start with);
+        `dcuav.common.domain.scenario.Scenario` already logged (what both the in-process run and the
+        logger process start with);
         per-step data goes out every `flush_every_s` of wall time (and on `flush`)."""
         from dcuav.common.domain.model import get_params
 
@@ -791,10 +791,8 @@ class Recorder:
 
     def record(self, msg) -> None:
         """Record one message of the run (the objects of `dcuav.common.domain.messages` and the
-        runtime
-        messages of `dcuav.common.net.wire`), whatever carried it: the in-process loop calls this
-        with
-        the objects it exchanges, the logger process with what it decoded.
+        runtime messages of `dcuav.common.net.wire`), whatever carried it: the in-process loop calls
+        this with the objects it exchanges, the logger process with what it decoded.
 
         Dispatch is on the class name; a message that wraps others (a dataclass with message
         fields) is recorded through its parts. Repeats (one plan seen on two keys, a state

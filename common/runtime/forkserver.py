@@ -4,8 +4,7 @@ A fresh service process spends ~0.15 s of CPU importing Zenoh, numpy and the dcu
 and a UAV process another ~0.35 s importing numba and loading the compiled planner
 (`dcuav.uav.planner_kernel`); ten UAVs, the GCU and the logger on two cores cost seconds before the
 first tick. The fork server is one process (``python -m dcuav.common.runtime.forkserver FD``,
-started by
-`ForkServer.start`) that loads in two stages and forks one child per request:
+started by `ForkServer.start`) that loads in two stages and forks one child per request:
 
 1. at its start, the runtime every service shares (Zenoh, the services, the GCU node, the
    logger's module without rerun): the GCU and the logger are forked from it;

@@ -2,15 +2,13 @@
 
 `run_multiprocess` forks every process of the run from the fork server
 (`dcuav.common.runtime.forkserver`), which loads the runtime once for all of them (the services,
-then the
-planner before the first UAV); each child runs a service command (``dcuav gcu|record|uav
-...``) in a session of its own and ends without the interpreter's teardown; nothing is
-forked after a session is open. With ``fork=False`` they start as fresh interpreters instead
-(``python -m dcuav.common.runtime.services gcu|record|uav ...``: the benchmarks' baseline). They
-talk
-over loopback without a router: the GCU is the hub listening on a unix socket in a private
-temporary directory, everybody else a client of it (`dcuav.common.net.bus`).
-Multicast scouting is off everywhere.
+then the planner before the first UAV); each child runs a service command (``dcuav gcu|record|uav
+...``) in a session of its own and ends without the interpreter's teardown; nothing is forked after
+a session is open. With ``fork=False`` they start as fresh interpreters instead (``python -m
+dcuav.common.runtime.services gcu|record|uav ...``: the benchmarks' baseline). They talk over
+loopback without a router: the GCU is the hub listening on a unix socket in a private temporary
+directory, everybody else a client of it (`dcuav.common.net.bus`). Multicast scouting is off
+everywhere.
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
 
@@ -19,8 +17,7 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
 2. Logger (unless ``record=False``): the GCU does not start the clock before the logger's
    liveliness token is up, so the recording misses nothing. It runs at a lower CPU priority
    until the run ends (``--nice``, `dcuav.common.runtime.logger.LowerPriority`): an observer should
-   not
-   slow what it records.
+   not slow what it records.
 3. UAVs: forked once the fork server has loaded the planner (while the GCU and the logger
    start), all at once; the GCU reports ``started`` when every UAV's token is up.
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
@@ -141,8 +138,8 @@ class Launcher:
 
     def start_forked(self, name: str, args: Sequence[str]) -> Child:
         """A ``dcuav ARGS`` service process forked from the fork server
-        (`dcuav.common.runtime.forkserver`,
-        started at the first call); waits for the server to have loaded what the command
+        (`dcuav.common.runtime.forkserver`, started at the first call); waits for the server to have
+        loaded what the command
         needs."""
         if self.forks is None:
             self.forks = ForkServer(self.python, self.env)

@@ -2,20 +2,19 @@
 
 `LoggerNode` subscribes to the whole key space of one run (``dcuav/<run>/**``, see
 `dcuav.common.net.wire`) into a FIFO held by zenoh, decodes every sample at the edge
-(`dcuav.common.net.wire`: an
-invalid message is dropped, counted and logged with its reason; the node keeps running) and
-feeds what arrived, on its own thread, to a `dcuav.common.recording.recorder.Recorder`. Its
-liveliness token
-``dcuav/<run>/alive/recorder`` is declared once the subscriber is, while rerun is still being
-imported on a thread of its own, so a GCU that waits for it before starting the clock loses
-nothing and waits for nobody's start-up but the bus's. The run ends on its `RunDone`, on SIGINT
-or SIGTERM, after `idle_timeout_s` without traffic, when no GCU has appeared (its liveliness
-token ``dcuav/<run>/alive/gcu``) within `join_timeout_s`, or `gone_timeout_s` after the GCU's
-token disappeared with no `RunDone` (``dcuav record`` bounds both by default: `JOIN_TIMEOUT_S`,
-`GONE_TIMEOUT_S`, so it never waits forever for a run that is not coming). Then the node leaves
-the bus at once (the GCU, which waits for its token to go, is not held up by the recording),
-records what it has received and flushes the file, in every case; the process exits once the
-file is complete, which is what `dcuav.common.runtime.launch` waits for.
+(`dcuav.common.net.wire`: an invalid message is dropped, counted and logged with its reason; the
+node keeps running) and feeds what arrived, on its own thread, to a
+`dcuav.common.recording.recorder.Recorder`. Its liveliness token ``dcuav/<run>/alive/recorder`` is
+declared once the subscriber is, while rerun is still being imported on a thread of its own, so a
+GCU that waits for it before starting the clock loses nothing and waits for nobody's start-up but
+the bus's. The run ends on its `RunDone`, on SIGINT or SIGTERM, after `idle_timeout_s` without
+traffic, when no GCU has appeared (its liveliness token ``dcuav/<run>/alive/gcu``) within
+`join_timeout_s`, or `gone_timeout_s` after the GCU's token disappeared with no `RunDone` (``dcuav
+record`` bounds both by default: `JOIN_TIMEOUT_S`, `GONE_TIMEOUT_S`, so it never waits forever for a
+run that is not coming). Then the node leaves the bus at once (the GCU, which waits for its token to
+go, is not held up by the recording), records what it has received and flushes the file, in every
+case; the process exits once the file is complete, which is what `dcuav.common.runtime.launch` waits
+for.
 
 Run it as ``dcuav record ...`` (`dcuav run` forks it from its fork server, which has
 imported this module, not rerun; with ``fork=False`` it starts the command in a fresh
@@ -409,8 +408,7 @@ class LoggerNode:
     thread would wait for it and, with the BLOCK congestion control of the runtime, hold back
     the GCU and the UAVs. The thread that calls `receive` and `run` moves them to a backlog,
     decoded (`dcuav.common.net.wire`, at the edge: an invalid sample is dropped, counted and
-    logged), and
-    owns the recorder's stream.
+    logged), and owns the recorder's stream.
 
     Reception and recording are apart: `receive` queues what arrives while the recorder
     cannot be made yet (rerun's start-up), `run(recorder, ...)` records the backlog and what

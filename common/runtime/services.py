@@ -1,8 +1,7 @@
 """The service commands for deployment: ``dcuav gcu SCENARIO`` and ``dcuav uav SCENARIO --id ID``.
 
 Each runs one node (`dcuav.gcu.node.GcuNode`, `dcuav.uav.node.UavNode`) until the run ends, SIGINT
-or
-SIGTERM. Zenoh settings come from flags, else the environment (`dcuav.common.net.bus`:
+or SIGTERM. Zenoh settings come from flags, else the environment (`dcuav.common.net.bus`:
 ``DCUAV_ZENOH_MODE``, ``DCUAV_ZENOH_LISTEN``, ``DCUAV_ZENOH_CONNECT``, ``DCUAV_ZENOH_LEASE_MS``),
 else these defaults: the GCU is a peer listening on ``tcp/127.0.0.1:7447``, a UAV a client
 connecting to it. Endpoints must be loopback unless ``--allow-remote``.
