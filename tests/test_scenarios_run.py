@@ -8,11 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import safety_oracle as oracle
 
 from dcuav.common.cli import main
 from dcuav.common.domain.scenario import Scenario, shipped
 from dcuav.gcu.sim import run_scenario, write_outputs
-from dcuav.gcu.world import Motion, Obstacle, World
 
 TOP_KEYS = {"scenario", "ok", "sim_time_s", "uavs"}
 UAV_KEYS = {
@@ -34,16 +34,14 @@ def verify_summary(summary: dict, sc: Scenario) -> None:
         assert np.allclose(np.diff(flown[:, 0]), sc.dt_s)  # a sample at every planner step
         assert np.allclose(flown[0, 1:], sc.uav(uid).start_m)
         paths[uid] = flown
-    world = World.from_scenario(sc)
     for uid, u in summary["uavs"].items():
         flown = paths[uid]
-        others = [
-            Obstacle.sphere(f"uav:{o}", s, Motion.path(f[:, 0], f[:, 1:4]))
-            for o, f in paths.items()
-            if o != uid
-        ]
-        check = world.with_obstacles(others).check(flown[:, 0], flown[:, 1:4], s)
-        assert check.min_clearance_m == pytest.approx(u["min_clearance_m"], abs=1e-9)
+        # The independent oracle (tests/safety_oracle.py, no code of gcu/world.py): the exact
+        # minimum lies in [sampled - bound, sampled]; 1e-9 m of float round-off either side.
+        clr = oracle.flown_clearance(summary, sc, uid)
+        assert clr.min_lower_m - 1e-9 <= u["min_clearance_m"] <= clr.min_sampled_m + 1e-9, uid
+        assert clr.max_bound_m <= 1e-3
+        assert u["collisions"] == clr.episodes(s)[0] == clr.episodes(s)[1], uid
         error = float(np.linalg.norm(flown[-1, 1:4] - sc.uav(uid).goal_m))
         assert error == pytest.approx(u["final_error_m"], abs=1e-9)
     ok = all(
