@@ -32,7 +32,7 @@ COPY scenarios/ scenarios/
 RUN pip install . \
     && cd / \
     && rm -rf /src \
-    && python -m dcuav.uav.planner \
+    && python -m dcuav.uav.planner_kernel \
     && chmod -R a+rwX /var/cache/dcuav
 
 USER dcuav

@@ -558,12 +558,11 @@ def compile_kernels(progress: Callable[[str], None] | None = stderr_line) -> flo
     (~0.4 s, mostly numba's own start), or compiled and cached (15-20 s, announced through
     `progress`, default stderr: `dcuav.uav.planner_kernel.load_kernels`), then checked by
     evaluating the model and planning two small problems (hard and soft terminal); once per
-    process (later calls return at once). Returns the seconds it took. The Dockerfile runs it
-    after installing (``python -m dcuav.uav.planner``; `make` runs ``python -m
-    dcuav.uav.planner_kernel``), the test suite at its start, and the commands that plan
-    before they plan, so that no process pays the compilation in the middle of a run. The
-    import of this module evaluates the model: callers call `load_kernels` before it, so that
-    a compilation is announced from its start."""
+    process (later calls return at once). Returns the seconds it took. `make` and the Dockerfile
+    compile them after installing (``python -m dcuav.uav.planner_kernel``), the test suite at
+    its start, and the commands that plan before they plan, so that no process pays the
+    compilation in the middle of a run. The import of this module evaluates the model: callers
+    call `load_kernels` before it, so that a compilation is announced from its start."""
     t0 = time.perf_counter()
     load_kernels(progress)
     _warm_up()
@@ -581,7 +580,3 @@ def _warm_up() -> None:
     discrete_derivatives(x, u, x, 0.1, p, 2)
     plan([0, 0, 0], [1, 1, 1], steps=2)
     plan([0, 0, 0], [1, 1, 1], steps=2, terminal="soft")
-
-
-if __name__ == "__main__":  # ``python -m dcuav.uav.planner``: compile the kernels ahead of use
-    print(f"dcuav: model and planner kernels ready in {compile_kernels():.1f} s")
