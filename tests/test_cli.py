@@ -222,9 +222,12 @@ def test_a_run_names_its_files_and_the_command_that_shows_the_recording(tmp_path
 @pytest.mark.skipif(shutil.which("make") is None, reason="no make")
 def test_make_run_writes_into_a_folder_named_after_the_scenario():
     def run_line(*assignments: str) -> str:
+        # Outside any make of ours (`make test` runs this): no inherited MAKEFLAGS or level, and
+        # no "Entering directory" lines.
+        env = {k: v for k, v in os.environ.items() if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS")}
         res = subprocess.run(
-            ["make", "-n", "run", *assignments], cwd=ROOT, capture_output=True, text=True,
-            timeout=60,
+            ["make", "--no-print-directory", "-n", "run", *assignments], cwd=ROOT, env=env,
+            capture_output=True, text=True, timeout=60,
         )  # fmt: skip
         assert res.returncode == 0, res.stderr
         return res.stdout.strip().splitlines()[-1]
