@@ -35,7 +35,13 @@ from dcuav.common.domain.messages import (
 from dcuav.common.domain.scenario import ObstacleSpec, Scenario, shipped
 from dcuav.common.net import wire
 from dcuav.gcu.sim import run_scenario
-from dcuav.gcu.supervisor import CHECK_EPS_M, MAX_ATTITUDE, Supervisor, candidate_goals
+from dcuav.gcu.supervisor import (
+    CHECK_EPS_M,
+    MAX_ATTITUDE,
+    MIN_CROSSING_SPEED_MPS,
+    Supervisor,
+    candidate_goals,
+)
 from dcuav.gcu.world import Obstacle, World
 from dcuav.uav.agent import UavAgent
 
@@ -466,6 +472,17 @@ def test_proposal_position_box_boundary(straight):
             assert any("bounds:x_max" in text for text in rejected), rejected
 
 
+def test_the_thresholds_have_their_documented_values():
+    """The boundary tests above place their values from the product's own constants, so a
+    constant changed in the product would move the tests' boundary with it (`make mutation`
+    found MAX_ATTITUDE = 1.1e3 passing them): the values are pinned here, as documented."""
+    assert MAX_ATTITUDE == 1e3  # rad, rad/s (gcu/supervisor.py, "What is refused")
+    assert REST_SPEED_MPS == 1e-6  # m/s: "at rest" (the planner ends legs at 0 m/s)
+    assert GOAL_TOLERANCE_M == 0.1  # m
+    assert CHECK_EPS_M == 1e-9  # m: float round-off above the safety radius
+    assert MIN_CROSSING_SPEED_MPS == 0.2  # m/s
+
+
 def test_reached_needs_the_goal_tolerance_and_rest():
     """At rest within GOAL_TOLERANCE_M of the goal: reached; a hair further or faster: not."""
     cases = [
@@ -795,6 +812,20 @@ def test_route_ranking_demands_the_prediction_margin():
     assert verdict.conflict.obstacle_id == "ball"
     assert not np.allclose(verdict.intermediate_goals_m, first.goals)
     assert all(r.tier > 0 for r in routes if np.allclose(r.goals, first.goals))
+    # With room for every route (max_attempts 40): the first one is still there, predicted
+    # safe without the margin but not with it, ranked after every route safe with it.
+    sup, u, verdict, routes = first_routes(scene([ball, extra], max_attempts=40))
+    near = [r for r in routes if np.allclose(r.goals, first.goals)]
+    assert near and all(r.tier == 1 for r in near)
+    tiers = [r.tier for r in routes]
+    assert tiers == sorted(tiers) and 0 in tiers
+    for a, b in zip(routes, routes[1:], strict=False):  # within a tier: the module doc's order
+        if a.tier == b.tier == 0:
+            assert (len(a.goals), a.ranks) <= (len(b.goals), b.ranks)
+        elif a.tier == b.tier == 1:
+            assert a.min_clearance_m >= b.min_clearance_m
+        elif a.tier == b.tier == 2:
+            assert a.first_conflict_s >= b.first_conflict_s
     for r in routes:  # bounded: at most max_attempts routes
         if r.tier == 0:
             clr = oracle.clearance(*predicted(sup, u, r.goals), world)

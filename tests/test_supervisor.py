@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import numpy as np
 import pytest
@@ -19,11 +20,12 @@ from dcuav.common.domain.messages import (
     Verdict,
     to_plain,
 )
+from dcuav.common.domain.model import get_params
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.response import ResponseModel
 from dcuav.gcu.sim import NegotiationError, _Agents, fly, max_rounds, run_scenario
 from dcuav.gcu.supervisor import Supervisor, candidate_goals
-from dcuav.gcu.world import Motion, Obstacle
+from dcuav.gcu.world import Motion, Obstacle, World
 from dcuav.uav.agent import UavAgent
 from dcuav.uav.planner import plan
 
@@ -285,7 +287,8 @@ def test_the_gcu_switched_off_approves_everything_unchecked():
     a = UavAgent(sc, "uav1")
     sup.on_state(a.state_report(0.0))
     v = sup.review(a.propose())
-    assert v.decision == "approved" and "disabled" in v.reason
+    assert v.decision == "approved" and v.reason == "GCU disabled: unchecked"
+    assert v.safe and v.conflict is None and v.min_clearance_m == math.inf
     assert sup.monitor(0.0) == []
 
 
@@ -552,3 +555,463 @@ def test_messages_reject_bad_fields_naming_them(build, field):
         build()
     assert err.value.field == field
     assert isinstance(err.value, ValueError)
+
+
+# ---------------------------------------------------------------------------------------------
+# What `make mutation` found untested (docs/mutation.md).
+def test_refuse_ends_the_negotiation_and_keeps_the_current_plan():
+    """`refuse` answers a proposal that could not be reviewed: "continue" with the approved
+    plan (or -1 before any), not safe, the reason cut to 1000 characters, logged once."""
+    sup, agents = tick0(scene())
+    v = sup.refuse("uav1", "r" * 1500)
+    assert (v.uav_id, v.plan_id, v.sim_time_s, v.decision, v.safe, v.reason) == (
+        "uav1", -1, 0.0, "continue", False, "r" * 1000
+    )  # fmt: skip
+    assert v.conflict is None and v.hold_target_m is None and v.attempt == 0
+    assert sup.events[-1] == {"sim_time_s": 0.0, "uav": "uav1", "kind": "rejected",
+                              "text": "r" * 1500}  # fmt: skip
+    p = agents["uav1"].propose()
+    assert sup.review(p).decision == "approved"
+    sup.on_state(agents["uav1"].state_report(0.0))
+    v = sup.refuse("uav1", "undecodable")
+    assert (v.plan_id, v.decision, v.safe, v.reason) == (
+        p.plan_id,
+        "continue",
+        False,
+        "undecodable",
+    )
+    assert sup.review(p).decision == "approved"  # a new negotiation starts from nothing
+    with pytest.raises(ValueError, match="unknown uav_id 'nobody'"):
+        sup.refuse("nobody", "x")
+
+
+def test_retire_is_logged_once_and_ends_the_negotiation():
+    sup, agents = tick0(scene())
+    sup.retire("uav1")
+    sup.retire("uav1")
+    retired = [e for e in sup.events if e["kind"] == "retired"]
+    text = "lost: no longer monitored (still traffic for the others)"
+    assert retired == [{"sim_time_s": 0.0, "uav": "uav1", "kind": "retired", "text": text}]
+    assert sup._uavs["uav1"].negotiation is None
+
+
+@pytest.mark.parametrize(
+    "d",
+    [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), (0.6, 0.0, 0.8),
+     (0.48, 0.6, 0.64)],
+)  # fmt: skip
+def test_perpendicular_is_world_up_projected_else_x(d):
+    from dcuav.gcu.supervisor import _perpendicular
+
+    d = np.array(d)
+    e = _perpendicular(d)
+    up, x = np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0])
+    ref = up if np.linalg.norm(up - (up @ d) * d) > 1e-6 else x
+    want = ref - (ref @ d) * d
+    np.testing.assert_allclose(e, want / np.linalg.norm(want), atol=1e-12)
+    assert abs(e @ d) < 1e-12 and abs(np.linalg.norm(e) - 1.0) < 1e-12
+
+
+def test_hold_targets_of_a_moving_uav_in_conflict():
+    """Every hold point of the rule (its docstring), computed here from the numbers: a UAV at
+    p moving at v, an obstacle of radius 1 at c moving at 2 m/s, inset = s + margin."""
+    from dcuav.gcu.supervisor import hold_targets
+
+    s, margin, steps, dt = 0.5, 0.25, 10, 1.0
+    p, v = np.array([10.0, 10.0, 10.0]), np.array([1.0, 0.5, 0.0])
+    c = np.array([13.0, 14.0, 10.0])
+    state = np.concatenate([p, v, np.zeros(6)])
+    obstacle = Obstacle.sphere("o", 1.0, Motion.constant_velocity(c, [0.0, 2.0, 0.0]))
+    conflict = _conflict(p, v, c, v, vo=(0.0, 2.0, 0.0))
+    rest = np.array([0.5, 2.0, 3.0])
+    hi = np.array([12.0, 40.0, 40.0])  # "stop ahead" (x = 13) is clipped to 12 - inset
+    got = hold_targets(
+        state, conflict, obstacle, rest, safety_radius_m=s, margin_m=margin, steps=steps,
+        dt_s=dt, bounds_min_m=np.zeros(3), bounds_max_m=hi,
+    )  # fmt: skip
+    inset = s + margin
+    away = (p - c) / 5.0  # |p - c| = 5
+    reach = 1.0 + inset
+    want = [
+        ("hold here", p),
+        ("stop ahead", p + 0.3 * steps * dt * v),
+        ("retreat x1", p + away * (reach + 2.0 * dt)),
+        ("retreat x2", p + away * (2 * reach + 2.0 * dt)),
+        ("back to last rest point", rest),
+        ("up", p + [0.0, 0.0, 2 * inset]),
+        ("down", p - [0.0, 0.0, 2 * inset]),
+    ]
+    assert [c.label for c in got] == [w[0] for w in want]
+    assert [c.rank for c in got] == list(range(len(want)))
+    for cand, (_, point) in zip(got, want, strict=True):
+        np.testing.assert_allclose(cand.point_m, np.clip(point, inset, hi - inset), atol=1e-12)
+    assert got[1].point_m[0] == 12.0 - inset
+    assert got[4].point_m[0] == inset  # the rest point (0.5, 2, 3) is clipped into the bounds
+    # At rest, with no conflict: no "stop ahead", no retreat.
+    still = hold_targets(
+        np.concatenate([p, np.zeros(9)]), None, None, rest, safety_radius_m=s, margin_m=margin,
+        steps=steps, dt_s=dt, bounds_min_m=np.zeros(3), bounds_max_m=np.full(3, 40.0),
+    )  # fmt: skip
+    assert [c.label for c in still] == ["hold here", "back to last rest point", "up", "down"]
+
+
+def _three_leg_plan(t0=2.0, dt=0.5, purpose="goal"):
+    goals = np.array([[1.0, 0, 0], [2.0, 0, 0]]) if purpose == "goal" else np.zeros((0, 3))
+    steps = 30 if purpose == "goal" else 10
+    ends = (10, 20, 30) if purpose == "goal" else (10,)
+    return PlanProposal(
+        uav_id="uav1", plan_id=3, sim_time_s=t0, dt_s=dt, purpose=purpose,
+        target_m=np.array([3.0, 0, 0]), intermediate_goals_m=goals, leg_ends=ends,
+        states=np.zeros((steps + 1, 12)), controls=np.zeros((steps, 4)),
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("step_now", "k_abs", "goals_left", "insert_at"),
+    [
+        (12, 25, [[2.0, 0, 0]], 1),  # goal 0 passed (its leg ends at 10); conflict in leg 2
+        (12, 20, [[2.0, 0, 0]], 1),  # segment 20 starts leg 2 (leg_ends are state indices)
+        (12, 15, [[2.0, 0, 0]], 0),  # in leg 1: before the goal still ahead
+        (10, 15, [[2.0, 0, 0]], 0),  # at state 10 the first goal is reached
+        (9, 5, [[1.0, 0, 0], [2.0, 0, 0]], 0),  # nothing passed; conflict in leg 0
+        (0, 25, [[1.0, 0, 0], [2.0, 0, 0]], 2),
+        (25, 28, [], 0),  # every goal passed
+    ],
+)
+def test_remaining_goals_of_a_monitored_flight(step_now, k_abs, goals_left, insert_at):
+    """`_remaining_goals`: the approved plan's goals not yet reached at the UAV's time (dt_s
+    0.5 s: the plan's own step), and where a goal for a conflict in segment k_abs goes."""
+    sup, _ = tick0(scene())
+    u = sup._uavs["uav1"]
+    u.approved = _three_leg_plan()
+    u.t_s = 2.0 + 0.5 * step_now
+    goals, at = sup._remaining_goals(u, k_abs)
+    np.testing.assert_array_equal(goals, np.array(goals_left).reshape(-1, 3))
+    assert at == insert_at
+    u.approved = _three_leg_plan(purpose="hold")
+    goals, at = sup._remaining_goals(u, 5)
+    assert goals.shape == (0, 3) and at == 0
+
+
+def test_can_continue_needs_an_approved_flight_safe_for_the_reaction_time():
+    """`_can_continue`: no approved plan, no; an approved flight that stays safe, yes; one
+    whose first conflict comes later than reaction_s (5 s) from now, yes; sooner, no."""
+    sup, agents = tick0(scene())
+    u = sup._uavs["uav1"]
+    assert not sup._can_continue(u)
+    p = agents["uav1"].propose()
+    assert sup.review(p).decision == "approved"
+    assert sup._can_continue(u)  # its own plan is not traffic for itself
+    ahead = p.positions_m[8]  # where the UAV is at t = 8 s
+    sup.world = sup.world.with_obstacles(
+        [Obstacle.sphere("late", 0.2, Motion.path([0.0], [ahead]))]
+    )
+    check = sup._world_for("uav1").check(*plan_with_tail(p), sup.settings.required_m)
+    t_conflict = check.conflict.sim_time_s
+    assert 6.0 < t_conflict <= 8.0
+    assert sup._can_continue(u)  # t_conflict - 0 > 5 s
+    u.t_s = t_conflict - 4.0  # 4 s left: less than reaction_s
+    assert not sup._can_continue(u)
+
+
+_NUM = r"-?\d+\.\d\d"
+_CONFLICT = rf"conflict with \S+ at t = {_NUM} s \(step \d+\), clearance {_NUM} m"
+EVENT_TEXT = {  # what each kind of event says (gcu/supervisor.py, `_event`)
+    "approved": r"plan \d+ \((goal|hold), \d+ intermediate goals\): (safe|best hold found \(not"
+    r" safe\))",
+    "rejected": rf"plan \d+ \((goal|hold)\): ({_CONFLICT}|.+)",
+    "intermediate_goals": r"\[\[.+\]\] \(.+\)",
+    "hold": r"(hold here|stop ahead|retreat x[12]|back to last rest point|up|down) at \[.+\]",
+    "continue": rf"no safe route in \d+ attempts; approved plan (still safe|{_CONFLICT}: retry"
+    r" next tick)",
+    "conflict": rf"monitoring: {_CONFLICT}",
+    "reached": r"reached its goal at t = \d+(\.\d+)? s",
+}
+VERDICT_REASON = {
+    "approved": r"safe|best hold found \(not safe\)",
+    "intermediate_goals": rf"{_CONFLICT}; try via .+",
+    "hold": r"no safe route: .+",
+    "continue": r"no safe route found; keep flying plan \d+ \((still safe|.+: retry next tick)\)",
+}
+
+
+def boxed_in() -> Scenario:
+    """The goal blocked, and a sphere of 12 m coming at the UAV at 2 m/s: no route and no hold
+    is safe, so the GCU approves the best unsafe hold, then monitoring finds the conflict
+    again every tick and the UAV continues on it."""
+    return scene(
+        [
+            sphere("blocker", [25, 25, 10], r=3.0),
+            sphere("wall", [5, 30, 5], r=12.0, vel=(0, -2, 0)),
+        ],
+        duration_s=4.0,
+    )
+
+
+@pytest.mark.parametrize("name", ["case2", "crossing", "blocked", "boxed-in"])
+def test_every_event_and_verdict_says_what_happened(name):
+    """The event log and every verdict's reason, read by a person and by the recording, follow
+    the supervisor's formats (they name the conflict, the plan and why); replans count the
+    intermediate-goal and hold verdicts, interventions the negotiations."""
+    if name == "blocked":  # holds and "continue" (test_hold_fallback_is_checked_when_...)
+        sc = scene([sphere("blocker", [25, 25, 10], r=3.0)], duration_s=6.0)
+    elif name == "boxed-in":
+        sc = boxed_in()
+    else:
+        sc = Scenario.load(name)
+    verdicts = []
+    res = run_scenario(sc, observer=lambda m: verdicts.append(m) if isinstance(m, Verdict) else 0)
+    for uid, u in res.summary["uavs"].items():
+        asked = [
+            v for v in verdicts if v.uav_id == uid and v.decision in ("intermediate_goals", "hold")
+        ]
+        assert u["replans"] == len(asked)
+    assert {e["kind"] for e in res.events} <= set(EVENT_TEXT)
+    uavs = set(sc.uav_ids)
+    for e in res.events:
+        assert set(e) == {"sim_time_s", "uav", "kind", "text"} and e["uav"] in uavs
+        assert re.fullmatch(EVENT_TEXT[e["kind"]], e["text"]), e
+    assert verdicts and {v.decision for v in verdicts} <= set(VERDICT_REASON)
+    for v in verdicts:
+        assert re.fullmatch(VERDICT_REASON[v.decision], v.reason), v.reason
+        assert v.uav_id in uavs
+        if v.decision in ("intermediate_goals", "hold"):
+            assert not v.safe
+    for uid in uavs:  # the verdict names the same route as the event
+        asked = [v for v in verdicts if v.uav_id == uid and v.decision == "intermediate_goals"]
+        said = [e for e in res.events if e["uav"] == uid and e["kind"] == "intermediate_goals"]
+        assert len(asked) == len(said)
+        for v, e in zip(asked, said, strict=True):
+            labels = e["text"].rpartition(" (")[2][:-1]
+            assert v.reason.endswith(f"; try via {labels}"), (v.reason, e["text"])
+        if v.decision == "intermediate_goals":
+            assert v.conflict is not None and v.reason.startswith(Supervisor._describe(v.conflict))
+    if name == "blocked":
+        assert {"hold", "continue"} <= {e["kind"] for e in res.events}
+
+
+def test_summary_keys_are_the_contract():
+    """The summary's keys (issue 3's contract, `Supervisor.summary`), and the flown track of a
+    UAV that never reported: one sample at its start."""
+    uavs = [
+        {"id": "a", "start_m": [5, 5, 5], "goal_m": [25, 25, 10]},
+        {"id": "b", "start_m": [20, 39, 24], "goal_m": [20, 30, 10]},
+    ]
+    sc = scene(uavs=uavs)
+    sup = Supervisor(sc)
+    sup.on_state(UavAgent(sc, "a").state_report(0.0))
+    summary = sup.summary()
+    assert set(summary) == {"scenario", "ok", "sim_time_s", "uavs"}
+    assert summary["scenario"] == "t" and summary["sim_time_s"] == 0.0
+    assert set(summary["uavs"]) == {"a", "b"}
+    keys = {"reached", "final_error_m", "collisions", "min_clearance_m", "replans",
+            "intermediate_goals_m", "flown"}  # fmt: skip
+    assert all(set(u) == keys for u in summary["uavs"].values())
+    # b, never reported: its start held over one step, 1 m from the y_max and z_max bounds.
+    assert summary["uavs"]["b"]["min_clearance_m"] == 1.0
+    b = sup.flown_tracks()["b"]
+    assert b.times_s.shape == (1,) and b.states.shape == (1, 12) and b.controls.shape == (1, 4)
+    np.testing.assert_array_equal(b.states[0, 0:3], [20, 39, 24])
+    assert b.plan_ids.tolist() == [-1]
+
+
+def test_hold_ranking_offers_the_last_rest_point():
+    """`_rank_holds` offers the point where the UAV was last at rest (its start), not where it
+    is now."""
+    sup, agents = tick0(scene())
+    a = agents["uav1"]
+    msg = a.propose()
+    while msg is not None:
+        msg = a.on_verdict(sup.review(msg))
+    for k in (1, 2, 3):
+        a.advance(float(k))
+        sup.on_state(a.state_report(float(k)))
+    u = sup._uavs["uav1"]
+    assert np.linalg.norm(u.state[3:6]) > 0.1  # moving
+    cands = {c.label: c.point_m for c in sup._rank_holds(u, None)}
+    np.testing.assert_allclose(cands["back to last rest point"], [5, 5, 5])
+    np.testing.assert_allclose(cands["hold here"], u.state[0:3])
+
+
+def test_when_no_hold_is_safe_the_one_hit_latest_is_approved_unsafe():
+    """`boxed_in`: every hold proposed at t = 0 is in conflict; the GCU approves the one whose
+    first conflict comes latest, marked unsafe, with its check. Interventions: the review's
+    negotiation at t = 0 and one per monitoring conflict (their rejected proposals add none)."""
+    sc = boxed_in()
+    msgs = []
+    res = run_scenario(sc, observer=msgs.append)
+    world = World.from_scenario(sc)
+    holds = [m for m in msgs if isinstance(m, PlanProposal) and m.purpose == "hold"]
+    assert len(holds) >= 2 and all(h.sim_time_s == 0.0 for h in holds)
+    first = {}
+    for h in holds:
+        check = world.check(*plan_with_tail(h), sc.safety_radius_m + 1e-9)
+        assert not check.safe
+        first[h.plan_id] = check.conflict.sim_time_s
+    approved = [m for m in msgs if isinstance(m, Verdict) and m.decision == "approved"]
+    assert len(approved) == 1
+    v = approved[0]
+    assert (v.safe, v.reason) == (False, "best hold found (not safe)")
+    assert first[v.plan_id] == max(first.values()) > min(first.values())
+    assert v.conflict is not None and v.conflict.sim_time_s == first[v.plan_id]
+    assert math.isfinite(v.min_clearance_m) and v.min_clearance_m < sc.safety_radius_m
+    monitoring = [e for e in res.events if e["kind"] == "conflict"]
+    assert monitoring and res.interventions["uav1"] == 1 + len(monitoring)
+    for m in msgs:  # a rejected proposal's verdict carries its check
+        if isinstance(m, Verdict) and m.decision == "hold":
+            assert m.conflict is not None and math.isfinite(m.min_clearance_m)
+    for m in msgs:  # so does a monitoring verdict
+        if isinstance(m, Verdict) and m.sim_time_s > 0 and m.decision != "approved":
+            assert m.conflict is not None and math.isfinite(m.min_clearance_m)
+    continued = [e["text"] for e in res.events if e["kind"] == "continue"]
+    assert all(t.startswith("no safe route in 1 attempts; ") for t in continued)
+    assert [e["sim_time_s"] for e in res.events if e["kind"] == "continue"] == [
+        e["sim_time_s"] for e in monitoring
+    ]
+
+
+def test_holds_are_ranked_predicted_safe_first_then_by_latest_conflict():
+    """`_rank_holds` (module doc, Fallback): each hold point's predicted path (the response
+    model, with the hover tail) checked against safety radius + margin / 2; the predicted-safe
+    ones in the rule's order, then the others, latest first conflict first."""
+    sc = scene(
+        [
+            sphere("blocker", [25, 25, 10], r=3.0),
+            sphere("comer", [5, 20, 5], r=1.0, vel=(0, -1.0, 0)),
+        ],
+        duration_s=30.0,
+    )
+    sup, _ = tick0(sc)
+    u = sup._uavs["uav1"]
+    world = sup._world_for("uav1")
+    conflict = world.check([0.0, 30.0], [[5, 5, 5], [5, 5, 5]], sup.settings.required_m).conflict
+    assert conflict.obstacle_id == "comer"
+    ranked = sup._rank_holds(u, conflict)
+    bar = sup.settings.required_m + 0.5 * sup.settings.margin_m
+    first = {}
+    for c in ranked:
+        path = sup.response.leg(u.state, c.point_m)[:, 0:3]
+        times = np.arange(len(path)) * sc.dt_s
+        check = world.check(*plan_with_tail_of(times, path, sup.settings.hold_horizon_s), bar)
+        first[c.label] = math.inf if check.safe else check.conflict.sim_time_s
+    safe = sorted((c for c in ranked if first[c.label] == math.inf), key=lambda c: c.rank)
+    unsafe = sorted((c for c in ranked if first[c.label] < math.inf), key=lambda c: -first[c.label])
+    assert safe and unsafe and first["hold here"] < math.inf
+    assert [c.label for c in ranked] == [c.label for c in safe + unsafe]
+
+
+def plan_with_tail_of(times, positions, hold_s):
+    return np.append(times, times[-1] + hold_s), np.vstack([positions, positions[-1:]])
+
+
+def test_flown_tracks_follow_the_samples_and_the_approved_plans():
+    """`flown_tracks`: per sample of the summary's `flown`, the reported state, the control of
+    the approved plan flown from it (the plan's own step), hover thrust past its end."""
+    sc = scene(duration_s=14.0)
+    proposals = []
+    res = run_scenario(
+        sc, observer=lambda m: proposals.append(m) if isinstance(m, PlanProposal) else 0
+    )
+    track = res.flown["uav1"]
+    flown = np.array(res.summary["uavs"]["uav1"]["flown"])
+    np.testing.assert_array_equal(track.times_s, flown[:, 0])
+    np.testing.assert_array_equal(track.states[:, 0:3], flown[:, 1:4])
+    assert track.states.shape == (len(flown), 12) and track.controls.shape == (len(flown), 4)
+    (pid,) = [p["plan_id"] for p in res.plans["uav1"]]  # one plan, approved at t = 0
+    assert track.plan_ids.tolist() == [pid] * len(flown)
+    controls = next(p.controls for p in proposals if p.plan_id == pid)
+    n = len(controls)
+    np.testing.assert_array_equal(track.controls[:n], controls[: len(flown)])
+    hover = [get_params(sc.params).hover_thrust_N, 0.0, 0.0, 0.0]
+    assert len(flown) > n and np.all(track.controls[n:] == hover)
+    assert np.all(np.isfinite(track.rotor_speeds_radps))
+
+
+@pytest.mark.parametrize("face", range(6))
+def test_rule_pushes_a_bound_conflict_inwards(face):
+    """A world bound in conflict (module doc, 3): goals at the conflict point moved to
+    1 x and 2 x (safety radius + margin) inside that face."""
+    from dcuav.gcu.world import BOUND_FACES
+
+    lo, hi = np.zeros(3), np.full(3, 10.0)
+    p = np.array([4.0, 5.0, 6.0])
+    c = Conflict(0.0, 0, BOUND_FACES[face], 0.1, p, np.array([1.0, 0, 0]), p, np.zeros(3))
+    rule = dict(RULE, bounds_min_m=lo, bounds_max_m=hi)
+    got = candidate_goals(c, None, **rule)
+    axis, inset = face % 3, 0.5 + 0.5
+    assert [g.label for g in got] == [f"inside {BOUND_FACES[face]}"] * 2
+    for k, g in zip((1.0, 2.0), got, strict=True):
+        want = p.copy()
+        want[axis] = lo[axis] + k * inset if face < 3 else hi[axis] - k * inset
+        np.testing.assert_allclose(g.point_m, want)
+
+
+def test_rule_at_rest_uses_the_direction_to_the_goal():
+    """A UAV at rest has no direction of flight: the rule takes the fallback direction (to
+    the goal), and only without one the direction from the obstacle to the UAV."""
+    ob = Obstacle.sphere("o", 1.0, Motion.path([0.0], [np.zeros(3)]))
+    c = _conflict([0, 0, 0.4], [0, 0, 0], [0, 0, 0], [0, 0, 0])  # at rest above the centre
+    goal_way = candidate_goals(c, ob, **RULE, fallback_direction=np.array([0.0, 3.0, 0]))
+    yield_goal = [g for g in goal_way if g.label == "yield x1"][0]
+    np.testing.assert_allclose(yield_goal.point_m, [0, -(1.0 + 0.5 + 0.5), 0])  # back along -y
+    up_way = candidate_goals(c, ob, **RULE)
+    yield_up = [g for g in up_way if g.label == "yield x1"][0]
+    np.testing.assert_allclose(yield_up.point_m, [0, 0, -(1.0 + 0.5 + 0.5)])  # d = p - c = +z
+
+
+def test_remaining_flight_from_the_uav_time_with_the_hover_tail():
+    """`_remaining`: the approved plan from the UAV's current step (dt_s 0.5 s, approved at
+    t = 2 s) with the hover tail; past its end, the hover alone."""
+    sup, _ = tick0(scene())
+    u = sup._uavs["uav1"]
+    p = _three_leg_plan()
+    u.approved = p
+    u.t_s = 2.0 + 0.5 * 12
+    times, pos, i = sup._remaining(u)
+    assert i == 12 and times[0] == u.t_s and len(times) == 31 - 12 + 1
+    assert times[-1] == p.times_s[-1] + sup.settings.hold_horizon_s
+    np.testing.assert_array_equal(pos[-1], pos[-2])
+    u.t_s = 40.0  # long after the plan's end (t = 17 s)
+    times, pos, i = sup._remaining(u)
+    assert i == 30 and times.tolist() == [40.0, 40.0 + 10.0 + 0.5] and pos.shape == (2, 3)
+
+
+def test_short_hover_tails_are_still_checked():
+    """hold_horizon_s = 0.5 s: the tail is appended, in the single and the batch form."""
+    sup = Supervisor(scene(hold_horizon_s=0.5))
+    times, pos = np.array([0.0, 1.0]), np.array([[0.0, 0, 0], [1.0, 0, 0]])
+    t, q = sup._path_with_tail(times, pos)
+    assert t.tolist() == [0.0, 1.0, 1.5] and q.tolist() == [[0, 0, 0], [1, 0, 0], [1, 0, 0]]
+    t, q = sup._path_with_tail_batch(times, pos[None])
+    assert t.tolist() == [0.0, 1.0, 1.5] and q.shape == (1, 3, 3)
+    off = Supervisor(scene(hold_horizon_s=0.0))
+    assert off._path_with_tail(times, pos)[0].tolist() == [0.0, 1.0]
+    assert off._path_with_tail_batch(times, pos[None])[1].shape == (1, 2, 3)
+
+
+def test_the_run_is_done_at_its_duration_not_before():
+    sup = Supervisor(scene(duration_s=20.0))
+    assert not sup.done(19.5) and sup.done(20.0)
+
+
+def test_when_no_hold_can_be_flown_the_uav_keeps_its_plan():
+    """A planner that never converges: every proposal is refused as unflyable, so after the
+    holds are spent the verdict is "continue" with the current plan (none: -1), not safe."""
+
+    def failing(*args, **kwargs):
+        return dataclasses.replace(plan(*args, **kwargs), converged=False)
+
+    sc = scene(duration_s=1.0)
+    msgs = []
+    res = run_scenario(sc, planner=failing, observer=msgs.append)
+    verdicts = [m for m in msgs if isinstance(m, Verdict)]
+    last = verdicts[-1]
+    assert (last.decision, last.plan_id, last.safe) == ("continue", -1, False)
+    assert last.reason == "no flyable hold was proposed; keep the current plan"
+    assert res.events[-1]["kind"] == "continue"
+    assert res.events[-1]["text"] == "no flyable hold was proposed"
+    holds = [v for v in verdicts if v.decision == "hold"]
+    assert len(holds) == sc.gcu.max_hold_attempts
+    assert all(
+        "the planner did not converge" in e["text"] for e in res.events if e["kind"] == "rejected"
+    )

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import enum
 import math
+import re
 import typing
 
 import msgpack
@@ -408,8 +410,12 @@ def test_a_deeply_nested_field_is_a_wire_error(type_name, body):
 
 
 def test_not_bytes():
-    with pytest.raises(wire.WireError, match="must be bytes"):
+    with pytest.raises(wire.WireError) as info:
         wire.decode("a string")  # type: ignore[arg-type]
+    assert str(info.value) == "payload: must be bytes (got 'str')"
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(msgpack.packb([1, 2, 3]))
+    assert str(info.value) == "payload: must be a map (got [1, 2, 3])"
 
 
 def test_encoder_refuses_bad_arrays():
@@ -596,3 +602,513 @@ def test_an_array_where_a_map_belongs_is_named_as_an_array():
     )
     with pytest.raises(wire.WireError, match=r"Tick\.body: must be a map .*array.*\(2,\)"):
         wire.decode(payload)
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact errors, and code that runs only at import (docs/mutation.md: what `make mutation` found).
+# An error must name the field, say what is wrong and show the value (the STYLE rule for edge
+# validation), so the tests below compare whole messages, not a word of them.
+Z3 = np.zeros(3)
+
+
+def _proposal(**changes):
+    good = dict(
+        uav_id="u", plan_id=0, sim_time_s=0.0, dt_s=1.0, purpose="goal", target_m=Z3,
+        intermediate_goals_m=np.zeros((0, 3)), leg_ends=(2,), states=np.zeros((3, 12)),
+        controls=np.zeros((2, 4)),
+    )  # fmt: skip
+    return messages.PlanProposal(**(good | changes))
+
+
+def _obstacles(ids=("a",), shapes=("box",), rows=1, t=0.0):
+    return messages.ObstacleStates(
+        t, ids, shapes, np.zeros((rows, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)
+    )
+
+
+@pytest.mark.parametrize(
+    ("build", "text"),
+    [
+        (lambda: _obstacles(t=-1.0), "ObstacleStates.sim_time_s: must be >= 0 (got -1.0)"),
+        (lambda: _obstacles(ids=("",)),
+         "ObstacleStates.ids[0]: must be a non-empty string (got '')"),
+        (lambda: _obstacles(shapes=("cube",)),
+         "ObstacleStates.shapes[0]: must be one of ['sphere', 'box'] (got 'cube')"),
+        (lambda: _obstacles(rows=2), "ObstacleStates.positions_m: must have 1 rows (one per id)"
+         " (got array shape=(2, 3) dtype=float64)"),
+        (lambda: _obstacles(ids=("a", "b")),
+         "ObstacleStates.shapes: must have 2 rows (one per id) (got ('box',))"),
+        (lambda: messages.UavState("u", 0.0, np.zeros(12), plan_id=-2),
+         "UavState.plan_id: must be an integer >= -1 (got -2)"),
+        (lambda: messages.UavState("u", 0.0, np.zeros(12), reached=1),
+         "UavState.reached: must be a bool (got 1)"),
+        (lambda: messages.UavState("u", math.nan, np.zeros(12)),
+         "UavState.sim_time_s: must be finite (got nan)"),
+        (lambda: messages.UavState(3, 0.0, np.zeros(12)),
+         "UavState.uav_id: must be a non-empty string (got 3)"),
+        (lambda: messages.UavState("u", 0.0, np.zeros(11)),
+         "UavState.state: must have shape (12,) (got array shape=(11,) dtype=float64)"),
+        (lambda: messages.UavState("u", 0.0, [math.inf] * 12),
+         "UavState.state: must be finite (got array shape=(12,) dtype=float64)"),
+        (lambda: messages.UavState("u", 0.0, "x" * 100),  # a long value is cut to 80 characters
+         f"UavState.state: must be a float array (got '{'x' * 76}...)"),
+        (lambda: messages.UavState("u", 0.0, "x" * 78),  # 80 with its quotes: shown whole
+         f"UavState.state: must be a float array (got '{'x' * 78}')"),
+        (lambda: messages.Conflict(0.0, 0, "a", math.nan, Z3, Z3, Z3, Z3),
+         "Conflict.clearance_m: must be finite (got nan)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "maybe"), "Verdict.decision: must be one of"
+         " ['approved', 'intermediate_goals', 'hold', 'continue'] (got 'maybe')"),
+        (lambda: messages.Verdict("u", 0, 0.0, "hold"),
+         "Verdict.hold_target_m: required for a hold (got None)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "intermediate_goals"),
+         "Verdict.intermediate_goals_m: required for intermediate_goals"
+         " (got array shape=(0, 3) dtype=float64)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "approved", reason=3),
+         "Verdict.reason: must be a string (got 3)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "approved", conflict="c"),
+         "Verdict.conflict: must be a Conflict or None (got 'c')"),
+        (lambda: messages.Verdict("u", 0, 0.0, "approved", min_clearance_m=math.nan),
+         "Verdict.min_clearance_m: must not be NaN (got nan)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "approved", attempt=-1),
+         "Verdict.attempt: must be an integer >= 0 (got -1)"),
+        (lambda: messages.Verdict("u", -2, 0.0, "approved"),
+         "Verdict.plan_id: must be an integer >= -1 (got -2)"),
+        (lambda: messages.Verdict("u", 0, 0.0, "approved", safe=1),
+         "Verdict.safe: must be a bool (got 1)"),
+        (lambda: _proposal(max_residual=-1.0),
+         "PlanProposal.max_residual: must be >= 0 (got -1.0)"),
+        (lambda: _proposal(max_residual=math.nan),
+         "PlanProposal.max_residual: must not be NaN (got nan)"),
+        (lambda: _proposal(dt_s=math.inf), "PlanProposal.dt_s: must be finite (got inf)"),
+        (lambda: _proposal(dt_s=0.0), "PlanProposal.dt_s: must be > 0 (got 0.0)"),
+        (lambda: _proposal(sim_time_s=-1.0), "PlanProposal.sim_time_s: must be >= 0 (got -1.0)"),
+        (lambda: _proposal(converged=1), "PlanProposal.converged: must be a bool (got 1)"),
+        (lambda: _proposal(feasible=None), "PlanProposal.feasible: must be a bool (got None)"),
+        (lambda: _proposal(plan_id=-1), "PlanProposal.plan_id: must be an integer >= 0 (got -1)"),
+        (lambda: _proposal(purpose="go"),
+         "PlanProposal.purpose: must be one of ['goal', 'hold'] (got 'go')"),
+        (lambda: _proposal(states=np.zeros((4, 12))), "PlanProposal.states: must have"
+         " len(controls) + 1 = 3 rows (got array shape=(4, 12) dtype=float64)"),
+        (lambda: _proposal(leg_ends=(1,)),
+         "PlanProposal.leg_ends: must be K+1 increasing ints ending at 2 (got (1,))"),
+        (lambda: _proposal(solve_time_s=-0.5),
+         "PlanProposal.solve_time_s: must be >= 0 (got -0.5)"),
+        (lambda: messages.Conflict(0.0, -1, "a", 0.0, Z3, Z3, Z3, Z3),
+         "Conflict.step: must be an integer >= 0 (got -1)"),
+        (lambda: messages.Conflict(math.inf, 0, "a", 0.0, Z3, Z3, Z3, Z3),
+         "Conflict.sim_time_s: must be finite (got inf)"),
+        (lambda: messages.Conflict(0.0, 0, "", 0.0, Z3, Z3, Z3, Z3),
+         "Conflict.obstacle_id: must be a non-empty string (got '')"),
+        (lambda: messages.Conflict(0.0, True, "a", 0.0, Z3, Z3, Z3, Z3),
+         "Conflict.step: must be an integer >= 0 (got True)"),
+        (lambda: messages.Conflict(0.0, 0, "a", True, Z3, Z3, Z3, Z3),
+         "Conflict.clearance_m: must be a number (got True)"),
+    ],
+)  # fmt: skip
+def test_message_errors_name_the_field_the_problem_and_the_value(build, text):
+    with pytest.raises(messages.MessageError) as info:
+        build()
+    assert str(info.value) == text
+    field, _, rest = text.partition(": ")
+    assert info.value.field == field
+    assert info.value.problem == rest.rpartition(" (got ")[0]
+
+
+def test_obstacle_states_keep_tuples():
+    obstacles = messages.ObstacleStates(
+        0.0, ["a"], ["box"], np.zeros((1, 3)), np.zeros((1, 3)), np.zeros((1, 3)), np.zeros(1)
+    )
+    assert obstacles.ids == ("a",) and obstacles.shapes == ("box",)
+
+
+@pytest.mark.parametrize(
+    ("build", "error", "text"),
+    [
+        (lambda: wire.Keys("a b"), wire.WireError,
+         "run: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Keys("r").uav_state("a b"), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Keys("r").uav_plan("a/b"), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a/b')"),
+        (lambda: wire.Keys("r").uav_verdict("*"), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got '*')"),
+        (lambda: wire.Keys("r").alive_uav(""), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got '')"),
+        (lambda: wire.Keys("r").uav_id_of("dcuav/r/uav/a b/state"), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Keys("r").uav_id_of("dcuav/r/alive/uav/a b"), wire.WireError,
+         "uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Keys("r").uav_id_of("dcuav/r/clock"), wire.WireError,
+         "key: not a UAV key of run 'r' (got 'dcuav/r/clock')"),
+        (lambda: wire.Keys("r").uav_id_of("other/r/uav/u1"), wire.WireError,
+         "key: not a UAV key of run 'r' (got 'other/r/uav/u1')"),
+        (lambda: wire.Keys("r").uav_id_of("dcuav/r/x/y/z"), wire.WireError,
+         "key: not a UAV key of run 'r' (got 'dcuav/r/x/y/z')"),
+        (lambda: wire.Keys("r").uav_id_of("dcuav/r/alive/uav/u1/x"), wire.WireError,
+         "key: not a UAV key of run 'r' (got 'dcuav/r/alive/uav/u1/x')"),
+        (lambda: wire.Keys("r").expected_for("dcuav/r/x"), wire.WireError,
+         "key: not a message key of run 'r' (got 'dcuav/r/x')"),
+        (lambda: wire.KeySpec((messages.UavState,), "u2").check_sender(
+            messages.UavState("u1", 0.0, np.zeros(12))), wire.WireError,
+         "uav_id: is not the UAV its key names (got 'u1')"),
+        (lambda: wire.Turn(uav_id="a b", step=0, round=0, verdict=None), wire.WireError,
+         "Turn.uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Turn(uav_id="u", step=0, round=-1, verdict=None), ValueError,
+         "Turn.round: must be an int in [0, 2**31), got -1"),
+        (lambda: wire.Answer(uav_id="a b", step=0, round=0, proposal=None), wire.WireError,
+         "Answer.uav_id: must match [A-Za-z0-9_-]{1,64} (got 'a b')"),
+        (lambda: wire.Answer(uav_id="u", step=-1, round=0, proposal=None), ValueError,
+         "Answer.step: must be an int in [0, 2**31), got -1"),
+        (lambda: wire.Tick(step=2**31, sim_time_s=0.0), ValueError,
+         "Tick.step: must be an int in [0, 2**31), got 2147483648"),
+        (lambda: wire.Keys("x" * 100), wire.WireError,  # a long value is cut to 80 characters
+         f"run: must match [A-Za-z0-9_-]{{1,64}} (got '{'x' * 76}...)"),
+    ],
+)  # fmt: skip
+def test_wire_errors_name_the_field_the_problem_and_the_value(build, error, text):
+    with pytest.raises(error) as info:
+        build()
+    assert type(info.value) is error
+    assert str(info.value) == text
+
+
+def test_key_edges():
+    keys = wire.Keys("r")
+    assert keys.uav_id_of("dcuav/r/uav/u1") == "u1"  # four parts: the shortest UAV key
+    assert keys.alive_uav("u1") == "dcuav/r/alive/uav/u1"
+    assert keys.uav_verdict("u1") == "dcuav/r/uav/u1/verdict"
+    assert keys.uav_plan("u1") == "dcuav/r/uav/u1/plan"
+    for big in (62, 2**31 - 1):  # the top of [0, 2**31), and 2 * 31 (a slip for 2**31)
+        assert wire.Tick(step=big, sim_time_s=0.0).step == big
+        assert wire.Turn(uav_id="u", step=big, round=big, verdict=None).round == big
+
+
+def test_spec_and_shape_build_the_field_metadata():
+    """`wire.spec` and `messages._shape` run when a message class is defined (at import),
+    where no test sees them: here they are called directly."""
+    assert wire.spec() == {"wire": {}}
+    full = wire.spec(shape=(None, 12), dtype="<f8", ge=0.0, le=1.0, finite=False, max_len=7)
+    assert full == {
+        "wire": {"shape": (None, 12), "dtype": "<f8", "ge": 0.0, "le": 1.0, "max_len": 7,
+                 "finite": False}
+    }  # fmt: skip
+    assert wire.spec(finite=True) == {"wire": {"finite": True}}
+    assert messages._shape(None, 3) == {"wire": {"shape": (None, 3)}}
+    tick = {f.name: f.metadata for f in dataclasses.fields(wire.Tick)}
+    assert tick["sim_time_s"] == wire.spec(ge=0.0, finite=True)
+
+
+def test_to_plain():
+    state = messages.UavState("u1", 1.0, np.arange(12.0))
+    plain = messages.to_plain({1: [state], "t": (np.float64(2.5), np.int64(3)), "x": None})
+    assert plain == {
+        "1": [{"type": "UavState", "uav_id": "u1", "sim_time_s": 1.0,
+               "state": list(map(float, range(12))), "plan_id": -1, "reached": False}],
+        "t": [2.5, 3],
+        "x": None,
+    }  # fmt: skip
+    assert messages.to_plain([math.inf, -math.inf, math.nan, 1.5]) == ["inf", "-inf", None, 1.5]
+
+
+def test_fields_equal():
+    a = messages.UavState("u1", 1.0, np.arange(12.0))
+    assert wire.fields_equal(a, messages.UavState("u1", 1.0, np.arange(12.0)))
+    assert not wire.fields_equal(a, messages.UavState("u2", 1.0, np.arange(12.0)))
+    assert not wire.fields_equal(a, messages.UavState("u1", 1.0, np.arange(12.0) + 1))
+    assert not wire.fields_equal(np.zeros(2), np.zeros(3))
+    assert not wire.fields_equal(np.zeros(2), np.zeros(2, dtype=np.float32))
+    assert wire.fields_equal(np.full(2, np.nan), np.full(2, np.nan))
+    assert wire.fields_equal([1, (2.0, "a")], [1, (2.0, "a")])
+    assert not wire.fields_equal([1, 2], [1, 2, 3])
+    assert not wire.fields_equal([1, 2], [1, 3])
+    assert not wire.fields_equal([1], (1,))
+    assert wire.fields_equal({"a": [1]}, {"a": [1]})
+    assert not wire.fields_equal({"a": 1}, {"b": 1})
+    assert not wire.fields_equal({"a": 1}, {"a": 2})
+    assert wire.fields_equal(math.nan, math.nan)
+    assert not wire.fields_equal(math.nan, 1.0)
+    assert not wire.fields_equal(1.0, 2.0)
+
+
+class _Colour(enum.Enum):
+    RED = "red"
+    BLUE = "blue"
+
+
+@dataclasses.dataclass(frozen=True)
+class _Mixed:
+    """Every kind of type hint the codec supports, for the codec's own tests."""
+
+    number: float | str = 0.0
+    whole: int | str = 0
+    items: tuple[int, ...] | str = ()
+    pair: tuple[float, str] = (1.0, "a")
+    table: dict[str, int] | str = dataclasses.field(default_factory=dict)
+    names: list[str] = dataclasses.field(default_factory=list)
+    choice: typing.Literal["a", "b"] | int = "a"
+    colour: _Colour = _Colour.RED
+    anything: typing.Any = None
+    nested: _Probe | None = None
+    nothing: None = None
+    probe: _Probe = dataclasses.field(default_factory=lambda: _Probe(np.zeros((1, 12))))
+    short: str = dataclasses.field(default="", metadata=wire.spec(max_len=3))
+    floats: list[float] = dataclasses.field(default_factory=list)
+    scores: dict[str, int] = dataclasses.field(default_factory=dict)
+    counts: np.ndarray = dataclasses.field(
+        default_factory=lambda: np.arange(2, dtype="<i8"), metadata=wire.spec(dtype="<i8")
+    )
+
+
+def _mixed_body(codec, **fields):
+    obj = msgpack.unpackb(codec.encode(_Mixed(**fields)), raw=False, ext_hook=_keep_ext)
+    return obj["body"]
+
+
+def test_unions_encode_as_their_first_matching_member():
+    codec = wire.Codec(_Mixed, _Probe)
+    body = _mixed_body(
+        codec, number=2, whole=np.int64(4), items=(1, 2), table={"k": 1}, choice=3,
+        names=["x"], colour=_Colour.BLUE, anything={"a": [np.float64(1.5)]}, floats=[1, 2],
+    )  # fmt: skip
+    assert body == {
+        "number": 2.0, "whole": 4, "items": [1, 2], "pair": [1, "a"], "table": {"k": 1},
+        "names": ["x"], "choice": 3, "colour": "blue", "anything": {"a": [1.5]}, "nested": None,
+        "nothing": None, "probe": body["probe"], "short": "", "counts": body["counts"],
+        "floats": [1.0, 2.0], "scores": {},
+    }  # fmt: skip
+    assert [type(x) for x in body["floats"]] == [float, float]
+    assert body["probe"]["type"] == "_Probe" and isinstance(body["counts"], msgpack.ExtType)
+    assert type(body["number"]) is float and type(body["pair"][0]) is float
+    text = _mixed_body(codec, number="n", whole="w", items="i", table="t", choice="b")
+    assert [text[k] for k in ("number", "whole", "items", "table", "choice")] == list("nwitb")
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(whole=True))  # a bool is no int on the wire
+    hint = typing.get_type_hints(_Mixed)["whole"]
+    assert str(info.value) == f"_Mixed.whole: value does not match {hint} (got True)"
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(number=True))
+    assert info.value.field == "_Mixed.number"
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(pair=(1, "a", 2)))
+    assert str(info.value) == "_Mixed.pair: must have 2 items (got (1, 'a', 2))"
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(names=["a", object()]))
+    assert str(info.value).startswith("_Mixed.names[1]: cannot encode a object")
+    inner = _mixed_body(codec, anything=_Probe(np.zeros((1, 12))))["anything"]
+    assert inner["type"] == "_Probe" and set(inner["body"]) == set(_body_fields(_Probe))
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(anything=2**70))  # msgpack has no such integer
+    assert str(info.value).startswith("_Mixed: cannot pack (OverflowError: ")
+
+
+def test_every_kind_of_hint_decodes_back():
+    codec = wire.Codec(_Mixed, _Probe)
+    for msg in (
+        _Mixed(),
+        _Mixed(number=1.5, whole=-3, items=(4, 5), pair=(9, "z"), table={"a": 1, "b": 2},
+               names=["p", "q"], choice="b", colour=_Colour.BLUE, anything=[1, "x", None],
+               nested=_Probe(np.ones((1, 12)))),
+        _Mixed(number="s", whole="t", items="u", table="v", choice=7, anything=b"\x00\xff"),
+    ):  # fmt: skip
+        back = codec.decode(codec.encode(msg), _Mixed)
+        assert codec.encode(back) == codec.encode(msg)
+        assert type(back.items) is type(msg.items) and type(back.pair) is tuple
+        assert type(back.names) is list and back.colour is msg.colour
+
+
+def _mixed_payload(**body) -> bytes:
+    good = msgpack.unpackb(wire.Codec(_Mixed, _Probe).encode(_Mixed()), raw=False)
+    good["body"].update(body)
+    return msgpack.packb(good, use_bin_type=True)
+
+
+@pytest.mark.parametrize(
+    ("body", "text"),
+    [
+        ({"number": None}, "_Mixed.number: must not be null"),
+        ({"number": [1]}, "_Mixed.number: matches none of {hint} (must be a number; must be"
+         " a string) (got [1])"),
+        ({"choice": "c"}, "_Mixed.choice: matches none of {hint} (must be"
+         " one of ['a', 'b']; must be an int) (got 'c')"),
+        ({"choice": True}, "_Mixed.choice: matches none of {hint} (must"
+         " be one of ['a', 'b']; must be an int) (got True)"),
+        ({"pair": [1]}, "_Mixed.pair: must have 2 items, has 1"),
+        ({"pair": "ab"}, "_Mixed.pair: must be a list (got 'ab')"),
+        ({"pair": [1, 2]}, "_Mixed.pair[1]: must be a string (got 2)"),
+        ({"names": "ab"}, "_Mixed.names: must be a list (got 'ab')"),
+        ({"names": ["a", 1]}, "_Mixed.names[1]: must be a string (got 1)"),
+        ({"items": [1, "x"]}, "_Mixed.items: matches none of {hint} (must be an"
+         " int; must be a string) (got [1, 'x'])"),
+        ({"table": {"a": "x"}}, "_Mixed.table: matches none of {hint} (must be an"
+         " int; must be a string) (got {'a': 'x'})"),
+        ({"table": [1]}, "_Mixed.table: matches none of {hint} (must be a map; must"
+         " be a string) (got [1])"),
+        ({"colour": "green"}, "_Mixed.colour: not a _Colour (got 'green')"),
+        ({"colour": [1]}, "_Mixed.colour: not a _Colour (got [1])"),
+        ({"nested": {"type": "_Mixed", "body": {}}}, "_Mixed.nested: matches none of {hint}"
+         " (expected a _Probe) (got {'type': '_Mixed', 'body': {}})"),
+        ({"nested": {"body": {}}}, "_Mixed.nested: matches none of {hint} (must be a map"
+         " with type and body) (got {'body': {}})"),
+        ({"nothing": 1}, "_Mixed.nothing: must be null (got 1)"),
+        ({"short": "abcd"}, "_Mixed.short: longer than 3 characters"),
+        ({"scores": [1]}, "_Mixed.scores: must be a map (got [1])"),
+        ({"scores": {"a": "x"}}, "_Mixed.scores['a']: must be an int (got 'x')"),
+        ({"probe": {"type": "_Mixed", "body": {}}},
+         "_Mixed.probe: expected a _Probe (got '_Mixed')"),
+        ({"short": 4}, "_Mixed.short: must be a string (got 4)"),
+        ({"counts": _array_ext("<f8", (2,), bytes(16))},
+         "_Mixed.counts: must have dtype <i8 (got array dtype=float64 shape=(2,))"),
+        ({"counts": [1, 2]}, "_Mixed.counts: must be an array (got [1, 2])"),
+        ({"whole": 1.5}, "_Mixed.whole: matches none of {hint} (must be an int; must be a"
+         " string) (got 1.5)"),
+        ({"probe": {"type": "_Probe", "body": {"states": _array_ext("<i8", (1, 12), bytes(96)),
+          "count": True, "speed_mps": "x", "label": "x", "mode": "a", "maybe": None}}},
+         "_Mixed.probe.states: must be a float array (got array dtype=int64 shape=(1, 12))"),
+        ({"probe": {"type": "_Probe", "body": {"states": _array_ext("<f8", (1, 11), bytes(88)),
+          "count": 1, "speed_mps": 0.0, "label": "x", "mode": "a", "maybe": None}}},
+         "_Mixed.probe.states: must have shape (N, 12) (got array dtype=float64 shape=(1, 11))"),
+        ({"probe": {"type": "_Probe", "body": {"states": _array_ext("<f8", (1, 12), bytes(96)),
+          "count": True, "speed_mps": 0.0, "label": "x", "mode": "a", "maybe": None}}},
+         "_Mixed.probe.count: must be an int (got True)"),
+        ({"probe": {"type": "_Probe", "body": {"states": _array_ext("<f8", (1, 12), bytes(96)),
+          "count": 1, "speed_mps": "x", "label": "x", "mode": "a", "maybe": None}}},
+         "_Mixed.probe.speed_mps: must be a number (got 'x')"),
+        ({"probe": 5}, "_Mixed.probe: must be a map with type and body (got 5)"),
+    ],
+)  # fmt: skip
+def test_every_kind_of_hint_rejects_by_name(body, text):
+    (name,) = body
+    hint = typing.get_type_hints(_Mixed)[name]  # as Python spells it
+    with pytest.raises(wire.WireError) as info:
+        wire.Codec(_Mixed, _Probe).decode(_mixed_payload(**body))
+    assert str(info.value) == text.replace("{hint}", str(hint))
+
+
+def _outcome(codec: wire.Codec, payload: bytes):
+    try:
+        msg = codec.decode(payload)
+    except wire.WireError as exc:
+        return ("error", str(exc))
+    return ("message", codec.encode(msg))
+
+
+def _corpus() -> list[bytes]:
+    """Valid payloads of every runtime message, each field of each replaced by values of other
+    kinds, and bytes flipped at random (seeded)."""
+    rng = np.random.default_rng(13)
+    out = list(VALID)
+    others = ("wrong", 12345, -1, 1.5, None, True, [], [1, "a"], {}, {"type": "Tick", "body": {}})
+    for payload in VALID:
+        obj = msgpack.unpackb(payload, raw=False, ext_hook=_keep_ext)
+        for name in obj["body"]:
+            for value in others:
+                bad = {**obj, "body": {**obj["body"], name: value}}
+                out.append(msgpack.packb(bad, use_bin_type=True))
+        for _ in range(40):
+            flipped = bytearray(payload)
+            flipped[int(rng.integers(len(flipped)))] = int(rng.integers(256))
+            out.append(bytes(flipped))
+    return out
+
+
+def test_a_codec_built_now_decodes_like_the_runtime_codec():
+    """How a codec decodes is built when it is constructed (`Codec._build_plan`,
+    `Codec._converter`): the shared `CODEC` is built at import. A codec built here must give
+    the same message, or the same error, for every payload of a varied corpus."""
+    fresh = wire.Codec(*wire.message_types().values())
+    assert fresh.types == wire.message_types()
+    for payload in _corpus():
+        assert _outcome(fresh, payload) == _outcome(wire.CODEC, payload), payload
+
+
+def test_a_codec_refuses_what_is_not_a_message_class():
+    with pytest.raises(TypeError, match="is not a dataclass type"):
+        wire.Codec(int)
+    with pytest.raises(TypeError, match="is not a dataclass type"):
+        wire.Codec(_Probe(np.zeros((1, 12))))  # an instance, not a type
+    twin = dataclasses.make_dataclass("_Probe", [("x", int)])
+    with pytest.raises(TypeError, match="two message classes named _Probe"):
+        wire.Codec(_Probe, twin)
+    assert wire.Codec(_Probe, _Probe).types == {"_Probe": _Probe}
+
+
+def test_bool_fields_and_what_the_encoder_refuses():
+    codec = wire.Codec(_Mixed, _Probe, messages.UavState)
+    state = msgpack.unpackb(codec.encode(messages.UavState("u", 0.0, np.zeros(12))), raw=False,
+                            ext_hook=_keep_ext)  # fmt: skip
+    state["body"]["reached"] = 1
+    with pytest.raises(wire.WireError) as info:
+        codec.decode(msgpack.packb(state, use_bin_type=True))
+    assert str(info.value) == "UavState.reached: must be a bool (got 1)"
+    with pytest.raises(wire.WireError) as info:
+        wire.CODEC.encode(_Probe(np.zeros((1, 12))))
+    assert str(info.value) == "_Probe: _Probe is not a registered message type"
+    with pytest.raises(wire.WireError) as info:
+        codec.encode(_Mixed(anything=object()))
+    assert str(info.value).startswith("_Mixed.anything: cannot encode a object (got <object")
+    big = _Probe(np.zeros((wire.MAX_PAYLOAD_BYTES // 96 + 1, 12)))
+    with pytest.raises(wire.WireError) as info:
+        PROBE.encode(big)
+    assert re.fullmatch(r"_Probe: payload of \d+ bytes is too large", str(info.value))
+    for arr, text in (
+        (np.array([[object()] * 12], dtype=object), "array: dtype |O is not allowed"),
+        (np.zeros((1,) * 5), "array: ndim 5 > 4"),
+    ):
+        with pytest.raises(wire.WireError) as info:
+            PROBE.encode(_Probe(arr))
+        assert str(info.value).startswith(text), str(info.value)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Odd:
+    blob: bytes = b""
+
+
+def test_a_field_type_the_codec_cannot_decode_is_named():
+    codec = wire.Codec(_Odd)
+    with pytest.raises(wire.WireError) as info:
+        codec.decode(codec.encode(_Odd(b"x")))
+    assert str(info.value) == "_Odd.blob: unsupported field type bytes"
+
+
+def test_proposal_fields_are_normalised():
+    p = _proposal(leg_ends=[np.int64(2)], max_residual=math.inf)
+    assert p.leg_ends == (2,) and type(p.leg_ends) is tuple and type(p.leg_ends[0]) is int
+    assert p.max_residual == math.inf  # a residual may be infinite (a failed solve), not NaN
+
+
+def test_payload_size_limit_and_the_type_a_key_expects():
+    at_limit = b"\x00" * wire.MAX_PAYLOAD_BYTES  # the limit itself passes the size check
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(at_limit)
+    assert not str(info.value).startswith("payload: 16777216 bytes")
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(at_limit + b"\x00")
+    assert str(info.value) == f"payload: {wire.MAX_PAYLOAD_BYTES + 1} bytes > 16777216"
+    tick = wire.encode(wire.Tick(step=1, sim_time_s=1.0))
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(tick, (wire.RunDone, messages.UavState))
+    assert str(info.value) == "type: expected RunDone or UavState on this key (got 'Tick')"
+
+
+def _body_fields(cls) -> list[str]:
+    return [f.name for f in dataclasses.fields(cls)]
+
+
+@pytest.mark.parametrize(
+    ("payload", "text"),
+    [
+        (_body(states=_array_ext("|O", (2, 12), bytes(8 * 24))),
+         "array.dtype: not one of ['<f4', '<f8', '<i4', '<i8', '|b1', '|u1'] (got '|O')"),
+        (_body(states=_array_ext("<f8", (1,) * 5, bytes(8))),
+         "array.shape: must be a list of at most 4 ints (got [1, 1, 1, 1, 1])"),
+        (_body(states=_array_ext("<f8", (-1, 12), b"")),
+         "array.shape: dimensions must be ints in [0, 2**31) (got [-1, 12])"),
+        (msgpack.packb({"v": 2, "type": "Tick", "body": {}}),
+         "v: unsupported schema version (this end speaks 1) (got 2)"),
+    ],
+)  # fmt: skip
+def test_array_and_envelope_errors_in_full(payload, text):
+    with pytest.raises(wire.WireError) as info:
+        PROBE.decode(payload)
+    assert str(info.value) == text

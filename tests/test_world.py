@@ -321,3 +321,82 @@ def test_checks_are_vectorised_over_many_paths_and_obstacles():
     batch = world.check_batch(times, pos, 0.5)
     singles = [world.check(times, p, 0.5) for p in pos[:4]]
     assert np.allclose(batch.min_clearance_m[:4], [c.min_clearance_m for c in singles])
+
+
+# ---------------------------------------------------------------------------------------------
+# What `make mutation` found untested (docs/mutation.md).
+def test_snapshot_of_waypoint_obstacles_and_of_an_empty_world():
+    """A waypoint obstacle's snapshot velocity is that of its current leg (not the one before
+    its first waypoint); a yawed box keeps its half sizes and yaw; no known obstacle at all
+    gives an empty, well-formed message."""
+    walker = Obstacle.box(
+        "walker", [2, 4, 6], Motion.path([0.0, 10.0], [[0, 0, 0], [10, 20, 0]]), yaw_rad=0.5
+    )
+    late = Obstacle.sphere("late", 1.0, Motion.path([0.0], [[9, 9, 9]]), known_from_s=8.0)
+    world = World((walker, late), *BIG)
+    snap = world.snapshot(5.0)
+    assert snap.sim_time_s == 5.0 and snap.ids == ("walker",) and snap.shapes == ("box",)
+    np.testing.assert_allclose(snap.positions_m, [[5, 10, 0]])
+    np.testing.assert_allclose(snap.velocities_mps, [[1, 2, 0]])
+    np.testing.assert_allclose(snap.half_sizes_m, [[1, 2, 3]])
+    np.testing.assert_allclose(snap.yaw_rad, [0.5])
+    empty = World((), *BIG).snapshot(2.0)
+    assert empty.ids == () and empty.positions_m.shape == (0, 3)
+    assert empty.half_sizes_m.shape == (0, 3) and empty.yaw_rad.shape == (0,)
+    assert World((late,), *BIG).snapshot(1.0).ids == ()
+
+
+def test_obstacle_constructors_default_to_no_yaw_known_from_the_start():
+    m = Motion.path([0], [[0, 0, 0]])  # integers in, floats kept
+    assert m.times_s.dtype == float and m.positions_m.dtype == float
+    assert not m.times_s.flags.writeable and not m.positions_m.flags.writeable
+    spec = ObstacleSpec("b", "box", size_m=(2, 2, 2), position_m=(0, 0, 0), known_from_s=3.0)
+    assert Obstacle.from_spec(spec).known_from_s == 3.0
+    box = Obstacle.box("b", [2, 4, 6], m)
+    assert (box.shape, box.half_size_m, box.yaw_rad, box.known_from_s) == (
+        "box", (1.0, 2.0, 3.0), 0.0, 0.0
+    )  # fmt: skip
+    assert Obstacle.box("b", [2, 2, 2], m, 0.25, 3.0).known_from_s == 3.0
+    ball = Obstacle.sphere("s", 1.5, m)
+    assert (ball.shape, ball.radius_m, ball.known_from_s) == ("sphere", 1.5, 0.0)
+    assert Obstacle.sphere("s", 1.5, m, known_from_s=2.0).known_from_s == 2.0
+
+
+def test_world_checks_its_inputs_and_says_why():
+    w = World((), [0, 0, 0], [10, 10, 10])
+    assert w.bounds_min_m.dtype == float and w.bounds_max_m.dtype == float
+    np.testing.assert_array_equal(w.bounds_max_m, [10, 10, 10])
+    ball = Obstacle.sphere("o", 1.0, Motion.path([0.0], [[5, 5, 5]]))
+    with pytest.raises(ValueError, match=r"^obstacle ids must be unique, got \['o', 'o'\]$"):
+        World((ball, ball), *BIG)
+    with pytest.raises(ValueError, match=r"^times_s must be \(S\+1,\) strictly increasing"):
+        w.interval_clearance([0.0, 0.0], np.zeros((2, 3)))
+    with pytest.raises(ValueError, match=r"^check takes one path \(S\+1, 3\), got \(1, 2, 3\)"):
+        w.check([0.0, 1.0], np.zeros((1, 2, 3)), 0.5)
+
+
+def test_sphere_minimum_of_a_slow_approach():
+    """|dr| < 1 m per interval: the closed form's s* = -r0.dr / |dr|^2, not -r0.dr (a slip
+    that only shows for slow relative motion)."""
+    clear, s = _sphere_min(np.array([0.5, -0.5, 0.0]), np.array([0.0, 0.5, 0.0]), 0.1)
+    assert s == 1.0 and np.isclose(clear, 0.4)
+    clear, s = _sphere_min(np.array([0.5, -0.1, 0.0]), np.array([0.0, 0.4, 0.0]), 0.1)
+    assert np.isclose(s, 0.25) and np.isclose(clear, 0.4)
+
+
+@pytest.mark.parametrize("face", range(6))
+def test_a_bound_conflict_puts_the_obstacle_point_on_that_face(face):
+    """The conflict with a bound face reports the nearest point of that face."""
+    lo, hi = np.zeros(3), np.array([10.0, 20.0, 30.0])
+    world = World((), lo, hi)
+    axis = face % 3
+    start = (lo + hi) / 2
+    end = start.copy()
+    end[axis] = lo[axis] + 0.2 if face < 3 else hi[axis] - 0.2
+    check = world.check([0.0, 1.0], [start, end], 0.5)
+    c = check.conflict
+    assert c.obstacle_id == BOUND_FACES[face]
+    want = c.uav_position_m.copy()
+    want[axis] = (lo if face < 3 else hi)[axis]
+    np.testing.assert_allclose(c.obstacle_position_m, want)
+    np.testing.assert_array_equal(c.obstacle_velocity_mps, np.zeros(3))
