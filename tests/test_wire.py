@@ -763,6 +763,10 @@ def test_obstacle_states_keep_tuples():
          "Tick.step: must be an int in [0, 2**31), got 2147483648"),
         (lambda: wire.Keys("x" * 100), wire.WireError,  # a long value is cut to 80 characters
          f"run: must match [A-Za-z0-9_-]{{1,64}} (got '{'x' * 76}...)"),
+        (lambda: wire.Keys("x" * 78), wire.WireError,  # 80 with its quotes: shown whole
+         f"run: must match [A-Za-z0-9_-]{{1,64}} (got '{'x' * 78}')"),
+        (lambda: wire.Keys("x" * 79), wire.WireError,
+         f"run: must match [A-Za-z0-9_-]{{1,64}} (got '{'x' * 76}...)"),
     ],
 )  # fmt: skip
 def test_wire_errors_name_the_field_the_problem_and_the_value(build, error, text):
@@ -854,6 +858,7 @@ class _Mixed:
     short: str = dataclasses.field(default="", metadata=wire.spec(max_len=3))
     floats: list[float] = dataclasses.field(default_factory=list)
     scores: dict[str, int] = dataclasses.field(default_factory=dict)
+    fraction: float = dataclasses.field(default=0.5, metadata=wire.spec(le=1.0, finite=True))
     counts: np.ndarray = dataclasses.field(
         default_factory=lambda: np.arange(2, dtype="<i8"), metadata=wire.spec(dtype="<i8")
     )
@@ -874,7 +879,7 @@ def test_unions_encode_as_their_first_matching_member():
         "number": 2.0, "whole": 4, "items": [1, 2], "pair": [1, "a"], "table": {"k": 1},
         "names": ["x"], "choice": 3, "colour": "blue", "anything": {"a": [1.5]}, "nested": None,
         "nothing": None, "probe": body["probe"], "short": "", "counts": body["counts"],
-        "floats": [1.0, 2.0], "scores": {},
+        "floats": [1.0, 2.0], "scores": {}, "fraction": 0.5,
     }  # fmt: skip
     assert [type(x) for x in body["floats"]] == [float, float]
     assert body["probe"]["type"] == "_Probe" and isinstance(body["counts"], msgpack.ExtType)
@@ -952,6 +957,11 @@ def _mixed_payload(**body) -> bytes:
         ({"nothing": 1}, "_Mixed.nothing: must be null (got 1)"),
         ({"short": "abcd"}, "_Mixed.short: longer than 3 characters"),
         ({"scores": [1]}, "_Mixed.scores: must be a map (got [1])"),
+        ({"fraction": 1.5}, "_Mixed.fraction: must be <= 1.0 (got 1.5)"),
+        ({"fraction": -math.inf}, "_Mixed.fraction: must be finite (got -inf)"),
+        ({"fraction": math.nan}, "_Mixed.fraction: must not be NaN (got nan)"),
+        ({"probe": {"type": "Nope", "body": {}}}, "_Mixed.probe.type: unknown message type"
+         " (got 'Nope')"),
         ({"scores": {"a": "x"}}, "_Mixed.scores['a']: must be an int (got 'x')"),
         ({"probe": {"type": "_Mixed", "body": {}}},
          "_Mixed.probe: expected a _Probe (got '_Mixed')"),
@@ -1106,6 +1116,12 @@ def _body_fields(cls) -> list[str]:
          "array.shape: dimensions must be ints in [0, 2**31) (got [-1, 12])"),
         (msgpack.packb({"v": 2, "type": "Tick", "body": {}}),
          "v: unsupported schema version (this end speaks 1) (got 2)"),
+        (msgpack.packb({"v": 1, "type": "Tick"}),
+         "payload: keys must be exactly v, type, body (got ['type', 'v'])"),
+        (_body(states=msgpack.ExtType(wire.ARRAY_EXT, msgpack.packb([1]))),
+         "array: header must be [dtype, shape] (got [1])"),
+        (_body(states=_array_ext("<f8", (2**31, 0), b"")),
+         "array.shape: dimensions must be ints in [0, 2**31) (got [2147483648, 0])"),
     ],
 )  # fmt: skip
 def test_array_and_envelope_errors_in_full(payload, text):
