@@ -106,6 +106,9 @@ class GcuNode(bus.Node):
         self.replan_latencies_s: list[float] = []
         self._peers: dict[str, _Peer] = {}
         self._recorder_alive = False
+        # Every plan proposal received, encoded, by (uav, step, round): the `archive`
+        # queryable, from which the logger fills what the bus did not bring it.
+        self._archive: dict[tuple[str, int, int], bytes] = {}
         self._events_sent = 0
         self._stop = None
         self._wall0 = 0.0  # real time: the wall clock at tick 0
@@ -133,6 +136,8 @@ class GcuNode(bus.Node):
             self._pub_events = self._publisher(k.events)
             self._pub_done = self._publisher(k.done)
             self._pub_turn = {uid: self._publisher(k.uav_verdict(uid)) for uid in self._ids}
+            archive = self._session.declare_queryable(k.archive, self._on_archive_query)
+            self._stack.callback(archive.undeclare)
             token = self._session.liveliness().declare_token(k.alive_gcu)
             self._stack.callback(token.undeclare)
         except BaseException:
@@ -173,6 +178,7 @@ class GcuNode(bus.Node):
                 reason=reason,
                 ok=bool(self.summary["ok"]),
                 summary_json=json.dumps(self.summary, allow_nan=False),
+                proposals=len(self._archive),
             )
         )
         self._linger()
@@ -342,7 +348,20 @@ class GcuNode(bus.Node):
         if uid is None:
             self._inbox.stats.ignore("from an unknown UAV, or uav_id differs from its key")
             return False
+        msg = item.msg
+        if isinstance(msg, wire.Answer) and msg.proposal is not None:
+            key = (uid, msg.step, msg.round)
+            if key not in self._archive:
+                self._archive[key] = wire.encode(msg)
         return True
+
+    def _on_archive_query(self, query) -> None:
+        """Zenoh's thread: reply with every archived proposal (a snapshot of the dict)."""
+        try:
+            for payload in list(self._archive.values()):
+                query.reply(self.keys.archive, payload)
+        except Exception as exc:  # noqa: BLE001 - a failed reply must not reach zenoh's thread
+            log.warning("could not answer an archive query: %r", exc)
 
     def _sender(self, item) -> str | None:
         try:

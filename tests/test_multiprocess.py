@@ -181,9 +181,11 @@ def alive(pid: int) -> bool:
 @pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_a_stopped_run_leaves_no_process_behind(sig, tmp_path):
-    # Real time at 4 steps/s: the run lasts ~9 s, long enough to be stopped in the middle.
+    # Real time at 1 step/s: the run would last ~36 s after its first progress line, and the
+    # signal follows that line within milliseconds, so it always lands mid-run (at --rate 4,
+    # ~9 s, a loaded machine once let the run finish first: exit 0).
     proc = subprocess.Popen(
-        [*DCUAV, "run", "case2", "--out", str(tmp_path), "--rate", "4"],
+        [*DCUAV, "run", "case2", "--out", str(tmp_path), "--rate", "1"],
         cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
     lines: queue.Queue = queue.Queue()

@@ -751,9 +751,12 @@ def _on_wire(keys, msg, *, step: int = 0, round_: int = 0):
     return key, msg
 
 
-def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes]]):
+def _logger_over_zenoh(
+    tmp_path, endpoint, run: str, sent: list[tuple[str, bytes]], archive: list[bytes] = ()
+):
     """Run `run_logger` in a thread, publish the raw `sent` payloads from a hub session, each
-    on its key, and wait for the logger to end; its stats and the recording's path."""
+    on its key, and wait for the logger to end; its stats and the recording's path. The hub
+    answers the run's ``archive`` queryable with the `archive` payloads, as the GCU does."""
     import threading
 
     from dcuav.common.net import bus, wire
@@ -769,6 +772,14 @@ def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes
     with bus.open_session(hub_cfg) as hub:
         presence = bus.Inbox()
         presence.watch(hub, keys.alive_recorder)
+        queries = []
+
+        def answer(query):
+            queries.append(str(query.selector))
+            for payload in archive:
+                query.reply(keys.archive, payload)
+
+        queryable = hub.declare_queryable(keys.archive, answer)
 
         def logger():
             try:
@@ -793,7 +804,9 @@ def _logger_over_zenoh(tmp_path, endpoint, run: str, sent: list[tuple[str, bytes
             stop.set()
             thread.join(10.0)
             presence.close()
+            queryable.undeclare()
     assert "error" not in result, result.get("error")
+    result["stats"].queries = queries
     return result["stats"], path
 
 
@@ -816,6 +829,45 @@ def test_logger_node_over_zenoh(tmp_path, endpoint):
     assert stats.bus["dropped"] == len(bad)
     assert stats.bus["accepted"] == len(msgs)
     check_message_recording(path, flown_plan)
+
+
+@pytest.mark.parametrize("in_archive", [True, False])
+def test_the_logger_takes_what_the_bus_lost_from_the_gcu_archive(tmp_path, endpoint, in_archive):
+    """The recording's plans are decided by what was sent, not by timing: a proposal the bus
+    never brings the logger (here: never published to it) is taken from the GCU's archive
+    once the RunDone says how many there were, and recorded; one the archive lacks too is
+    counted as missing. A run whose count the bus met asks nothing."""
+    import dataclasses
+
+    from dcuav.common.net import wire
+
+    msgs, flown_plan = run_messages(scenario())
+    keys = wire.Keys(f"t-archive-{in_archive:d}")
+    carried = [_on_wire(keys, msg, round_=i) for i, msg in enumerate(msgs)]  # one round each
+    answers = [(k, m) for k, m in carried if isinstance(m, wire.Answer)]
+    assert len(answers) >= 2
+    # The flown plan's answers (it is sent twice) lost: as a starved logger lost in issue 13.
+    lost = [m for _, m in answers if m.proposal is flown_plan]
+    assert len(lost) == 2 and len(answers) == 3
+    kept = [m for _, m in answers if m.proposal is not flown_plan]
+    archive = [wire.encode(m) for m in (kept + lost if in_archive else kept)]
+    done = dataclasses.replace(carried[-1][1], proposals=len(answers))
+    sent = [(k, wire.encode(m)) for k, m in carried[:-1] if m not in lost]
+    sent.append((keys.done, wire.encode(done)))
+    stats, path = _logger_over_zenoh(tmp_path, endpoint, keys.run, sent, archive)
+    assert stats.done and len(stats.queries) == 1
+    if in_archive:
+        assert (stats.recovered, stats.missing) == (2, 0)
+        check_message_recording(path, flown_plan)  # complete, as if nothing had been lost
+    else:
+        assert (stats.recovered, stats.missing) == (0, 2)
+        with pytest.raises(AssertionError):
+            check_message_recording(path, flown_plan)
+    # Nothing lost: no query at all.
+    full = [(k, wire.encode(m)) for k, m in carried[:-1]] + [(keys.done, wire.encode(done))]
+    (tmp_path / "full").mkdir()
+    stats, _ = _logger_over_zenoh(tmp_path / "full", endpoint, keys.run, full, archive)
+    assert stats.done and stats.queries == [] and (stats.recovered, stats.missing) == (0, 0)
 
 
 def test_logger_drops_messages_on_the_wrong_key(tmp_path, endpoint):

@@ -19,6 +19,9 @@ key                                 message           from       meaning
 ``dcuav/<run>/uav/<id>/plan``       `Answer`          UAV <id>   a `PlanProposal`, or None
 ``dcuav/<run>/events``              `RunEvent`        GCU, UAV   the event log (verdicts, holds)
 ``dcuav/<run>/done``                `RunDone`         GCU        the run ended; the summary
+``dcuav/<run>/archive/plans``       `Answer` replies  GCU        queryable: every proposal the
+                                                                 GCU received (the logger fills
+                                                                 its recording's gaps from it)
 ``dcuav/<run>/alive/gcu``           token             GCU        the GCU is up (liveliness)
 ``dcuav/<run>/alive/uav/<id>``      token             UAV <id>   it is up and subscribed
 ``dcuav/<run>/alive/recorder``      token             logger     it is up and subscribed
@@ -184,6 +187,12 @@ class Keys:
     def done(self) -> str:
         return f"{self.root}/done"
 
+    @property
+    def archive(self) -> str:
+        """The GCU's queryable of the proposals it received (replies, never samples: no
+        subscriber of the run's keys decodes anything from it)."""
+        return f"{self.root}/archive/plans"
+
     def uav_state(self, uav_id: str) -> str:
         return f"{self.root}/uav/{check_name('uav_id', uav_id)}/state"
 
@@ -344,12 +353,15 @@ class RunEvent:
 @dataclass(frozen=True)
 class RunDone:
     """GCU -> all, on ``done``: the run ended (`reason`); `summary_json` is the summary of
-    issue 3's contract (``summary.json``) as JSON text."""
+    issue 3's contract (``summary.json``) as JSON text; `proposals`: how many distinct plan
+    proposals (`Answer`s with one) the GCU received, all of them on its ``archive`` queryable
+    until it leaves (a logger that recorded fewer asks it for the rest)."""
 
     sim_time_s: float = field(metadata=spec(ge=0.0))
     reason: str
     ok: bool
     summary_json: str = field(metadata=spec(max_len=MAX_PAYLOAD_BYTES))
+    proposals: int = field(default=0, metadata=spec(ge=0))
 
 
 @cache

@@ -339,6 +339,7 @@ class Recorder:
         self._seen_verdicts: set[tuple] = set()
         self._decided: set[tuple[str, int]] = set()
         self._early_verdicts: dict[tuple[str, int], object] = {}
+        self._unplanned: dict[tuple[str, int], list[float]] = {}  # (uav, plan) -> state times
         self._arm_m = BODY_ARM_DEFAULT_M
         self.rec.set_log_time_enabled(False)  # simulated time only (module docstring)
         self.rec.log("/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -846,14 +847,23 @@ class Recorder:
         self.log_uav_state(msg.uav_id, msg.sim_time_s, msg.state)
         plan = self._approved.get(msg.uav_id)
         if plan is None or plan.plan_id != msg.plan_id:
+            # Flown on a plan not yet seen approved (its proposal or verdict comes later, or
+            # from the GCU's archive at the end): its controls are drawn when it is.
+            if msg.plan_id >= 0:
+                self._unplanned.setdefault((msg.uav_id, msg.plan_id), []).append(msg.sim_time_s)
             return
-        k = int(round((msg.sim_time_s - plan.sim_time_s) / plan.dt_s))
+        self._log_plan_controls(plan, msg.sim_time_s)
+
+    def _log_plan_controls(self, plan, t: float) -> None:
+        """The controls `plan` (approved) holds at `t`, and its rotor speeds, if it has a step
+        there."""
+        k = int(round((t - plan.sim_time_s) / plan.dt_s))
         if 0 <= k < len(plan.controls) and math.isclose(
-            plan.sim_time_s + k * plan.dt_s, msg.sim_time_s, abs_tol=1e-6
+            plan.sim_time_s + k * plan.dt_s, t, abs_tol=1e-6
         ):
             u = plan.controls[k]
             w = None if self.params is None else rotor_speeds(u, self.params, strict=False)
-            self.log_controls(msg.uav_id, msg.sim_time_s, u, w)
+            self.log_controls(plan.uav_id, t, u, w)
 
     def _on_PlanProposal(self, msg) -> None:  # noqa: N802
         key = (msg.uav_id, msg.plan_id)
@@ -890,6 +900,8 @@ class Recorder:
         )
         if approved:
             self._approved[proposal.uav_id] = proposal
+            for t in self._unplanned.pop((proposal.uav_id, proposal.plan_id), ()):
+                self._log_plan_controls(proposal, t)
 
     def _on_Verdict(self, msg) -> None:  # noqa: N802
         t, uav, decision = msg.sim_time_s, msg.uav_id, msg.decision

@@ -64,10 +64,11 @@ SERVICE_MODULE = (
     "dcuav.common.runtime.services"  # `python -m` of a fresh service: any dcuav command
 )
 RECORDER_COMMAND = "record"  # issue 5's logger process
-# The logger yields the CPU to the GCU and the UAVs while the run lasts. Not 19: a logger that
-# low, starved on a busy machine, lost a UAV's plan message the hub forwards (4 of 6 runs of
-# case2 at load 4; none of 8 at 10, none of 6 at 0; the cause, below zenoh's reliable BLOCK
-# delivery, is open: issue 14).
+# The logger yields the CPU to the GCU and the UAVs while the run lasts. At 19, starved on a
+# busy machine, it missed a UAV's plan message the hub forwards (4 of 6 runs of case2 at load
+# 4; none of 8 at 10): the GCU's archive now fills such gaps (`LoggerNode`; at 19 and load 4,
+# 3 of 4 runs took one proposal from it, all 4 recordings complete), and 10 is kept as the
+# measured compromise between the run's speed and the logger's.
 RECORDER_NICE = 10
 
 
@@ -95,13 +96,16 @@ class Child:
 
 
 def _read_lines(child: Child, stream: IO[str], events: queue.Queue) -> None:
-    for line in stream:
-        line = line.rstrip("\n")
-        status = parse_status(line)
-        if status is None:
-            print(f"[{child.name}] {line}", file=sys.stderr, flush=True)
-        else:
-            events.put((child.name, status))
+    try:
+        for line in stream:
+            line = line.rstrip("\n")
+            status = parse_status(line)
+            if status is None:
+                print(f"[{child.name}] {line}", file=sys.stderr, flush=True)
+            else:
+                events.put((child.name, status))
+    except (ValueError, OSError):
+        pass  # the launcher closed the pipe while tearing the run down: it has ended
     events.put((child.name, {"event": "eof"}))
 
 

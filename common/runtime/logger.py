@@ -66,6 +66,8 @@ FIFO_CAPACITY = 1 << 16  # samples zenoh holds for the logger while it is busy
 QUIET_FLUSH_S = 0.25  # wall time between flushes of the recorder while the bus is quiet
 JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the recording
 GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
+# After `RunDone`, asking the GCU's archive for proposals the bus did not bring (one get).
+RECOVER_TIMEOUT_S = 5.0
 
 
 class LoggerError(RuntimeError):
@@ -383,6 +385,10 @@ class LoggerStats:
     bus: dict[str, Any] = field(default_factory=dict)
     done: bool = False
     reason: str = ""
+    # Plan proposals the bus did not bring, taken from the GCU's archive after `RunDone`, and
+    # those still missing after that (the recording lacks them: said in the log).
+    recovered: int = 0
+    missing: int = 0
     # Seconds from the start of the recording (`_record_from_bus`) to: rerun_ready, left_bus,
     # first_recorded, run_done_recorded, closed (the file complete).
     timings_s: dict[str, float] = field(default_factory=dict)
@@ -394,6 +400,8 @@ class LoggerStats:
             "bus": self.bus,
             "done": self.done,
             "reason": self.reason,
+            "recovered": self.recovered,
+            "missing": self.missing,
             "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
         }
 
@@ -415,6 +423,13 @@ class LoggerNode:
     follows. Once the run has ended (its `RunDone`, `stop`, a bound) and what arrived before
     the end is in the backlog, the node leaves the bus (`shutdown`): the GCU, which waits for
     this node's token to go, then ends while the backlog is recorded and the file written.
+
+    What the recording holds does not depend on timing: `RunDone` says how many plan
+    proposals the GCU received, and before leaving, a node that saw fewer asks the GCU's
+    ``archive`` queryable (a get, answered while the GCU waits for this node's token) for all
+    of them and records the ones it lacks, before the `RunDone`. On a starved machine a
+    proposal has been seen to reach a spy client of the hub but not the logger (case2 with the
+    logger at nice 19, 4 of 6 runs; zenoh's reliable BLOCK delivery notwithstanding).
     """
 
     def __init__(self, session: Any, run: str, on_end: Callable[[], None] | None = None) -> None:
@@ -434,6 +449,8 @@ class LoggerNode:
         self._gcu_gone_at: float | None = None
         self._backlog: collections.deque = collections.deque()
         self._ended = False
+        self._done = None  # the run's RunDone, once it came
+        self._proposals: set[tuple[str, int, int]] = set()  # (uav, step, round) seen
         self._started = self._last = time.monotonic()
         # Monotonic times: the bus left, the first message and the RunDone recorded.
         self.marks: dict[str, float | None] = {
@@ -487,8 +504,12 @@ class LoggerNode:
         while (limit is None or len(self._backlog) < limit) and (msg := self._next()) is not None:
             self._backlog.append(msg)
             came = True
-            if type(msg).__name__ == "RunDone":
+            name = type(msg).__name__
+            if name == "RunDone":
                 self._ended = True
+                self._done = msg
+            elif name == "Answer" and msg.proposal is not None:
+                self._proposals.add((msg.uav_id, msg.step, msg.round))
         if limit is not None and len(self._backlog) >= limit:
             came = True  # stopped by the limit, not by a quiet bus: traffic is still waiting
         if came:
@@ -547,12 +568,52 @@ class LoggerNode:
                 self._ended = True
         if self._ended:
             self._pull(limit=None)
+            self._recover()
             self.shutdown()
             self.marks["left_bus"] = time.monotonic()
             if self.on_end is not None:
                 on_end, self.on_end = self.on_end, None
                 on_end()
         return came
+
+    def _recover(self, timeout_s: float = RECOVER_TIMEOUT_S) -> None:
+        """Fill the gaps the `RunDone` reveals from the GCU's archive (see the class
+        docstring): the missing proposals go into the backlog before the `RunDone`."""
+        import zenoh
+
+        from dcuav.common.net import bus, wire
+
+        done = self._done
+        if done is None or done.proposals <= len(self._proposals):
+            return
+        found = []
+        try:
+            # Every reply is on the same key: zenoh's default consolidation would keep one.
+            none = zenoh.ConsolidationMode.NONE
+            replies = self.session.get(self.keys.archive, consolidation=none, timeout=timeout_s)
+            for reply in replies:
+                if reply.ok is None:
+                    continue  # the timeout's error reply, or the GCU's
+                try:
+                    msg = wire.decode(reply.ok.payload.to_bytes(), (wire.Answer,))
+                except wire.WireError as exc:
+                    self.drops.count(False, bus.drop_reason(exc))
+                    log.warning("dropped an invalid archive reply: %s", exc)
+                    continue
+                key = (msg.uav_id, msg.step, msg.round)
+                if msg.proposal is not None and key not in self._proposals:
+                    self._proposals.add(key)
+                    found.append(msg)
+        except Exception as exc:  # noqa: BLE001 - the recording goes on without them
+            log.warning("could not ask the GCU's archive: %r", exc)
+        at = next((i for i, m in enumerate(self._backlog) if m is done), len(self._backlog))
+        for msg in reversed(found):
+            self._backlog.insert(at, msg)
+        self.stats.recovered += len(found)
+        self.stats.missing = max(0, done.proposals - len(self._proposals))
+        log.info("%d plan proposal(s) the bus did not bring taken from the GCU", len(found))
+        if self.stats.missing:
+            log.warning("%d plan proposal(s) missing from the recording", self.stats.missing)
 
     def receive(
         self,
@@ -989,6 +1050,10 @@ def cmd_record(args: argparse.Namespace) -> int:
     emit("done", **stats.as_dict())
     if dropped:
         print(f"dcuav record: dropped {dropped} invalid message(s): {stats.bus.get('reasons')}",
+              file=sys.stderr)  # fmt: skip
+    if stats.recovered or stats.missing:
+        print(f"dcuav record: {stats.recovered} plan proposal(s) the bus did not bring taken "
+              f"from the GCU's archive, {stats.missing} missing from the recording",
               file=sys.stderr)  # fmt: skip
     if stats.done:
         return EXIT_OK
