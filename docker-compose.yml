@@ -16,6 +16,10 @@
 # compose stopping the stack because another service ended first cannot turn the GCU's exit 0
 # into 143.
 #
+# Authentication: the services run with --insecure (anyone on the stack's network may talk to
+# them) until the stack gets per-container credentials from `dcuav auth` (issue 18); `dcuav run`
+# authenticates every process of a run by itself.
+#
 # Written in a strict YAML subset (block mappings, one-line ["..."] lists of strings, no
 # anchors, no block lists) so that tests/test_compose.py reads it without PyYAML and runs each
 # service's command, with its environment, as a local process.
@@ -37,7 +41,7 @@ services:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
     volumes: ["./runs:/runs"]
-    command: ["gcu", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--expect-recorder", "--out", "/runs/${DCUAV_SCENARIO:-case2}"]
+    command: ["gcu", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--insecure", "--expect-recorder", "--out", "/runs/${DCUAV_SCENARIO:-case2}"]
 
   logger:
     build: .
@@ -48,7 +52,7 @@ services:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
     volumes: ["./runs:/runs"]
-    command: ["record", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--out", "/runs/${DCUAV_SCENARIO:-case2}/recording.rrd"]
+    command: ["record", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--insecure", "--out", "/runs/${DCUAV_SCENARIO:-case2}/recording.rrd"]
 
   uav1:
     build: .
@@ -57,7 +61,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV1_ID:-uav1}", "--allow-remote"]
+    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV1_ID:-uav1}", "--allow-remote", "--insecure"]
 
   uav2:
     build: .
@@ -67,7 +71,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV2_ID:-uav2}", "--allow-remote"]
+    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV2_ID:-uav2}", "--allow-remote", "--insecure"]
 
   uav3:
     build: .
@@ -77,7 +81,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV3_ID:-uav3}", "--allow-remote"]
+    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV3_ID:-uav3}", "--allow-remote", "--insecure"]
 
   uav4:
     build: .
@@ -87,4 +91,4 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV4_ID:-uav4}", "--allow-remote"]
+    command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV4_ID:-uav4}", "--allow-remote", "--insecure"]

@@ -47,8 +47,10 @@ from dcuav.gcu.supervisor import Supervisor
 
 log = logging.getLogger("dcuav.gcu")
 
-RESEND_S = 2.0  # a request unanswered this long is sent again (requests are idempotent)
+RESEND_S = 0.5  # a request unanswered this long is sent again (requests are idempotent;
+# with 5-10 % of messages lost in lockstep, each loss costs this long: 2 s made runs crawl)
 LINGER_S = 10.0  # after the end, how long the GCU waits for the others to leave
+RESEND_DONE_S = 0.5  # ... sending its RunDone again this often to those still there
 
 
 @dataclass
@@ -172,30 +174,36 @@ class GcuNode(bus.Node):
         self.summary = sup.summary()
         self._publish_events()
         self._write_outputs()
-        self._pub_done.put(
-            wire.RunDone(
-                sim_time_s=float(sup.t_s),
-                reason=reason,
-                ok=bool(self.summary["ok"]),
-                summary_json=json.dumps(self.summary, allow_nan=False),
-                proposals=len(self._archive),
-            )
+        done = wire.RunDone(
+            sim_time_s=float(sup.t_s),
+            reason=reason,
+            ok=bool(self.summary["ok"]),
+            summary_json=json.dumps(self.summary, allow_nan=False),
+            proposals=len(self._archive),
         )
-        self._linger()
+        self._pub_done.put(done)
+        self._linger(done)
         self.on_status(
             "done", ok=bool(self.summary["ok"]), reason=reason, **self._progress_fields()
         )
         self.state = "done"
         return self.summary
 
-    def _linger(self) -> None:
+    def _linger(self, done: wire.RunDone) -> None:
         """After `RunDone`: stay up (the hub of the run) until the UAVs and the logger have
-        left, at most `LINGER_S`, so none of them sees the GCU vanish before the end."""
+        left, at most `LINGER_S`, so none of them sees the GCU vanish before the end; `done`
+        is sent again every `RESEND_DONE_S` to those still there (a lost one would leave them
+        waiting). A lost UAV is not waited for."""
         self.state = "ending"
         deadline = time.monotonic() + LINGER_S
+        resend = time.monotonic() + RESEND_DONE_S
         while not self._stopped() and time.monotonic() < deadline:
-            if not any(p.alive for p in self._peers.values()) and not self._recorder_alive:
+            waiting = any(p.alive and not p.lost for p in self._peers.values())
+            if not waiting and not self._recorder_alive:
                 return
+            if time.monotonic() >= resend:
+                self._pub_done.put(done)
+                resend = time.monotonic() + RESEND_DONE_S
             self._handle(self._inbox.get(0.05))
 
     def _stopped(self) -> bool:
@@ -318,6 +326,8 @@ class GcuNode(bus.Node):
             uid = self._sender(item)
             if uid in waiting and matches(item):
                 got[uid] = item.msg
+            else:
+                self._late(item)
 
     def _idle_until(self, deadline: float) -> None:
         """Real time: handle liveliness and drop late replies until the next tick is due."""
@@ -325,7 +335,9 @@ class GcuNode(bus.Node):
             left = deadline - time.monotonic()
             if left <= 0:
                 return
-            self._handle(self._inbox.get(min(left, 0.1)))
+            item = self._inbox.get(min(left, 0.1))
+            if self._handle(item):
+                self._late(item)
 
     # -- inputs --------------------------------------------------------------------------------
     def _handle(self, item) -> bool:
@@ -363,6 +375,21 @@ class GcuNode(bus.Node):
         except Exception as exc:  # noqa: BLE001 - a failed reply must not reach zenoh's thread
             log.warning("could not answer an archive query: %r", exc)
 
+    def _late(self, item) -> None:
+        """Real time: a state that missed its tick is still where the UAV was then. It goes
+        into the UAV's flown record (what the GCU has seen it fly, in time order) when it is
+        newer than the last one there; decisions went on without it."""
+        msg = item.msg
+        if not isinstance(msg, UavState) or self.supervisor is None:
+            return
+        flown = self.supervisor.flown_times(msg.uav_id)
+        if flown and msg.sim_time_s <= flown[-1] + 1e-9:
+            return  # a resend, or older than what is recorded
+        try:
+            self.supervisor.on_state(msg)
+        except ValueError as exc:
+            self.refused(msg.uav_id, "late state", exc)
+
     def _sender(self, item) -> str | None:
         try:
             uid = self.keys.uav_id_of(item.key)
@@ -378,7 +405,7 @@ class GcuNode(bus.Node):
             peer.lost = why
             log.warning("UAV %s lost: %s", uid, why)
             if self.supervisor is not None:
-                self.supervisor.retire(uid)  # not monitored any more; still traffic
+                self.supervisor.retire(uid, why)  # not monitored any more; still traffic
             t = float(self.supervisor.t_s) if self.supervisor is not None else 0.0
             self._pub_events.put(wire.RunEvent(sim_time_s=t, source="gcu", kind="lost",
                                                text=f"{uid} lost: {why}"))  # fmt: skip
@@ -432,5 +459,7 @@ class GcuNode(bus.Node):
                 "dropped_messages": self.drop_stats,
                 "replan_latency_s": list(self.replan_latencies_s),
                 "flight_time_s": self.flight_time_s,
+                # What `--faults` did to the GCU's own messages (dcuav.common.net.faults).
+                "injected_faults": dict(self.faults.stats) if self.faults is not None else {},
             },
         )

@@ -202,7 +202,12 @@ def fly(
                 except ValueError as exc:  # implausible: set aside, the run goes on
                     link.refused(uid, "state", exc)
         if sup.done(t):
-            done = "every goal reached" if t < scenario.duration_s - 1e-9 else "duration spent"
+            if t >= scenario.duration_s - 1e-9:
+                done = "duration spent"
+            elif sup.retired:
+                done = f"every goal reached but {', '.join(sup.retired)}'s (lost)"
+            else:
+                done = "every goal reached"
             flight.reason = done
             return flight
         pending = {}
@@ -233,9 +238,11 @@ def fly(
                 reply = link.turns(k, r, {uid: verdict})
                 if reply is None:
                     return flight
-                if uid not in reply:  # lost, or late in real time
+                if uid not in reply:  # lost, or late in real time: an approval unconfirmed
                     msg = None
                     break
+                if verdict.decision == "approved":
+                    sup.confirm(uid, verdict.plan_id)  # it answered: it flies the plan
                 if verdict.decision == "approved" and uid in detected:
                     # The UAV has answered the approval: it now holds the new plan.
                     flight.replan_latencies_s.append(time.perf_counter() - detected.pop(uid))

@@ -65,8 +65,27 @@ checked, at most `max_hold_attempts`; the first safe one is approved, and if non
 whose first conflict is latest (then with the largest clearance) is approved with safe=false
 (only among the holds that passed the checks above; none: "continue").
 
-A retired UAV (`retire`: its process was lost) is no longer monitored or negotiated with; its
-last state and approved plan stay as traffic for the others.
+Where the UAVs are. The others' checks put a UAV on the plan it was approved (a sphere of
+safety_radius_m along it). Where that may be wrong, the traffic it makes for the others grows
+to cover every place it may be, and the GCU acts on the difference:
+
+- A report that moves further from the previous one than its speed and `MAX_ACCEL_MPS2`
+  allow is refused as not physical (ValueError from `on_state`, nothing recorded): a forged
+  state 40 m on, at the goal, neither moves the UAV nor makes it reach its goal.
+- A report further than `DEVIATION_TOLERANCE_M` from the plan the UAV says it flies (or naming
+  a plan the GCU never approved) is a deviation: recorded (it is where the UAV is), an event,
+  no goal reached while it lasts, and at the next `monitor` a conflict: the UAV is asked to
+  plan again from where it is (an "intermediate_goals" verdict with the goals it has left on
+  the way, or with none left a "hold" at its goal, checked like any hold), and
+  until a new plan is approved the others' checks see it both on its plan and held where it
+  was last seen, so every flight near it is re-checked against that.
+- An approval the UAV has not confirmed (`confirm`: its answer to the approving turn; in real
+  time that answer can miss the tick) leaves two possible flights, the approved plan and what
+  it flew before, and the others see both until it confirms or a report names the plan it
+  flies (one naming the former plan: the approval was not taken, the former plan stands).
+- A retired UAV (`retire`: its process was lost) is no longer monitored or negotiated with; it
+  stays traffic for the others along its approved plan and held at its last report (it may
+  have held there: a UAV that loses the GCU holds), and its summary entry says `lost`.
 """
 
 from __future__ import annotations
@@ -95,6 +114,15 @@ MIN_CROSSING_SPEED_MPS = 0.2  # below this an obstacle counts as not crossing th
 # further than the world's diagonal outside the bounds, faster than the diagonal per step, or
 # with an attitude or rate beyond this, is refused before any arithmetic (it would overflow).
 MAX_ATTITUDE = 1e3  # rad for the angles, rad/s for the rates
+# Consistency of what a UAV reports with what it was approved to fly (module doc, "Where the
+# UAVs are"). A UAV replaying its plan reports its states to round-off (~1e-12 m); anything
+# further than this from the plan it says it flies means it is not where the others' checks
+# put it. A tracking controller's error (a real plant) has to stay inside it or widen it.
+DEVIATION_TOLERANCE_M = 0.1
+# Between two reports a vehicle moves at most |v0| dt + a dt^2 / 2 + DEVIATION_TOLERANCE_M,
+# with |a| <= this: 3 g, above what the paper's quadrotor can do (its plans accelerate at
+# ~1 m/s^2; full thrust of its rotors is about 2 g): a report further off is not physical.
+MAX_ACCEL_MPS2 = 3 * 9.81
 _FAN_DEG = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 _BEAM = 3  # routes carried to the next depth of the intermediate-goal search
 _UNSAFE_TRIES = 2  # routes predicted unsafe that are still tried (the furthest-reaching)
@@ -333,6 +361,12 @@ class _Uav:
     negotiation: _Negotiation | None = None
     last_rest_m: np.ndarray | None = None
     retired: bool = False  # lost: not monitored any more, still traffic for the others
+    lost: str = ""  # why it was retired (the GCU node's words: "its liveliness token ...")
+    deviation: str = ""  # why its last report is not on its plan ("" while it is)
+    # An approval not confirmed yet: what it flew before (a plan, or None: no plan) is as
+    # possible as the approved plan.
+    unconfirmed: bool = False
+    former: PlanProposal | None = None
 
 
 @dataclass(frozen=True)
@@ -392,8 +426,11 @@ class Supervisor:
         state (module doc, "What is refused"), and nothing is recorded."""
         u = self._uav(msg.uav_id)
         problem = self._implausible(np.asarray(msg.state, float)[None], "UavState.state")
+        if problem is None:
+            problem = self._unphysical(u, msg)
         if problem is not None:
             raise ValueError(f"{msg.uav_id}: {problem}")
+        self._follow_plan(u, msg)
         u.state = np.array(msg.state, dtype=float)
         u.t_s = float(msg.sim_time_s)
         self.t_s = max(self.t_s, u.t_s)
@@ -408,16 +445,75 @@ class Supervisor:
             at_rest
             and np.linalg.norm(u.state[0:3] - u.goal_m) <= GOAL_TOLERANCE_M
             and not u.reached
+            and not u.deviation
         ):
             u.reached = True
             self._event(u, "reached", f"reached its goal at t = {u.t_s:g} s")
 
-    def retire(self, uav_id: str) -> None:
-        """The UAV's process is lost: stop monitoring and negotiating with it. Its last state
-        and approved plan stay, as traffic for the others; its summary entry stays too."""
+    def _unphysical(self, u: _Uav, msg: UavState) -> str | None:
+        """Why `msg` cannot follow the UAV's previous report (or its start), or None."""
+        if u.flown:
+            t0, p0, v0 = u.flown[-1][0], np.asarray(u.flown[-1][1:4]), u.state[VEL]
+        else:
+            t0, p0, v0 = 0.0, u.start_m, np.zeros(3)
+        dt = float(msg.sim_time_s) - t0
+        if dt <= 0:
+            return None  # a report of a time already seen: the recorded one stays
+        moved = float(np.linalg.norm(np.asarray(msg.state[0:3], float) - p0))
+        reach = float(np.linalg.norm(v0)) * dt + 0.5 * MAX_ACCEL_MPS2 * dt**2
+        if moved > reach + DEVIATION_TOLERANCE_M:
+            return (
+                f"moved {moved:.3g} m in {dt:g} s from its previous report: more than its speed "
+                f"and {MAX_ACCEL_MPS2:g} m/s^2 allow ({reach:.3g} m)"
+            )
+        return None
+
+    def _follow_plan(self, u: _Uav, msg: UavState) -> None:
+        """Compare a report with the plan it names (module doc, "Where the UAVs are")."""
+        pid = int(msg.plan_id)
+        # Only a report after the approval's time tells what was flown from then on.
+        if u.unconfirmed and u.approved is not None and msg.sim_time_s > u.approved.sim_time_s:
+            if pid == u.approved.plan_id:
+                u.unconfirmed, u.former = False, None
+            elif pid == (u.former.plan_id if u.former is not None else -1):
+                self._event(
+                    u,
+                    "not_taken",
+                    f"flies plan {pid}: the approval of plan {u.approved.plan_id} was not taken",
+                )
+                u.approved, u.unconfirmed, u.former = u.former, False, None
+        plan = u.plans.get(pid)
+        why = ""
+        if pid >= 0 and plan is None:
+            why = f"flies plan {pid}, which the GCU never approved"
+        elif plan is not None:
+            i = int(round((float(msg.sim_time_s) - plan.sim_time_s) / plan.dt_s))
+            expected = plan.positions_m[min(max(i, 0), plan.steps)]
+            off = float(np.linalg.norm(np.asarray(msg.state[0:3], float) - expected))
+            if i < 0 or off > DEVIATION_TOLERANCE_M:
+                why = f"{off:.3g} m off plan {pid} at t = {float(msg.sim_time_s):g} s"
+        if why and not u.deviation:
+            self._event(u, "deviation", why)
+        u.deviation = why
+
+    def flown_times(self, uav_id: str) -> list[float]:
+        """The times of the UAV's recorded reports, in order."""
+        return [row[0] for row in self._uav(uav_id).flown]
+
+    def confirm(self, uav_id: str, plan_id: int) -> None:
+        """The UAV answered the turn that approved `plan_id`: it flies it."""
+        u = self._uav(uav_id)
+        if u.approved is not None and u.approved.plan_id == plan_id:
+            u.unconfirmed, u.former = False, None
+
+    def retire(self, uav_id: str, why: str = "") -> None:
+        """The UAV's process is lost (`why`): stop monitoring and negotiating with it. Its last
+        state and approved plan stay, as traffic for the others; its summary entry stays too,
+        with ``lost``: `why` (or "lost")."""
         u = self._uav(uav_id)
         if not u.retired:
             u.retired = True
+            u.lost = why or "lost"
             u.negotiation = None
             self._event(u, "retired", "lost: no longer monitored (still traffic for the others)")
 
@@ -427,8 +523,11 @@ class Supervisor:
         return [u.uav_id for u in self._uavs.values() if u.retired]
 
     def done(self, t_s: float) -> bool:
-        """The run is over: every UAV reached its goal, or the duration is spent."""
-        return all(u.reached for u in self._uavs.values()) or t_s >= self.settings.duration_s - 1e-9
+        """The run is over: every UAV still in the run (not retired) reached its goal, or the
+        duration is spent. A lost UAV cannot reach its goal any more: waiting for it would
+        only fly the others' hover until `duration_s`."""
+        flying = [u for u in self._uavs.values() if not u.retired]
+        return all(u.reached for u in flying) or t_s >= self.settings.duration_s - 1e-9
 
     # -- monitoring --------------------------------------------------------------------------
     def monitor(self, t_s: float) -> list[Verdict]:
@@ -438,7 +537,12 @@ class Supervisor:
         if not self.settings.enabled:
             return out
         for u in self._uavs.values():
-            if u.approved is None or u.retired:
+            if u.retired:
+                continue
+            if u.deviation and u.negotiation is None:
+                out.append(self._replan_from_here(u, t_s))
+                continue
+            if u.approved is None:
                 continue
             times, pos, offset = self._remaining(u)
             check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
@@ -457,6 +561,29 @@ class Supervisor:
             else:
                 out.append(self._fallback(u, neg, u.approved.plan_id, conflict, check))
         return out
+
+    def _replan_from_here(self, u: _Uav, t_s: float) -> Verdict:
+        """A deviating UAV: plan again from the reported state, through the goals it has left."""
+        u.interventions += 1
+        u.replans += 1
+        plan_id = u.approved.plan_id if u.approved is not None else -1
+        if u.approved is not None:
+            i = int(round((u.t_s - u.approved.sim_time_s) / u.approved.dt_s))
+            goals, _ = self._remaining_goals(u, max(i, 0))
+        else:
+            goals = np.zeros((0, 3))
+        reason = f"deviation: {u.deviation}; plan again from the reported state"
+        if len(goals):
+            u.negotiation = _Negotiation(t_s, "goal", goals, t_s, from_monitor=True)
+            self._event(u, "intermediate_goals", f"plan again from where it is ({u.deviation})")
+            return Verdict(uav_id=u.uav_id, plan_id=plan_id, sim_time_s=u.t_s,
+                           decision="intermediate_goals", intermediate_goals_m=goals,
+                           safe=False, reason=reason)  # fmt: skip
+        # No goal left on the way: a plan to rest at the goal (a hold there, checked as any).
+        u.negotiation = _Negotiation(t_s, "hold", goals, t_s, from_monitor=True)
+        self._event(u, "hold", f"plan again from where it is to its goal ({u.deviation})")
+        return Verdict(uav_id=u.uav_id, plan_id=plan_id, sim_time_s=u.t_s, decision="hold",
+                       hold_target_m=u.goal_m.copy(), safe=False, reason=reason)  # fmt: skip
 
     # -- review ------------------------------------------------------------------------------
     def review(self, proposal: PlanProposal) -> Verdict:
@@ -565,6 +692,8 @@ class Supervisor:
                 "intermediate_goals_m": [list(map(float, g)) for g in u.intermediate_goals],
                 "flown": [list(map(float, row)) for row in samples[u.uav_id]],
             }
+            if u.retired:  # only then: the summary of a run without losses is unchanged
+                uavs[u.uav_id]["lost"] = u.lost
         ok = all(v["reached"] and v["min_clearance_m"] >= s for v in uavs.values())
         return {
             "scenario": self.scenario.name,
@@ -704,6 +833,15 @@ class Supervisor:
             else:
                 motion = Motion.path([o.t_s], [o.state[0:3]])
             traffic.append(Obstacle.sphere(f"uav:{o.uav_id}", s, motion))
+            # Where else it may be (module doc, "Where the UAVs are").
+            if o.unconfirmed:
+                f = o.former
+                alt = (Motion.path(f.times_s, f.positions_m) if f is not None
+                       else Motion.path([o.t_s], [o.state[0:3]]))  # fmt: skip
+                traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:former", s, alt))
+            if (o.deviation or o.retired) and o.approved is not None:
+                held = Motion.path([o.t_s], [o.state[0:3]])
+                traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:held", s, held))
         return self.world.known_at(t).with_obstacles(traffic)
 
     def _remaining(self, u: _Uav):
@@ -739,6 +877,10 @@ class Supervisor:
     ) -> Verdict:
         neg = u.negotiation
         attempts = 0 if neg is None else neg.attempts + neg.hold_attempts
+        if not u.unconfirmed:
+            u.former = u.approved
+        u.unconfirmed = u.approved is not p
+        u.deviation = ""  # the new plan starts at the reported state
         u.approved = p
         u.approved_safe = safe
         u.plans[p.plan_id] = p

@@ -568,7 +568,8 @@ class _Sink:
 
 def test_uav_answers_repeated_requests_idempotently():
     """No bus: a repeated tick or turn is answered with the same message, never acted on twice;
-    a tick out of sequence is ignored (the UAV never flies two steps at once)."""
+    a tick a few steps on (the ones between lost) is flown to step by step, its plan's states
+    one after the other; one too far on, or one already flown, is ignored."""
     from dcuav.common.domain.scenario import Scenario
     from dcuav.uav.node import UavNode
 
@@ -593,9 +594,21 @@ def test_uav_answers_repeated_requests_idempotently():
     first, again = node._pub_answer.sent
     assert first is again and first.proposal is not None  # planned once, answered twice
     assert len(node.agent.solve_times_s) == 1  # one planner call
-    inbound(keys.clock, wire.Tick(step=2, sim_time_s=2.0))
-    assert node.agent.t_s == 0.0 and len(node._pub_state.sent) == 2
+    from dcuav.uav.node import MAX_TICK_GAP
+
+    inbound(keys.clock, wire.Tick(step=2 + MAX_TICK_GAP, sim_time_s=2.0 + MAX_TICK_GAP))
+    assert node.agent.t_s == 0.0 and len(node._pub_state.sent) == 2  # too far: ignored
     assert node.drop_stats["ignored_reasons"] == {"tick out of sequence": 1}
+    node.agent.on_verdict(messages.Verdict("uav1", first.proposal.plan_id, 0.0, "approved"))
+    inbound(keys.clock, wire.Tick(step=2, sim_time_s=2.0))  # tick 1 lost: flown through
+    assert node.agent.t_s == 2.0 and len(node._pub_state.sent) == 3
+    np.testing.assert_array_equal(node._pub_state.sent[-1].state, first.proposal.states[2])
+    inbound(keys.clock, wire.Tick(step=1, sim_time_s=1.0))  # the lost one, late: ignored
+    assert node.agent.t_s == 2.0 and len(node._pub_state.sent) == 3
+    assert node.drop_stats["ignored_reasons"] == {
+        "tick out of sequence": 2,
+        "ticks missed, flown through": 1,
+    }
 
 
 # ---------------------------------------------------------------------------------------------
@@ -700,7 +713,7 @@ def test_a_crashing_service_exits_4_with_an_error_status(argv, node, monkeypatch
 
     monkeypatch.setattr(f"{node}.configure", broken)
     monkeypatch.delenv("DCUAV_RUN", raising=False)
-    assert main([*argv, "--status"]) == EXIT_CRASHED == 4
+    assert main([*argv, "--status", "--insecure"]) == EXIT_CRASHED == 4
     out, err = capsys.readouterr()
     statuses = [process.parse_status(line) for line in out.splitlines()]
     (error,) = [s for s in statuses if s and s["event"] == "error"]

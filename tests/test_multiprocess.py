@@ -285,7 +285,12 @@ def _rest(lines: queue.Queue, timeout_s: float) -> str:
 
 @pytest.mark.slow
 def test_services_from_environment_over_tcp(tmp_path):
-    env = _env()
+    """A deployment on TCP: credentials from `dcuav auth`, found by every service through
+    DCUAV_AUTH_DIR, and the rest of the settings from DCUAV_ZENOH_*."""
+    creds = tmp_path / "auth"
+    made = dcuav("auth", "case2", "--out", str(creds), "--run", "svc", timeout=60)
+    assert made.returncode == 0, made.stderr
+    env = {**_env(), "DCUAV_AUTH_DIR": str(creds)}
     gcu, lines, endpoint = _start_listening_gcu(tmp_path, env)
     uav_env = {**env, "DCUAV_ZENOH_MODE": "client", "DCUAV_ZENOH_CONNECT": endpoint}
     uav = None
@@ -508,7 +513,76 @@ def test_a_forked_child_outlives_a_killed_server_and_can_still_be_stopped(tmp_pa
         assert child.poll() is None and alive(child.pid)
         child.send_signal(signal.SIGTERM)
         assert child.wait(timeout=60) == UNKNOWN_EXIT  # nobody left to report its code
+        assert not child.exit_known and server.died() == -signal.SIGKILL  # the server to blame
         assert not alive(child.pid)
+
+
+@pytest.mark.slow
+def test_a_killed_fork_server_is_named_not_the_gcu(tmp_path):
+    """SIGKILL of the fork server mid-run (issue 14): its children fly on (they are not its
+    session's), but their exit codes die with it. `dcuav run` must say the fork server was
+    killed (exit 2), not that the GCU, which finished the run, "exited with code -9"; and
+    nothing is left behind."""
+    import re
+
+    proc = subprocess.Popen(
+        [*DCUAV, "run", "case2", "--out", str(tmp_path), "--rate", "4", "--no-record"],
+        cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    lines: queue.Queue = queue.Queue()
+    said: list[str] = []
+
+    def read() -> None:
+        for line in proc.stderr:
+            said.append(line)
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while True:  # the first progress line: every child is forked and flying
+            assert time.monotonic() < deadline, "no progress within 120 s"
+            assert proc.poll() is None, f"the run ended before the kill: {''.join(said)}"
+            try:
+                line = lines.get(timeout=1.0)
+            except queue.Empty:
+                continue
+            seen |= descendants(proc.pid)
+            if re.search(r"\bt=\d+\.\d/", line):
+                break
+        seen |= descendants(proc.pid)
+        servers = [
+            pid for pid in seen
+            if "dcuav.common.runtime.forkserver" in _cmdline(pid)
+            and not Path(f"/proc/{pid}/comm").read_text().startswith("dcuav-")
+        ]  # fmt: skip
+        assert len(servers) == 1, {pid: _cmdline(pid) for pid in seen}
+        os.kill(servers[0], signal.SIGKILL)
+        assert proc.wait(timeout=RUN_TIMEOUT_S) == 2
+        reader.join(timeout=30)
+        text = "".join(said)
+        assert f"the fork server (pid {servers[0]}) was killed by signal 9 (SIGKILL)" in text, text
+        assert "the exit codes of gcu, uav1 are unknown" in text, text
+        assert "exited with code -9" not in text, text
+        assert json.loads((tmp_path / "summary.json").read_text())["ok"]  # the GCU was fine
+        left = [pid for pid in seen if alive(pid)]
+        assert not left, f"processes left behind: {left}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        for pid in seen:
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_text().replace("\0", " ")
+    except OSError:
+        return ""
 
 
 def test_forked_siblings_share_no_pipes_and_a_quick_exit_is_not_lost(tmp_path):

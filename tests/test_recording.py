@@ -7,7 +7,13 @@ the recording of a real `dcuav run`, compared with its `summary.json`.
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import queue
+import subprocess
+import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -1155,6 +1161,115 @@ def test_record_command_process(tmp_path, endpoint, ending):
         assert "/world/bounds" in rows and "/world/uavs/uav1/start" in rows
 
 
+def _rerun_verify(path: Path) -> subprocess.CompletedProcess:
+    """``rerun rrd verify PATH`` (footers checked, the default), bounded in time."""
+    from dcuav.common.runtime.logger import _rerun_cli
+
+    return subprocess.run(
+        [*_rerun_cli(), "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60
+    )
+
+
+def _status_lines(stream) -> queue.Queue:
+    """The status lines a process prints on `stream`, parsed, from a reader thread (None at
+    EOF)."""
+    import threading
+
+    from dcuav.common.runtime.process import parse_status
+
+    lines: queue.Queue = queue.Queue()
+
+    def read() -> None:
+        for line in stream:
+            status = parse_status(line.rstrip("\n"))
+            if status is not None:
+                lines.put(status)
+        lines.put(None)
+
+    threading.Thread(target=read, daemon=True).start()
+    return lines
+
+
+def _wait_status(lines: queue.Queue, want, timeout_s: float) -> dict:
+    """The first status for which ``want(status)`` holds, within `timeout_s` (bounded: one
+    get per line, each within what is left)."""
+    deadline = time.monotonic() + timeout_s
+    while (left := deadline - time.monotonic()) > 0:
+        try:
+            status = lines.get(timeout=left)
+        except queue.Empty:
+            break
+        assert status is not None, "the process ended first"
+        if want(status):
+            return status
+    raise AssertionError(f"no such status line within {timeout_s:g} s")
+
+
+def test_a_killed_logger_leaves_a_complete_recording_of_what_it_saved(tmp_path, endpoint):
+    """`dcuav record` SIGKILLed mid-run (issue 14): its file is a complete .rrd that
+    `rerun rrd verify` accepts (footer included), holding everything recorded up to its last
+    save, which it announced (``saved``, with the simulated time held). Rerun's file sink
+    left a file without its footer there, which verify refuses."""
+    import signal
+
+    from dcuav.common.net import bus, wire
+
+    sc_file = tmp_path / "rectest.toml"
+    sc_file.write_text(to_toml(SCENARIO))
+    msgs, flown_plan = run_messages(scenario())
+    # Up to uav1's state at t = 2 s, of a run to t = 4 s (no RunDone: the run is on).
+    upto = next(i for i, m in enumerate(msgs) if type(m).__name__ == "UavState" and
+                m.sim_time_s == 2.0) + 1  # fmt: skip
+    keys = wire.Keys("t-killed")
+    path = tmp_path / "out" / "recording.rrd"
+    hub_cfg, client_cfg = bus.hub_and_client(endpoint)
+    with bus.open_session(hub_cfg) as hub:
+        presence = bus.Inbox()
+        presence.watch(hub, keys.alive_recorder)
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "dcuav.common.runtime.logger", "record", str(sc_file),
+             "--run", keys.run, "--mode", "client", "--connect", endpoint, "--out", str(path),
+             "--status"],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        try:
+            lines = _status_lines(proc.stdout)
+            item = presence.get(30.0)
+            assert item is not None and item.alive, "the logger process never announced itself"
+            _publish_run(hub, keys, msgs, upto=upto)
+            saved = _wait_status(
+                lines,
+                lambda s: s["event"] == "saved" and (s.get("sim_time_s") or -1) >= 2.0,
+                timeout_s=30.0,
+            )
+            assert saved["path"] == str(path) and saved["bytes"] > 0
+            os.kill(proc.pid, signal.SIGKILL)
+            assert proc.wait(timeout=30) == -signal.SIGKILL
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            presence.close()
+    verified = _rerun_verify(path)
+    assert verified.returncode == 0, verified.stderr
+    assert not (path.parent / f".{path.name}.tmp").exists()  # nothing new: no save under way
+    assert path.stat().st_size == saved["bytes"]
+    rows = read_rows(path)
+    flown = with_component(rows["/world/uavs/uav1/flown"], "Points3D:positions")
+    assert [r[SIM_TIME] for r in flown] == [0.0, 1.0, 2.0]
+    np.testing.assert_allclose(
+        [r["Points3D:positions"][0] for r in flown], flown_plan.states[:3, 0:3], atol=POS_ATOL_M
+    )
+    assert len(entries(rows["/world/uavs/uav1/plan"], "LineStrips3D:strips")) == 1
+    ball = with_component(rows["/world/obstacles/ball1"], "Ellipsoids3D:centers")
+    assert [r[SIM_TIME] for r in ball] == [0.0, 1.0, 2.0]
+    texts = [r["TextLog:text"][0] for r in with_component(rows["/events"], "TextLog:text")]
+    assert any("approved" in t for t in texts) and not any("run ended" in t for t in texts)
+    assert "/scenario" in rows and "/world/bounds" in rows
+    (bp,) = RrdReader(path).blueprints()  # the layout survives too
+    assert "TimePanelBlueprint:timeline" in RrdReader(path).store(store=bp).summary()
+
+
 def _listening_addresses(pid: int) -> set[str]:
     """Local addresses `pid` listens on (from /proc: no ss or netstat needed)."""
     import os
@@ -1489,3 +1604,106 @@ def test_dcuav_run_recording(tmp_path, fork):
     summary = run_multiprocess("case2", out, progress=False, timeout_s=300, fork=fork)
     assert summary == json.loads((out / "summary.json").read_text())
     check_run_recording(out / "recording.rrd", Scenario.load("case2"), summary)
+
+
+def _run_env() -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("DCUAV_")}
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("victim", ["logger", "everything"])
+def test_a_run_killed_mid_flight_leaves_a_recording_that_verifies(tmp_path, victim):
+    """SIGKILL mid-flight (issue 14) of the logger of a real `dcuav run` (real time, 2 steps
+    per second), or of every process of the run at once: the file is a complete recording
+    (`rerun rrd verify`) of the flight up to the logger's last save. With the logger killed
+    the run flies on and fails (exit 2), and `dcuav run` names the logger, its signal and
+    how far the partial file goes, which the file and the GCU's summary confirm."""
+    import json
+    import re
+    import signal
+    import threading
+
+    from dcuav.common.bench.runtime import descendants
+
+    out = tmp_path / "run"
+    path = out / "recording.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "dcuav.common.cli", "run", "case2", "--out", str(out),
+         "--rate", "2"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_run_env(),
+    )  # fmt: skip
+    lines: queue.Queue = queue.Queue()
+    said: list[str] = []
+
+    def read() -> None:
+        for line in proc.stderr:
+            said.append(line)
+            lines.put(line)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    seen: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120.0
+        flying = False
+        while True:  # the file, read mid-flight, holds 3 states (and the GCU is at t >= 6 s)
+            assert time.monotonic() < deadline, "no 3 states saved at t >= 6 s within 120 s"
+            assert proc.poll() is None, f"the run ended before the kill: {''.join(said)}"
+            with contextlib.suppress(queue.Empty):
+                progress = re.search(r"\bt=(\d+\.\d)/", lines.get(timeout=0.5))
+                flying |= progress is not None and float(progress.group(1)) >= 6.0
+            seen |= set(descendants(proc.pid))
+            if flying and path.is_file():  # complete whenever it is there (an atomic replace)
+                saved = read_rows(path).get("/world/uavs/uav1/flown", [])
+                if len(entries(saved, "Points3D:positions")) >= 3:
+                    break
+        seen |= set(descendants(proc.pid))
+        comm = {pid: _comm(pid) for pid in seen}
+        logger = [pid for pid, name in comm.items() if name == "dcuav-recorder"]
+        assert len(logger) == 1, comm
+        victims = logger if victim == "logger" else [proc.pid, *seen]
+        for pid in victims:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        code = proc.wait(timeout=120)
+        reader.join(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+        for pid in seen:  # whatever is left (a zombie is harmless)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    verified = _rerun_verify(path)
+    assert verified.returncode == 0, verified.stderr
+    rows = read_rows(path)
+    flown = entries(rows["/world/uavs/uav1/flown"], "Points3D:positions")
+    times = [r[SIM_TIME] for r in flown]
+    assert times and times == [float(k) for k in range(len(times))], times  # from t = 0 on
+    assert "/world/bounds" in rows and "/scenario" in rows
+    if victim == "everything":
+        assert code == -signal.SIGKILL
+        return
+    text = "".join(said)
+    assert code == 2, text
+    assert "the logger (recorder) was killed by signal 9 (SIGKILL)" in text, text
+    held = re.search(rf"the partial recording at {re.escape(str(path))} holds the run up to "
+                     r"t=(\S+) s", text)  # fmt: skip
+    assert held is not None, text
+    t_saved = float(held.group(1))
+    # The file holds the flight up to that time (a state at t_saved may have come after the
+    # obstacles of its tick, both before the save), and as the GCU's summary has it.
+    assert t_saved - 1.0 <= times[-1] <= t_saved, (times, t_saved)
+    summary = json.loads((out / "summary.json").read_text())
+    want = [p for p in summary["uavs"]["uav1"]["flown"] if p[0] <= times[-1]]
+    np.testing.assert_allclose([[r[SIM_TIME], *r["Points3D:positions"][0]] for r in flown], want,
+                               atol=POS_ATOL_M)  # fmt: skip
+
+
+def _comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""

@@ -838,7 +838,8 @@ def test_collision_episodes_of_a_flight_through_two_obstacles():
     segment."""
     sup0, _ = tick0(scene())
     path = sup0.response.leg(np.r_[START, np.zeros(9)], np.array(GOAL))[:, 0:3]
-    sc = scene([sphere("one", path[3], 1.5), sphere("two", path[7], 1.5)], enabled=False)
+    # path[4], not path[3]: path[3] is 0.76 m from the start, inside the ball at t = 0
+    sc = scene([sphere("one", path[4], 1.5), sphere("two", path[7], 1.5)], enabled=False)
     summary = run_scenario(sc).summary
     u = summary["uavs"]["uav1"]
     clr = oracle.flown_clearance(summary, sc, "uav1")

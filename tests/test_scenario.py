@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 
+import numpy as np
 import pytest
 
 from dcuav.common.domain.scenario import SCENARIO_DIR, Scenario, ScenarioError, shipped
@@ -245,3 +247,248 @@ def test_waypoints_must_increase_in_time(tmp_path):
     sc = Scenario.from_dict(data)
     assert sc.obstacles[0].waypoints[2] == (6.0, 2.0, 2.0, 3.0)
     assert Scenario.from_dict(sc.to_dict()) == sc
+
+
+# ---------------------------------------------------------------------------------------------
+# Bounds relative to the world, and placement (scenario module docstring, "Bounds" and
+# "Placement"). Each bound: accepted at its value and just inside it, refused just outside it
+# by a one-line error that names the key. Float bounds are probed one ulp (math.nextafter)
+# beyond, so the comparison is exactly the documented one.
+_L = 60.0  # case2's world: 30 x 50 x 60 m, so L (the largest edge) = 60 m
+_D = math.dist((0, 0, 0), (30, 50, 60))  # and D (its diagonal) = 83.67 m
+_INF = math.inf
+
+
+def _up(x: float) -> float:
+    return math.nextafter(x, _INF)
+
+
+def _down(x: float) -> float:
+    return math.nextafter(x, -_INF)
+
+
+def _with(**changes):
+    """A builder: `value -> case2 data` with `changes[name](data, value)` applied."""
+
+    def build(value):
+        data = copy.deepcopy(BASE)
+        for change in changes.values():
+            change(data, value)
+        return data
+
+    return build
+
+
+def _put(*path):
+    return lambda data, value: _set(path, value)(data)
+
+
+def _fixed(*path, value):
+    return lambda data, _: _set(path, value)(data)
+
+
+def _shift_x(data, dx):
+    """The whole scene moved by dx along x (the world, every start, goal and obstacle)."""
+    data["world"]["bounds_min_m"][0] += dx
+    data["world"]["bounds_max_m"][0] += dx
+    for u in data["uav"]:
+        u["start_m"][0] += dx
+        u["goal_m"][0] += dx
+    for o in data["obstacle"]:
+        o["position_m"][0] += dx
+
+
+def _uavs(data, n):
+    data["uav"] = [
+        {"id": f"u{i}", "start_m": [2 + i % 10 * 2.5, 2 + i // 10 * 2.5, 2.0],
+         "goal_m": [2 + i % 10 * 2.5, 2 + i // 10 * 2.5, 50.0]}
+        for i in range(n)
+    ]  # fmt: skip
+
+
+def _obstacles(data, n):
+    extra = [
+        {"id": f"o{i}", "shape": "sphere", "radius_m": 0.2,
+         "position_m": [1.0 + i % 28, 1.0 + i // 28, 58.0], "velocity_mps": [0.0, 0.0, 0.0]}
+        for i in range(n - len(BASE["obstacle"]))
+    ]  # fmt: skip
+    data["obstacle"] += extra
+
+
+def _waypoints(rows):
+    """ball1 moving on `rows(value)` ([t, x, y, z] lists) instead of position/velocity."""
+
+    def change(data, value):
+        ball = data["obstacle"][0]
+        del ball["position_m"], ball["velocity_mps"]
+        ball["waypoints"] = rows(value)
+
+    return change
+
+
+def _second_uav(start, goal):
+    return lambda data, value: data["uav"].append(
+        {"id": "uav2", "start_m": start(value), "goal_m": goal(value)}
+    )
+
+
+BALL1, SLAB1, BALL2 = 'obstacle[0] ("ball1")', 'obstacle[1] ("slab1")', 'obstacle[2] ("ball2")'
+BOUNDS = [
+    # label, build(value), at the bound, just inside, just outside, key, words of the problem
+    ("steps", _with(s=_put("scenario", "steps")), 1000, 999, 1001, "scenario.steps",
+     "must be <= 1000"),
+    ("duration", _with(d=_put("scenario", "duration_s")), 86400.0, _down(86400.0),
+     _up(86400.0), "scenario.duration_s", "must be <= 86400"),
+    ("dt", _with(d=_fixed("scenario", "duration_s", value=1.0), dt=_put("scenario", "dt_s")),
+     1.0, 0.5, _up(1.0), "scenario.dt_s", "must be <= duration_s = 1.0"),
+    ("ticks", _with(dt=_fixed("scenario", "dt_s", value=0.5), d=_put("scenario", "duration_s")),
+     50000.0, 49999.0, _up(50000.0), "scenario.duration_s", "at most 100000 steps of dt_s"),
+    ("world coordinate", _with(x=_shift_x), -1e6, -1e6 + 1, _down(-1e6),
+     "world.bounds_min_m[0]", "must be within +-1e+06"),
+    ("world edge", _with(y=_put("world", "bounds_max_m", 1)), 10000.0, 9999.0, _up(10000.0),
+     "world.bounds_max_m", "y: the world must be at most 10000 m wide"),
+    ("uav count", _with(n=_uavs), 100, 99, 101, "uav", "at most 100 UAVs, got 101"),
+    ("obstacle count", _with(n=_obstacles), 1000, 999, 1001, "obstacle",
+     "at most 1000 obstacles, got 1001"),
+    ("waypoint count", _with(w=_waypoints(lambda n: [[t, 1, 15.2, 23.5] for t in range(n)])),
+     1000, 999, 1001, f"{BALL1}.waypoints", "at most 1000 waypoints, got 1001"),
+    ("attempts", _with(a=_put("gcu", "max_attempts")), 100, 99, 101, "gcu.max_attempts",
+     "must be <= 100"),
+    ("hold attempts", _with(a=_put("gcu", "max_hold_attempts")), 100, 99, 101,
+     "gcu.max_hold_attempts", "must be <= 100"),
+    ("intermediate goals", _with(k=_put("gcu", "max_intermediate_goals")), 16, 15, 17,
+     "gcu.max_intermediate_goals", "must be <= 16"),
+    ("margin", _with(m=_put("gcu", "margin_m")), _L, _L - 1, _up(_L), "gcu.margin_m",
+     "must be <= 60"),
+    ("hold horizon", _with(h=_put("gcu", "hold_horizon_s")), 86400.0, 1.0, _up(86400.0),
+     "gcu.hold_horizon_s", "must be <= 86400"),
+    ("reaction", _with(r=_put("gcu", "reaction_s")), 86400.0, 1.0, _up(86400.0),
+     "gcu.reaction_s", "must be <= 86400"),
+    ("known from", _with(k=_put("obstacle", 2, "known_from_s")), 86400.0, 1.0, _up(86400.0),
+     f"{BALL2}.known_from_s", "must be <= 86400"),
+    ("radius", _with(far=_fixed("obstacle", 0, "position_m", value=[-500.0, 15.2, 23.5]),
+                     r=_put("obstacle", 0, "radius_m")),
+     _D / 2, _D / 2 - 1, _up(_D / 2), f"{BALL1}.radius_m", "a diameter at most the world's"),
+    ("box edge", _with(e=_put("obstacle", 1, "size_m", 0)), _D, _D - 1, _up(_D),
+     f"{SLAB1}.size_m[0]", "the world's diagonal"),
+    ("yaw", _with(y=_put("obstacle", 1, "yaw_rad")), 2 * math.pi, 6.0, _up(2 * math.pi),
+     f"{SLAB1}.yaw_rad", "must be <= 2 pi"),
+    ("negative yaw", _with(y=_put("obstacle", 1, "yaw_rad")), -2 * math.pi, -6.0,
+     _down(-2 * math.pi), f"{SLAB1}.yaw_rad", "must be >= -6.28"),
+    ("position", _with(x=_put("obstacle", 0, "position_m", 0)), -600.0, -599.0, _down(-600.0),
+     f"{BALL1}.position_m", "x = -600.0000000000001 is more than 10 x the world's largest"),
+    ("waypoint position", _with(w=_waypoints(lambda z: [[0, 1, 15.2, 23.5], [9e3, 1, 15.2, z]])),
+     660.0, 659.0, _up(660.0), f"{BALL1}.waypoints[1]", "outside the world (-600 .. 660)"),
+    ("waypoint time", _with(w=_waypoints(lambda t: [[t, 1, 15.2, 23.5]])), -86400.0, 0.0,
+     _down(-86400.0), f"{BALL1}.waypoints[0][0]", "must be within +-86400"),
+    ("speed per world", _with(v=_put("obstacle", 0, "velocity_mps", 0)), _L, _L - 1, _up(_L),
+     f"{BALL1}.velocity_mps", "speed 60.00000000000001 m/s is above 60 m/s"),
+    ("speed", _with(dt=_fixed("scenario", "dt_s", value=0.5), v=_put("obstacle", 0,
+                                                                    "velocity_mps", 0)),
+     100.0, 99.0, _up(100.0), f"{BALL1}.velocity_mps", "is above 100 m/s"),
+    ("waypoint speed", _with(w=_waypoints(lambda x: [[0, 0, 15.2, 23.5], [1, x, 15.2, 23.5]])),
+     _L, _L - 1, _up(_L), f"{BALL1}.waypoints[1]", "is above 60 m/s"),
+    # ball2 (r = 1.5, a pop-up) moved to [10, 20, 30]; the start [x, 20, 30]: clearance x - 11.5
+    ("start clear", _with(b=_fixed("obstacle", 2, "position_m", value=[10.0, 20.0, 30.0]),
+                          s=_put("uav", 0, "start_m", 0),
+                          yz=lambda d, _: d["uav"][0]["start_m"].__setitem__(slice(1, 3),
+                                                                               [20.0, 30.0])),
+     12.0, 12.5, _down(12.0), 'uav[0] ("uav1").start_m',
+     'from the surface of obstacle[2] ("ball2") at t = 0, less than safety_radius_m = 0.5'),
+    ("start separation", _with(u=_second_uav(lambda x: [x, 7.0, 2.0], lambda x: [20, 40, 50])),
+     6.0, 6.5, _down(6.0), 'uav[1] ("uav2").start_m',
+     "m from uav[0] (\"uav1\")'s start_m, less than 2 x safety_radius_m = 1.0"),
+    ("goal separation", _with(u=_second_uav(lambda x: [20, 7, 2], lambda x: [x, 33.0, 45.0])),
+     11.0, 11.5, _down(11.0), 'uav[1] ("uav2").goal_m',
+     "m from uav[0] (\"uav1\")'s goal_m, less than 2 x safety_radius_m = 1.0"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("label", "build", "at", "inside", "outside", "key", "words"),
+    BOUNDS,
+    ids=[b[0] for b in BOUNDS],
+)
+def test_each_bound_holds_at_its_value_and_refuses_beyond_it(
+    label, build, at, inside, outside, key, words
+):
+    for value in (at, inside):
+        Scenario.from_dict(build(value), source="test.toml")  # accepted
+    with pytest.raises(ScenarioError) as err:
+        Scenario.from_dict(build(outside), source="test.toml")
+    assert err.value.key == key
+    assert words in err.value.problem
+    text = str(err.value)
+    assert text.startswith(f"test.toml: {key}: ") and "\n" not in text and len(text) < 400
+
+
+def test_the_issues_scenarios_are_refused_by_name():
+    """Issue 14's findings: each loaded and then crashed or ran for minutes, or was accepted."""
+    cases = [
+        (_set(("obstacle", 0, "velocity_mps"), [1.0, 0.0, -1e308]), f"{BALL1}.velocity_mps"),
+        (_set(("obstacle", 1, "size_m"), [1e9, 1, 20]), f"{SLAB1}.size_m[0]"),
+        (_set(("world", "bounds_max_m"), [30, 50, 9e18]), "world.bounds_max_m[2]"),
+        (_set(("uav", 0, "start_m"), [1.0, 15.2, 23.5]), 'uav[0] ("uav1").start_m'),  # in ball1
+        (lambda d: d["uav"].extend({"id": f"c{i}", "start_m": [5, 7, 2], "goal_m": [9, 9, i + 3]}
+                                   for i in range(20)), 'uav[1] ("c0").start_m'),  # co-located
+    ]  # fmt: skip
+    for mutate, key in cases:
+        with pytest.raises(ScenarioError) as err:
+            Scenario.from_dict(_broken(mutate), source="issue.toml")
+        assert err.value.key == key and "\n" not in str(err.value)
+
+
+def test_start_clearance_is_the_gcus_clearance():
+    """The loader's clearance (pure Python) against `dcuav.gcu.world`'s (numpy, the closed
+    forms the GCU checks with) at random points around a sphere and a yawed box."""
+    from dcuav.common.domain import scenario as sc
+    from dcuav.gcu.world import Obstacle, World
+
+    specs = Scenario.load("case2").obstacles[:2]  # ball1 (sphere) and slab1 (box, yaw 0.5)
+    world = World(tuple(Obstacle.from_spec(o) for o in specs), [-100] * 3, [100] * 3)
+    rng = np.random.default_rng(5)
+    for o in specs:
+        centre = np.array(o.position_m)
+        for p in centre + rng.uniform(-5, 5, size=(200, 3)):
+            # the GCU's clearance over [0, 1 ns] of a UAV hovering at p: the obstacle moves
+            # by < 1e-8 m in that time
+            gcu = world.interval_clearance([0.0, 1e-9], [p, p]).clearance_m[
+                0, world.ids.index(o.id)
+            ]
+            # 1e-7: the motion above and float rounding of the rotation, far below any bound
+            assert sc._clearance(tuple(p), o, o.position_m) == pytest.approx(gcu, abs=1e-7)
+
+
+def test_waypoint_obstacles_are_placed_where_they_are_at_t_zero():
+    """Interpolated between the waypoints around t = 0, held at the first before its time and
+    at the last after it; a goal is not checked against obstacles (module docstring)."""
+    start = BASE["uav"][0]["start_m"]  # [5, 7, 2]
+
+    def ball1_on(rows):
+        data = _with(w=_waypoints(lambda _: rows))(None)
+        data["obstacle"][0]["radius_m"] = 1.0
+        return data
+
+    through_start_at_0 = [[-2.0, 5.0, 3.0, 2.0], [2.0, 5.0, 11.0, 2.0]]  # at [5, 7, 2] at t = 0
+    for rows in (through_start_at_0, [[3.0, *start]], [[-9.0, 20, 40, 50], [-1.0, *start]]):
+        with pytest.raises(ScenarioError, match=r'start_m: .* obstacle\[0\] \("ball1"\) at t = 0'):
+            Scenario.from_dict(ball1_on(rows))
+    Scenario.from_dict(ball1_on([[1.0, 25, 7, 2], [2.0, *start], [3.0, 25, 7, 2]]))  # later
+    # a goal inside a static obstacle loads: the GCU holds the UAV short of it
+    blocked = _broken(_set(("obstacle", 2, "position_m"), BASE["uav"][0]["goal_m"]))
+    assert Scenario.from_dict(blocked).obstacles[2].position_m == (10.0, 33.0, 45.0)
+
+
+def test_errors_are_one_line_and_short_whatever_the_file_holds():
+    for mutate, key in [
+        (_set(("scenario", "bad\nkey"), 1), "scenario.bad\nkey"),
+        (_set(("uav", 0, "start_m"), list(range(10**6))), 'uav[0] ("uav1").start_m'),
+        (_set(("scenario", "params"), "p" * 10**6), "scenario.params"),
+        (_set(("scenario", "seed"), -(10**5000)), "scenario.seed"),
+        (_set(("scenario", "duration_s"), 10**400), "scenario.duration_s"),
+    ]:
+        with pytest.raises(ScenarioError) as err:
+            Scenario.from_dict(_broken(mutate), source="big.toml")
+        assert err.value.key == key
+        text = str(err.value)
+        assert "\n" not in text and len(text) < 400, text[:500]

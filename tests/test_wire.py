@@ -4,8 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import json
 import math
 import re
+import subprocess
+import sys
+import time
 import typing
 
 import msgpack
@@ -1128,3 +1132,271 @@ def test_array_and_envelope_errors_in_full(payload, text):
     with pytest.raises(wire.WireError) as info:
         PROBE.decode(payload)
     assert str(info.value) == text
+
+
+# ---------------------------------------------------------------------------------------------
+# Bounded decoding (wire module docstring, "Bounds"): whatever a payload of at most
+# MAX_PAYLOAD_BYTES holds, rejecting it costs little time and memory, and its error is short.
+_N = wire.MAX_PAYLOAD_BYTES
+_MAX_TEXT = 1000  # the longest error text the issue accepts (wire.MAX_ERROR_CHARS is that)
+_EMPTY_ARRAY_EXT = b"\xc7\x07\x01" + msgpack.packb(["<f8", [0]])  # ext 8: a (0,) float array
+
+
+def _array32(n: int) -> bytes:
+    return b"\xdd" + n.to_bytes(4, "big")
+
+
+def _map32(n: int) -> bytes:
+    return b"\xdf" + n.to_bytes(4, "big")
+
+
+def _ext32(data: bytes) -> bytes:
+    """An array ext (msgpack ext 32) of `data`: its header, then its raw bytes."""
+    return b"\xc9" + len(data).to_bytes(4, "big") + bytes([wire.ARRAY_EXT]) + data
+
+
+def _filled(unit: bytes, room: int = _N) -> bytes:
+    """An array of as many copies of the msgpack value `unit` as fit in `room` bytes."""
+    k = (room - 5) // len(unit)
+    return _array32(k) + unit * k
+
+
+def _distinct_pairs(k: int) -> bytes:
+    """k map entries ``"<4 chars>": nil`` with distinct keys (6 bytes each)."""
+    alphabet = np.frombuffer(
+        b"0123456789abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ", "u1"
+    )
+    i = np.arange(k)
+    rows = np.empty((k, 6), dtype=np.uint8)
+    rows[:, 0], rows[:, 5] = 0xA4, 0xC0  # fixstr of 4, nil
+    for j in range(4):
+        rows[:, 1 + j] = alphabet[(i // 62**j) % 62]
+    return rows.tobytes()
+
+
+def _envelope(type_name: str, body: dict, hole: bytes) -> bytes:
+    """A valid envelope whose field holding the string "HOLE" holds the raw msgpack `hole`."""
+    return msgpack.packb({"v": wire.SCHEMA_VERSION, "type": type_name, "body": body}).replace(
+        msgpack.packb("HOLE"), hole
+    )
+
+
+def _big_float32_plan() -> bytes:
+    """A PlanProposal of 16 MiB of float32 states and controls that disagree in length: the
+    largest arrays a payload can hold, each converted to float64 before the check fails."""
+    rows = (_N - 2000) // 64 - 1  # 48 bytes of states and 16 of controls a row, 2 KB for the rest
+    proposal = messages.PlanProposal(
+        "u1", 0, 0.0, 1.0, "goal", np.zeros(3), np.zeros((0, 3)), (1,), np.zeros((2, 12)),
+        np.zeros((1, 4)),
+    )  # fmt: skip
+    obj = msgpack.unpackb(wire.encode(proposal), ext_hook=lambda c, d: msgpack.ExtType(c, d))
+    obj["body"]["leg_ends"] = [rows]
+    obj["body"]["states"] = wire._pack_array(np.zeros((rows + 1, 12), np.float32))
+    obj["body"]["controls"] = wire._pack_array(np.zeros((rows + 5, 4), np.float32))
+    return msgpack.packb(obj)
+
+
+_OBSTACLES_BODY = {
+    "sim_time_s": 0.0, "ids": "HOLE", "shapes": ["box"],
+    **{name: wire._pack_array(np.zeros((1, 3))) for name in
+       ("positions_m", "velocities_mps", "half_sizes_m")},
+    "yaw_rad": wire._pack_array(np.zeros(1)),
+}  # fmt: skip
+
+# Each payload is at most MAX_PAYLOAD_BYTES. "before" is what the decoder before these bounds
+# did with it on this machine (CPU s, peak MB above the payload): the gap each case closes.
+ADVERSARIAL = {
+    # the issue's payload: 16 M empty maps (before: 24 s, 2.4 GB; "most of it builds the error")
+    "empty maps": lambda: b"\xdd" + (16777200).to_bytes(4, "big") + b"\x80" * 16777200,
+    "nils": lambda: _filled(b"\xc0"),  # before: 5.4 s, 350 MB
+    "tiny strings": lambda: _filled(b"\xa2ab"),  # before: 2.7 s, 460 MB
+    "floats": lambda: _filled(b"\xcb" + bytes(8)),  # before: 0.7 s, 94 MB
+    "timestamps": lambda: _filled(b"\xd6\xff" + bytes(4)),  # before: 4.3 s, 270 MB
+    "arrays of 65535 ints": lambda: b"\xdc\x00\xff" + (b"\xdc\xff\xff" + b"\x01" * 65535) * 255,
+    # 1000 nested headers that each declare 65535 items, never delivered (before: 180 MB)
+    "declared lengths": lambda: b"\xdc\xff\xff" * 1000 + b"\xc0" * (_N - 3000),
+    "3 M distinct keys": lambda: _map32((_N - 5) // 6) + _distinct_pairs((_N - 5) // 6),
+    # a Tick with 2.8 M unknown fields (before: 9.7 s, 600 MB and a 22 MB error text)
+    "unknown fields": lambda: (
+        b"\x83\xa1v\x01\xa4type\xa4Tick\xa4body"
+        + _map32((_N - 100) // 6)
+        + _distinct_pairs((_N - 100) // 6)
+    ),
+    "1.6 M empty arrays": lambda: _filled(_EMPTY_ARRAY_EXT),  # before: 42 s, 400 MB
+    # an array whose [dtype, shape] header is a 16 MiB list (before: 2.3 s, 210 MB)
+    "16 MiB array header": lambda: _ext32(b"\x92\xa3<f8" + _array32(_N - 100) + bytes(_N - 100)),
+    "lying shape": lambda: _ext32(msgpack.packb(["<f8", [2**31 - 1] * 4]) + bytes(_N - 100)),
+    "16 MiB string": lambda: b"\xdb" + (_N - 5).to_bytes(4, "big") + b"\x00" * (_N - 5),
+    "16 MiB map key": lambda: (  # before: 0.36 s, 144 MB (the repr of the key)
+        b"\x81\xdb" + (_N - 8).to_bytes(4, "big") + b"\x01" * (_N - 8) + b"\xc0"
+    ),
+    "16 MiB float32 plan": _big_float32_plan,  # before: 0.1 s, 81 MB
+    # the most work within the bounds: 32 k obstacle ids, each checked twice by type
+    "32 k obstacle ids": lambda: _envelope(
+        "ObstacleStates", _OBSTACLES_BODY, b"\xdc\x7d\x00" + b"\xa1a" * 32000
+    ),
+}
+
+# The child decodes one payload from stdin and reports its CPU time and memory. Memory is the
+# child's peak RSS above its RSS before decoding: msgpack and numpy allocate in C, which
+# tracemalloc does not see. Linux resets the peak (VmHWM) on writing 5 to clear_refs; where
+# that is refused, ru_maxrss (the peak so far) is the baseline, which can only undercount.
+_CHILD = r"""
+import json, re, resource, sys, time
+from dcuav.common.net import wire
+def kib(field):
+    return int(re.search(field + r":\s+(\d+)", open("/proc/self/status").read()).group(1))
+data = sys.stdin.buffer.read()
+wire.decode(wire.encode(wire.Tick(step=1, sim_time_s=1.0)))  # warm: every lazy import done
+try:
+    with open("/proc/self/clear_refs", "w") as fh:
+        fh.write("5")
+    how, before = "VmHWM", kib("VmRSS")
+except OSError:
+    how, before = "ru_maxrss", resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+wall, cpu = time.perf_counter(), time.process_time()
+try:
+    wire.decode(data)
+    error, text = None, ""
+except Exception as exc:
+    error, text = type(exc).__name__, str(exc)
+wall, cpu = time.perf_counter() - wall, time.process_time() - cpu
+peak = kib("VmHWM") if how == "VmHWM" else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+print(json.dumps({"error": error, "text": text[:2000], "text_len": len(text), "how": how,
+                  "cpu_s": cpu, "wall_s": wall, "extra_mb": (peak - before) / 1024}))
+"""
+
+
+@pytest.mark.parametrize("name", sorted(ADVERSARIAL))
+def test_any_16_mib_payload_is_rejected_fast_and_small(name):
+    payload = ADVERSARIAL[name]()
+    assert len(payload) <= wire.MAX_PAYLOAD_BYTES
+    out = subprocess.run(
+        [sys.executable, "-c", _CHILD],
+        input=payload,
+        capture_output=True,
+        timeout=120,  # a bound on the test itself: the decoder before the bounds took up to 42 s
+        check=True,
+    )
+    got = json.loads(out.stdout)
+    assert got["error"] == "WireError", got
+    # Measured: at most 0.15 s CPU (the float32 plan; 0.06 s for the ids) on this 2-core shared
+    # machine; 1 s is the issue's "well under a second" with room for a slower or busy one
+    # (CPU time, not wall time, so that waiting for a core under load does not count).
+    assert got["cpu_s"] < 1.0, got
+    # Measured: at most 65 MB (the float32 plan: its float64 arrays and messages' own copy);
+    # the issue's bound is ~100 MB.
+    assert got["extra_mb"] < 100, got
+    assert got["text_len"] <= _MAX_TEXT and "\n" not in got["text"], got
+
+
+def test_the_bounds_of_decoding_at_their_limits():
+    """Each bound of `wire._scan` holds at its value and rejects one beyond it by name."""
+
+    def problem(payload: bytes) -> str:
+        with pytest.raises(wire.WireError) as info:
+            wire.decode(payload)
+        return str(info.value)
+
+    at, beyond = wire.MAX_ITEMS, wire.MAX_ITEMS + 1
+    assert problem(_array32(at) + b"\xc0" * at).startswith("payload: must be a map")
+    assert problem(_array32(beyond) + b"\xc0" * beyond) == "payload: more than 65536 values"
+    pairs = _distinct_pairs(at // 2 + 1)
+    assert problem(_map32(at // 2) + pairs[:-6]).startswith("payload: keys must be exactly")
+    assert problem(_map32(at // 2 + 1) + pairs) == "payload: more than 65536 values"
+    for head in (b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff"):  # declared, not delivered
+        assert problem(head) == "payload: more than 65536 values"
+    depth = wire.MAX_DEPTH
+    assert problem(b"\x91" * (depth - 1) + b"\x90").startswith("payload: must be a map")
+    assert problem(b"\x91" * depth + b"\x90") == "payload: nested too deeply (more than 32 levels)"
+    arrays = wire.MAX_ARRAYS
+    assert problem(b"\xdc" + arrays.to_bytes(2, "big") + _EMPTY_ARRAY_EXT * arrays).startswith(
+        "payload: must be a map (got [array([], dtype=float64), "
+    )
+    many = b"\xdc" + (arrays + 1).to_bytes(2, "big") + _EMPTY_ARRAY_EXT * (arrays + 1)
+    assert problem(many) == "payload: more than 1024 arrays"
+    assert problem(b"\xd6\xff" + bytes(4)) == "ext: unknown msgpack ext type -1"  # a timestamp
+    assert problem(b"\x91\xc7\x00\x02") == "ext: unknown msgpack ext type 2"
+    assert problem(b"\x92\x01\xc1") == "payload: not msgpack (byte 0xc1 at 2)"
+    for head in (b"\xdb\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff", b"\xc9\xff\xff\xff\xff\x01"):
+        end = len(head) + 16
+        assert problem(head + bytes(16)) == f"payload: not msgpack (cut short at byte {end})"
+    # an array header is read from its first 64 bytes only: a longer one is unreadable
+    nested = msgpack.ExtType(wire.ARRAY_EXT, b"\x91" * 1000 + b"\xc0")
+    assert problem(_body(states=nested)) == "array: unreadable header (No more data to unpack.)"
+    wide = msgpack.ExtType(wire.ARRAY_EXT, msgpack.packb(["<f8", [2**31] * 12]))  # 66 bytes
+    assert problem(_body(states=wide)).startswith("array: unreadable header (")
+
+
+@dataclasses.dataclass(frozen=True)
+class _Keyed:
+    table: dict[str, tuple[str, ...]]
+
+
+KEYED = wire.Codec(_Keyed)
+
+
+def test_error_texts_stay_short_whatever_the_value():
+    """A WireError quotes at most 80 characters of a value and is at most MAX_ERROR_CHARS long,
+    built without walking (or copying) more of the value than it shows."""
+    started = time.process_time()
+    keys = {f"{i:06d}" + "k" * 400: None for i in range(30_000)}  # 12 MB of unknown field names
+    payload = msgpack.packb({"v": 1, "type": "Tick", "body": keys})
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(payload)
+    assert str(info.value).startswith("Tick: unknown fields ['000000kkkk")
+    assert len(str(info.value)) <= _MAX_TEXT
+    # a 1 MiB map key: every path below it quotes it shortened, not 2000 copies of it
+    long_key = "q" * 2**20
+    body = {"table": {long_key: ["ok"] * 2000 + [7]}}
+    with pytest.raises(wire.WireError) as info:
+        KEYED.decode(msgpack.packb({"v": 1, "type": "_Keyed", "body": body}))
+    text = str(info.value)
+    assert text.startswith("_Keyed.table['qqqq")
+    assert text.endswith("...][2000]: must be a string (got 7)")
+    assert len(text) <= _MAX_TEXT
+    deep: list = []
+    for _ in range(100_000):  # deeper than repr() can go (it raised RecursionError)
+        deep = [deep]
+    error = wire.WireError("x", "y" * 10**6, deep)
+    assert str(error) == "x: " + "y" * 697 + "... (got " + "[" * 77 + "...)"
+    assert wire.WireError("p" * 10**6, "q").field == "p" * 197 + "..."
+    assert wire.MAX_ERROR_CHARS == _MAX_TEXT
+    # Measured: ~0.2 s on this 2-core shared machine (mostly msgpack packing the 12 MB); before
+    # the bounds the paths alone copied the 1 MiB key 2000 times.
+    assert time.process_time() - started < 2.0
+
+
+@pytest.mark.parametrize(
+    "value",
+    [None, True, 1, -2.5, math.nan, "it's \"quoted\"", b"\x00\xff", [], (), (1,), (1, 2), {},
+     {"a": [1, (2,)], "b": {"c": None}}, [[[]]], np.arange(3.0), [np.zeros(2)], "é" * 20,
+     {b"k": 1}],
+)  # fmt: skip
+def test_short_values_are_shown_exactly_as_repr(value):
+    shown = wire._short_repr(value)
+    if isinstance(value, np.ndarray):
+        assert shown == "array dtype=float64 shape=(3,)"
+    else:
+        assert shown == repr(value)
+    long = [value] * 100
+    assert wire._short_repr(long) == repr(long)[:77] + "..."
+
+
+def test_the_largest_messages_of_a_valid_run_are_within_the_bounds():
+    """An ObstacleStates of the most obstacles a scenario may have, and a plan with the most
+    intermediate goals, decode (the bounds leave room for what a run sends)."""
+    from dcuav.common.domain import scenario
+
+    m = scenario.MAX_OBSTACLES
+    obstacles = messages.ObstacleStates(
+        0.0, tuple(f"obstacle{i:04d}" for i in range(m)), ("box",) * m, np.zeros((m, 3)),
+        np.zeros((m, 3)), np.ones((m, 3)), np.zeros(m),
+    )  # fmt: skip
+    assert wire.fields_equal(wire.round_trip(obstacles), obstacles)
+    k = scenario.MAX_INTERMEDIATE_GOALS
+    plan = messages.PlanProposal(
+        "u1", 0, 0.0, 1.0, "goal", np.zeros(3), np.zeros((k, 3)), tuple(range(1, k + 2)),
+        np.zeros((k + 2, 12)), np.zeros((k + 1, 4)),
+    )  # fmt: skip
+    assert wire.fields_equal(wire.round_trip(plan), plan)

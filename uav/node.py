@@ -8,9 +8,12 @@ run ends; ``shutdown()`` closes everything (always, in ``finally``).
 
 What it does with each message (the agent decides; the node only carries):
 
-- `wire.Tick` (step k): fly one step to t_k (`UavAgent.advance`; none at step 0) and report
-  `UavState`. A repeated tick is answered with the same report; a tick out of sequence is
-  dropped and counted (it never flies two steps at once).
+- `wire.Tick` (step k): fly to t_k (`UavAgent.advance`, one step of dt_s at a time; none at
+  step 0) and report `UavState`. A repeated tick is answered with the same report, an older
+  one is dropped and counted. A tick up to `MAX_TICK_GAP` steps further on than the next
+  (real time: the ticks between were lost) is flown to step by step: the vehicle
+  does not stop in the air because its clock messages did; it flies what the GCU approved
+  (or hovers), which is where the GCU's checks put it.
 - `wire.Turn` (step k, round r): ``agent.on_verdict(verdict)``, or ``agent.propose()`` for a
   round-0 turn without a verdict, answered by a `wire.Answer` carrying the proposal or None.
   The agent flies only the plans the GCU approved.
@@ -44,6 +47,11 @@ from dcuav.common.net import bus, wire
 from dcuav.common.net.bus import NodeError
 
 log = logging.getLogger("dcuav.uav")
+
+# A tick at most this many steps past the next is flown to (real time: ticks lost on the bus);
+# further on it is dropped as out of sequence (it would make the UAV jump ahead of its plan's
+# checked present; a forged far tick of issue 14 advanced a UAV 8 steps at once).
+MAX_TICK_GAP = 10
 
 
 class UavNode(bus.Node):
@@ -193,12 +201,21 @@ class UavNode(bus.Node):
         if tick.step == self.step and self._last_state is not None:
             self._pub_state.put(self._last_state)  # a resend: the same answer again
             return
-        if tick.step != self.step + 1:
+        gap = tick.step - self.step - 1
+        if gap < 0 or gap > MAX_TICK_GAP or (tick.step > 0 and self.step < 0):
             self._inbox.stats.ignore("tick out of sequence")
             log.warning("%s: tick %d out of sequence after %d", self.uav_id, tick.step, self.step)
             return
+        dt = self.scenario.dt_s
+        if abs(tick.sim_time_s - tick.step * dt) > 1e-6 * max(1.0, tick.step * dt):
+            self._inbox.stats.ignore("tick time is not step x dt_s")
+            return
         if tick.step > 0:
-            agent.advance(tick.sim_time_s)
+            if gap:
+                self._inbox.stats.ignore("ticks missed, flown through")
+                log.warning("%s: %d tick(s) missed before %d", self.uav_id, gap, tick.step)
+            for k in range(self.step + 1, tick.step + 1):  # bounded: at most the run's steps
+                agent.advance(tick.sim_time_s if k == tick.step else k * dt)
         elif abs(tick.sim_time_s - agent.t_s) > 1e-9:
             self._inbox.stats.ignore("tick 0 not at the start time")
             return

@@ -17,6 +17,7 @@ _BENCH_MODULES = (
     "dcuav.common.bench.recording",  # recording
     "dcuav.common.bench.avoidance",  # avoidance
     "dcuav.common.bench.runtime",  # runtime (Zenoh: replanning latency, lockstep wall time)
+    "dcuav.common.bench.faults",  # faults (kills, stalls, a lossy bus: the runtime's verdicts)
 )
 
 

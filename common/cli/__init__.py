@@ -22,6 +22,7 @@ COMMANDS = {
     "run": "dcuav.common.cli.run",
     "plan": "dcuav.common.cli.plan",
     "report": "dcuav.common.cli.report",
+    "auth": "dcuav.common.cli.auth",  # credentials and the hub's access control for a run
     **SERVICE_COMMANDS,  # gcu, uav, record: the processes of a run
     "bench": "dcuav.common.bench",  # bench planner | avoidance | runtime | recording
 }

@@ -59,6 +59,19 @@ def register(sub) -> None:
         action="store_true",
         help="at the end, draw the run's figures into DIR/report (as `dcuav report DIR`)",
     )
+    p.add_argument(
+        "--lease-ms",
+        type=int,
+        metavar="MS",
+        help="multiprocess: how long a process may stall before the others drop it as lost "
+        "(default 10000; a killed process is noticed at once)",
+    )
+    p.add_argument(
+        "--faults",
+        metavar="SPEC",
+        help="multiprocess: faults in every message the GCU and the UAVs publish, e.g. "
+        "drop=0.05,delay_ms=50,jitter_ms=10,dup=0.01,keys=uav/*/state|clock,seed=1",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_cmd_run)
 
@@ -82,6 +95,20 @@ def _cmd_run(args) -> int:
         scenario = scenario.replace(enabled=False)
     if args.in_process and args.rate is not None:
         raise CliError("--rate applies to the multiprocess runtime, not --in-process")
+    if args.lease_ms is not None:
+        if args.in_process:
+            raise CliError("--lease-ms applies to the multiprocess runtime, not --in-process")
+        if not 100 <= args.lease_ms <= 600_000:
+            raise CliError(f"--lease-ms must be in [100, 600000], got {args.lease_ms}")
+    if args.faults is not None:
+        from dcuav.common.net.faults import FaultError, FaultSpec
+
+        if args.in_process:
+            raise CliError("--faults applies to the multiprocess runtime, not --in-process")
+        try:
+            FaultSpec.parse(args.faults)
+        except FaultError as exc:
+            raise CliError(f"--faults: {exc}") from None
     if args.viewer:
         from dcuav.common.runtime.logger import LoggerError, check_display
 
@@ -121,6 +148,8 @@ def _cmd_run(args) -> int:
             out_dir,
             record=not args.no_record,
             rate_hz=args.rate,
+            lease_ms=args.lease_ms,
+            faults=args.faults,
             progress=not args.quiet,
             viewer=args.viewer,
             serve=args.serve,
@@ -188,5 +217,6 @@ def report_lines(summary: dict) -> list[str]:
             f"min clearance {u['min_clearance_m']:.2f} m, "
             f"collisions {u['collisions']}, replans {u['replans']}, "
             f"intermediate goals {len(u['intermediate_goals_m'])}"
+            + (f"; LOST: {u['lost']}" if u.get("lost") else "")
         )
     return lines

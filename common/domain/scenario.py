@@ -50,7 +50,41 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     #                           # (a pop-up obstacle; it exists all along)
 
 Every problem raises `ScenarioError` naming the file, the key and what is wrong, e.g.
-``scenarios/case2.toml: obstacle[1] ("ball1").radius_m: must be > 0, got -1.0``.
+``scenarios/case2.toml: obstacle[1] ("ball1").radius_m: must be > 0, got -1.0``, on one line
+(a value is shown in at most 80 characters).
+
+Bounds. Every value is finite and bounded, most of them relative to the world, so that what
+loads also runs (no overflow, no run that goes on for hours) and means what it says.
+L is the world's largest edge, D its diagonal:
+
+- the world: each bound within +-`MAX_COORD_M` (float64 resolves 1e-10 m there), each edge at
+  most `MAX_WORLD_EDGE_M` wide;
+- time: ``duration_s`` at most `MAX_DURATION_S` and `MAX_TICKS` steps of ``dt_s`` (every loop
+  of a run is bounded by its ticks), ``dt_s`` at most ``duration_s`` (one step at least);
+  ``known_from_s``, ``hold_horizon_s``, ``reaction_s`` and waypoint times within
+  +-MAX_DURATION_S; ``steps`` at most `MAX_STEPS`;
+- counts: at most `MAX_UAVS` UAVs, `MAX_OBSTACLES` obstacles, `MAX_WAYPOINTS` waypoints per
+  obstacle; ``[gcu]`` at most `MAX_ATTEMPTS` attempts of each kind and
+  `MAX_INTERMEDIATE_GOALS` intermediate goals (so the longest plan, (K + 1) x steps, fits in
+  one wire payload many times over), ``margin_m`` at most L;
+- obstacles: a sphere's diameter and each edge of a box at most D (anything bigger fills the
+  world along that line); ``yaw_rad`` within +-2 pi; positions (at t = 0 and every waypoint)
+  within the world grown by `OUTSIDE_WORLDS` x L on every side (room to start outside and fly
+  in: fast.toml's sled starts 43 m beyond a 40 m world); speeds (``velocity_mps`` and between
+  waypoints) at most min(`MAX_SPEED_MPS`, L / dt_s): beyond L / dt_s an obstacle crosses the
+  whole world within one planner step (the GCU keeps intermediate goals |v| dt_s from it).
+
+Placement (UAV centres; clearance as `dcuav.gcu.world` measures it: centre to obstacle surface,
+negative inside). Refused: a start with clearance < ``safety_radius_m`` to any obstacle where
+it is at t = 0 (a waypoint obstacle held at its first waypoint before its first time; pop-up
+obstacles too: they exist all along), since the run would begin in a collision. Two starts, or
+two goals, closer than 2 x ``safety_radius_m``: the GCU keeps UAV centres that far apart (each
+UAV is a sphere of ``safety_radius_m`` for the others), so two such starts are in conflict at
+t = 0 and two such goals can never both be reached. A goal is not checked against obstacles,
+moving or static: an obstacle that blocks a goal, for a while or for good (a static one on
+it), is a situation the GCU handles (it holds the UAV clear of it, and the run reports the
+goal not reached: ``tests/test_supervisor.py`` builds such scenes on purpose), not a broken
+file.
 """
 
 from __future__ import annotations
@@ -71,15 +105,41 @@ NAME_PATTERN = "[A-Za-z0-9_-]{1,64}"  # scenario, UAV and run names: one Zenoh k
 NAME_RE = re.compile(NAME_PATTERN)
 Vec3 = tuple[float, float, float]
 
+# The bounds of the module docstring, each with its reason.
+MAX_COORD_M = 1e6  # float64 keeps 1e-10 m resolution here, far below every tolerance (1e-6 m)
+MAX_WORLD_EDGE_M = 10_000.0  # a mission area; the paper's world is 30 x 50 x 60 m
+MAX_DURATION_S = 86_400.0  # one day of simulated time
+MAX_TICKS = 100_000  # duration_s / dt_s: the steps of a run (a day at 1 s steps is 86 400)
+MAX_STEPS = 1000  # planner steps N per leg (the paper: 10; the planner bench: up to 50)
+MAX_UAVS = 100  # one process each; the runtime benches run 10
+MAX_OBSTACLES = 1000  # all in one ObstacleStates: 2 k wire values, wire.MAX_ITEMS is 65 536
+MAX_WAYPOINTS = 1000  # per obstacle (fast.toml: 15)
+MAX_ATTEMPTS = 100  # proposals reviewed per negotiation, each one planner solve (default 8)
+MAX_INTERMEDIATE_GOALS = 16  # a plan of 17 legs of MAX_STEPS is 2.2 MB, a payload is 16 MiB
+# 360 km/h: nothing sharing the air with these UAVs is faster (fast.toml's obstacles: 9 m/s,
+# the paper's UAV cruises at ~3.5 m/s); issue 14's velocity_mps = [1, 0, -1e308] crashed a run
+MAX_SPEED_MPS = 100.0
+OUTSIDE_WORLDS = 10.0  # how far outside the world an obstacle may be, in world edges L
+
 
 class ScenarioError(ValueError):
-    """A scenario that cannot be used: names the source, the key and the problem."""
+    """A scenario that cannot be used: names the source, the key and the problem (one line)."""
 
     def __init__(self, source: str, key: str, problem: str):
         self.source = source
         self.key = key
         self.problem = problem
-        super().__init__(f"{source}: {key}: {problem}")
+        text = f"{source}: {key}: {problem}"
+        super().__init__(text.replace("\r", "\\r").replace("\n", "\\n"))  # one line, always
+
+
+def _shown(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` in at most `limit` characters (a file may hold megabytes in one key)."""
+    try:
+        text = repr(value[:limit] if isinstance(value, list | tuple | str) else value)
+    except ValueError:  # an int beyond Python's conversion limit (4300 digits)
+        text = f"an int of {value.bit_length()} bits"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 # ---------------------------------------------------------------------------------------------
@@ -299,50 +359,58 @@ class _Reader:
             self.fail(key, f"must be a table, got {type(value).__name__}")
         for k in value:
             if k not in allowed:
+                k = k if isinstance(k, str) and len(k) <= 64 else _shown(k, 64)
                 self.fail(f"{key}.{k}" if key else k, f"unknown key (allowed: {sorted(allowed)})")
         for k in sorted(required):
             if k not in value:
                 self.fail(f"{key}.{k}" if key else k, "missing")
         return value
 
-    def number(self, value: Any, key: str, *, gt=None, ge=None) -> float:
+    def number(self, value: Any, key: str, *, gt=None, ge=None, le=None) -> float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            self.fail(key, f"must be a number, got {value!r}")
-        value = float(value)
+            self.fail(key, f"must be a number, got {_shown(value)}")
+        try:
+            value = float(value)
+        except OverflowError:  # a TOML integer beyond float64
+            self.fail(key, f"must be finite, got {_shown(value)}")
         if not math.isfinite(value):
             self.fail(key, f"must be finite, got {value!r}")
         if gt is not None and not value > gt:
             self.fail(key, f"must be > {gt}, got {value!r}")
         if ge is not None and not value >= ge:
             self.fail(key, f"must be >= {ge}, got {value!r}")
+        if le is not None and not value <= le:
+            self.fail(key, f"must be <= {le:g}, got {value!r}")
         return value
 
-    def integer(self, value: Any, key: str, *, ge: int) -> int:
+    def integer(self, value: Any, key: str, *, ge: int, le: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            self.fail(key, f"must be an integer, got {value!r}")
+            self.fail(key, f"must be an integer, got {_shown(value)}")
         if value < ge:
-            self.fail(key, f"must be >= {ge}, got {value!r}")
+            self.fail(key, f"must be >= {ge}, got {_shown(value)}")
+        if le is not None and value > le:
+            self.fail(key, f"must be <= {le}, got {_shown(value)}")
         return int(value)
 
     def boolean(self, value: Any, key: str) -> bool:
         if not isinstance(value, bool):
-            self.fail(key, f"must be true or false, got {value!r}")
+            self.fail(key, f"must be true or false, got {_shown(value)}")
         return value
 
     def string(self, value: Any, key: str) -> str:
         if not isinstance(value, str):
-            self.fail(key, f"must be a string, got {value!r}")
+            self.fail(key, f"must be a string, got {_shown(value)}")
         return value
 
     def name(self, value: Any, key: str) -> str:
         value = self.string(value, key)
         if not NAME_RE.fullmatch(value):
-            self.fail(key, f"must match {NAME_PATTERN}, got {value!r}")
+            self.fail(key, f"must match {NAME_PATTERN}, got {_shown(value)}")
         return value
 
     def vector(self, value: Any, key: str, n: int = 3, *, gt=None) -> tuple[float, ...]:
         if not isinstance(value, list | tuple) or len(value) != n:
-            self.fail(key, f"must be a list of {n} numbers, got {value!r}")
+            self.fail(key, f"must be a list of {n} numbers, got {_shown(value)}")
         return tuple(self.number(v, f"{key}[{i}]", gt=gt) for i, v in enumerate(value))
 
     # -- sections ----------------------------------------------------------------------------
@@ -357,19 +425,32 @@ class _Reader:
         name = self.name(head["name"], "scenario.name")
         description = self.string(head.get("description", ""), "scenario.description")
         seed = self.integer(head.get("seed", 0), "scenario.seed", ge=0)
-        steps = self.integer(head["steps"], "scenario.steps", ge=4)
+        steps = self.integer(head["steps"], "scenario.steps", ge=4, le=MAX_STEPS)
         dt_s = self.number(head["dt_s"], "scenario.dt_s", gt=0)
         params = self.string(head["params"], "scenario.params")
         if params not in PARAM_SETS:
             self.fail(
-                "scenario.params", f"unknown parameter set {params!r} (known: {sorted(PARAM_SETS)})"
+                "scenario.params",
+                f"unknown parameter set {_shown(params)} (known: {sorted(PARAM_SETS)})",
             )
-        duration_s = self.number(head["duration_s"], "scenario.duration_s", gt=0)
+        duration_s = self.number(head["duration_s"], "scenario.duration_s", gt=0, le=MAX_DURATION_S)
+        if not dt_s <= duration_s:
+            self.fail("scenario.dt_s", f"must be <= duration_s = {duration_s!r}, got {dt_s!r}")
+        if duration_s / dt_s > MAX_TICKS:
+            self.fail(
+                "scenario.duration_s",
+                f"must be at most {MAX_TICKS} steps of dt_s = {dt_s!r} "
+                f"({MAX_TICKS * dt_s:g} s), got {duration_s!r}",
+            )
         safety = self.number(head["safety_radius_m"], "scenario.safety_radius_m", gt=0)
 
         world = self.table(top["world"], "world", _WORLD_KEYS, _WORLD_KEYS)
         lo = self.vector(world["bounds_min_m"], "world.bounds_min_m")
         hi = self.vector(world["bounds_max_m"], "world.bounds_max_m")
+        for name_, corner in (("bounds_min_m", lo), ("bounds_max_m", hi)):
+            for i, x in enumerate(corner):
+                if not abs(x) <= MAX_COORD_M:
+                    self.fail(f"world.{name_}[{i}]", f"must be within +-{MAX_COORD_M:g}, got {x!r}")
         for i, axis in enumerate("xyz"):
             if not hi[i] - lo[i] > 2 * safety:
                 self.fail(
@@ -377,10 +458,18 @@ class _Reader:
                     f"{axis}: the world must be wider than 2 x safety_radius_m "
                     f"({lo[i]} .. {hi[i]})",
                 )
+            if not hi[i] - lo[i] <= MAX_WORLD_EDGE_M:
+                self.fail(
+                    "world.bounds_max_m",
+                    f"{axis}: the world must be at most {MAX_WORLD_EDGE_M:g} m wide, got "
+                    f"{hi[i] - lo[i]!r} m ({lo[i]} .. {hi[i]})",
+                )
+        frame = _Frame(lo, hi, dt_s)
 
-        gcu = self.gcu(top.get("gcu", {}), steps, dt_s)
+        gcu = self.gcu(top.get("gcu", {}), steps, dt_s, frame)
         uavs = self.uavs(top["uav"], lo, hi, safety)
-        obstacles = self.obstacles(top.get("obstacle", []), {u.id for u in uavs})
+        obstacles = self.obstacles(top.get("obstacle", []), {u.id for u in uavs}, frame)
+        self.placements(uavs, obstacles, safety)
         return Scenario(
             name=name,
             description=description,
@@ -398,36 +487,46 @@ class _Reader:
             source=self.source,
         )
 
-    def gcu(self, value: Any, steps: int, dt_s: float) -> GcuSpec:
+    def gcu(self, value: Any, steps: int, dt_s: float, frame: _Frame) -> GcuSpec:
         allowed = {f.name for f in fields(GcuSpec)}
         t = self.table(value, "gcu", allowed, set())
         d = GcuSpec()
         horizon = t.get("hold_horizon_s")
+        attempts = {"ge": 1, "le": MAX_ATTEMPTS}
         return GcuSpec(
             enabled=self.boolean(t.get("enabled", d.enabled), "gcu.enabled"),
-            margin_m=self.number(t.get("margin_m", d.margin_m), "gcu.margin_m", ge=0),
+            margin_m=self.number(
+                t.get("margin_m", d.margin_m), "gcu.margin_m", ge=0, le=frame.edge_m
+            ),
             max_attempts=self.integer(
-                t.get("max_attempts", d.max_attempts), "gcu.max_attempts", ge=1
+                t.get("max_attempts", d.max_attempts), "gcu.max_attempts", **attempts
             ),
             max_hold_attempts=self.integer(
-                t.get("max_hold_attempts", d.max_hold_attempts), "gcu.max_hold_attempts", ge=1
+                t.get("max_hold_attempts", d.max_hold_attempts),
+                "gcu.max_hold_attempts",
+                **attempts,
             ),
             max_intermediate_goals=self.integer(
                 t.get("max_intermediate_goals", d.max_intermediate_goals),
                 "gcu.max_intermediate_goals",
                 ge=1,
+                le=MAX_INTERMEDIATE_GOALS,
             ),
             hold_horizon_s=(
                 steps * dt_s
                 if horizon is None
-                else self.number(horizon, "gcu.hold_horizon_s", ge=0)
+                else self.number(horizon, "gcu.hold_horizon_s", ge=0, le=MAX_DURATION_S)
             ),
-            reaction_s=self.number(t.get("reaction_s", d.reaction_s), "gcu.reaction_s", ge=0),
+            reaction_s=self.number(
+                t.get("reaction_s", d.reaction_s), "gcu.reaction_s", ge=0, le=MAX_DURATION_S
+            ),
         )
 
     def uavs(self, value: Any, lo, hi, safety: float) -> tuple[UavSpec, ...]:
         if not isinstance(value, list) or not value:
             self.fail("uav", "must be a non-empty array of tables ([[uav]])")
+        if len(value) > MAX_UAVS:
+            self.fail("uav", f"at most {MAX_UAVS} UAVs, got {len(value)}")
         out, seen = [], set()
         for i, item in enumerate(value):
             key = _item_key("uav", i, item)
@@ -449,9 +548,11 @@ class _Reader:
             out.append(UavSpec(uid, start, goal))
         return tuple(out)
 
-    def obstacles(self, value: Any, uav_ids: set[str]) -> tuple[ObstacleSpec, ...]:
+    def obstacles(self, value: Any, uav_ids: set[str], frame: _Frame) -> tuple[ObstacleSpec, ...]:
         if not isinstance(value, list):
             self.fail("obstacle", "must be an array of tables ([[obstacle]])")
+        if len(value) > MAX_OBSTACLES:
+            self.fail("obstacle", f"at most {MAX_OBSTACLES} obstacles, got {len(value)}")
         out, seen = [], set()
         for i, item in enumerate(value):
             key = _item_key("obstacle", i, item)
@@ -460,10 +561,10 @@ class _Reader:
             if oid in seen or oid in uav_ids:
                 self.fail(f"{key}.id", f"duplicate id {oid!r}")
             seen.add(oid)
-            out.append(self.obstacle(t, key, oid))
+            out.append(self.obstacle(t, key, oid, frame))
         return tuple(out)
 
-    def obstacle(self, t: dict, key: str, oid: str) -> ObstacleSpec:
+    def obstacle(self, t: dict, key: str, oid: str, frame: _Frame) -> ObstacleSpec:
         shape = self.string(t["shape"], f"{key}.shape")
         radius = size = None
         yaw = 0.0
@@ -474,15 +575,29 @@ class _Reader:
             if "radius_m" not in t:
                 self.fail(f"{key}.radius_m", "missing (a sphere needs radius_m)")
             radius = self.number(t["radius_m"], f"{key}.radius_m", gt=0)
+            if not 2 * radius <= frame.diagonal_m:
+                self.fail(
+                    f"{key}.radius_m",
+                    f"must be <= {frame.diagonal_m / 2:g} (a diameter at most the world's "
+                    f"diagonal), got {radius!r}",
+                )
         elif shape == "box":
             if "radius_m" in t:
                 self.fail(f"{key}.radius_m", 'only for shape = "sphere"')
             if "size_m" not in t:
                 self.fail(f"{key}.size_m", "missing (a box needs size_m = [sx, sy, sz])")
             size = self.vector(t["size_m"], f"{key}.size_m", gt=0)
-            yaw = self.number(t.get("yaw_rad", 0.0), f"{key}.yaw_rad")
+            for i, edge in enumerate(size):
+                if not edge <= frame.diagonal_m:
+                    self.fail(
+                        f"{key}.size_m[{i}]",
+                        f"must be <= {frame.diagonal_m:g} (the world's diagonal), got {edge!r}",
+                    )
+            yaw = self.number(t.get("yaw_rad", 0.0), f"{key}.yaw_rad", ge=-2 * math.pi)
+            if not yaw <= 2 * math.pi:
+                self.fail(f"{key}.yaw_rad", f"must be <= 2 pi, got {yaw!r}")
         else:
-            self.fail(f"{key}.shape", f'must be "sphere" or "box", got {shape!r}')
+            self.fail(f"{key}.shape", f'must be "sphere" or "box", got {_shown(shape)}')
 
         position = waypoints = None
         velocity = (0.0, 0.0, 0.0)
@@ -490,13 +605,17 @@ class _Reader:
             for bad in ("position_m", "velocity_mps"):
                 if bad in t:
                     self.fail(f"{key}.{bad}", "give either waypoints or position_m/velocity_mps")
-            waypoints = self.waypoints(t["waypoints"], f"{key}.waypoints")
+            waypoints = self.waypoints(t["waypoints"], f"{key}.waypoints", frame)
         else:
             if "position_m" not in t:
                 self.fail(f"{key}.position_m", "missing (or give waypoints)")
             position = self.vector(t["position_m"], f"{key}.position_m")
+            self.near_world(position, f"{key}.position_m", frame)
             velocity = self.vector(t.get("velocity_mps", [0.0, 0.0, 0.0]), f"{key}.velocity_mps")
-        known = self.number(t.get("known_from_s", 0.0), f"{key}.known_from_s", ge=0)
+            self.speed(math.hypot(*velocity), f"{key}.velocity_mps", frame)
+        known = self.number(
+            t.get("known_from_s", 0.0), f"{key}.known_from_s", ge=0, le=MAX_DURATION_S
+        )
         return ObstacleSpec(
             id=oid,
             shape=shape,
@@ -509,17 +628,118 @@ class _Reader:
             known_from_s=known,
         )
 
-    def waypoints(self, value: Any, key: str):
+    def waypoints(self, value: Any, key: str, frame: _Frame):
         if not isinstance(value, list) or not value:
             self.fail(key, "must be a non-empty list of [t_s, x, y, z]")
+        if len(value) > MAX_WAYPOINTS:
+            self.fail(key, f"at most {MAX_WAYPOINTS} waypoints, got {len(value)}")
         rows = tuple(self.vector(w, f"{key}[{i}]", 4) for i, w in enumerate(value))
+        for i, row in enumerate(rows):
+            if not abs(row[0]) <= MAX_DURATION_S:
+                self.fail(f"{key}[{i}][0]", f"must be within +-{MAX_DURATION_S:g}, got {row[0]!r}")
+            self.near_world(row[1:], f"{key}[{i}]", frame)
         for i in range(1, len(rows)):
             if not rows[i][0] > rows[i - 1][0]:
                 self.fail(
                     f"{key}[{i}][0]",
                     f"times must increase strictly, got {rows[i][0]} after {rows[i - 1][0]}",
                 )
+            step = math.dist(rows[i][1:], rows[i - 1][1:])
+            self.speed(step / (rows[i][0] - rows[i - 1][0]), f"{key}[{i}]", frame)
         return rows
+
+    # -- bounds relative to the world (module docstring) ------------------------------------
+    def near_world(self, p, key: str, frame: _Frame) -> None:
+        """`p` within OUTSIDE_WORLDS x L of the world box."""
+        margin = OUTSIDE_WORLDS * frame.edge_m
+        for j, axis in enumerate("xyz"):
+            lo, hi = frame.lo[j] - margin, frame.hi[j] + margin
+            if not lo <= p[j] <= hi:
+                self.fail(
+                    key,
+                    f"{axis} = {p[j]!r} is more than {OUTSIDE_WORLDS:g} x the world's largest "
+                    f"edge outside the world ({lo:g} .. {hi:g})",
+                )
+
+    def speed(self, speed_mps: float, key: str, frame: _Frame) -> None:
+        """A speed at most min(MAX_SPEED_MPS, L / dt_s)."""
+        limit = min(MAX_SPEED_MPS, frame.edge_m / frame.dt_s)
+        if not speed_mps <= limit:
+            self.fail(
+                key,
+                f"speed {speed_mps!r} m/s is above {limit:g} m/s (the lesser of MAX_SPEED_MPS "
+                f"and the world's largest edge per dt_s)",
+            )
+
+    def placements(self, uavs, obstacles, safety: float) -> None:
+        """Starts and goals clear of the obstacles and of each other (module docstring)."""
+        at_start = [(o, _position_at_zero(o)) for o in obstacles]
+        for i, u in enumerate(uavs):
+            for j, (o, centre) in enumerate(at_start):
+                clearance = _clearance(u.start_m, o, centre)
+                if clearance < safety:
+                    self.fail(
+                        f'uav[{i}] ("{u.id}").start_m',
+                        f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
+                        f'obstacle[{j}] ("{o.id}") at t = 0, less than safety_radius_m = '
+                        f"{safety!r}",
+                    )
+        for what in ("start_m", "goal_m"):
+            for i, a in enumerate(uavs):
+                for k, b in enumerate(uavs[:i]):
+                    gap = math.dist(getattr(a, what), getattr(b, what))
+                    if gap < 2 * safety:
+                        self.fail(
+                            f'uav[{i}] ("{a.id}").{what}',
+                            f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
+                            f"{what}, less than 2 x safety_radius_m = {2 * safety!r} (the "
+                            f"separation the GCU keeps)",
+                        )
+
+
+@dataclass(frozen=True)
+class _Frame:
+    """What bounds relative to the world need: its corners and the planner step."""
+
+    lo: Vec3
+    hi: Vec3
+    dt_s: float
+
+    @property
+    def edge_m(self) -> float:
+        """L: the largest edge."""
+        return max(h - lo for lo, h in zip(self.lo, self.hi, strict=True))
+
+    @property
+    def diagonal_m(self) -> float:
+        """D: the diagonal."""
+        return math.dist(self.lo, self.hi)
+
+
+def _position_at_zero(o: ObstacleSpec) -> Vec3:
+    """Where the obstacle is at t = 0 (waypoints: held before the first, after the last)."""
+    if o.waypoints is None:
+        return o.position_m
+    rows = o.waypoints
+    if rows[0][0] >= 0:
+        return rows[0][1:]
+    for a, b in zip(rows, rows[1:], strict=False):
+        if a[0] <= 0 <= b[0]:
+            f = -a[0] / (b[0] - a[0])
+            return tuple(pa + f * (pb - pa) for pa, pb in zip(a[1:], b[1:], strict=True))
+    return rows[-1][1:]
+
+
+def _clearance(p, o: ObstacleSpec, centre) -> float:
+    """From point `p` to the surface of obstacle `o` centred at `centre`, negative inside (as
+    `dcuav.gcu.world` measures it: a box is yawed by yaw_rad about z)."""
+    d = [a - b for a, b in zip(p, centre, strict=True)]
+    if o.shape == "sphere":
+        return math.hypot(*d) - o.radius_m
+    c, s = math.cos(o.yaw_rad), math.sin(o.yaw_rad)
+    q = (c * d[0] + s * d[1], -s * d[0] + c * d[1], d[2])  # into the box frame: R(-yaw) d
+    excess = [abs(qi) - 0.5 * si for qi, si in zip(q, o.size_m, strict=True)]
+    return math.hypot(*(max(e, 0.0) for e in excess)) + min(max(excess), 0.0)
 
 
 def to_toml(data: dict[str, Any]) -> str:

@@ -6,11 +6,14 @@ that listens on one loopback endpoint (``unixsock-stream/<dir>/gcu.sock`` by def
 routes every sample and a logger sees all traffic. Multicast scouting is always off; nothing
 listens unless told to (zenoh's default peer listener ``tcp/[::]:0`` is replaced by the explicit
 list), and endpoints must be loopback unless ``allow_remote`` is set (``--allow-remote``).
+With ``auth`` (`dcuav.common.net.auth.BusAuth`) a node joins as its role, user and password,
+and the hub also enforces the dictionary of users and the access control of the run.
 Zenoh's errors are reported without the Rust source locations they carry (`zenoh_reason`).
 
 Environment (read only by `BusConfig.from_env`, used by the service commands):
 ``DCUAV_ZENOH_MODE`` (peer | client | router), ``DCUAV_ZENOH_LISTEN`` and
-``DCUAV_ZENOH_CONNECT`` (comma-separated endpoints), ``DCUAV_ZENOH_LEASE_MS``.
+``DCUAV_ZENOH_CONNECT`` (comma-separated endpoints), ``DCUAV_ZENOH_LEASE_MS``, and
+``DCUAV_FAULTS`` (faults injected into what the node publishes: `dcuav.common.net.faults`).
 
 Pitfalls handled here (../shared/NOTES-deps.md): BLOCK congestion control for everything
 counted (DROP lost 15-80 % of bursts); a put before the remote subscriber is known is lost, so
@@ -40,6 +43,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from dcuav.common.net import wire
+from dcuav.common.net.auth import BusAuth
+from dcuav.common.net.faults import ENV_FAULTS, FaultError, FaultInjector, FaultSpec
 
 log = logging.getLogger("dcuav.bus")
 
@@ -106,20 +111,38 @@ class BusConfig:
     """How one process joins the bus.
 
     mode: zenoh mode; listen / connect: endpoints (``tcp/127.0.0.1:7447``,
-    ``unixsock-stream/<abs path>``); lease_ms: the lease this node announces, which decides how
-    fast the others notice that it died (zenoh's default is 10 s); connect_timeout_ms: how long
+    ``unixsock-stream/<abs path>``); lease_ms: the lease this node announces: a peer silent for
+    that long (frozen, starved, cut off) is dropped by the others, and a peer this node waited
+    on that long for room in its queue (BLOCK congestion control) is closed
+    (``wait_before_close``); a killed process is noticed at once all the same, its socket
+    closing (SIGKILL to liveliness DELETE: ~2 ms measured). The default, zenoh's 10 s, lets a
+    process stall for seconds (CPU starvation, a page-in) without being declared lost: with the
+    former 1000 ms a GCU frozen for 1.1 s lost every UAV of crossing (3 of 3 runs, 0 of 1 at
+    0.9 s), a UAV frozen for 2.5-3 s was lost (4 of 4). connect_timeout_ms: how long
     a client keeps trying to reach its hub before `open_session` fails; allow_remote: permit
-    non-loopback endpoints.
+    non-loopback endpoints; auth: this node's credentials and, on a node others connect to, the
+    dictionary and access control it enforces (`dcuav.common.net.auth`; None: no authentication);
+    faults: the faults injected into what this node publishes (`dcuav.common.net.faults`, a
+    `FaultSpec` or its one-line text; None: none).
     """
 
     mode: Literal["peer", "client", "router"] = "peer"
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    lease_ms: int = 1000
+    lease_ms: int = 10_000
     connect_timeout_ms: int = 10_000
     allow_remote: bool = False
+    auth: BusAuth | None = None
+    faults: FaultSpec | None = None
 
     def __post_init__(self) -> None:
+        if isinstance(self.faults, str):
+            try:
+                object.__setattr__(self, "faults", FaultSpec.parse(self.faults))
+            except FaultError as exc:
+                raise BusError(str(exc)) from None
+        if self.faults is not None and not isinstance(self.faults, FaultSpec):
+            raise BusError(f"faults must be a FaultSpec or None, got {type(self.faults).__name__}")
         if self.mode not in MODES:
             raise BusError(f"mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         object.__setattr__(self, "listen", tuple(self.listen))
@@ -137,6 +160,8 @@ class BusConfig:
             raise BusError(
                 f"connect_timeout_ms must be a positive int, got {self.connect_timeout_ms!r}"
             )
+        if self.auth is not None and not isinstance(self.auth, BusAuth):
+            raise BusError(f"auth must be a BusAuth or None, got {type(self.auth).__name__}")
 
     @classmethod
     def from_env(
@@ -160,6 +185,8 @@ class BusConfig:
                 values[name] = tuple(e.strip() for e in env[key].split(",") if e.strip())
                 if overrides.get(name) is None:
                     source[name] = key
+        if env.get(ENV_FAULTS, "").strip():
+            values["faults"] = env[ENV_FAULTS].strip()
         if env.get(ENV_LEASE, "").strip():
             try:
                 values["lease_ms"] = int(env[ENV_LEASE])
@@ -181,9 +208,24 @@ class BusConfig:
             "mode": self.mode,
             "connect": {"endpoints": list(self.connect)},
             "scouting": {"multicast": {"enabled": False}, "delay": 0},
-            "transport": {"link": {"tx": {"lease": self.lease_ms}}},
+            "transport": {
+                "link": {
+                    "tx": {
+                        "lease": self.lease_ms,
+                        "queue": {  # zenoh's default is 5 s, less than the lease
+                            "congestion_control": {
+                                "block": {"wait_before_close": self.lease_ms * 1000}  # us
+                            }
+                        },
+                    }
+                }
+            },
             "adminspace": {"enabled": False},
         }
+        if self.auth is not None:  # usrpwd beside the link settings, and the ACL
+            extra = self.auth.to_json()
+            cfg["transport"].update(extra.pop("transport"))
+            cfg.update(extra)
         if self.mode != "client":
             cfg["listen"] = {"endpoints": list(self.listen)}
         if self.connect:
@@ -205,7 +247,7 @@ class BusConfig:
         return zenoh.Config.from_json5(json.dumps(self.to_json()))
 
 
-def hub_and_client(endpoint: str, lease_ms: int = 1000) -> tuple[BusConfig, BusConfig]:
+def hub_and_client(endpoint: str, lease_ms: int = 10_000) -> tuple[BusConfig, BusConfig]:
     """The hub (GCU) config listening on `endpoint` and the config of everything else."""
     return (
         BusConfig(mode="peer", listen=(endpoint,), lease_ms=lease_ms),
@@ -236,11 +278,19 @@ def open_session(config: BusConfig) -> Iterator[Any]:
 class CountedPublisher:
     """A publisher of messages (reliable, BLOCK congestion control), counting what it sent."""
 
-    def __init__(self, session: Any, key: str, *, express: bool = True):
+    def __init__(
+        self,
+        session: Any,
+        key: str,
+        *,
+        express: bool = True,
+        faults: FaultInjector | None = None,
+    ):
         import zenoh
 
         self.key = key
         self.sent = 0
+        self._faults = faults
         self._pub = session.declare_publisher(
             key,
             congestion_control=zenoh.CongestionControl.BLOCK,
@@ -249,7 +299,11 @@ class CountedPublisher:
         )
 
     def put(self, msg: Any) -> None:
-        self._pub.put(wire.encode(msg))
+        payload = wire.encode(msg)
+        if self._faults is not None:
+            self._faults.send(self.key, self._pub.put, payload)
+        else:
+            self._pub.put(payload)
         self.sent += 1
 
     def put_raw(self, payload: bytes) -> None:
@@ -474,6 +528,7 @@ class Node:
         self._stack = contextlib.ExitStack()
         self._session = None
         self._inbox: Inbox | None = None
+        self.faults: FaultInjector | None = None  # with BusConfig.faults: what it injected
 
     def shutdown(self) -> None:
         """Undeclare everything and close the session (idempotent)."""
@@ -490,10 +545,13 @@ class Node:
         self._session = self._stack.enter_context(open_session(config))
         self._inbox = Inbox()
         self._stack.callback(self._inbox.close)
+        if config.faults is not None and config.faults.active:
+            self.faults = FaultInjector(config.faults, role=self.name, root=self.keys.root)
+            self._stack.callback(self.faults.close)  # what is still delayed then is dropped
         return self._inbox
 
     def _publisher(self, key: str) -> CountedPublisher:
-        pub = CountedPublisher(self._session, key)
+        pub = CountedPublisher(self._session, key, faults=self.faults)
         self._stack.callback(pub.undeclare)
         return pub
 

@@ -55,6 +55,26 @@ dtypes in `ALLOWED_DTYPES`, at most `MAX_NDIM` dimensions, non-negative dimensio
 named. Decoded arrays are owned copies, made read-only by the message classes' own checks
 (``messages._validate`` clears ``writeable``), exactly like the arrays of the in-process loop.
 Nesting deeper than the stack allows (a list 900 deep in any field) is a `WireError` too.
+
+Bounds
+======
+
+Decoding costs at most a fixed amount of work and memory whatever the payload holds (how it
+is built does not matter): before msgpack builds anything, `_scan` walks the payload's
+structure byte by byte without building it and rejects it at the first value beyond a bound:
+at most `MAX_PAYLOAD_BYTES` bytes, `MAX_ITEMS` values in all (every value, map key and element
+counts, declared lengths count when declared, so a header that claims 4e9 items fails at
+once), nesting at most `MAX_DEPTH` deep, at most `MAX_ARRAYS` ext arrays and no other ext type,
+an array header within its first `_MAX_HEADER_BYTES` bytes. So the scan reads at most
+MAX_ITEMS values, msgpack then builds at most that many objects (plus the bytes of strings
+and arrays, which the payload holds), and each later step visits each of them a fixed number
+of times. Rejecting any payload took at most 0.15 s of CPU and 65 MB above the payload here
+(the worst: 16 MiB of float32 arrays, each made float64 and copied once more by the message's
+own checks; the most values, 32 k strings, 0.06 s; a 16 MiB payload of empty maps took 24 s
+and 2.4 GB before these bounds), measured by
+``tests/test_wire.py::test_any_16_mib_payload_is_rejected_fast_and_small``. Error texts are
+bounded too: a `WireError` quotes a value in at most 80 characters, built only as far as
+shown, and its whole text is at most `MAX_ERROR_CHARS`.
 """
 
 from __future__ import annotations
@@ -81,23 +101,80 @@ ALLOWED_DTYPES = frozenset({"<f8", "<f4", "<i8", "<i4", "|u1", "|b1"})
 MAX_NDIM = 4
 MAX_PAYLOAD_BYTES = 16 * 1024 * 1024
 MAX_STR_LEN = 4096
+# The work bounds of decoding (module docstring, "Bounds"). The largest message of a valid run
+# is an ObstacleStates of scenario.MAX_OBSTACLES obstacles: 2 strings each and ~20 other values,
+# ~2 k values; MAX_ITEMS leaves 32 x that, and at ~0.3 us a value the scan of MAX_ITEMS takes
+# ~20 ms.
+MAX_ITEMS = 1 << 16
+MAX_DEPTH = 32  # the deepest message is 6 (a Turn's Verdict's Conflict's body); x5 headroom
+MAX_ARRAYS = 1024  # a message carries at most 6 arrays (PlanProposal); ~10 us each to decode
+MAX_ERROR_CHARS = 1000  # the longest text of a WireError: field, problem and the value shown
+_MAX_FIELD_CHARS = 200  # of which the field path (a path nests at most MAX_DEPTH keys)
+_MAX_PROBLEM_CHARS = MAX_ERROR_CHARS - _MAX_FIELD_CHARS - 100  # 100: ": ", " (got <80>)"
 
 
 class WireError(ValueError):
-    """A payload that is not a valid message: names the field (a dotted path) and the value."""
+    """A payload that is not a valid message: names the field (a dotted path) and the value.
+
+    The text is at most `MAX_ERROR_CHARS` long whatever the payload held (`field` and
+    `problem` are cut to fit, the value is shown in at most 80 characters).
+    """
 
     def __init__(self, field_path: str, problem: str, value: Any = dataclasses.MISSING):
-        self.field = field_path
-        self.problem = problem
+        self.field = _clip(str(field_path), _MAX_FIELD_CHARS)
+        self.problem = _clip(str(problem), _MAX_PROBLEM_CHARS)
         shown = "" if value is dataclasses.MISSING else f" (got {_short_repr(value)})"
-        super().__init__(f"{field_path}: {problem}{shown}")
+        super().__init__(f"{self.field}: {self.problem}{shown}")
+
+
+def _clip(text: str, limit: int) -> str:
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _short_repr(value: Any, limit: int = 80) -> str:
+    """``repr(value)`` cut to `limit` characters (exactly repr for a value that fits), built
+    only as far as it is shown: a decoded value may hold megabytes, or lists 1000 deep."""
+    if isinstance(value, _RawArray):
+        value = value.array
     if isinstance(value, np.ndarray):
         return f"array dtype={value.dtype} shape={value.shape}"
-    text = repr(value)
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    pieces, size = [], 0
+    for piece in _repr_pieces(value, limit):
+        pieces.append(piece)
+        size += len(piece)
+        if size > limit:
+            break
+    return _clip("".join(pieces), limit)
+
+
+def _repr_pieces(value: Any, limit: int):
+    """The text of ``repr(value)`` piece by piece (lists, tuples and dicts are walked; every
+    piece is at most ~4 x `limit` long, every container yields before it descends)."""
+    if isinstance(value, _RawArray):
+        value = value.array
+    kind = type(value)
+    if kind in (list, tuple):
+        yield "[" if kind is list else "("
+        for i, item in enumerate(value):
+            if i:
+                yield ", "
+            yield from _repr_pieces(item, limit)
+        yield "]" if kind is list else ("," if len(value) == 1 else "") + ")"
+    elif kind is dict:
+        yield "{"
+        for i, (key, item) in enumerate(value.items()):
+            yield ", " if i else ""
+            yield from _repr_pieces(key, limit)
+            yield ": "
+            yield from _repr_pieces(item, limit)
+        yield "}"
+    elif isinstance(value, str | bytes | bytearray) and len(value) > limit:
+        yield repr(value[:limit])  # cut anyway: the first `limit` characters are enough
+    else:
+        try:
+            yield repr(value)
+        except Exception as exc:  # an int beyond the conversion limit, a broken __repr__
+            yield f"<{kind.__name__}: {type(exc).__name__}>"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -392,9 +469,12 @@ class _RawArray:
         self.array = array
 
 
+_MAX_HEADER_BYTES = 64  # [dtype, shape] takes at most 1 + 4 + 1 + MAX_NDIM x 9 = 42 bytes
+
+
 def _unpack_array(data: bytes) -> _RawArray:
-    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=len(data) + 1)
-    unpacker.feed(data)
+    unpacker = msgpack.Unpacker(raw=False, max_buffer_size=_MAX_HEADER_BYTES)
+    unpacker.feed(data[:_MAX_HEADER_BYTES])  # a header beyond it is unreadable: no more work
     try:
         header = unpacker.unpack()
     except (ValueError, TypeError, msgpack.UnpackException, msgpack.OutOfData) as exc:
@@ -423,6 +503,90 @@ def _ext_hook(code: int, data: bytes) -> Any:
     if code != ARRAY_EXT:
         raise WireError("ext", f"unknown msgpack ext type {code}")
     return _unpack_array(data)
+
+
+# ---------------------------------------------------------------------------------------------
+# The bounds of decoding (module docstring, "Bounds"): the payload's structure is walked before
+# msgpack builds anything. What each first byte of a msgpack value is (the msgpack spec's
+# format table): (kind, size, n): `size` bytes (big-endian) follow with the length or count,
+# else it is `n`. _SKIP: a scalar or string of that many more bytes; _EXT: that many data
+# bytes after a type byte; _ARRAY / _MAP: that many items / pairs; _BAD: 0xc1 (never used).
+_SKIP, _EXT, _ARRAY, _MAP, _BAD = range(5)
+
+
+def _formats() -> tuple[tuple[int, int, int], ...]:
+    table = [(_SKIP, 0, 0)] * 256  # fixints, nil, false, true
+    for b in range(0x80, 0x90):
+        table[b] = (_MAP, 0, b & 0x0F)
+    for b in range(0x90, 0xA0):
+        table[b] = (_ARRAY, 0, b & 0x0F)
+    for b in range(0xA0, 0xC0):
+        table[b] = (_SKIP, 0, b & 0x1F)  # fixstr
+    table[0xC1] = (_BAD, 0, 0)
+    for b, size in ((0xC4, 1), (0xC5, 2), (0xC6, 4), (0xD9, 1), (0xDA, 2), (0xDB, 4)):
+        table[b] = (_SKIP, size, 0)  # bin 8/16/32, str 8/16/32
+    for b, size in ((0xC7, 1), (0xC8, 2), (0xC9, 4)):
+        table[b] = (_EXT, size, 0)
+    for b, n in ((0xCA, 4), (0xCB, 8), (0xCC, 1), (0xCD, 2), (0xCE, 4), (0xCF, 8)):
+        table[b] = (_SKIP, 0, n)  # float 32/64, uint 8..64
+    for b, n in ((0xD0, 1), (0xD1, 2), (0xD2, 4), (0xD3, 8)):
+        table[b] = (_SKIP, 0, n)  # int 8..64
+    for b, n in ((0xD4, 1), (0xD5, 2), (0xD6, 4), (0xD7, 8), (0xD8, 16)):
+        table[b] = (_EXT, 0, n)  # fixext 1..16
+    table[0xDC], table[0xDD] = (_ARRAY, 2, 0), (_ARRAY, 4, 0)
+    table[0xDE], table[0xDF] = (_MAP, 2, 0), (_MAP, 4, 0)
+    return tuple(table)
+
+
+_FORMATS = _formats()
+
+
+def _scan(data: bytes) -> None:
+    """`WireError` unless the msgpack structure of `data` keeps within the bounds: at most
+    `MAX_ITEMS` values (declared lengths count when declared), `MAX_DEPTH` levels of nesting
+    and `MAX_ARRAYS` ext values, all of type `ARRAY_EXT`; builds nothing, reads each value
+    header once and skips string and ext bytes by their length, so it stops after at most
+    MAX_ITEMS steps. Values cut short are rejected here too; what is left (bytes after the
+    message, a string that is not UTF-8, map keys) msgpack checks."""
+    end, pos, budget, arrays = len(data), 0, MAX_ITEMS, 0
+    formats = _FORMATS
+    stack = []  # values still to read in each enclosing container
+    left = 1  # ... and in the innermost one (at first the payload itself: one value)
+    while True:
+        while left:
+            left -= 1
+            if pos >= end:
+                raise WireError("payload", f"not msgpack (cut short at byte {end})")
+            kind, size, n = formats[data[pos]]
+            if size:
+                n = int.from_bytes(data[pos + 1 : pos + 1 + size], "big")
+            pos += 1 + size
+            if kind == _SKIP:
+                pos += n
+            elif kind == _EXT:
+                code = data[pos] - 256 * (data[pos] > 127) if pos < end else ARRAY_EXT
+                if code != ARRAY_EXT:
+                    raise WireError("ext", f"unknown msgpack ext type {code}")
+                arrays += 1
+                if arrays > MAX_ARRAYS:
+                    raise WireError("payload", f"more than {MAX_ARRAYS} arrays")
+                pos += 1 + n
+            elif kind != _BAD:  # an array or a map, at depth len(stack) + 1
+                if len(stack) >= MAX_DEPTH:
+                    raise WireError("payload", f"nested too deeply (more than {MAX_DEPTH} levels)")
+                n = 2 * n if kind == _MAP else n
+                budget -= n
+                if budget < 0:
+                    raise WireError("payload", f"more than {MAX_ITEMS} values")
+                stack.append(left)
+                left = n
+            else:
+                raise WireError("payload", f"not msgpack (byte 0xc1 at {pos - 1})")
+        if not stack:
+            break
+        left = stack.pop()
+    if pos > end:
+        raise WireError("payload", f"not msgpack (cut short at byte {end})")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -548,9 +712,17 @@ class Codec:
             raise WireError("payload", "must be bytes", type(payload).__name__)
         if len(payload) > MAX_PAYLOAD_BYTES:
             raise WireError("payload", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+        payload = bytes(payload)
+        _scan(payload)  # the bounds (module docstring), before anything is built
         try:
             obj = msgpack.unpackb(
-                bytes(payload), raw=False, strict_map_key=True, ext_hook=_ext_hook
+                payload,
+                raw=False,
+                strict_map_key=True,
+                ext_hook=_ext_hook,
+                max_array_len=MAX_ITEMS,  # already checked by `_scan`: a second line
+                max_map_len=MAX_ITEMS // 2,
+                max_ext_len=MAX_PAYLOAD_BYTES,
             )
         except WireError:
             raise
@@ -568,7 +740,7 @@ class Codec:
 
     def _decode_envelope(self, obj: Any) -> Any:
         if not isinstance(obj, dict):
-            raise WireError("payload", "must be a map", _untyped(obj))
+            raise WireError("payload", "must be a map", obj)
         if obj.keys() != {"v", "type", "body"}:
             raise WireError("payload", "keys must be exactly v, type, body", sorted(map(str, obj)))
         version = obj["v"]
@@ -581,26 +753,25 @@ class Codec:
     def _decode_body(self, obj: Any, cls: type | None, path: str) -> Any:
         """A nested message: a map of its type and body."""
         if not isinstance(obj, dict) or obj.keys() != {"type", "body"}:
-            raise WireError(path or "message", "must be a map with type and body", _untyped(obj))
+            raise WireError(path or "message", "must be a map with type and body", obj)
         return self._decode_typed(obj["type"], obj["body"], cls, path)
 
     def _decode_typed(self, name: Any, body: Any, cls: type | None, path: str) -> Any:
         """The message of type `name` (`cls` if given) whose fields are `body`."""
         if not isinstance(name, str) or name not in self._types:
-            raise WireError(
-                f"{path}.type" if path else "type", "unknown message type", _untyped(name)
-            )
+            raise WireError(f"{path}.type" if path else "type", "unknown message type", name)
         found = self._types[name]
         if cls is not None and found is not cls:
             raise WireError(path, f"expected a {cls.__name__}", name)
         path = path or name
         if not isinstance(body, dict):
-            raise WireError(f"{path}.body", "must be a map", _untyped(body))
+            raise WireError(f"{path}.body", "must be a map", body)
         names, plan = self._plans[found]  # every registered class has one
         if body.keys() != names:
             unknown = set(body) - names
             if unknown:
-                raise WireError(path, f"unknown fields {sorted(map(str, unknown))}")
+                shown = _short_repr(sorted(map(str, unknown)), _MAX_FIELD_CHARS)
+                raise WireError(path, f"unknown fields {shown}")
             raise WireError(path, f"missing fields {sorted(names - set(body))}")
         kwargs = {}
         for fname, convert, init in plan:
@@ -656,7 +827,7 @@ class Codec:
 
             def literal(value, path):
                 if not any(type(value) is type(a) and value == a for a in allowed):
-                    raise WireError(path, f"must be one of {list(allowed)}", _untyped(value))
+                    raise WireError(path, f"must be one of {list(allowed)}", value)
                 return value
 
             return literal
@@ -667,7 +838,7 @@ class Codec:
 
                 def fixed(value, path):
                     if not isinstance(value, list):
-                        raise WireError(path, "must be a list", _untyped(value))
+                        raise WireError(path, "must be a list", value)
                     if len(value) != len(items):
                         raise WireError(path, f"must have {len(items)} items, has {len(value)}")
                     return tuple(
@@ -681,7 +852,7 @@ class Codec:
 
             def sequence(value, path):
                 if not isinstance(value, list):
-                    raise WireError(path, "must be a list", _untyped(value))
+                    raise WireError(path, "must be a list", value)
                 out = [item(v, f"{path}[{i}]") for i, v in enumerate(value)]
                 return tuple(out) if as_tuple else out
 
@@ -693,12 +864,12 @@ class Codec:
 
             def mapping(value, path):
                 if not isinstance(value, dict):
-                    raise WireError(path, "must be a map", _untyped(value))
+                    raise WireError(path, "must be a map", value)
                 out = {}
                 for k, v in value.items():
                     if key_hint is str and not isinstance(k, str):
                         raise WireError(path, "keys must be strings", k)
-                    out[k] = item(v, f"{path}[{k!r}]")
+                    out[k] = item(v, f"{path}[{_short_repr(k, 40)}]")  # a key may be long
                 return out
 
             return mapping
@@ -711,7 +882,7 @@ class Codec:
                     try:
                         return hint(value)
                     except (ValueError, TypeError):
-                        raise WireError(path, f"not a {hint.__name__}", _untyped(value)) from None
+                        raise WireError(path, f"not a {hint.__name__}", value) from None
 
                 return member
             return lambda value, path: _scalar(value, hint, path, meta)
@@ -757,25 +928,25 @@ def _scalar(value: Any, hint: type, path: str, meta: Mapping[str, Any]) -> Any:
         return _array(value, path, meta)
     if hint is bool:
         if type(value) is not bool:
-            raise WireError(path, "must be a bool", _untyped(value))
+            raise WireError(path, "must be a bool", value)
         return value
     if hint is int:
         if type(value) is not int:
-            raise WireError(path, "must be an int", _untyped(value))
+            raise WireError(path, "must be an int", value)
         return _bounded(value, path, meta)
     if hint is float:
         if type(value) not in (int, float):
-            raise WireError(path, "must be a number", _untyped(value))
+            raise WireError(path, "must be a number", value)
         return _bounded(float(value), path, meta)
     if hint is str:
         if type(value) is not str:
-            raise WireError(path, "must be a string", _untyped(value))
+            raise WireError(path, "must be a string", value)
         if len(value) > meta.get("max_len", MAX_STR_LEN):
             raise WireError(path, f"longer than {meta.get('max_len', MAX_STR_LEN)} characters")
         return value
     if hint is type(None):
         if value is not None:
-            raise WireError(path, "must be null", _untyped(value))
+            raise WireError(path, "must be null", value)
         return None
     raise WireError(path, f"unsupported field type {hint.__name__}")
 
@@ -803,7 +974,7 @@ def _array(value: Any, path: str, meta: Mapping[str, Any]) -> np.ndarray:
     elif arr.dtype.kind != "f":
         raise WireError(path, "must be a float array", arr)
     elif arr.dtype != np.float64:
-        arr = arr.astype(np.float64)
+        arr = value.array = arr.astype(np.float64)  # frees the raw one: one copy at a time
     shape = meta.get("shape")
     if shape is not None:
         ok = len(shape) == arr.ndim and all(

@@ -71,7 +71,7 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -151,6 +151,10 @@ GCU_DECISION_KINDS = frozenset(
 # time, a live viewer lagging by as much at most, and at the latest once this many are held.
 FLUSH_EVERY_S = 0.5
 MAX_PENDING_ROWS = 4096
+# A recorder given a `checkpoint` (the logger's file save, `dcuav.common.runtime.logger`) calls
+# it, everything sent first, at most this long after the last call, at the next message or
+# `checkpoint_if_due`.
+CHECKPOINT_EVERY_S = 1.0
 
 
 class RecordingError(ValueError):
@@ -305,6 +309,12 @@ class Recorder:
     `flush` at the end (or use the recorder as a context manager), and whenever a live viewer
     should catch up (the logger does when the bus goes quiet). Events, plans and goals are
     sent at once. How rows are batched changes the chunks of the file, not what it holds.
+
+    checkpoint: called with everything sent (`flush` first), at the first message `record`
+    is given and then whenever a message comes `checkpoint_every_s` or more after the last
+    call, or the owner calls `checkpoint_if_due` (the logger does while the bus is quiet):
+    the logger saves its file there. `sim_time_s` is the latest simulated time anything was
+    logged at (None before), what such a save holds the run up to.
     """
 
     def __init__(
@@ -314,7 +324,13 @@ class Recorder:
         params: Params | None = None,
         flush_every_s: float | None = None,
         max_rows: int = MAX_PENDING_ROWS,
+        checkpoint: Callable[[], None] | None = None,
+        checkpoint_every_s: float = CHECKPOINT_EVERY_S,
     ) -> None:
+        if not (math.isfinite(checkpoint_every_s) and checkpoint_every_s >= 0):
+            raise RecordingError(
+                f"checkpoint_every_s must be finite and >= 0, got {checkpoint_every_s!r}"
+            )
         if flush_every_s is not None and not (math.isfinite(flush_every_s) and flush_every_s > 0):
             raise RecordingError(f"flush_every_s must be finite and > 0, got {flush_every_s!r}")
         if not (isinstance(max_rows, int) and max_rows >= 1):
@@ -326,6 +342,10 @@ class Recorder:
         self._pending: dict[tuple[str, str], _Columns] = {}
         self._rows = 0  # rows held back
         self._flushed_at = time.monotonic()
+        self.checkpoint = checkpoint
+        self.checkpoint_every_s = checkpoint_every_s
+        self._checkpointed_at = -math.inf  # (its end) the first check calls it at once
+        self.sim_time_s: float | None = None  # the latest simulated time logged at
         self._uavs: dict[str, _UavTrack] = {}
         self._obstacle_kind: dict[str, type] = {}
         self._styled_obstacles: set[str] = set()
@@ -457,13 +477,19 @@ class Recorder:
     def _at(self, t_s: float) -> None:
         if not math.isfinite(t_s):
             raise RecordingError(f"sim time must be finite, got {t_s!r}")
+        self._seen_time(t_s)
         self.rec.set_time(SIM_TIME, duration=float(t_s))
+
+    def _seen_time(self, t_s: float) -> None:
+        if self.sim_time_s is None or t_s > self.sim_time_s:
+            self.sim_time_s = float(t_s)
 
     def _row(self, entity: str, archetype: type, t_s: float, widths=None, **values) -> None:
         """Queue one per-step row: sent by `flush`, which runs when `max_rows` rows are held or
         `flush_every_s` has passed since the last one."""
         if not math.isfinite(t_s):
             raise RecordingError(f"sim time must be finite, got {t_s!r}")
+        self._seen_time(t_s)
         key = (entity, archetype.__name__)
         pending = self._pending.get(key)
         if pending is None:
@@ -486,6 +512,18 @@ class Recorder:
             pending.send(self.rec, entity)
         self._rows = 0
         self._flushed_at = time.monotonic()
+
+    def checkpoint_if_due(self) -> bool:
+        """Call `checkpoint` (after `flush`) if there is one and its last call is
+        `checkpoint_every_s` old; True if it was called."""
+        if self.checkpoint is None:
+            return False
+        if time.monotonic() - self._checkpointed_at < self.checkpoint_every_s:
+            return False
+        self.flush()
+        self.checkpoint()
+        self._checkpointed_at = time.monotonic()
+        return True
 
     def __enter__(self) -> Recorder:
         return self
@@ -753,15 +791,28 @@ class Recorder:
     # -- the run's messages --------------------------------------------------------------------
     @classmethod
     def for_scenario(
-        cls, rec: rr.RecordingStream, scenario, *, flush_every_s: float = FLUSH_EVERY_S
+        cls,
+        rec: rr.RecordingStream,
+        scenario,
+        *,
+        flush_every_s: float = FLUSH_EVERY_S,
+        checkpoint: Callable[[], None] | None = None,
+        checkpoint_every_s: float = CHECKPOINT_EVERY_S,
     ) -> Recorder:
         """A recorder with the world, the UAVs and the rotor model of a
         `dcuav.common.domain.scenario.Scenario` already logged (what both the in-process run and the
         logger process start with);
-        per-step data goes out every `flush_every_s` of wall time (and on `flush`)."""
+        per-step data goes out every `flush_every_s` of wall time (and on `flush`); `checkpoint`
+        and `checkpoint_every_s` as in `Recorder`."""
         from dcuav.common.domain.model import get_params
 
-        recorder = cls(rec, params=get_params(scenario.params), flush_every_s=flush_every_s)
+        recorder = cls(
+            rec,
+            params=get_params(scenario.params),
+            flush_every_s=flush_every_s,
+            checkpoint=checkpoint,
+            checkpoint_every_s=checkpoint_every_s,
+        )
         recorder.log_world(scenario.bounds_min_m, scenario.bounds_max_m)
         for uav in scenario.uavs:
             recorder.add_uav(
@@ -798,7 +849,11 @@ class Recorder:
         Dispatch is on the class name; a message that wraps others (a dataclass with message
         fields) is recorded through its parts. Repeats (one plan seen on two keys, a state
         reported in several rounds of a tick) are recorded once.
+
+        With a `checkpoint`, what was recorded before this message is saved first if the last
+        save is `checkpoint_every_s` old.
         """
+        self.checkpoint_if_due()
         handler = getattr(self, f"_on_{type(msg).__name__}", None)
         if handler is not None:
             handler(msg)

@@ -25,6 +25,11 @@ Rules that keep a forked child equal to a fresh process:
   launcher), with default signal dispositions, and ends without the interpreter's teardown.
 - The server reaps its children and reports each exit code; the launcher signals a child
   through a pidfd the server sends along (never by a pid that may have been reused).
+- If the server dies (killed, crashed), its children run on (they are not its session's) and
+  the launcher still sees each one end, from its pidfd, but not with what code: nobody is left
+  to reap it for the launcher. Such a child has ``exit_known`` False (and `UNKNOWN_EXIT` as
+  its code) and `ForkServer.died` gives the server's own code, so the launcher reports the
+  server's death, not a child that was fine.
 
 Protocol (SOCK_SEQPACKET, one JSON object per packet): the launcher sends
 ``{"name", "args"}`` with the child's stdin and stdout descriptors; the server answers
@@ -63,7 +68,20 @@ class ForkServerError(RuntimeError):
 
 # ---------------------------------------------------------------------------------------------
 # The launcher's side
-UNKNOWN_EXIT = -signal.SIGKILL  # the code of a child that ended after its server died
+# The code of a child that ended after its server died (nobody could report its real code:
+# `ForkedProcess.exit_known` is then False, and the launcher blames the server, not the child).
+UNKNOWN_EXIT = -signal.SIGKILL
+
+
+def exit_text(code: int) -> str:
+    """How a process ended, from its exit code (negative: the signal that killed it)."""
+    if code >= 0:
+        return f"exited with code {code}"
+    try:
+        name = f" ({signal.Signals(-code).name})"
+    except ValueError:
+        name = ""
+    return f"was killed by signal {-code}{name}"
 
 
 class ForkedProcess:
@@ -75,15 +93,17 @@ class ForkedProcess:
         self.stdin = stdin
         self.stdout = stdout
         self.returncode: int | None = None
+        self.exit_known = True  # False: it ended after its server died (`UNKNOWN_EXIT`)
         self._pidfd = pidfd
         self._lock = threading.Lock()  # the pidfd is closed by one thread, used by another
         self._exited = threading.Event()
         self._server_lost = False
 
-    def _set_exit(self, code: int) -> None:
+    def _set_exit(self, code: int, *, known: bool = True) -> None:
         with self._lock:
             if self.returncode is None:
                 self.returncode = code
+                self.exit_known = known
             if self._pidfd is not None:
                 with contextlib.suppress(OSError):
                     os.close(self._pidfd)
@@ -109,7 +129,7 @@ class ForkedProcess:
                 with contextlib.suppress(OSError, ValueError):
                     ended = bool(select.select([pidfd], [], [], timeout)[0])
         if ended:
-            self._set_exit(UNKNOWN_EXIT)
+            self._set_exit(UNKNOWN_EXIT, known=False)
         return ended
 
     def poll(self) -> int | None:
@@ -161,6 +181,7 @@ class ForkServer:
         self._cond = threading.Condition()
         self._reader: threading.Thread | None = None
         self._lost = ""
+        self._closing = False
 
     def start(self) -> subprocess.Popen:
         """Start the server process (it loads the runtime meanwhile; `spawn` waits for it)."""
@@ -253,6 +274,13 @@ class ForkServer:
                 with contextlib.suppress(OSError):
                     os.close(fd)
 
+    def died(self) -> int | None:
+        """The server's exit code if it ended before `close` (killed, crashed: its children's
+        exit codes are then lost), else None."""
+        if self.proc is None or self._closing:
+            return None
+        return self.proc.poll()
+
     def _reply(self, name: str, timeout_s: float) -> dict:
         deadline = time.monotonic() + timeout_s
         with self._cond:
@@ -265,8 +293,12 @@ class ForkServer:
             if reply is None:
                 self._abandoned.add(name)
             code = self.proc.poll()
+        if reply is None and self._lost and code is None:
+            # Its socket closed: the server has ended or is ending; say how, if it does soon.
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                code = self.proc.wait(timeout=1.0)
         if reply is None or "spawned" not in reply:
-            gone = f"the fork server exited with code {code}" if code is not None else ""
+            gone = f"the fork server {exit_text(code)}" if code is not None else ""
             why = (
                 (reply or {}).get("error") or gone or self._lost or f"no answer in {timeout_s:g} s"
             )
@@ -276,6 +308,7 @@ class ForkServer:
     def close(self, grace_s: float = GRACE_S) -> None:
         """Close the socket (the server then waits up to its `GRACE_S` for its children, kills
         what is left, and exits) and reap the server."""
+        self._closing = True
         if self._sock is not None:
             with contextlib.suppress(OSError):
                 self._sock.shutdown(socket.SHUT_RDWR)

@@ -8,7 +8,8 @@ a session is open. With ``fork=False`` they start as fresh interpreters instead 
 dcuav.common.runtime.services gcu|record|uav ...``: the benchmarks' baseline). They talk over
 loopback without a router: the GCU is the hub listening on a unix socket in a private temporary
 directory, everybody else a client of it (`dcuav.common.net.bus`). Multicast scouting is off
-everywhere.
+everywhere. Each process joins with fresh credentials of its role written in that directory,
+and the GCU's session enforces what each role may publish (`dcuav.common.net.auth`).
 
 Sequence, each step waited on with a timeout (never a fixed sleep):
 
@@ -76,6 +77,17 @@ class LaunchError(CliError):
     """A child failed to start, died, or stalled: says which and why (one line, exit 2)."""
 
 
+def _auth_args(private: Path, run_id: str, uav_ids: Sequence[str]) -> list[str]:
+    """Fresh credentials for every role of this run, the GCU's dictionary and its access
+    control pinned to `run_id`, written into `private` (`dcuav.common.net.auth`, files mode
+    0600): the flags that make every child authenticate, so that on the bus only the GCU
+    commands the UAVs."""
+    from dcuav.common.net import auth
+
+    auth.write(private / "auth", uav_ids, run=run_id)
+    return ["--auth", str(private / "auth")]
+
+
 # ---------------------------------------------------------------------------------------------
 @dataclass
 class Child:
@@ -118,7 +130,7 @@ class Launcher:
         self.forks: ForkServer | None = None
         self.events: queue.Queue = queue.Queue()
         env = dict(os.environ)
-        for key in [k for k in env if k.startswith("DCUAV_ZENOH_")]:
+        for key in [k for k in env if k.startswith("DCUAV_ZENOH_") or k == "DCUAV_FAULTS"]:
             del env[key]  # the launcher passes explicit flags; stray settings must not leak in
         env["PYTHONUNBUFFERED"] = "1"
         # One BLAS thread: a fresh child runs `dcuav.common.cli.main`, which defaults it to 1 (the
@@ -181,16 +193,14 @@ class Launcher:
                 for w in watch:
                     child = self.children.get(w)
                     if child is not None and not child.alive() and not child.reader.is_alive():
-                        raise LaunchError(
-                            f"{w} exited with code {child.proc.returncode} while waiting for {what}"
-                        ) from None
+                        raise LaunchError(f"{_ended(self, w)} while waiting for {what}") from None
                 continue
             self.children[name].statuses.append(status)
             if predicate(name, status):
                 return name, status
             if status["event"] == "eof" and name in watch:
-                code = self.children[name].proc.wait(timeout=GRACE_S)
-                raise LaunchError(f"{name} exited with code {code} while waiting for {what}")
+                self.children[name].proc.wait(timeout=GRACE_S)
+                raise LaunchError(f"{_ended(self, name)} while waiting for {what}")
             if status["event"] == "error" and name in watch:
                 raise LaunchError(f"{name}: {status.get('message', 'failed')}")
 
@@ -283,19 +293,101 @@ def _scenario_uav_ids(scenario: str) -> tuple[str, list[str], float]:
     return sc.name, [u.id for u in sc.uavs], float(sc.duration_s)
 
 
-def _recorder_failed(code: int | None, out: Path, *, kept: bool) -> None:
-    """A run whose logger failed is a failed run: its recording is missing or incomplete."""
-    how = "did not end after the run" if code is None else f"exited with code {code}"
+def _role(name: str) -> str:
+    """A child's name as its role, for a message."""
+    return {"gcu": "the GCU", "recorder": "the logger (recorder)"}.get(name, f"UAV {name}")
+
+
+def _ended(launcher: Launcher, name: str) -> str:
+    """How child `name` ended, for a message: its exit code or the signal that killed it; for
+    a forked child whose fork server died first, the server's death (the child's own code was
+    lost with it, `ForkedProcess.exit_known`)."""
+    from dcuav.common.runtime.forkserver import exit_text
+
+    proc = launcher.children[name].proc
+    code = proc.returncode
+    if code is None:
+        return f"{_role(name)} did not end"
+    if not getattr(proc, "exit_known", True):
+        return f"{_fork_server_death(launcher)}, and {_role(name)} ended (its exit code unknown)"
+    return f"{_role(name)} {exit_text(code)}"
+
+
+def _fork_server_death(launcher: Launcher) -> str:
+    """How the fork server died, if it did during the run (else ""): ``the fork server (pid
+    N) was killed by signal 9 (SIGKILL)``."""
+    from dcuav.common.runtime.forkserver import exit_text
+
+    forks = launcher.forks
+    code = None if forks is None else forks.died()
+    if code is None:
+        return ""
+    return f"the fork server (pid {forks.proc.pid}) {exit_text(code)}"
+
+
+def _take_statuses(launcher: Launcher) -> None:
+    """Move the status lines still queued (the run is over) to their children's lists, once
+    the ended children's output is read to its end (1 s at most in all)."""
+    deadline = time.monotonic() + 1.0
+    for child in launcher.children.values():
+        if child.reader is not None and not child.alive():
+            child.reader.join(timeout=max(0.0, deadline - time.monotonic()))
+    while True:
+        try:
+            name, status = launcher.events.get_nowait()
+        except queue.Empty:
+            return
+        launcher.children[name].statuses.append(status)
+
+
+def _summary_state(out: Path, kept: bool) -> str:
     summary = out / "summary.json"
-    where = (
-        f"the GCU's summary is at {summary}"
-        if kept and summary.is_file()
-        else "the GCU wrote no summary"
-        if kept
-        else "pass --out to keep the GCU's summary"
-    )
+    if not kept:
+        return "pass --out to keep the GCU's summary"
+    return f"the GCU's summary is at {summary}" if summary.is_file() else "the GCU wrote no summary"
+
+
+def _recording_state(out: Path, statuses: Sequence[dict[str, Any]]) -> str:
+    """What the logger's file holds, from its status lines: ``done`` once it closed the file,
+    ``saved`` after each save during the run (`dcuav.common.runtime.logger`)."""
+    path = out / "recording.rrd"
+    if not path.is_file():
+        return f"no recording was written ({path} is missing)"
+    events = {s.get("event"): s for s in statuses}  # the last of each kind
+    closed, saved = events.get("done"), events.get("saved")
+    if closed is not None:
+        return f"the recording at {path} was closed complete"
+    if saved is None:
+        return f"{path} is incomplete (no save of it was announced)"
+    t = saved.get("sim_time_s")
+    held = "the scene only" if t is None else f"the run up to t={t:g} s (simulated time)"
+    return f"the partial recording at {path} holds {held}, as of its last save"
+
+
+def _recorder_failed(code: int | None, out: Path, *, kept: bool, statuses=()) -> None:
+    """A run whose logger failed is a failed run: says how it ended and what its file holds."""
+    from dcuav.common.runtime.forkserver import exit_text
+
+    how = "did not end after the run" if code is None else exit_text(code)
     raise LaunchError(
-        f"the logger (recorder) {how}: {out / 'recording.rrd'} is missing or incomplete; {where}"
+        f"the logger (recorder) {how}: {_recording_state(out, statuses)}; "
+        f"{_summary_state(out, kept)}"
+    )
+
+
+def _fork_server_failed(launcher: Launcher, out: Path, *, kept: bool) -> None:
+    """A fork server that died during the run took its children's exit codes with it (it was
+    their parent): the run cannot be judged by them, and it is the server that failed, not the
+    GCU or a UAV (which run on; the GCU has reported the run done by now)."""
+    death = _fork_server_death(launcher)
+    lost = [n for n, c in launcher.children.items() if not getattr(c.proc, "exit_known", True)]
+    if not death or not lost:
+        return
+    recorder = launcher.children.get("recorder")
+    recording = "" if recorder is None else f"; {_recording_state(out, recorder.statuses)}"
+    raise LaunchError(
+        f"{death} during the run: the exit codes of {', '.join(lost)} are unknown (the GCU "
+        f"reported the run done; {_summary_state(out, kept)}){recording}"
     )
 
 
@@ -311,6 +403,8 @@ def run_multiprocess(
     timeout_s: float | None = None,
     stall_timeout_s: float = 300.0,
     fork: bool = True,
+    lease_ms: int | None = None,
+    faults: str | None = None,
 ) -> dict[str, Any]:
     """Fly `scenario` with one OS process per role; returns the summary (issue 3's contract).
 
@@ -321,7 +415,10 @@ def run_multiprocess(
     (steps per wall-clock second) instead of lockstep. timeout_s: bound on the whole run's wall
     time (None: none, but a GCU silent for `stall_timeout_s` aborts the run). fork: False
     starts every process as a fresh interpreter instead of forking it from the fork server
-    (the benchmarks' baseline).
+    (the benchmarks' baseline). lease_ms: the bus lease of every process (None: the service
+    default, `dcuav.common.net.bus.BusConfig`): how long a process may stall before the others
+    drop it. faults: a `dcuav.common.net.faults` spec applied to what the GCU and every UAV
+    publish (None: none).
     """
     try:
         name, uav_ids, duration_s = _scenario_uav_ids(scenario)
@@ -352,9 +449,14 @@ def run_multiprocess(
     started = time.monotonic()
     try:
         with _terminate_on_sigterm():
+            creds = _auth_args(tmp, run_id, uav_ids)
+            if lease_ms is not None:
+                creds = [*creds, "--lease-ms", str(int(lease_ms))]
+            if faults:  # the logger publishes nothing: for it the flag changes nothing
+                creds = [*creds, "--faults", faults]
             gcu_args = [
                 "gcu", scenario, "--run", run_id, "--mode", "peer", "--listen", endpoint,
-                "--out", str(out), "--status", "--parent-watch",
+                "--out", str(out), "--status", "--parent-watch", *creds,
             ]  # fmt: skip
             if record:
                 gcu_args.append("--expect-recorder")
@@ -367,7 +469,7 @@ def run_multiprocess(
             start = launcher.start_forked if fork else launcher.start
 
             start("gcu", gcu_args)
-            client = ["--run", run_id, "--mode", "client", "--connect", endpoint]
+            client = ["--run", run_id, "--mode", "client", "--connect", endpoint, *creds]
             if record:
                 start(
                     "recorder",
@@ -417,19 +519,24 @@ def run_multiprocess(
                     break
                 bar.show(status)
             codes = launcher.wait_exit(everyone, 30.0)
+            _take_statuses(launcher)
+            _fork_server_failed(launcher, out, kept=out_dir is not None)
             if codes.get("gcu") not in (0, 1):
-                raise LaunchError(f"the GCU exited with code {codes.get('gcu')}")
+                raise LaunchError(_ended(launcher, "gcu"))
             late = [n for n, c in codes.items() if c is None]
             if late:
                 print(f"[{name}] still running after the end, stopped: {', '.join(late)}",
                       file=sys.stderr)  # fmt: skip
             failed = [
-                f"{n} ({c})" for n, c in codes.items() if n != "recorder" and c not in (None, 0, 1)
+                f"{n} ({f'signal {-c}' if c < 0 else f'code {c}'})"
+                for n, c in codes.items()
+                if n != "recorder" and c not in (None, 0, 1)
             ]
             if failed:
                 print(f"[{name}] exited abnormally: {', '.join(failed)}", file=sys.stderr)
             if record and codes.get("recorder") != 0:
-                _recorder_failed(codes.get("recorder"), out, kept=out_dir is not None)
+                _recorder_failed(codes.get("recorder"), out, kept=out_dir is not None,
+                                 statuses=launcher.children["recorder"].statuses)  # fmt: skip
         summary_path = out / "summary.json"
         try:
             return json.loads(summary_path.read_text())

@@ -16,6 +16,39 @@ go, is not held up by the recording), records what it has received and flushes t
 case; the process exits once the file is complete, which is what `dcuav.common.runtime.launch` waits
 for.
 
+The file survives a killed logger (issue 14). The recording is kept in memory (rerun's memory
+sink) and saved whole: once rerun is ready (the scene, before any message is recorded), then
+whenever something new was recorded and the last save is `SAVE_EVERY_S` (1 s) old (checked
+before each message is recorded and, while the bus is quiet, every `poll_s`), and at the end.
+A save encodes everything recorded so far as one complete ``.rrd`` (footer and manifest
+included: `rerun rrd verify` accepts it) into ``.NAME.tmp`` beside the file, then renames it
+over the file (an atomic replace). Whatever ends the logger, SIGKILL included, or the whole run
+(every process of ``dcuav run`` killed at once), the file is therefore either absent or a
+complete recording of everything recorded up to its last save, which came at most
+`SAVE_EVERY_S` plus one message's recording and one save before the kill (or, once a save
+takes more than a tenth of a second, i.e. recordings beyond ~2 MB, `SAVE_SPACING` times its
+duration: saving a whole file each second would not scale). Absent: killed before
+the first save, i.e. before rerun's start-up ended (~1.5 s into ``dcuav run`` on an idle
+machine, later on a busy one, where the logger runs at a lower priority; a short lockstep run
+is often over by then, its messages queued and recorded afterwards, so a logger killed during
+such a flight leaves no file); an earlier run's file is removed once rerun is ready. A kill
+during a save may leave ``.NAME.tmp`` beside the file. With ``--status`` each save during the
+run is announced (``saved``: path, ``sim_time_s`` the file holds the run up to, bytes), which
+`dcuav run` quotes when the logger dies. Not covered: messages that had reached the logger but
+were still queued for recording (a logger behind the bus), and a crash of the machine itself
+(nothing is fsynced).
+
+Why not rerun's file sink: it streams the file as it goes, but writes the footer only when the
+stream closes, so a killed logger left a file that ``rerun rrd verify`` refuses ("Missing RRD
+footer"; killed 2.2-7 s into ``dcuav run case2 --rate 5``: 6 of 6); a rerun flush writes no
+footer, and two complete streams appended into one file do not verify either ("More than one
+RRD manifest"). The price of saving whole: each save re-encodes the whole recording, 30-60 ms
+of CPU per MB of file (measured; case2 ends at ~0.25 MB in lockstep, ~0.5 MB at ``--rate 5``,
+grid10 at 1.5-2.4 MB), so a real-time run spends about that per second of flight, growing with
+the file; and the recording is held in memory until the end (~6 times the file's size: +17 MB
+for a 2.9 MB recording). A live viewer (``--viewer``, ``--serve``) gets the same calls through a
+second stream of the same recording id.
+
 Run it as ``dcuav record ...`` (`dcuav run` forks it from its fork server, which has
 imported this module, not rerun; with ``fork=False`` it starts the command in a fresh
 interpreter) or ``python -m dcuav.common.runtime.logger record ...``.
@@ -42,6 +75,7 @@ import argparse
 import collections
 import contextlib
 import logging
+import math
 import os
 import socket
 import subprocess
@@ -68,6 +102,12 @@ JOIN_TIMEOUT_S = 120.0  # `dcuav record`: no GCU token within this long ends the
 GONE_TIMEOUT_S = 10.0  # ... nor traffic for this long after the GCU's token disappeared
 # After `RunDone`, asking the GCU's archive for proposals the bus did not bring (one get).
 RECOVER_TIMEOUT_S = 5.0
+# The recording file is saved whole at most this long after the last save (module docstring).
+SAVE_EVERY_S = 1.0
+# A save re-encodes the whole recording (~30-60 ms of CPU per MB): saves are at least this many
+# times their own duration apart, so they take at most ~1/SAVE_SPACING of the logger's time
+# (every second up to ~2 MB; a 50 MB recording is saved every ~20-30 s).
+SAVE_SPACING = 10.0
 
 
 class LoggerError(RuntimeError):
@@ -263,6 +303,146 @@ def start_web_server(
     return ViewerProcess(proc, grpc_url, address)
 
 
+class RecordingFile:
+    """The ``.rrd`` file of one recording, saved whole as it goes (the module docstring).
+
+    rec: the stream to log into; it keeps what is logged in memory, and with `grpc_urls` also
+    streams it live (a second stream of the same recording, fed the same calls). `save`
+    writes the file; `close` saves it a last time and closes the streams.
+    """
+
+    def __init__(
+        self,
+        path: str | Path | None,
+        blueprint,
+        *,
+        recording_id: str,
+        grpc_urls: tuple[str, ...] = (),
+    ) -> None:
+        import rerun as rr
+
+        self.path = None if path is None else Path(path)
+        self.saves = 0
+        self._saved_at = -math.inf  # perf_counter at the end of the last save
+        self._last_save_s = 0.0  # how long it took
+        self.save_s = 0.0  # wall time spent saving (encoding and writing)
+        self.save_cpu_s = 0.0  # ... and this thread's CPU time in it
+        self.bytes = 0  # size of the last save
+        self._saved_msgs = -1
+        self._memory = None
+        self._streams = []
+        try:
+            if self.path is not None:
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self._tmp = self.path.with_name(f".{self.path.name}.tmp")
+                self._check_writable()
+                stream = rr.RecordingStream(APP_ID, recording_id=recording_id)
+                self._streams.append(stream)
+                if blueprint is not None:  # as a file sink's default layout
+                    stream.send_blueprint(blueprint, make_active=False, make_default=True)
+                self._memory = stream.memory_recording()
+            if grpc_urls:
+                live = rr.RecordingStream(APP_ID, recording_id=recording_id)
+                self._streams.append(live)
+                live.set_sinks(*[rr.GrpcSink(url) for url in grpc_urls],
+                               default_blueprint=blueprint)  # fmt: skip
+            if not self._streams:  # no file, no viewer: a stream without sinks, as ever
+                self._streams.append(rr.RecordingStream(APP_ID, recording_id=recording_id))
+        except (OSError, RuntimeError) as exc:
+            self._disconnect()
+            raise LoggerError(f"cannot write the recording {path}: {exc}") from None
+        self.rec = self._streams[0] if len(self._streams) == 1 else _Tee(self._streams)
+
+    def _check_writable(self) -> None:
+        """Refuse now a path no save could write (a folder, a read-only place)."""
+        if self.path.is_dir():
+            raise OSError(f"{self.path} is a directory")
+        with open(self._tmp, "wb"):
+            pass
+        os.unlink(self._tmp)
+        # An earlier run's file goes now (as a file sink truncates it): never taken for this
+        # run's if this one dies before its first save.
+        with contextlib.suppress(FileNotFoundError):
+            self.path.unlink()
+
+    def save(self, *, force: bool = False) -> bool:
+        """Write everything logged so far as a complete file (beside it, then renamed over it),
+        unless nothing was logged since the last save, or (unless `force`) the last save ended
+        less than `SAVE_SPACING` times its duration ago; True if written."""
+        if self._memory is None:
+            return False
+        if not force and time.perf_counter() - self._saved_at < SAVE_SPACING * self._last_save_s:
+            return False
+        started, cpu = time.perf_counter(), time.thread_time()
+        storage = self._memory.storage
+        msgs = storage.num_msgs()  # flushes rerun's batcher
+        if msgs == self._saved_msgs:
+            return False
+        data = storage.concat_as_bytes()
+        try:
+            with open(self._tmp, "wb") as f:
+                f.write(data)
+            os.replace(self._tmp, self.path)
+        except OSError as exc:
+            raise LoggerError(f"cannot save the recording {self.path}: {exc}") from None
+        self._saved_msgs = msgs
+        self.saves += 1
+        self.bytes = len(data)
+        self._saved_at = time.perf_counter()
+        self._last_save_s = self._saved_at - started
+        self.save_s += time.perf_counter() - started
+        self.save_cpu_s += time.thread_time() - cpu
+        return True
+
+    def close(self) -> None:
+        """Save a last time (if anything is new) and close the streams."""
+        try:
+            for stream in self._streams:
+                stream.flush()
+            self.save(force=True)
+        finally:
+            self._disconnect()
+
+    def _disconnect(self) -> None:
+        for stream in self._streams:
+            with contextlib.suppress(Exception):
+                stream.disconnect()
+
+
+class _Tee:
+    """The calls a `Recorder` makes on a recording stream, made on several streams."""
+
+    def __init__(self, streams) -> None:
+        self._streams = list(streams)
+
+    def __getattr__(self, name: str):
+        methods = [getattr(s, name) for s in self._streams]
+
+        def call(*args, **kwargs):
+            result = None
+            for method in methods:
+                result = method(*args, **kwargs)
+            return result
+
+        return call
+
+
+@contextlib.contextmanager
+def recording_file(
+    path: str | Path | None,
+    blueprint,
+    *,
+    recording_id: str,
+    grpc_urls: tuple[str, ...] = (),
+) -> Iterator[RecordingFile]:
+    """A `RecordingFile`, closed (saved a last time) on exit whatever happens."""
+    out = RecordingFile(path, blueprint, recording_id=recording_id, grpc_urls=grpc_urls)
+    try:
+        yield out
+    finally:
+        out.close()
+
+
 @contextlib.contextmanager
 def open_recording(
     path: str | Path | None,
@@ -271,28 +451,11 @@ def open_recording(
     recording_id: str,
     grpc_urls: tuple[str, ...] = (),
 ) -> Iterator[Any]:
-    """A `rr.RecordingStream` writing `path` (and streaming to `grpc_urls`), with `blueprint`
-    as its default layout; flushed and closed on exit whatever happens (that writes the
-    file's footer)."""
-    import rerun as rr
-
-    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
-    try:
-        sinks = []
-        if path is not None:
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
-            sinks.append(rr.FileSink(str(path)))
-        sinks += [rr.GrpcSink(url) for url in grpc_urls]
-        if sinks:
-            rec.set_sinks(*sinks, default_blueprint=blueprint)
-    except (OSError, RuntimeError) as exc:  # rerun reports a file it cannot create so
-        rec.disconnect()
-        raise LoggerError(f"cannot write the recording {path}: {exc}") from None
-    try:
-        yield rec
-    finally:
-        rec.flush()
-        rec.disconnect()
+    """A recording stream writing `path` (and streaming to `grpc_urls`), with `blueprint` as
+    its default layout; saved and closed on exit whatever happens (`RecordingFile`: a
+    recorder made with ``checkpoint=file.save`` also saves it as it goes)."""
+    with recording_file(path, blueprint, recording_id=recording_id, grpc_urls=grpc_urls) as out:
+        yield out.rec
 
 
 def _start_viewers(viewer: bool, serve: bool, ports: dict) -> list[ViewerProcess]:
@@ -358,19 +521,22 @@ def run_recording(
             result = run_scenario(scenario, observer=recorder.record)
             recorder.log_summary(result.summary)
 
-    ports: viewer_port, grpc_port, web_port (defaults 9876, 9877, 9090).
+    ports: viewer_port, grpc_port, web_port (defaults 9876, 9877, 9090). The file is saved as
+    the run goes (at most `SAVE_EVERY_S` after new data, checked at each message recorded).
     """
     from dcuav.common.recording.recorder import Recorder, blueprint_for_scenario
 
     with (
         _viewers_kept_on_success(viewer, serve, ports, announce) as urls,
-        open_recording(
+        recording_file(
             path,
             blueprint_for_scenario(scenario),
             recording_id=recording_id or scenario.name,
             grpc_urls=tuple(urls),
-        ) as rec,
-        Recorder.for_scenario(rec, scenario) as recorder,
+        ) as out,
+        Recorder.for_scenario(
+            out.rec, scenario, checkpoint=out.save, checkpoint_every_s=SAVE_EVERY_S
+        ) as recorder,
     ):
         yield recorder
 
@@ -392,6 +558,11 @@ class LoggerStats:
     # Seconds from the start of the recording (`_record_from_bus`) to: rerun_ready, left_bus,
     # first_recorded, run_done_recorded, closed (the file complete).
     timings_s: dict[str, float] = field(default_factory=dict)
+    # Saves of the file (the last one at the end), the wall and CPU time they took, the size.
+    saves: int = 0
+    save_s: float = 0.0
+    save_cpu_s: float = 0.0
+    bytes: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -403,6 +574,10 @@ class LoggerStats:
             "recovered": self.recovered,
             "missing": self.missing,
             "timings_s": {k: round(v, 4) for k, v in self.timings_s.items()},
+            "saves": self.saves,
+            "save_s": round(self.save_s, 4),
+            "save_cpu_s": round(self.save_cpu_s, 4),
+            "bytes": self.bytes,
         }
 
 
@@ -676,7 +851,8 @@ class LoggerNode:
         thread see `stop` or a signal. When nothing waits, what the recorder holds back goes
         out if its last flush is `QUIET_FLUSH_S` old (a live viewer lags by that much at most;
         flushing at every lull of a lockstep run would cost one `send_columns` per entity and
-        step); everything goes out at the end.
+        step), and the recorder's checkpoint (the file's save) runs if it is due (it also
+        runs at each message: `Recorder.record`); everything goes out at the end.
         """
         self.recorder = recorder
         bounds = (idle_timeout_s, join_timeout_s, gone_timeout_s)
@@ -688,6 +864,7 @@ class LoggerNode:
             if self._ended:
                 break
             self.recorder.flush_if_older(QUIET_FLUSH_S)  # the bus is quiet: a viewer catches up
+            self.recorder.checkpoint_if_due()  # ... and the file holds what came before the lull
             stop.wait(poll_s)
         self.recorder.flush()
         self.stats.bus = self.drops.as_dict()
@@ -720,6 +897,7 @@ def run_logger(
     on_ready: Callable[[], None] | None = None,
     on_end: Callable[[], None] | None = None,
     announce: Callable[[str], None] = _announce,
+    on_save: Callable[..., None] | None = None,
 ) -> LoggerStats:
     """Record run `run` of `scenario` (a `Scenario`) from the bus into `out` (an .rrd path).
 
@@ -727,7 +905,9 @@ def run_logger(
     viewer / a loopback web viewer (see the module docstring). on_ready: called once the
     subscriber and the liveliness token are declared; on_end: once the run has ended (the
     node leaves the bus), before the rest of what arrived is recorded. idle_timeout_s,
-    join_timeout_s, gone_timeout_s: the bounds of `LoggerNode.run` (None: none).
+    join_timeout_s, gone_timeout_s: the bounds of `LoggerNode.run` (None: none). on_save:
+    called after each save of the file during the run (``path``, ``sim_time_s`` the file holds
+    the run up to, ``bytes``, ``saves``: keyword arguments), not after the last one at the end.
     """
     stop = stop or threading.Event()
     bounds = {
@@ -738,10 +918,14 @@ def run_logger(
     # Viewers first: one that cannot start fails the logger before it joins the run.
     ports = {"viewer_port": viewer_port, "grpc_port": grpc_port, "web_port": web_port}
     with _viewers_kept_on_success(viewer, serve, ports, announce) as urls:
-        return _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, bounds)
+        return _record_from_bus(
+            scenario, run, bus, out, urls, stop, on_ready, on_end, bounds, on_save
+        )
 
 
-def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, bounds) -> LoggerStats:
+def _record_from_bus(
+    scenario, run, bus, out, urls, stop, on_ready, on_end, bounds, on_save=None
+) -> LoggerStats:
     from dcuav.common.net import bus as bus_mod
 
     # rerun's start-up (~0.4 s of CPU, measured) overlaps joining the bus and the run itself:
@@ -758,11 +942,21 @@ def _record_from_bus(scenario, run, bus, out, urls, stop, on_ready, on_end, boun
             node.receive(loader.ready, stop, **bounds)
             recorder_cls, blueprint = loader.result(scenario)
             rerun_ready = time.monotonic()
-            with open_recording(out, blueprint, recording_id=run, grpc_urls=tuple(urls)) as rec:
-                recorder = recorder_cls.for_scenario(rec, scenario)
+            with recording_file(out, blueprint, recording_id=run, grpc_urls=tuple(urls)) as file:
+
+                def save() -> None:
+                    if file.save() and on_save is not None:
+                        on_save(path=str(out), sim_time_s=recorder.sim_time_s, bytes=file.bytes,
+                                saves=file.saves)  # fmt: skip
+
+                recorder = recorder_cls.for_scenario(
+                    file.rec, scenario, checkpoint=save, checkpoint_every_s=SAVE_EVERY_S
+                )
                 stats = node.run(recorder, stop, **bounds)
             marks = {"rerun_ready": rerun_ready, **node.marks, "closed": time.monotonic()}
             stats.timings_s = {k: t - started for k, t in marks.items() if t is not None}
+            stats.saves, stats.bytes = file.saves, file.bytes
+            stats.save_s, stats.save_cpu_s = file.save_s, file.save_cpu_s
             return stats
         finally:
             node.shutdown()
@@ -1020,6 +1214,11 @@ def cmd_record(args: argparse.Namespace) -> int:
         emit("ready", run=run)
         priority.lower()  # once the token is up: joining the run is not slowed
 
+    def saved(**fields) -> None:
+        # Without a reader (the launcher gone) the line is lost, never the recording.
+        with contextlib.suppress(OSError, ValueError):
+            emit("saved", **fields)
+
     stop = threading.Event()
     with stop_on_signals(stop, args.parent_watch):
         try:
@@ -1039,6 +1238,7 @@ def cmd_record(args: argparse.Namespace) -> int:
                 gone_timeout_s=args.gone_timeout or None,
                 on_ready=ready,
                 on_end=priority.restore,
+                on_save=saved,
             )
         except (BusError, LoggerError) as exc:
             emit("error", message=str(exc))

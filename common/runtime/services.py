@@ -6,6 +6,14 @@ or SIGTERM. Zenoh settings come from flags, else the environment (`dcuav.common.
 else these defaults: the GCU is a peer listening on ``tcp/127.0.0.1:7447``, a UAV a client
 connecting to it. Endpoints must be loopback unless ``--allow-remote``.
 
+``--auth DIR`` (else ``$DCUAV_AUTH_DIR``): the process joins as its role (``gcu``,
+``recorder``, or its UAV id) with ``DIR/<role>.json``; a process that listens (the GCU as the
+hub) also checks everybody's credentials and rights with ``DIR/users.txt`` and
+``DIR/acl.json5`` (`dcuav.common.net.auth`; ``dcuav auth SCENARIO --out DIR`` writes them all).
+Without it, a TCP (or any non-unix-socket) endpoint is refused (exit 2) unless ``--insecure``:
+whoever reaches it could command the UAVs. A unix socket in a private directory is protected by
+its permissions and allowed without authentication.
+
 ``--status`` prints machine-readable ``@dcuav {json}`` lines for `dcuav.common.runtime.launch`;
 ``--parent-watch`` stops the node when its stdin closes (the launcher died).
 
@@ -57,6 +65,7 @@ from dcuav.common.runtime.process import (
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 ENV_RUN = "DCUAV_RUN"
+ENV_AUTH_DIR = "DCUAV_AUTH_DIR"  # = dcuav.common.net.auth.ENV_AUTH_DIR (not imported: startup)
 
 
 def add_bus_flags(p: argparse.ArgumentParser) -> None:
@@ -93,9 +102,30 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
         type=int,
         default=None,
         help="lease announced to the others (ms): how fast they notice that this node died "
-        "(env DCUAV_ZENOH_LEASE_MS, default 1000)",
+        "(env DCUAV_ZENOH_LEASE_MS, default 10000: a stall shorter than that is not a death)",
+    )
+    g.add_argument(
+        "--faults",
+        default=None,
+        metavar="SPEC",
+        help="inject faults into what this node publishes, e.g. drop=0.05,delay_ms=50 "
+        "(env DCUAV_FAULTS; dcuav.common.net.faults)",
     )
     g.add_argument("--allow-remote", action="store_true", help="permit non-loopback endpoints")
+    g.add_argument(
+        "--auth",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="authenticate with DIR/<role>.json (written by `dcuav auth`); a node that listens "
+        f"also enforces DIR/users.txt and DIR/acl.json5 (env {ENV_AUTH_DIR})",
+    )
+    g.add_argument(
+        "--insecure",
+        action="store_true",
+        help="allow a TCP (or other non-unix-socket) endpoint without --auth: anyone who "
+        "reaches it may publish anything",
+    )
     g.add_argument("--status", action="store_true", help="print @dcuav status lines")
     g.add_argument("--parent-watch", action="store_true", help="stop when stdin closes")
 
@@ -163,12 +193,15 @@ def register(sub) -> None:
     uav.set_defaults(func=cmd_uav)
 
 
-def bus_config(args: argparse.Namespace, *, default_mode: str):
-    """The `BusConfig` of a service: flags, else the environment, else the defaults."""
+def bus_config(args: argparse.Namespace, *, default_mode: str, role: str | None = None):
+    """The `BusConfig` of a service: flags, else the environment, else the defaults; with the
+    credentials of `role` (default: the command's, ``gcu``, ``recorder`` or the UAV id) from
+    ``--auth`` / ``$DCUAV_AUTH_DIR``. Without them, only unix-socket endpoints are accepted
+    unless ``--insecure`` (CliError naming the flag)."""
     from dcuav.common.net.bus import BusConfig, BusError
 
     try:
-        return BusConfig.from_env(
+        config = BusConfig.from_env(
             default_mode=default_mode,
             default_endpoint=DEFAULT_ENDPOINT,
             mode=args.mode,
@@ -176,9 +209,44 @@ def bus_config(args: argparse.Namespace, *, default_mode: str):
             connect=tuple(args.connect) if args.connect else None,
             lease_ms=args.lease_ms,
             allow_remote=True if args.allow_remote else None,
+            faults=getattr(args, "faults", None),
         )
     except BusError as exc:
         raise CliError(str(exc)) from None
+    return _with_auth(args, config, role)
+
+
+def _role_of(args: argparse.Namespace) -> str:
+    command = getattr(args, "command", None)
+    if command == "uav":
+        return args.uav_id
+    return {"gcu": "gcu", "record": "recorder"}.get(command, command or "?")
+
+
+def _with_auth(args: argparse.Namespace, config, role: str | None):
+    """`config` with the role's credentials, or refused: a node on a TCP (or any non-unix)
+    endpoint without them would obey anyone who reaches it."""
+    import dataclasses
+
+    from dcuav.common.net import auth
+
+    flag, auth_dir = "--auth", getattr(args, "auth", None)
+    if auth_dir is None and os.environ.get(ENV_AUTH_DIR, "").strip():
+        flag, auth_dir = ENV_AUTH_DIR, Path(os.environ[ENV_AUTH_DIR].strip())
+    if auth_dir is None:
+        exposed = [e for e in (*config.listen, *config.connect) if not e.startswith("unixsock-")]
+        if exposed and not getattr(args, "insecure", False):
+            raise CliError(
+                f"{exposed[0]} is not a unix socket: pass --auth DIR (credentials from `dcuav "
+                f"auth`, or {ENV_AUTH_DIR}), or --insecure to accept anyone on it"
+            )
+        return config
+    role = role or _role_of(args)
+    try:
+        # A node that listens is a hub: it checks the others' credentials and rights.
+        return dataclasses.replace(config, auth=auth.load(auth_dir, role, hub=bool(config.listen)))
+    except auth.AuthError as exc:
+        raise CliError(f"{flag}: {exc}") from None
 
 
 def load_scenario(name: str):
