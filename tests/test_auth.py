@@ -655,3 +655,99 @@ def test_forged_messages_do_not_change_a_real_run(private, tmp_path):
     assert summary == clean  # the same min clearance, path, replans as without the attack
     run_json = json.loads((out / "run.json").read_text())
     assert run_json["dropped_messages"]["dropped"] == 0  # nothing forged reached the GCU
+
+
+# ---------------------------------------------------------------------------------------------
+# Mutual TLS between hosts (tls/ endpoints).
+def make_tls(out: Path, roles, *, ca_name: str = "dcuav test CA") -> Path:
+    """A CA and, per role, a certificate it signed for 127.0.0.1 and localhost (EC P-256),
+    as `load_tls` reads them: out/ca.pem, out/<role>.pem, out/<role>.key."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.timezone.utc)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ca_name)])
+    ca = (
+        x509.CertificateBuilder().subject_name(ca_subject).issuer_name(ca_subject)
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(now - datetime.timedelta(minutes=5))
+        .not_valid_after(now + datetime.timedelta(days=1))
+        .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                     content_commitment=False, key_encipherment=False,
+                                     data_encipherment=False, key_agreement=False,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .sign(ca_key, hashes.SHA256())
+    )  # fmt: skip
+    pem = serialization.Encoding.PEM
+    (out / "ca.pem").write_bytes(ca.public_bytes(pem))
+    for role in roles:
+        key = ec.generate_private_key(ec.SECP256R1())
+        names = [x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, role)]))
+            .issuer_name(ca_subject).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName(names), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH,
+                                                  ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )  # fmt: skip
+        (out / f"{role}.pem").write_bytes(cert.public_bytes(pem))
+        (out / f"{role}.key").write_bytes(key.private_bytes(
+            pem, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))  # fmt: skip
+    return out
+
+
+def test_mutual_tls_carries_the_run_and_refuses_strangers(private):
+    """The hub on tls/127.0.0.1 with the gcu's certificate and the run's credentials and ACL:
+    a UAV with its certificate (same CA) and credentials gets its turn; a client whose
+    certificate another CA signed, or one with no certificate at all, cannot connect."""
+    tls = make_tls(private / "tls", ["gcu", "a", "b"])
+    other = make_tls(private / "other", ["a"], ca_name="another CA")
+    creds = private / "auth"
+    auth.write(creds, ("a", "b"), run=RUN)
+    endpoint = f"tls/127.0.0.1:{_free_port()}"
+    hub_cfg = bus.BusConfig(mode="peer", listen=(endpoint,), tls=auth.load_tls(tls, "gcu"),
+                            auth=auth.load(creds, "gcu", hub=True))  # fmt: skip
+    good = client(creds, "a", endpoint, tls=auth.load_tls(tls, "a"))
+    with bus.open_session(hub_cfg) as hub, bus.open_session(good) as uav:
+        with contextlib.ExitStack() as stack:
+            tap = Tap(uav, KEYS.uav_verdict("a"), stack)
+            pub = publisher(hub, KEYS.uav_verdict("a"), stack)
+            turn = wire.encode(wire.Turn("a", 0, 0, None))
+            pub.put_raw(turn)
+            assert tap.wait_for((KEYS.uav_verdict("a"), turn))
+        for name, files in (("another CA", auth.load_tls(other, "a")), ("no certificate", None)):
+            cfg = client(creds, "a", endpoint, tls=files, connect_timeout_ms=1500) if files \
+                else bus.BusConfig(mode="client", connect=(f"tcp/{endpoint[4:]}",),
+                                   connect_timeout_ms=1500)  # fmt: skip
+            with pytest.raises(bus.BusError), bus.open_session(cfg):
+                pytest.fail(f"a client with {name} connected")
+
+
+def test_tls_needs_its_files_and_names_the_missing_one(private):
+    with pytest.raises(bus.BusError, match="a tls endpoint needs TLS files"):
+        bus.BusConfig(mode="client", connect=("tls/127.0.0.1:7447",))
+    make_tls(private / "tls", ["gcu"])
+    with pytest.raises(auth.AuthError, match=r"uav1\.pem: no such TLS file"):
+        auth.load_tls(private / "tls", "uav1")
+    res = subprocess.run(
+        [sys.executable, "-m", "dcuav.common.cli", "uav", "case2", "--id", "uav1", "--mode",
+         "client", "--connect", "tls/127.0.0.1:7447", "--tls", str(private / "tls"),
+         "--insecure", "--join-timeout", "1"],
+        capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )  # fmt: skip
+    assert res.returncode == 2
+    assert "--tls:" in res.stderr and "uav1.pem: no such TLS file" in res.stderr

@@ -12,7 +12,9 @@ own process tree, its recording on):
   really real time; faster, a 50 ms delay leaves no time for a negotiation within a tick);
 - fleets: ``case2`` (1 UAV), ``crossing`` (4), ``grid10`` (10, `grid_scenario`).
 
-Per cell it prints: runs; ended by themselves (before `RUN_TIMEOUT_S`); the right exit code
+Per cell it prints: runs; runs where the fault was injected (the logger is killed only once
+its file exists: before that it has kept nothing, and a lockstep run may be over); ended by
+themselves (before `RUN_TIMEOUT_S`); the right exit code
 (`expected_exit`: 0, or 1 when a UAV was killed, 2 when the logger was); a summary written;
 collisions between UAVs that kept reporting (UAV pairs, neither lost, whose flown paths come
 closer than two safety radii: sampled every `SAMPLE_S` between the reports, so an independent
@@ -59,6 +61,7 @@ def expected_exit(fault: str) -> int:
 
 @dataclass
 class Outcome:
+    injected: bool
     ended: bool
     code: int | None
     summary: bool
@@ -142,9 +145,13 @@ def run_cell_once(scenario: str, fault: str, clock: str, victim: str, out: Path)
     injected = fault in ("none", "net")
     timer = threading.Timer(RUN_TIMEOUT_S, proc.kill)
     timer.start()
+    recording = out / "recording.rrd"
     try:
         for line in proc.stderr:
-            if not injected and "step" in line:
+            # The logger is killed once it has saved (a file exists): before, there is nothing
+            # it could have kept (rerun still starting), and a short lockstep run may end first.
+            ready = fault != "kill-logger" or recording.is_file()
+            if not injected and "step" in line and ready:
                 role = "recorder" if fault == "kill-logger" else victim
                 pid = _role_pid(descendants(proc.pid), role)
                 if pid is not None:
@@ -178,7 +185,8 @@ def run_cell_once(scenario: str, fault: str, clock: str, victim: str, out: Path)
         summary = json.loads(summary_path.read_text())
         collisions = uav_collisions(summary, Scenario.load(scenario).safety_radius_m)
     return Outcome(
-        ended=ended and injected,
+        injected=injected,
+        ended=ended,
         code=code,
         summary=summary_path.is_file(),
         collisions=collisions,
@@ -221,6 +229,7 @@ def run_bench(args) -> int:
                 "clock": clock,
                 "fleet": fleet,
                 "runs": len(outcomes),
+                "injected": sum(o.injected for o in outcomes),
                 "ended": sum(o.ended for o in outcomes),
                 "right_exit": sum(o.code == want for o in outcomes),
                 "summary": sum(o.summary for o in outcomes),
@@ -237,25 +246,29 @@ def run_bench(args) -> int:
         print(json.dumps(rows, indent=1))
     else:
         print(_table(rows))
-    ok = all(r["ended"] == r["runs"] == r["right_exit"] and r["collisions"] == 0
-             and r["left"] == 0 for r in rows)  # fmt: skip
+    ok = all(r["ended"] == r["runs"] == r["right_exit"] == r["injected"] == r["verified"]
+             and r["collisions"] == 0 and r["left"] == 0 for r in rows)  # fmt: skip
     return 0 if ok else 1
 
 
 def _line(r: dict) -> str:
-    return (f"{r['fault']:<11} {r['clock']:<8} {r['fleet']:<8} runs {r['runs']} ended "
+    return (f"{r['fault']:<11} {r['clock']:<8} {r['fleet']:<8} runs {r['runs']} injected "
+            f"{r['injected']} ended "
             f"{r['ended']} right exit {r['right_exit']} summary {r['summary']} collisions "
             f"{r['collisions']} verified {r['verified']} left {r['left']} "
             f"({r['wall_s']:.1f} s, exit {r['codes']})")  # fmt: skip
 
 
 def _table(rows: list[dict]) -> str:
-    head = ("| fault | clock | fleet | runs | ended | right exit | summary | UAV collisions "
-            "| recordings verified | processes left | median wall s |")  # fmt: skip
-    lines = [head, "|" + "---|" * 11]
+    head = (
+        "| fault | clock | fleet | runs | fault injected | ended | right exit | summary "
+        "| UAV collisions | recordings verified | processes left | median wall s |"
+    )
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(
-            f"| {r['fault']} | {r['clock']} | {r['fleet']} | {r['runs']} | {r['ended']} | "
+            f"| {r['fault']} | {r['clock']} | {r['fleet']} | {r['runs']} | {r['injected']} | "
+            f"{r['ended']} | "
             f"{r['right_exit']} | {r['summary']} | {r['collisions']} | {r['verified']} | "
             f"{r['left']} | {r['wall_s']:.1f} |"
         )

@@ -71,6 +71,8 @@ RECORDER = "recorder"
 DICTIONARY = "users.txt"
 ACL = "acl.json5"
 ENV_AUTH_DIR = "DCUAV_AUTH_DIR"
+ENV_TLS_DIR = "DCUAV_TLS_DIR"
+TLS_CA = "ca.pem"
 _USER = re.compile(r"[A-Za-z0-9_.-]{1,80}")
 _PASSWORD = re.compile(r"[!-9;-~]{8,256}")  # printable, no space, no ':' (the dictionary's)
 
@@ -108,6 +110,39 @@ class BusAuth:
         if self.access_control is not None:
             out["access_control"] = json.loads(self.access_control)
         return out
+
+
+@dataclass(frozen=True)
+class TlsFiles:
+    """Mutual TLS on ``tls/`` endpoints, between hosts: the CA certificate that signed every
+    node's, and this node's certificate and private key (PEM files, `load_tls`). A node
+    that listens presents its certificate to those that connect, and asks theirs (mTLS); both
+    sides check the other's against the CA, and a client checks that the hub's certificate
+    names the host it dialled (a subjectAltName: an IP address or a DNS name)."""
+
+    ca: str
+    cert: str
+    key: str
+
+    def to_json(self, *, listening: bool, connecting: bool) -> dict[str, Any]:
+        """zenoh's ``transport/link/tls`` section for this node."""
+        tls: dict[str, Any] = {"root_ca_certificate": self.ca, "enable_mtls": True}
+        if listening:
+            tls |= {"listen_certificate": self.cert, "listen_private_key": self.key}
+        if connecting:
+            tls |= {"connect_certificate": self.cert, "connect_private_key": self.key}
+        return tls
+
+
+def load_tls(tls_dir: str | Path, role: str) -> TlsFiles:
+    """The TLS files of `role` in `tls_dir`: ``ca.pem``, ``<role>.pem`` and ``<role>.key``
+    (README, "Who may say what", shows how to make them); AuthError naming a missing one."""
+    base = Path(tls_dir)
+    files = [base / TLS_CA, base / f"{role}.pem", base / f"{role}.key"]
+    for path in files:
+        if not path.is_file():
+            raise AuthError(f"{path}: no such TLS file (need {TLS_CA}, {role}.pem, {role}.key)")
+    return TlsFiles(*(str(path.resolve()) for path in files))
 
 
 def user_of(role: str) -> str:

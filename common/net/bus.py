@@ -43,7 +43,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 from dcuav.common.net import wire
-from dcuav.common.net.auth import BusAuth
+from dcuav.common.net.auth import BusAuth, TlsFiles
 from dcuav.common.net.faults import ENV_FAULTS, FaultError, FaultInjector, FaultSpec
 
 log = logging.getLogger("dcuav.bus")
@@ -123,7 +123,8 @@ class BusConfig:
     non-loopback endpoints; auth: this node's credentials and, on a node others connect to, the
     dictionary and access control it enforces (`dcuav.common.net.auth`; None: no authentication);
     faults: the faults injected into what this node publishes (`dcuav.common.net.faults`, a
-    `FaultSpec` or its one-line text; None: none).
+    `FaultSpec` or its one-line text; None: none); tls: the certificates for ``tls/``
+    endpoints (`dcuav.common.net.auth.TlsFiles`, mutual TLS; None: no TLS).
     """
 
     mode: Literal["peer", "client", "router"] = "peer"
@@ -134,6 +135,7 @@ class BusConfig:
     allow_remote: bool = False
     auth: BusAuth | None = None
     faults: FaultSpec | None = None
+    tls: TlsFiles | None = None
 
     def __post_init__(self) -> None:
         if isinstance(self.faults, str):
@@ -160,6 +162,9 @@ class BusConfig:
             raise BusError(
                 f"connect_timeout_ms must be a positive int, got {self.connect_timeout_ms!r}"
             )
+        tls_endpoints = [e for e in (*self.listen, *self.connect) if e.startswith("tls/")]
+        if tls_endpoints and self.tls is None:
+            raise BusError(f"{tls_endpoints[0]}: a tls endpoint needs TLS files (--tls DIR)")
         if self.auth is not None and not isinstance(self.auth, BusAuth):
             raise BusError(f"auth must be a BusAuth or None, got {type(self.auth).__name__}")
 
@@ -226,6 +231,11 @@ class BusConfig:
             extra = self.auth.to_json()
             cfg["transport"].update(extra.pop("transport"))
             cfg.update(extra)
+        if self.tls is not None:
+            cfg["transport"]["link"]["tls"] = self.tls.to_json(
+                listening=self.mode != "client" and bool(self.listen),
+                connecting=bool(self.connect),
+            )
         if self.mode != "client":
             cfg["listen"] = {"endpoints": list(self.listen)}
         if self.connect:

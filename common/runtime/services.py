@@ -121,6 +121,14 @@ def add_bus_flags(p: argparse.ArgumentParser) -> None:
         f"also enforces DIR/users.txt and DIR/acl.json5 (env {ENV_AUTH_DIR})",
     )
     g.add_argument(
+        "--tls",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="mutual TLS on tls/ endpoints with DIR/ca.pem, DIR/<role>.pem and DIR/<role>.key "
+        "(env DCUAV_TLS_DIR)",
+    )
+    g.add_argument(
         "--insecure",
         action="store_true",
         help="allow a TCP (or other non-unix-socket) endpoint without --auth: anyone who "
@@ -210,6 +218,7 @@ def bus_config(args: argparse.Namespace, *, default_mode: str, role: str | None 
             lease_ms=args.lease_ms,
             allow_remote=True if args.allow_remote else None,
             faults=getattr(args, "faults", None),
+            tls=_tls_files(args, role),
         )
     except BusError as exc:
         raise CliError(str(exc)) from None
@@ -245,6 +254,21 @@ def _with_auth(args: argparse.Namespace, config, role: str | None):
     try:
         # A node that listens is a hub: it checks the others' credentials and rights.
         return dataclasses.replace(config, auth=auth.load(auth_dir, role, hub=bool(config.listen)))
+    except auth.AuthError as exc:
+        raise CliError(f"{flag}: {exc}") from None
+
+
+def _tls_files(args: argparse.Namespace, role: str | None):
+    """The role's TLS files from ``--tls`` / ``$DCUAV_TLS_DIR``, or None (not given)."""
+    from dcuav.common.net import auth
+
+    flag, tls_dir = "--tls", getattr(args, "tls", None)
+    if tls_dir is None and os.environ.get(auth.ENV_TLS_DIR, "").strip():
+        flag, tls_dir = auth.ENV_TLS_DIR, Path(os.environ[auth.ENV_TLS_DIR].strip())
+    if tls_dir is None:
+        return None
+    try:
+        return auth.load_tls(tls_dir, role or _role_of(args))
     except auth.AuthError as exc:
         raise CliError(f"{flag}: {exc}") from None
 
@@ -311,7 +335,9 @@ def status_printer(enabled: bool):
 
     def emit(event: str, **fields) -> None:
         if enabled:
-            with lock:
+            # The launcher gone (its pipe closed): the line has no reader; the node goes on
+            # (`--parent-watch` stops it), it never dies of a status line.
+            with lock, contextlib.suppress(BrokenPipeError, ValueError):
                 print(status_line(event, **fields), flush=True)
 
     return emit
