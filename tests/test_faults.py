@@ -207,15 +207,10 @@ def _env(**extra: str) -> dict[str, str]:
 
 
 def _role_pid(launcher: int, role: str) -> int | None:
+    from dcuav.common.bench.faults import role_pid
     from dcuav.common.bench.runtime import descendants
 
-    for pid in descendants(launcher):
-        try:
-            if Path(f"/proc/{pid}/comm").read_text().strip() == f"dcuav-{role}"[:15]:
-                return pid
-        except OSError:
-            continue
-    return None
+    return role_pid(descendants(launcher), role)
 
 
 def _run_with_a_stall(scenario: str, role: str, stall_s: float | None, *args: str, env=None):

@@ -106,7 +106,9 @@ def _start_time(pid: int) -> str | None:
         return None
 
 
-def _role_pid(pids: list[int], role: str) -> int | None:
+def role_pid(pids: list[int], role: str) -> int | None:
+    """The pid among `pids` of the process named after `role` (``dcuav-<role>``, as the
+    fork server names its children)."""
     for pid in pids:
         try:
             if Path(f"/proc/{pid}/comm").read_text().strip() == f"dcuav-{role}"[:15]:
@@ -133,27 +135,32 @@ def run_cell_once(scenario: str, fault: str, clock: str, victim: str, out: Path)
                             text=True)  # fmt: skip
     seen: dict[int, str] = {}
     stop = threading.Event()
+    injected = [fault in ("none", "net")]
+    recording = out / "recording.rrd"
 
     def watch() -> None:  # every process of the run's tree, while it runs
-        while not stop.wait(0.2):
-            for pid in descendants(proc.pid):
+        while not stop.wait(0.05):
+            pids = descendants(proc.pid)
+            for pid in pids:
                 if pid not in seen and (start := _start_time(pid)) is not None:
                     seen[pid] = start
+            # The logger is killed once it has saved (its file exists): before, it has kept
+            # nothing (rerun still starting); in lockstep that is often after the flight.
+            if fault == "kill-logger" and not injected[0] and recording.is_file():
+                pid = role_pid(pids, "recorder")
+                if pid is not None:
+                    os.kill(pid, signal.SIGKILL)
+                    injected[0] = True
 
     watcher = threading.Thread(target=watch, daemon=True)
     watcher.start()
-    injected = fault in ("none", "net")
     timer = threading.Timer(RUN_TIMEOUT_S, proc.kill)
     timer.start()
-    recording = out / "recording.rrd"
     try:
         for line in proc.stderr:
-            # The logger is killed once it has saved (a file exists): before, there is nothing
-            # it could have kept (rerun still starting), and a short lockstep run may end first.
-            ready = fault != "kill-logger" or recording.is_file()
-            if not injected and "step" in line and ready:
-                role = "recorder" if fault == "kill-logger" else victim
-                pid = _role_pid(descendants(proc.pid), role)
+            if not injected[0] and "step" in line and fault in ("kill-uav", "stop-uav"):
+                role = victim
+                pid = role_pid(descendants(proc.pid), role)
                 if pid is not None:
                     if fault == "stop-uav":
                         os.kill(pid, signal.SIGSTOP)
@@ -161,7 +168,7 @@ def run_cell_once(scenario: str, fault: str, clock: str, victim: str, out: Path)
                         os.kill(pid, signal.SIGCONT)
                     else:
                         os.kill(pid, signal.SIGKILL)
-                    injected = True
+                    injected[0] = True
         code = proc.wait()
     finally:
         timer.cancel()
@@ -185,7 +192,7 @@ def run_cell_once(scenario: str, fault: str, clock: str, victim: str, out: Path)
         summary = json.loads(summary_path.read_text())
         collisions = uav_collisions(summary, Scenario.load(scenario).safety_radius_m)
     return Outcome(
-        injected=injected,
+        injected=injected[0],
         ended=ended,
         code=code,
         summary=summary_path.is_file(),
@@ -231,7 +238,7 @@ def run_bench(args) -> int:
                 "runs": len(outcomes),
                 "injected": sum(o.injected for o in outcomes),
                 "ended": sum(o.ended for o in outcomes),
-                "right_exit": sum(o.code == want for o in outcomes),
+                "right_exit": sum(o.code == (want if o.injected else 0) for o in outcomes),
                 "summary": sum(o.summary for o in outcomes),
                 "collisions": sum(o.collisions for o in outcomes),
                 "verified": sum(o.verified for o in outcomes),

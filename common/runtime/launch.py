@@ -24,8 +24,9 @@ Sequence, each step waited on with a timeout (never a fixed sleep):
 4. Progress: the GCU's status lines (one per step) are shown on stderr.
 5. End: the GCU writes ``summary.json``, reports ``done`` and exits; UAVs and the logger exit
    on the run's `RunDone`. Anything still alive after a grace period is terminated. A logger
-   that did not exit 0 fails the run (`LaunchError`: the recording is missing or incomplete;
-   the summary stays where the GCU wrote it).
+   that did not exit 0 fails the run (`LaunchError`, naming how it ended and what the file
+   holds: the run up to the simulated time of its last save, or no file; the summary stays
+   where the GCU wrote it). A fork server that dies is named as such, never as the GCU.
 
 Ctrl-C or SIGTERM: every child gets SIGTERM (then SIGKILL after a grace period), is reaped,
 the temporary directory is removed, the fork server is closed last (it reaps its children), and
