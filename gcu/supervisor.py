@@ -19,7 +19,8 @@ its end for `hold_horizon_s` (a UAV at rest cannot dodge at once), against the o
 GCU knows at that time, the world bounds, and every other UAV's approved plan (a sphere of
 radius safety_radius_m moving along it, hovering at its end forever; so centres stay 2 x
 safety_radius_m apart). Safe means clearance >= safety_radius_m (+ `CHECK_EPS_M`) everywhere,
-computed exactly in continuous time (`dcuav.gcu.world`).
+computed exactly in continuous time (`dcuav.gcu.world`; against an obstacle that accelerates,
+a lower bound within `ACCEL_TOL_M` = 1e-4 m of the exact value).
 
 The intermediate-goal rule (the paper leaves it open: "chosen based on the orientation, speed
 and size of the obstacle"; picture: docs/intermediate-goals.svg). From the first conflict, at

@@ -1,12 +1,16 @@
-"""The GCU's world: moving obstacles, world bounds, and exact continuous-time clearance.
+"""The GCU's world: moving obstacles, world bounds, and continuous-time clearance, exact or (for
+accelerating obstacles) a proven lower bound within `ACCEL_TOL_M`.
 
 Motion model. Between two planner steps the UAV moves on a straight segment at constant speed
 (forward Euler: p_{k+1} = p_k + dt v_k). Every obstacle moves on a piecewise-linear path
 (`Motion`: waypoints, extrapolated at constant velocity before the first and after the last;
-a constant-velocity obstacle is one waypoint with that velocity both ways). On the union of
-the UAV's step times and every obstacle's waypoint times, both move linearly, so the relative
-position on each interval is ``r(s) = r0 + s dr`` for s in [0, 1] and the minimum clearance
-over the interval has a closed form:
+a constant-velocity obstacle is one waypoint with that velocity both ways), or on a
+piecewise-quadratic one (`Motion.accelerating`: piecewise-constant acceleration a_j from each
+knot time t_j on, the last for ever after; constant velocity before the first). On the union
+of the UAV's step times and every obstacle's knot times (waypoints, acceleration changes),
+the UAV and every obstacle that does not accelerate move linearly, so the relative position
+on each interval is ``r(s) = r0 + s dr`` for s in [0, 1] and the minimum clearance over the
+interval has a closed form:
 
 - sphere (radius R): ``min |r(s)| - R`` at ``s* = clip(-r0.dr / |dr|^2, 0, 1)``;
 - box (half sizes h, yaw psi about z, orientation fixed): in the box frame q(s) = R(-psi) r(s)
@@ -16,6 +20,21 @@ over the interval has a closed form:
   q_i = +-h_i, found exactly), or at a kink of the inside part (the 15 pairwise crossings of
   the six linear functions +-q_i - h_i). `sd` is evaluated at all of them and the least taken;
 - world bounds: six half-spaces, clearance linear in s, minimum at an interval end.
+
+Accelerating obstacles: conservative, within ACCEL_TOL_M. On an interval [g0, g1] of length
+h inside one piece of acceleration a, the centre is c(t) = l(t) + e(t), l the chord through
+c(g0) and c(g1) and e(t) = a (t - g0)(t - g1) / 2 = lambda a with lambda in [-h^2 / 8, 0].
+Take the chord shifted to the middle of that range, l' = l - a h^2 / 16: |c(t) - l'(t)| <=
+delta = |a| h^2 / 16. The clearance f (|r| - R, or sd in the box frame: a rotation, then a
+signed distance) is 1-Lipschitz in r, so with r' = u - l' (linear: the closed forms above)
+f(r(t)) >= f(r'(t)) - delta >= min f(r') - delta =: m for every t, and m is reported: a lower
+bound of the true minimum. It is at most 2 delta below it, since the true minimum is at most
+f(r(t*)) <= f(r'(t*)) + delta = m + 2 delta (t* the minimiser of f(r')). Each accelerating
+obstacle is computed on a grid of its own: every interval split into the n equal parts that
+make 2 delta = |a| (h / n)^2 / 8 <= ACCEL_TOL_M (n at most `MAX_SUBDIVISIONS`; beyond, the
+bound stays sound with the delta of the parts used, only looser), the least part taken. So m
+lies in [true minimum - ACCEL_TOL_M, true minimum]. The other columns, and every world
+without accelerating obstacles, are computed as before, exactly.
 
 Everything is vectorised over (batch of paths) x intervals x obstacles. Clearance is measured
 from the UAV centre to the obstacle surface (negative inside); a path is safe when it is at
@@ -42,6 +61,8 @@ BOUND_FACES = (
     "bounds:z_max",
 )
 _PAIRS = np.array([(a, b) for a in range(6) for b in range(a + 1, 6)])  # (15, 2)
+ACCEL_TOL_M = 1e-4  # accelerating obstacles: the reported clearance is at most this low
+MAX_SUBDIVISIONS = 1024  # parts per interval at most (|a| = 100 m/s^2 over 1 s needs 354)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -49,12 +70,18 @@ _PAIRS = np.array([(a, b) for a in range(6) for b in range(a + 1, 6)])  # (15, 2
 class Motion:
     """Piecewise-linear motion: positions_m (K, 3) at strictly increasing times_s (K,),
     extrapolated with velocity_before_mps before times_s[0] and velocity_after_mps after
-    times_s[-1]."""
+    times_s[-1].
+
+    With accelerations_mps2 (K, 3), piecewise quadratic: acceleration a_j from times_s[j] to
+    times_s[j + 1], so c(t) = the chord + a_j (t - t_j)(t - t_{j+1}) / 2 between the knots, and
+    c(t) = positions_m[-1] + velocity_after_mps tau + a_{K-1} tau^2 / 2 (tau = t - times_s[-1])
+    after the last (before the first: constant velocity_before_mps, as without)."""
 
     times_s: np.ndarray
     positions_m: np.ndarray
     velocity_before_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     velocity_after_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    accelerations_mps2: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         t = np.array(self.times_s, dtype=float).reshape(-1)
@@ -74,6 +101,12 @@ class Motion:
             v = np.array(getattr(self, name), dtype=float).reshape(3)
             v.flags.writeable = False
             object.__setattr__(self, name, v)
+        if self.accelerations_mps2 is not None:
+            a = np.array(self.accelerations_mps2, dtype=float)
+            if a.shape != p.shape or not np.all(np.isfinite(a)):
+                raise ValueError(f"Motion accelerations must be finite {p.shape}, got {a.shape}")
+            a.flags.writeable = False
+            object.__setattr__(self, "accelerations_mps2", a)
 
     @classmethod
     def constant_velocity(cls, position_m, velocity_mps, t0_s: float = 0.0) -> Motion:
@@ -84,6 +117,22 @@ class Motion:
     def path(cls, times_s, positions_m) -> Motion:
         """Through the waypoints, held still before the first and after the last."""
         return cls(times_s, positions_m)
+
+    @classmethod
+    def accelerating(cls, position_m, velocity_mps, rows) -> Motion:
+        """At `position_m` moving at `velocity_mps` at rows[0][0], then piecewise-constant
+        acceleration: rows (K, 4) [t_s, ax, ay, az], each from its t_s on (constant velocity
+        before rows[0][0])."""
+        r = np.array(rows, dtype=float).reshape(-1, 4)
+        t, a = r[:, 0], r[:, 1:]
+        p = np.zeros((len(r), 3))
+        v = np.zeros((len(r), 3))
+        p[0], v[0] = position_m, velocity_mps
+        for j in range(len(r) - 1):  # bounded: one pass over the pieces
+            h = t[j + 1] - t[j]
+            p[j + 1] = p[j] + v[j] * h + 0.5 * a[j] * h * h
+            v[j + 1] = v[j] + a[j] * h
+        return cls(t, p, v[0], v[-1], a)
 
     def position(self, t_s) -> np.ndarray:
         """Position (..., 3) at times t_s (...)."""
@@ -123,6 +172,8 @@ class Obstacle:
         if spec.waypoints is not None:
             w = np.asarray(spec.waypoints, dtype=float)
             motion = Motion.path(w[:, 0], w[:, 1:4])
+        elif spec.accel_mps2 is not None:
+            motion = Motion.accelerating(spec.position_m, spec.velocity_mps, spec.accel_mps2)
         else:
             motion = Motion.constant_velocity(spec.position_m, spec.velocity_mps)
         if spec.shape == "sphere":
@@ -166,10 +217,11 @@ class Obstacle:
 class _Packed:
     """Motions padded to one (M, K) array for vectorised evaluation."""
 
-    __slots__ = ("times", "pos", "vb", "va", "count")
+    __slots__ = ("times", "pos", "vb", "va", "count", "acc")
 
-    def __init__(self, times, pos, vb, va, count):
+    def __init__(self, times, pos, vb, va, count, acc):
         self.times, self.pos, self.vb, self.va, self.count = times, pos, vb, va, count
+        self.acc = acc  # (M, K, 3) accelerations per piece, None when no motion accelerates
 
 
 def _pack(motions) -> _Packed:
@@ -180,6 +232,7 @@ def _pack(motions) -> _Packed:
     vb = np.zeros((m, 3))
     va = np.zeros((m, 3))
     count = np.zeros(m, dtype=int)
+    acc = None
     for i, mo in enumerate(motions):
         n = len(mo.times_s)
         times[i, :n] = mo.times_s
@@ -188,7 +241,11 @@ def _pack(motions) -> _Packed:
         vb[i] = mo.velocity_before_mps
         va[i] = mo.velocity_after_mps
         count[i] = n
-    return _Packed(times, pos, vb, va, count)
+        if mo.accelerations_mps2 is not None and np.any(mo.accelerations_mps2):
+            if acc is None:
+                acc = np.zeros((m, k, 3))
+            acc[i, :n] = mo.accelerations_mps2
+    return _Packed(times, pos, vb, va, count, acc)
 
 
 def _segment_index(pk: _Packed, t: np.ndarray):
@@ -224,7 +281,12 @@ def _positions(pk: _Packed, t: np.ndarray) -> np.ndarray:
         frac = np.where(jn > jc, (tt - t0) / np.where(jn > jc, t1 - t0, 1.0), 0.0)
     inside = p0 + frac[..., None] * (p1 - p0)
     before = pk.pos[rows, 0] + (tt - pk.times[rows, 0])[..., None] * pk.vb[rows]
-    after = pk.pos[rows, last] + (tt - pk.times[rows, last])[..., None] * pk.va[rows]
+    tau = (tt - pk.times[rows, last])[..., None]
+    after = pk.pos[rows, last] + tau * pk.va[rows]
+    if pk.acc is not None:  # the quadratic terms (Motion)
+        bow = np.where(jn > jc, (tt - t0) * (tt - t1), 0.0)
+        inside = inside + 0.5 * bow[..., None] * pk.acc[rows, jc]
+        after = after + 0.5 * tau * tau * pk.acc[rows, last]
     out = np.where((j < 0)[..., None], before, inside)
     return np.where((j >= last)[..., None], after, out)
 
@@ -237,8 +299,23 @@ def _velocities(pk: _Packed, t: np.ndarray) -> np.ndarray:
     dt = pk.times[rows, jn] - pk.times[rows, jc]
     with np.errstate(invalid="ignore", divide="ignore"):
         inside = (pk.pos[rows, jn] - pk.pos[rows, jc]) / np.where(jn > jc, dt, 1.0)[..., None]
+    after = pk.va[rows]
+    if pk.acc is not None:  # the chord's velocity + a (t - the piece's midpoint)
+        tt = np.broadcast_to(t, j.shape)
+        mid = np.where(jn > jc, tt - 0.5 * (pk.times[rows, jc] + pk.times[rows, jn]), 0.0)
+        inside = inside + mid[..., None] * pk.acc[rows, jc]
+        after = after + (tt - pk.times[rows, last])[..., None] * pk.acc[rows, last]
     out = np.where((j < 0)[..., None], pk.vb[rows], inside)
-    return np.where((j >= last)[..., None], pk.va[rows], out)
+    return np.where((j >= last)[..., None], after, out)
+
+
+def _path_at(times: np.ndarray, pos: np.ndarray, grid: np.ndarray):
+    """UAV positions (..., G, 3) at `grid` (inside times[0] .. times[-1]) on the straight
+    segments between the samples pos (..., S+1, 3), and each grid time's segment (G,)."""
+    seg = np.clip(np.searchsorted(times, grid, side="right") - 1, 0, len(times) - 2)
+    frac = (grid - times[seg]) / (times[seg + 1] - times[seg])
+    upos = pos[..., seg, :] + frac[:, None] * (pos[..., seg + 1, :] - pos[..., seg, :])
+    return upos, seg
 
 
 def _rotate_z(v: np.ndarray, angle) -> np.ndarray:
@@ -277,6 +354,13 @@ class World:
             self, "_half", np.array([o.half_size_m for o in obs], dtype=float).reshape(-1, 3)
         )
         object.__setattr__(self, "_yaw", np.array([o.yaw_rad for o in obs], dtype=float))
+        acc = self._packed.acc
+        moving = np.zeros(len(obs), bool) if acc is None else np.any(acc != 0, axis=(1, 2))
+        object.__setattr__(self, "_accel", moving)  # columns computed on a finer grid
+        if acc is not None:
+            object.__setattr__(
+                self, "_accel_packed", _pack([obs[j].motion for j in np.flatnonzero(moving)])
+            )
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> World:
@@ -317,7 +401,7 @@ class World:
         return _velocities(self._packed, np.asarray(t_s, dtype=float))
 
     def breakpoints(self, t0_s: float, t1_s: float) -> np.ndarray:
-        """Waypoint times of any obstacle strictly inside (t0_s, t1_s)."""
+        """Knot times (waypoints, acceleration changes) of any obstacle inside (t0_s, t1_s)."""
         t = self._packed.times
         return np.unique(t[(t > t0_s) & (t < t1_s)])
 
@@ -338,11 +422,12 @@ class World:
 
     # -- clearance ---------------------------------------------------------------------------
     def interval_clearance(self, times_s, positions_m) -> IntervalClearance:
-        """Exact minimum clearance of UAV paths to every obstacle on every interval.
+        """Minimum clearance of UAV paths to every obstacle on every interval: exact, or for an
+        accelerating obstacle a lower bound within ACCEL_TOL_M (module doc).
 
         times_s: (S+1,) strictly increasing; positions_m: (..., S+1, 3), straight constant-speed
         segments between consecutive samples. The intervals are the segments split at every
-        obstacle waypoint time inside them.
+        obstacle knot time inside them (and, where an obstacle accelerates, into equal parts).
         """
         times = np.asarray(times_s, dtype=float)
         pos = np.asarray(positions_m, dtype=float)
@@ -351,11 +436,7 @@ class World:
         if pos.shape[-2:] != (len(times), 3):
             raise ValueError(f"positions_m must be (..., {len(times)}, 3), got {pos.shape}")
         grid = np.union1d(times, self.breakpoints(times[0], times[-1]))
-        seg = np.clip(np.searchsorted(times, grid, side="right") - 1, 0, len(times) - 2)
-        frac = (grid - times[seg]) / (times[seg + 1] - times[seg])
-        upos = pos[..., seg, :] + frac[:, None] * (
-            pos[..., seg + 1, :] - pos[..., seg, :]
-        )  # (..., G, 3)
+        upos, seg = _path_at(times, pos, grid)  # (..., G, 3)
         step = seg[:-1]  # interval i lies in segment step[i]
         u0, u1 = upos[..., :-1, None, :], upos[..., 1:, None, :]  # (..., I, 1, 3)
         dt = np.diff(grid)  # (I,)
@@ -368,17 +449,20 @@ class World:
         dr = (u1 - opos[1:]) - r0  # (..., I, M, 3)
         clear = np.empty(r0.shape[:-1])
         s_min = np.empty(r0.shape[:-1])
-        sph = self._sphere
+        acc = self._accel  # the accelerating obstacles: on a finer grid of their own
+        sph = self._sphere & ~acc
         if np.any(sph):
             c, s = _sphere_min(r0[..., sph, :], dr[..., sph, :], self._radius[sph])
             clear[..., sph], s_min[..., sph] = c, s
-        if np.any(~sph):
-            box = ~sph
+        if np.any(~self._sphere & ~acc):
+            box = ~self._sphere & ~acc
             yaw = -self._yaw[box][:, None]
             q0 = _rotate_z(r0[..., box, :], yaw[:, 0])
             dq = _rotate_z(dr[..., box, :], yaw[:, 0])
             c, s = _box_min(q0, dq, self._half[box])
             clear[..., box], s_min[..., box] = c, s
+        if np.any(acc):
+            clear[..., acc], s_min[..., acc] = self._accelerating_minima(times, pos, grid)
 
         # Bounds: clearance to each face, linear in s, so its minimum is at an end.
         lo, hi = self.bounds_min_m, self.bounds_max_m
@@ -395,6 +479,46 @@ class World:
             t_min_s=grid[:-1, None] + s_min * dt[:, None],
             ids=self.ids,
         )
+
+    def _accelerating_minima(self, times, pos, grid):
+        """Clearance lower bounds (module doc) and their s (..., I, A) to the A accelerating
+        obstacles on each interval of `grid`: each interval split into n equal parts with
+        |a| h^2 / 8 <= ACCEL_TOL_M (the worst of them), the least part taken."""
+        pk = self._accel_packed
+        mid = 0.5 * (grid[:-1] + grid[1:])
+        j, rows, _, jc, _ = _segments(pk, mid)  # one piece per interval: grid holds the knots
+        a = np.where((j >= 0)[..., None], pk.acc[rows, jc], 0.0).transpose(1, 0, 2)  # (I, A, 3)
+        width = np.diff(grid)
+        worst = np.linalg.norm(a, axis=-1).max(axis=-1)  # (I,)
+        need = width * np.sqrt(worst / (8.0 * ACCEL_TOL_M))
+        parts = np.clip(np.ceil(need), 1, MAX_SUBDIVISIONS).astype(int)
+        first = np.cumsum(parts) - parts  # each interval's first part
+        k = np.arange(parts.sum()) - np.repeat(first, parts)
+        h = np.repeat(width / parts, parts)  # (F,)
+        fine = np.append(np.repeat(grid[:-1], parts) + k * h, grid[-1])
+        upos, _ = _path_at(times, pos, fine)
+        opos = np.moveaxis(_positions(pk, fine), 0, 1)  # (F+1, A, 3)
+        af = np.repeat(a, parts, axis=0)  # (F, A, 3)
+        # Against the chord shifted by the middle of the bow, a h^2 / 16 off (module doc).
+        r0 = upos[..., :-1, None, :] - opos[:-1] + af * (h * h / 16.0)[:, None, None]
+        dr = (upos[..., 1:, None, :] - opos[1:]) - (upos[..., :-1, None, :] - opos[:-1])
+        clear, s = np.empty(r0.shape[:-1]), np.empty(r0.shape[:-1])
+        sph = self._sphere[self._accel]
+        if np.any(sph):
+            radius = self._radius[self._accel][sph]
+            clear[..., sph], s[..., sph] = _sphere_min(r0[..., sph, :], dr[..., sph, :], radius)
+        if np.any(~sph):
+            yaw = -self._yaw[self._accel][~sph]
+            q0, dq = _rotate_z(r0[..., ~sph, :], yaw), _rotate_z(dr[..., ~sph, :], yaw)
+            half = self._half[self._accel][~sph]
+            clear[..., ~sph], s[..., ~sph] = _box_min(q0, dq, half)
+        clear -= np.linalg.norm(af, axis=-1) * (h * h / 16.0)[:, None]
+        t = fine[:-1, None] + s * h[:, None]
+        least = np.minimum.reduceat(clear, first, axis=-2)  # (..., I, A)
+        where = np.arange(len(h))[:, None]
+        hit = np.where(clear == np.repeat(least, parts, axis=-2), where, len(h))
+        at = np.take_along_axis(t, np.minimum.reduceat(hit, first, axis=-2), axis=-2)
+        return least, (at - grid[:-1, None]) / width[:, None]
 
     def check(self, times_s, positions_m, required_m: float) -> PathCheck:
         """Check one path (times_s (S+1,), positions_m (S+1, 3)) against `required_m`."""

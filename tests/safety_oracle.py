@@ -10,7 +10,11 @@ summary.json's ``flown`` rows [t, x, y, z], or a plan with its hover tail). Agai
 - obstacles as the scenario describes them (`ObstacleSpec`): a constant velocity,
   c(t) = position_m + t velocity_mps for every t (static: velocity 0), or waypoints
   (t_j, c_j), linear between them and held still before the first and after the last
-  (`numpy.interp` per axis, which holds its end values); a sphere of radius R, distance
+  (`numpy.interp` per axis, which holds its end values), or piecewise-constant acceleration
+  (rows (t_j, a_j), t_0 = 0, each a_j from t_j to t_{j+1}, the last for ever) from
+  position_m and velocity_mps at t = 0, summed piece by piece, c(t) = c_0 + v_0 t +
+  sum_j [a_j clip(t - t_j, 0, h_j)^2 / 2 + a_j h_j max(t - t_{j+1}, 0)], h_j = t_{j+1} - t_j
+  (at constant velocity before t = 0); a sphere of radius R, distance
   |r| - R, or a box of edge lengths size_m yawed by psi about z, distance sd(q), q the
   relative position in the box frame (q_x = cos psi r_x + sin psi r_y, q_y = -sin psi r_x +
   cos psi r_y, q_z = r_z) and sd(q) = |q - clamp(q, -h, h)| outside, -min_i(h_i - |q_i|)
@@ -39,7 +43,10 @@ d(t) = f(r(t)) be its clearance, r(t) the relative position (p(t) - c(t); for a 
 2. r is V_k-Lipschitz on [a, b]: the UAV moves at constant speed |u_k|; an obstacle or
    another UAV is piecewise linear, with speed at most w_k = the largest |c_{j+1} - c_j| /
    (t_{j+1} - t_j) over its pieces that overlap (a, b) (0 while held; |velocity_mps| for a
-   constant velocity; 0 for a face). So |r'(t)| <= V_k = |u_k| + w_k wherever r is
+   constant velocity; 0 for a face). An accelerating obstacle's velocity varies within the
+   segment: it is linear in t between the row times, and a norm of a linear function is
+   convex, so its largest value over [a, b] is at a, at b or at a row time inside: w_k is the
+   largest |c'| there. So |r'(t)| <= V_k = |u_k| + w_k wherever r is
    differentiable (all but finitely many t), and |r(t) - r(s)| <= V_k |t - s|.
 3. Hence d is V_k-Lipschitz on [a, b]. Every t in [a, b] is within h_k / 2 of a sample t_i,
    so d(t) >= d(t_i) - V_k h_k / 2 >= m - V_k h_k / 2, with m the least sampled value; and
@@ -117,6 +124,48 @@ class Waypoints:
         return best
 
 
+@dataclass(frozen=True)
+class Accelerating:
+    """From position_m and velocity_mps at t = 0, acceleration accels_mps2[j] from times_s[j]
+    (times_s[0] = 0) to times_s[j + 1], the last one for ever; constant velocity before 0."""
+
+    position_m: np.ndarray
+    velocity_mps: np.ndarray
+    times_s: np.ndarray
+    accels_mps2: np.ndarray
+
+    def at(self, t: np.ndarray) -> np.ndarray:
+        t = np.asarray(t, dtype=float)
+        out = self.position_m[None, :] + t[:, None] * self.velocity_mps[None, :]
+        last = max(float(t.max(initial=0.0)), float(self.times_s[-1])) + 1.0  # past every t
+        ends = np.append(self.times_s[1:], last)
+        for t0, t1, a in zip(self.times_s, ends, self.accels_mps2, strict=True):
+            inside = np.clip(t - t0, 0.0, t1 - t0)  # time accelerated in this piece so far
+            beyond = np.maximum(t - t1, 0.0)  # time since, at the velocity it gained
+            out = out + (0.5 * inside**2 + (t1 - t0) * beyond)[:, None] * a[None, :]
+        return out
+
+    def velocity_at(self, t: float) -> np.ndarray:
+        ends = np.append(self.times_s[1:], np.inf)
+        v = self.velocity_mps.copy()
+        for t0, t1, a in zip(self.times_s, ends, self.accels_mps2, strict=True):
+            v = v + min(max(t - t0, 0.0), t1 - t0) * a
+        return v
+
+    def max_speed(self, a: float, b: float) -> float:
+        ts = [a, b] + [float(t) for t in self.times_s if a < t < b]
+        return max(math.sqrt(float(self.velocity_at(t) @ self.velocity_at(t))) for t in ts)
+
+
+def accelerating(position_m, velocity_mps, rows) -> Accelerating:
+    r = np.array(rows, dtype=float).reshape(-1, 4)
+    if len(r) == 0 or r[0, 0] != 0.0 or np.any(np.diff(r[:, 0]) <= 0):
+        raise ValueError("acceleration rows need strictly increasing times from t = 0")
+    return Accelerating(
+        np.array(position_m, dtype=float), np.array(velocity_mps, dtype=float), r[:, 0], r[:, 1:]
+    )
+
+
 def waypoints(times_s, points_m) -> Waypoints:
     t = np.array(times_s, dtype=float).reshape(-1)
     p = np.array(points_m, dtype=float).reshape(-1, 3)
@@ -162,7 +211,7 @@ class Body:
     """Something to keep clear of: a shape whose centre moves by `motion`."""
 
     id: str
-    motion: Linear | Waypoints
+    motion: Linear | Waypoints | Accelerating
     shape: Sphere | Box
 
 
@@ -185,6 +234,8 @@ def body_from_spec(spec) -> Body:
     if spec.waypoints is not None:
         w = np.array(spec.waypoints, dtype=float)
         motion = waypoints(w[:, 0], w[:, 1:4])
+    elif spec.accel_mps2 is not None:
+        motion = accelerating(spec.position_m, spec.velocity_mps, spec.accel_mps2)
     else:
         motion = linear(spec.position_m, spec.velocity_mps)
     if spec.shape == "sphere":

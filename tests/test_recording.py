@@ -1707,3 +1707,19 @@ def _comm(pid: int) -> str:
         return Path(f"/proc/{pid}/comm").read_text().strip()
     except OSError:
         return ""
+
+
+def test_an_obstacle_that_accelerates_from_rest_is_recorded_moving(tmp_path):
+    """An obstacle at rest at t = 0 that accelerates later is not drawn as static (it would
+    then be refused as "a fixed obstacle that moves" once it does)."""
+    import dcuav
+    from dcuav.common.domain.scenario import Scenario
+
+    data = Scenario.load("swerve").to_dict()
+    for ob in data["obstacle"]:
+        ob["velocity_mps"] = [0.0, 0.0, 0.0]  # at rest until its first acceleration row
+    out = dcuav.run(Scenario.from_dict(data), tmp_path / "run", record=True)
+    rows = read_rows(tmp_path / "run" / "recording.rrd")
+    ball = with_component(rows["/world/obstacles/swerver"], "Ellipsoids3D:centers")
+    assert len(ball) > 1  # drawn at its positions over time, not once
+    assert out.summary["scenario"] == "swerve"

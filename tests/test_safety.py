@@ -206,6 +206,26 @@ def test_oracle_bound_faces_and_held_waypoints():
     assert m.max_speed(0.0, 1.0) == 0.0 and m.max_speed(2.0, 5.0) == 2.0
 
 
+def test_oracle_accelerating_ball_past_a_hovering_point():
+    """A ball from rest at the origin at a = 1 m/s^2 along x until t = 6 s (x = 18 m, 6 m/s),
+    then braking at -2 m/s^2 (at rest at x = 27 m, t = 9 s, then back); a UAV hovering at
+    (8, 2, 0) over [0, 10] s: closest when x = 8 (t = 4 s), 2 m, clearance 2 - 0.5. The
+    sampling bound uses the largest speed over the segment (6 m/s at t = 6 s), not the speed
+    at its ends (4 and 2 m/s)."""
+    ball = oracle.accelerating([0, 0, 0], [0, 0, 0], [[0, 1, 0, 0], [6, -2, 0, 0]])
+    assert ball.at(np.array([-1.0, 4.0, 6.0, 9.0]))[:, 0] == pytest.approx([0, 8, 18, 27])
+    assert ball.velocity_at(9.0) == pytest.approx([0, 0, 0])
+    assert ball.max_speed(0.0, 10.0) == pytest.approx(6.0)
+    assert ball.max_speed(0.0, 4.0) == pytest.approx(4.0)
+    body = oracle.Body("ball", ball, oracle.Sphere(0.5))
+    clr = oracle.clearance([0.0, 10.0], [[8, 2, 0], [8, 2, 0]], lone(body))
+    assert_brackets(clr, 1.5, "ball")
+    n = math.ceil(6.0 * 10.0 / (2 * oracle.DEFAULT_TOL_M)) + 1
+    assert clr.bound_m[0, clr.column("ball")] == pytest.approx(6.0 * (10.0 / (n - 1)) / 2)
+    with pytest.raises(ValueError, match="from t = 0"):
+        oracle.accelerating([0, 0, 0], [0, 0, 0], [[1, 0, 0, 0]])
+
+
 def test_oracle_episode_counts_on_constructed_cases():
     """Hand counts, per the summary's definition (oracle module doc): runs of consecutive
     segments below the safety radius, per obstacle."""
@@ -611,6 +631,64 @@ def test_a_plan_crossed_by_a_waypoint_obstacle_between_samples_is_refused(straig
     assert verdict.decision != "approved"
     assert verdict.conflict.obstacle_id == "turner"
     assert 4.0 < verdict.conflict.sim_time_s < 5.0
+
+
+def swerver(straight, known_from_s=0.0) -> dict:
+    """A ball 6 m beside the straight plan's point at t = 6.5 s, at rest, that from t = 3 s
+    accelerates towards the plan at 1.5 m/s^2 for 2 s and brakes for 2 s: 6 m across, at
+    rest on the plan's line at t = 7 s (at 6.5 s 0.19 m short of it). Seen at t = 0 at rest
+    and far: a constant-velocity prediction would pass the plan."""
+    mid = oracle.path_at(straight.times_s, straight.positions_m, 6.5)
+    n = side()
+    rows = [[0.0, 0, 0, 0], [3.0, *(-1.5 * n)], [5.0, *(1.5 * n)], [7.0, 0, 0, 0]]
+    return sphere("swerver", mid + 6.0 * n, 0.5, accel_mps2=rows, known_from_s=known_from_s)
+
+
+def test_a_plan_an_accelerating_obstacle_swerves_into_is_refused(straight):
+    """The oracle finds the straight plan certainly below the safety radius around 6.5 s, and
+    clear of the ball's prediction at its initial velocity (at rest 6 m away); the supervisor
+    refuses the plan, with the conflict in that step and the ball's velocity at the conflict
+    time (the intermediate-goal rule reads it), not the one at t = 0."""
+    sc = scene([swerver(straight)])
+    world = oracle.scene_from_scenario(sc)
+    times, pos = with_tail(straight.times_s, straight.positions_m)
+    clr = oracle.clearance(times, pos, world)
+    assert clr.below(S)[0][6, clr.column("swerver")]
+    still = oracle.Body("still", oracle.linear(swerver(straight)["position_m"]), oracle.Sphere(0.5))
+    assert oracle.clearance(times, pos, lone(still)).min_lower_m > 4.0
+    sup, _ = tick0(sc)
+    verdict = sup.review(straight)
+    assert verdict.decision != "approved"
+    c = verdict.conflict
+    assert c.obstacle_id == "swerver" and 5.0 <= c.sim_time_s <= 7.0
+    ball = world.bodies[0].motion
+    np.testing.assert_allclose(c.obstacle_velocity_mps, ball.velocity_at(c.sim_time_s), atol=1e-9)
+    assert np.linalg.norm(c.obstacle_velocity_mps) > 0.1  # moving then, at rest at t = 0
+    at = oracle.clearance_at(c.sim_time_s, c.uav_position_m, world.bodies[0])
+    assert c.clearance_m <= at + oracle.FLOAT_M  # a lower bound (gcu/world.py), below S
+    assert c.clearance_m < S
+
+
+def test_an_approved_flight_an_accelerating_obstacle_would_hit_is_replanned(straight):
+    """The GCU learns of the swerving ball at t = 2 s, after approving the straight plan: the
+    re-check at t = 2 s finds the conflict ahead (before the ball has started to move) and
+    asks the UAV for a new plan; the run ends at the goal, clear of it by the oracle."""
+    sc = scene([swerver(straight, known_from_s=2.0)])
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    assert a.on_verdict(sup.review(a.propose())) is None  # approved: the ball is not known yet
+    for step in (1, 2):
+        a.advance(float(step))
+        sup.on_state(a.state_report(float(step)))
+        verdicts = sup.monitor(float(step))
+        assert (verdicts != []) == (step == 2), step
+    assert verdicts[0].decision != "approved" and verdicts[0].conflict.obstacle_id == "swerver"
+    res = run_scenario(sc)
+    u = res.summary["uavs"]["uav1"]
+    assert res.summary["ok"] and u["replans"] >= 1
+    flown = np.array(u["flown"])
+    clr = oracle.clearance(flown[:, 0], flown[:, 1:4], oracle.scene_from_scenario(sc))
+    assert clr.min_lower_m >= S
 
 
 @pytest.mark.parametrize("layout", ["one-interval", "two-steps"])

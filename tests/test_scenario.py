@@ -132,6 +132,12 @@ def _delete(path):
     return mutate
 
 
+def _waypoints_and_accel(data):
+    ball = data["obstacle"][0]
+    del ball["position_m"], ball["velocity_mps"]
+    ball.update(waypoints=[[0, 1, 2, 3]], accel_mps2=[[0, 1, 0, 0]])
+
+
 CASES = [
     ("missing name", _delete(("scenario", "name")), "scenario.name", "missing"),
     ("unknown key", _set(("scenario", "stpes"), 10), "scenario.stpes", "unknown key"),
@@ -202,6 +208,36 @@ CASES = [
         "either waypoints",
     ),
     (
+        "accel with waypoints",
+        _waypoints_and_accel,
+        'obstacle[0] ("ball1").accel_mps2',
+        "not with waypoints",
+    ),
+    (
+        "accel not from zero",
+        _set(("obstacle", 0, "accel_mps2"), [[1, 1, 0, 0]]),
+        'obstacle[0] ("ball1").accel_mps2[0][0]',
+        "the first row must be at t_s = 0, got 1.0",
+    ),
+    (
+        "accel times",
+        _set(("obstacle", 0, "accel_mps2"), [[0, 1, 0, 0], [2, 0, 0, 0], [2, 1, 0, 0]]),
+        'obstacle[0] ("ball1").accel_mps2[2][0]',
+        "times must increase strictly, got 2.0 after 2.0",
+    ),
+    (
+        "accel not finite",
+        _set(("obstacle", 0, "accel_mps2"), [[0, 1, float("nan"), 0]]),
+        'obstacle[0] ("ball1").accel_mps2[0][2]',
+        "must be finite",
+    ),
+    (
+        "accel empty",
+        _set(("obstacle", 0, "accel_mps2"), []),
+        'obstacle[0] ("ball1").accel_mps2',
+        "non-empty list",
+    ),
+    (
         "known_from negative",
         _set(("obstacle", 0, "known_from_s"), -1),
         'obstacle[0] ("ball1").known_from_s',
@@ -235,6 +271,29 @@ def test_broken_files_name_the_file(tmp_path):
     syntax.write_text("[scenario\nname = 1\n")
     with pytest.raises(ScenarioError, match=rf"^{syntax}: toml: not valid TOML"):
         Scenario.from_file(syntax)
+
+
+def test_accelerating_obstacles_round_trip_and_move_as_written():
+    """accel_mps2 and max_accel_mps2 resolve to plain data and back; an obstacle without them
+    keeps exactly the old layout; the speed is checked up to the end of the run, not beyond."""
+    rows = [[0, 0, 1, 0], [3, 0, -1, 0], [6, 0, 0, 0]]  # 3 m/s sideways and back
+    data = _broken(_set(("obstacle", 0, "accel_mps2"), rows))
+    data["obstacle"][0]["max_accel_mps2"] = 1
+    sc = Scenario.from_dict(data)
+    ball = sc.obstacles[0]
+    assert ball.accel_mps2 == tuple(tuple(float(x) for x in r) for r in rows)
+    assert ball.max_accel_mps2 == 1.0 and ball.velocity_mps == (1.0, 0.0, 0.0)
+    assert Scenario.from_dict(json.loads(json.dumps(sc.to_dict()))) == sc
+    assert "accel_mps2" not in sc.to_dict()["obstacle"][1]  # the others as before
+    assert "max_accel_mps2" not in sc.to_dict()["obstacle"][1]
+    # 1 m/s, then a_x = 0.5 from t = 2 s: 1 + 0.5 (120 - 2) = 60 m/s at the end (the limit)
+    at_end = _broken(_set(("obstacle", 0, "accel_mps2"), [[0, 0, 0, 0], [2, 0.5, 0, 0]]))
+    Scenario.from_dict(at_end)
+    at_end["scenario"]["duration_s"] = 121.0
+    with pytest.raises(ScenarioError, match=r"accel_mps2\[1\]: speed 60\.5 m/s at t = 121 s"):
+        Scenario.from_dict(at_end)
+    at_end["obstacle"][0]["accel_mps2"][1][0] = 121.0  # from the end of the run on: not checked
+    Scenario.from_dict(at_end)
 
 
 def test_waypoints_must_increase_in_time(tmp_path):
@@ -326,6 +385,17 @@ def _waypoints(rows):
     return change
 
 
+def _accel(rows, **fixed):
+    """ball1 (at 1 m/s along x from [1, 15.2, 23.5]) with accel_mps2 = rows(value), and any
+    `fixed` keys set."""
+
+    def change(data, value):
+        data["obstacle"][0]["accel_mps2"] = rows(value)
+        data["obstacle"][0].update(fixed)
+
+    return change
+
+
 def _second_uav(start, goal):
     return lambda data, value: data["uav"].append(
         {"id": "uav2", "start_m": start(value), "goal_m": goal(value)}
@@ -388,6 +458,20 @@ BOUNDS = [
      100.0, 99.0, _up(100.0), f"{BALL1}.velocity_mps", "is above 100 m/s"),
     ("waypoint speed", _with(w=_waypoints(lambda x: [[0, 0, 15.2, 23.5], [1, x, 15.2, 23.5]])),
      _L, _L - 1, _up(_L), f"{BALL1}.waypoints[1]", "is above 60 m/s"),
+    ("accel row count", _with(a=_accel(lambda n: [[t, 0, 0, 0] for t in range(n)])), 1000, 999,
+     1001, f"{BALL1}.accel_mps2", "at most 1000 rows, got 1001"),
+    ("accel", _with(a=_accel(lambda ax: [[0, ax, 0, 0], [0.1, 0, 0, 0]])), 100.0, 99.0,
+     _up(100.0), f"{BALL1}.accel_mps2[0]", "is above MAX_ACCEL_MPS2 = 100 m/s^2"),
+    ("declared accel", _with(a=_accel(lambda _: [[0, 0, 0, 0], [1, 0, 2.0, 0], [2, 0, 0, 0]]),
+                             m=_put("obstacle", 0, "max_accel_mps2")),
+     2.0, 2.5, _down(2.0), f"{BALL1}.accel_mps2[1]", "above this obstacle's max_accel_mps2"),
+    ("max accel", _with(m=_put("obstacle", 0, "max_accel_mps2")), 100.0, 99.0, _up(100.0),
+     f"{BALL1}.max_accel_mps2", "must be <= 100"),
+    ("accel time", _with(a=_accel(lambda t: [[0, 0, 0, 0], [t, 0, 0, 0]])), 86400.0, 1.0,
+     _up(86400.0), f"{BALL1}.accel_mps2[1][0]", "must be <= 86400"),
+    # 1 m/s along x at t = 0, then a_x = x for 1 s: 1 + x m/s at t = 2 s
+    ("accel speed", _with(a=_accel(lambda x: [[0, 0, 0, 0], [1, x, 0, 0], [2, 0, 0, 0]])),
+     _L - 1, _L - 2, _up(_L - 1), f"{BALL1}.accel_mps2[1]", "at t = 2 s is above 60 m/s"),
     # ball2 (r = 1.5, a pop-up) moved to [10, 20, 30]; the start [x, 20, 30]: clearance x - 11.5
     ("start clear", _with(b=_fixed("obstacle", 2, "position_m", value=[10.0, 20.0, 30.0]),
                           s=_put("uav", 0, "start_m", 0),

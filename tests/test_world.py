@@ -12,7 +12,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dcuav.common.domain.scenario import ObstacleSpec
-from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, World, _box_min, _sphere_min
+from dcuav.gcu.world import (
+    ACCEL_TOL_M,
+    BOUND_FACES,
+    Motion,
+    Obstacle,
+    World,
+    _box_min,
+    _sphere_min,
+)
 
 DENSE = 20001  # samples per interval for the brute-force references
 BIG = [-1e3, -1e3, -1e3], [1e3, 1e3, 1e3]  # bounds far away (their clearance never matters)
@@ -400,3 +408,106 @@ def test_a_bound_conflict_puts_the_obstacle_point_on_that_face(face):
     want[axis] = (lo if face < 3 else hi)[axis]
     np.testing.assert_allclose(c.obstacle_position_m, want)
     np.testing.assert_array_equal(c.obstacle_velocity_mps, np.zeros(3))
+
+
+# ---------------------------------------------------------------------------------------------
+# Accelerating obstacles (issue 15): Motion against closed forms, the check against the oracle.
+def test_constant_acceleration_from_rest_is_a_t_squared_over_two():
+    a = np.array([2.0, 0.0, -1.0])
+    m = Motion.accelerating([1, 2, 3], [0, 0, 0], [[0.0, *a]])
+    t = np.array([0.0, 0.5, 1.0, 3.0, 10.0])
+    np.testing.assert_allclose(m.position(t), [1, 2, 3] + 0.5 * t[:, None] ** 2 * a, atol=1e-12)
+    np.testing.assert_allclose(m.velocity(t), t[:, None] * a, atol=1e-12)
+    np.testing.assert_array_equal(m.position([-2.0]), [[1, 2, 3]])  # at rest before t = 0
+    np.testing.assert_array_equal(m.velocity([-2.0]), [[0, 0, 0]])
+
+
+def test_an_acceleration_breakpoint_keeps_position_and_velocity_continuous():
+    p0, v0 = np.array([0.0, 1.0, 2.0]), np.array([0.5, 0.0, -0.2])
+    a0, a1 = np.array([1.0, 0.0, 0.0]), np.array([-3.0, 1.0, 0.5])
+    m = Motion.accelerating(p0, v0, [[0.0, *a0], [2.0, *a1]])
+    p2, v2 = p0 + 2.0 * v0 + 2.0 * a0, v0 + 2.0 * a0  # the closed form at t = 2 s
+    for t in (2.0 - 1e-9, 2.0, 2.0 + 1e-9):  # both sides of the breakpoint
+        np.testing.assert_allclose(m.position([t])[0], p2, atol=1e-8)
+        np.testing.assert_allclose(m.velocity([t])[0], v2, atol=1e-8)
+    tau = np.array([0.3, 1.0, 4.0])
+    np.testing.assert_allclose(
+        m.position(2.0 + tau), p2 + tau[:, None] * v2 + 0.5 * tau[:, None] ** 2 * a1, atol=1e-12
+    )
+    np.testing.assert_allclose(m.velocity(2.0 + tau), v2 + tau[:, None] * a1, atol=1e-12)
+    with pytest.raises(ValueError, match="accelerations must be finite"):
+        Motion([0.0], [[0, 0, 0]], accelerations_mps2=[[np.nan, 0, 0]])
+
+
+def test_snapshot_and_conflict_give_the_velocity_at_their_time():
+    """An obstacle at rest at t = 0 that accelerates: its snapshot and the conflict with it
+    carry the velocity at their own time, not the initial one."""
+    m = Motion.accelerating([5, 0, 0], [0, 0, 0], [[0.0, 0, 1.0, 0], [4.0, 0, 0, 0]])
+    world = World((Obstacle.sphere("s", 0.5, m),), *BIG)
+    snap = world.snapshot(3.0)
+    np.testing.assert_allclose(snap.positions_m, [[5, 4.5, 0]], atol=1e-12)
+    np.testing.assert_allclose(snap.velocities_mps, [[0, 3, 0]], atol=1e-12)
+    np.testing.assert_allclose(world.snapshot(6.0).velocities_mps, [[0, 4, 0]], atol=1e-12)
+    times = np.arange(0.0, 11.0)
+    pos = np.c_[np.full(11, 5.0), np.linspace(-2, 18, 11), np.zeros(11)]  # 2 m/s along y
+    c = world.check(times, pos, 0.5).conflict  # the ball (4 m/s from 4 s) catches up from behind
+    assert c is not None and c.obstacle_id == "s"
+    np.testing.assert_allclose(c.obstacle_velocity_mps, m.velocity([c.sim_time_s])[0])
+    assert c.obstacle_velocity_mps[1] > 0
+
+
+accel_row = st.tuples(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    st.lists(st.tuples(coord, coord, coord), min_size=3, max_size=6),
+    st.floats(0.2, 2.0),
+    vec,
+    st.lists(st.tuples(st.floats(0.05, 3.0), accel_row), min_size=0, max_size=4),
+    accel_row,
+    st.floats(-3.2, 3.2),
+)
+def test_checks_against_accelerating_obstacles_are_a_lower_bound_within_the_tolerance(
+    points, dt, c0, later, first, yaw
+):
+    """Random piecewise-constant accelerations (a sphere and a yawed box, beside a
+    constant-velocity ball): per step and column the check is never above the oracle's least
+    sample, and at most ACCEL_TOL_M + the oracle's certified bound below it; Motion agrees with
+    the oracle's own integration; a conflict's clearance is a lower bound of the clearance at
+    its time and place within ACCEL_TOL_M; the batch check agrees with the single one."""
+    pos = np.array(points, dtype=float)
+    times = dt * np.arange(len(pos))
+    t_rows = np.cumsum([0.0] + [gap for gap, _ in later])
+    accels = [first] + [a for _, a in later]
+    rows = tuple((float(t), *a) for t, a in zip(t_rows, accels, strict=True))
+    world, scene = both(
+        [
+            dict(id="s", shape="sphere", radius_m=1.0, position_m=tuple(c0),
+                 velocity_mps=(0.5, -0.5, 0.0), accel_mps2=rows),
+            dict(id="b", shape="box", size_m=(2.0, 0.5, 1.0), yaw_rad=yaw,
+                 position_m=tuple(-c0), velocity_mps=(0.0, 1.0, 0.0),
+                 accel_mps2=tuple((r[0], -r[1], r[3], r[2]) for r in rows)),
+            dict(id="c", shape="sphere", radius_m=0.7, position_m=(1.0, 1.0, 1.0),
+                 velocity_mps=(-0.3, 0.2, 0.1)),
+        ],
+        *BIG,
+    )  # fmt: skip
+    ts = np.linspace(-1.0, times[-1] + 5.0, 97)
+    for j, body in enumerate(scene.bodies):  # Motion against the oracle's integration
+        np.testing.assert_allclose(world.positions(ts)[j], body.motion.at(ts), atol=1e-9)
+    chk = world.check(times, pos, 0.5)
+    clr = oracle.clearance(times, pos, scene, tol_m=1e-4)
+    assert np.all(chk.step_clearance_m <= clr.sampled_m + 1e-9)
+    assert np.all(clr.sampled_m - chk.step_clearance_m <= ACCEL_TOL_M + clr.bound_m + 1e-9)
+    batch = world.check_batch(times, np.stack([pos, pos + 100.0]), 0.5)
+    assert batch.min_clearance_m[0] == pytest.approx(chk.min_clearance_m)
+    if chk.conflict is not None:
+        c = chk.conflict
+        assert batch.first_conflict_s[0] == pytest.approx(c.sim_time_s)
+        assert times[c.step] - 1e-12 <= c.sim_time_s <= times[c.step + 1] + 1e-12
+        body = next(b for b in scene.bodies if b.id == c.obstacle_id)
+        assert np.allclose(c.obstacle_position_m, body.motion.at(np.array([c.sim_time_s]))[0])
+        at = oracle.clearance_at(c.sim_time_s, c.uav_position_m, body)
+        assert c.clearance_m <= at + 1e-9 and at - c.clearance_m <= ACCEL_TOL_M + 1e-9
+        assert np.all(chk.step_clearance_m[: c.step] >= 0.5)

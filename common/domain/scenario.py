@@ -46,6 +46,11 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     velocity_mps = [0, 0.5, 0]  # ... moving at constant velocity (optional: static)
     # waypoints = [[t_s, x, y, z], ...]  instead of position_m/velocity_mps: a piecewise-
     #                           # linear path, held before the first and after the last point
+    # accel_mps2 = [[t_s, ax, ay, az], ...]  optional, not with waypoints: piecewise-constant
+    #                           # acceleration from each t_s on (the first row at t_s = 0),
+    #                           # from position_m and velocity_mps at t = 0
+    # max_accel_mps2 = 2.0      # optional, not with waypoints (they turn at once): a declared
+    #                           # bound on |acceleration|; accel_mps2 rows above it are refused
     # known_from_s = 0          # optional: the GCU learns of this obstacle at this time only
     #                           # (a pop-up obstacle; it exists all along)
 
@@ -62,17 +67,22 @@ L is the world's largest edge, D its diagonal:
 - time: ``duration_s`` at most `MAX_DURATION_S` and `MAX_TICKS` steps of ``dt_s`` (every loop
   of a run is bounded by its ticks), ``dt_s`` at most ``duration_s`` (one step at least);
   ``known_from_s``, ``hold_horizon_s``, ``reaction_s`` and waypoint times within
-  +-MAX_DURATION_S; ``steps`` at most `MAX_STEPS`;
-- counts: at most `MAX_UAVS` UAVs, `MAX_OBSTACLES` obstacles, `MAX_WAYPOINTS` waypoints per
-  obstacle; ``[gcu]`` at most `MAX_ATTEMPTS` attempts of each kind and
-  `MAX_INTERMEDIATE_GOALS` intermediate goals (so the longest plan, (K + 1) x steps, fits in
-  one wire payload many times over), ``margin_m`` at most L;
+  +-MAX_DURATION_S, ``accel_mps2`` times within 0 .. MAX_DURATION_S; ``steps`` at most
+  `MAX_STEPS`;
+- counts: at most `MAX_UAVS` UAVs, `MAX_OBSTACLES` obstacles, `MAX_WAYPOINTS` waypoints and
+  `MAX_ACCEL_ROWS` ``accel_mps2`` rows per obstacle; ``[gcu]`` at most `MAX_ATTEMPTS`
+  attempts of each kind and `MAX_INTERMEDIATE_GOALS` intermediate goals (so the longest plan,
+  (K + 1) x steps, fits in one wire payload many times over), ``margin_m`` at most L;
 - obstacles: a sphere's diameter and each edge of a box at most D (anything bigger fills the
   world along that line); ``yaw_rad`` within +-2 pi; positions (at t = 0 and every waypoint)
   within the world grown by `OUTSIDE_WORLDS` x L on every side (room to start outside and fly
-  in: fast.toml's sled starts 43 m beyond a 40 m world); speeds (``velocity_mps`` and between
-  waypoints) at most min(`MAX_SPEED_MPS`, L / dt_s): beyond L / dt_s an obstacle crosses the
-  whole world within one planner step (the GCU keeps intermediate goals |v| dt_s from it).
+  in: fast.toml's sled starts 43 m beyond a 40 m world); speeds (``velocity_mps``, between
+  waypoints, and of an accelerating obstacle at the end of each ``accel_mps2`` row's piece up
+  to ``duration_s``: its velocity is piecewise linear, so the largest speed of the run is at
+  one of these or at t = 0) at most min(`MAX_SPEED_MPS`, L / dt_s): beyond L / dt_s an obstacle
+  crosses the whole world within one planner step (the GCU keeps intermediate goals |v| dt_s
+  from it); accelerations (each ``accel_mps2`` row's |a|, and ``max_accel_mps2``) at most
+  `MAX_ACCEL_MPS2`, and an obstacle's rows at most its own ``max_accel_mps2``.
 
 Placement (UAV centres; clearance as `dcuav.gcu.world` measures it: centre to obstacle surface,
 negative inside). Refused: a start with clearance < ``safety_radius_m`` to any obstacle where
@@ -119,6 +129,10 @@ MAX_INTERMEDIATE_GOALS = 16  # a plan of 17 legs of MAX_STEPS is 2.2 MB, a paylo
 # 360 km/h: nothing sharing the air with these UAVs is faster (fast.toml's obstacles: 9 m/s,
 # the paper's UAV cruises at ~3.5 m/s); issue 14's velocity_mps = [1, 0, -1e308] crashed a run
 MAX_SPEED_MPS = 100.0
+MAX_ACCEL_ROWS = 1000  # accel_mps2 rows per obstacle, as MAX_WAYPOINTS (a maneuver a second)
+# 10 g: above what anything sharing the air sustains (a racing quadrotor pulls a few g); the
+# GCU's check splits each second of it into 354 parts (gcu/world.py, ACCEL_TOL_M)
+MAX_ACCEL_MPS2 = 100.0
 OUTSIDE_WORLDS = 10.0  # how far outside the world an obstacle may be, in world edges L
 
 
@@ -157,7 +171,9 @@ class ObstacleSpec:
     """One obstacle: a sphere (`radius_m`) or a box (`size_m` edge lengths, `yaw_rad` about z).
 
     Motion: `waypoints` ((t_s, x, y, z) tuples, piecewise linear, held outside their time span)
-    when given, otherwise `position_m` at t = 0 moving at constant `velocity_mps`.
+    when given, otherwise `position_m` at t = 0 moving at `velocity_mps`: constantly, or with
+    `accel_mps2` ((t_s, ax, ay, az) tuples, the first at t_s = 0) piecewise-constant
+    acceleration from each t_s on. `max_accel_mps2`: a declared bound on |acceleration|.
     `known_from_s`: the GCU knows of the obstacle from this time on (0: from the start).
     """
 
@@ -170,6 +186,8 @@ class ObstacleSpec:
     velocity_mps: Vec3 = (0.0, 0.0, 0.0)
     waypoints: tuple[tuple[float, float, float, float], ...] | None = None
     known_from_s: float = 0.0
+    accel_mps2: tuple[tuple[float, float, float, float], ...] | None = None
+    max_accel_mps2: float | None = None
 
 
 @dataclass(frozen=True)
@@ -320,6 +338,10 @@ def _obstacle_dict(o: ObstacleSpec) -> dict[str, Any]:
     else:
         d["position_m"] = list(o.position_m)
         d["velocity_mps"] = list(o.velocity_mps)
+    if o.accel_mps2 is not None:
+        d["accel_mps2"] = [list(a) for a in o.accel_mps2]
+    if o.max_accel_mps2 is not None:
+        d["max_accel_mps2"] = o.max_accel_mps2
     d["known_from_s"] = o.known_from_s
     return d
 
@@ -334,7 +356,7 @@ _WORLD_KEYS = {"bounds_min_m", "bounds_max_m"}
 _UAV_KEYS = {"id", "start_m", "goal_m"}
 _OBSTACLE_KEYS = {
     "id", "shape", "radius_m", "size_m", "yaw_rad", "position_m", "velocity_mps", "waypoints",
-    "known_from_s",
+    "known_from_s", "accel_mps2", "max_accel_mps2",
 }  # fmt: skip
 
 
@@ -464,7 +486,7 @@ class _Reader:
                     f"{axis}: the world must be at most {MAX_WORLD_EDGE_M:g} m wide, got "
                     f"{hi[i] - lo[i]!r} m ({lo[i]} .. {hi[i]})",
                 )
-        frame = _Frame(lo, hi, dt_s)
+        frame = _Frame(lo, hi, dt_s, duration_s)
 
         gcu = self.gcu(top.get("gcu", {}), steps, dt_s, frame)
         uavs = self.uavs(top["uav"], lo, hi, safety)
@@ -599,12 +621,19 @@ class _Reader:
         else:
             self.fail(f"{key}.shape", f'must be "sphere" or "box", got {_shown(shape)}')
 
-        position = waypoints = None
+        position = waypoints = accel = max_accel = None
         velocity = (0.0, 0.0, 0.0)
         if "waypoints" in t:
             for bad in ("position_m", "velocity_mps"):
                 if bad in t:
                     self.fail(f"{key}.{bad}", "give either waypoints or position_m/velocity_mps")
+            for bad in ("accel_mps2", "max_accel_mps2"):
+                if bad in t:
+                    self.fail(
+                        f"{key}.{bad}",
+                        "not with waypoints (a waypoint path turns at once): give position_m, "
+                        "velocity_mps and accel_mps2",
+                    )
             waypoints = self.waypoints(t["waypoints"], f"{key}.waypoints", frame)
         else:
             if "position_m" not in t:
@@ -613,6 +642,13 @@ class _Reader:
             self.near_world(position, f"{key}.position_m", frame)
             velocity = self.vector(t.get("velocity_mps", [0.0, 0.0, 0.0]), f"{key}.velocity_mps")
             self.speed(math.hypot(*velocity), f"{key}.velocity_mps", frame)
+            if "max_accel_mps2" in t:
+                max_accel = self.number(
+                    t["max_accel_mps2"], f"{key}.max_accel_mps2", ge=0, le=MAX_ACCEL_MPS2
+                )
+            if "accel_mps2" in t:
+                accel = self.accel_rows(t["accel_mps2"], f"{key}.accel_mps2", max_accel)
+                self.accel_speeds(accel, velocity, f"{key}.accel_mps2", frame)
         known = self.number(
             t.get("known_from_s", 0.0), f"{key}.known_from_s", ge=0, le=MAX_DURATION_S
         )
@@ -626,6 +662,8 @@ class _Reader:
             velocity_mps=velocity,
             waypoints=waypoints,
             known_from_s=known,
+            accel_mps2=accel,
+            max_accel_mps2=max_accel,
         )
 
     def waypoints(self, value: Any, key: str, frame: _Frame):
@@ -648,6 +686,45 @@ class _Reader:
             self.speed(step / (rows[i][0] - rows[i - 1][0]), f"{key}[{i}]", frame)
         return rows
 
+    def accel_rows(self, value: Any, key: str, max_accel: float | None):
+        if not isinstance(value, list) or not value:
+            self.fail(key, "must be a non-empty list of [t_s, ax, ay, az]")
+        if len(value) > MAX_ACCEL_ROWS:
+            self.fail(key, f"at most {MAX_ACCEL_ROWS} rows, got {len(value)}")
+        rows = tuple(self.vector(w, f"{key}[{i}]", 4) for i, w in enumerate(value))
+        if rows[0][0] != 0:
+            self.fail(f"{key}[0][0]", f"the first row must be at t_s = 0, got {rows[0][0]!r}")
+        for i, row in enumerate(rows):
+            if i and not row[0] > rows[i - 1][0]:
+                self.fail(
+                    f"{key}[{i}][0]",
+                    f"times must increase strictly, got {row[0]} after {rows[i - 1][0]}",
+                )
+            if not row[0] <= MAX_DURATION_S:
+                self.fail(f"{key}[{i}][0]", f"must be <= {MAX_DURATION_S:g}, got {row[0]!r}")
+            a = math.hypot(*row[1:])
+            if not a <= MAX_ACCEL_MPS2:
+                self.fail(
+                    f"{key}[{i}]",
+                    f"|a| = {a!r} m/s^2 is above MAX_ACCEL_MPS2 = {MAX_ACCEL_MPS2:g} m/s^2",
+                )
+            if max_accel is not None and not a <= max_accel:
+                self.fail(
+                    f"{key}[{i}]",
+                    f"|a| = {a!r} m/s^2 is above this obstacle's max_accel_mps2 = {max_accel!r}",
+                )
+        return rows
+
+    def accel_speeds(self, rows, velocity, key: str, frame: _Frame) -> None:
+        """The speed at the end of each row's piece within the run (module docstring)."""
+        v = list(velocity)
+        for i, row in enumerate(rows):
+            if row[0] >= frame.duration_s:
+                break
+            end = min(rows[i + 1][0] if i + 1 < len(rows) else math.inf, frame.duration_s)
+            v = [vj + aj * (end - row[0]) for vj, aj in zip(v, row[1:], strict=True)]
+            self.speed(math.hypot(*v), f"{key}[{i}]", frame, at=f" at t = {end:g} s")
+
     # -- bounds relative to the world (module docstring) ------------------------------------
     def near_world(self, p, key: str, frame: _Frame) -> None:
         """`p` within OUTSIDE_WORLDS x L of the world box."""
@@ -661,13 +738,13 @@ class _Reader:
                     f"edge outside the world ({lo:g} .. {hi:g})",
                 )
 
-    def speed(self, speed_mps: float, key: str, frame: _Frame) -> None:
+    def speed(self, speed_mps: float, key: str, frame: _Frame, at: str = "") -> None:
         """A speed at most min(MAX_SPEED_MPS, L / dt_s)."""
         limit = min(MAX_SPEED_MPS, frame.edge_m / frame.dt_s)
         if not speed_mps <= limit:
             self.fail(
                 key,
-                f"speed {speed_mps!r} m/s is above {limit:g} m/s (the lesser of MAX_SPEED_MPS "
+                f"speed {speed_mps!r} m/s{at} is above {limit:g} m/s (the lesser of MAX_SPEED_MPS "
                 f"and the world's largest edge per dt_s)",
             )
 
@@ -699,11 +776,12 @@ class _Reader:
 
 @dataclass(frozen=True)
 class _Frame:
-    """What bounds relative to the world need: its corners and the planner step."""
+    """What bounds relative to the world need: its corners, the planner step, the run's end."""
 
     lo: Vec3
     hi: Vec3
     dt_s: float
+    duration_s: float
 
     @property
     def edge_m(self) -> float:

@@ -821,7 +821,8 @@ class Recorder:
         for ob in scenario.obstacles:
             # Obstacles that never move and are known from the start: static, so the 3D view
             # shows them on every timeline (their states in the messages are then checked).
-            if ob.waypoints is None and ob.known_from_s <= 0 and not any(ob.velocity_mps):
+            still = not any(ob.velocity_mps) and ob.accel_mps2 is None
+            if ob.waypoints is None and ob.known_from_s <= 0 and still:
                 sphere = ob.shape == "sphere"
                 recorder.log_obstacle(
                     None, ob.id, ob.shape, ob.position_m, radius_m=ob.radius_m,
