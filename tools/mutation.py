@@ -6,7 +6,7 @@ fresh clone.
 
 1. The audit's mutants (issue 13): the hand-made mutants that passed the whole suite on
    d716f0c, several of them out of mutmut's reach (a module constant, a property, a dataclass
-   field's metadata). Each is applied as a text edit to a copy, and the four test files must
+   field's metadata). Each is applied as a text edit to a copy, and the selected test files must
    fail on it. One that survives, or a run that errors, fails the target.
 2. mutmut 3 over the modules of ``[tool.mutmut] only_mutate`` (pyproject.toml), in
    build/mutation/project/: ``dcuav/`` (a copy of the package), ``tests/``, ``pyproject.toml``.

@@ -60,3 +60,20 @@ def pytest_configure(config: pytest.Config) -> None:
         mutated = os.environ.get("DCUAV_MUTATION_MUTATED") == "1" and name in MUTATED
         if mutated and "__mutmut_" not in path.read_text(encoding="utf-8"):
             raise pytest.UsageError(f"mutation_plugin: {path} holds no mutmut trampolines")
+
+
+# Test files whose slow tests start real processes (`dcuav run`): their fast tests judge the
+# supervisor's inputs (physics, deviations, approvals, lost UAVs) in this process, and run.
+PROCESS_TEST_FILES = ("test_faults.py",)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list) -> None:
+    """Deselect the slow tests of `PROCESS_TEST_FILES`: a mutant's verdict must come from
+    this process's code, and a run of processes per mutant would not fit the budget."""
+    keep, drop = [], []
+    for item in items:
+        slow = item.get_closest_marker("slow") is not None
+        (drop if slow and item.path.name in PROCESS_TEST_FILES else keep).append(item)
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = keep
