@@ -396,3 +396,39 @@ def test_a_bad_fault_spec_is_refused_before_anything_starts(tmp_path):
     assert res.returncode == 2
     assert "--faults: faults: drop must be a probability in [0, 1], got 2.0" in res.stderr
     assert not (tmp_path / "summary.json").exists()
+
+
+def test_the_physical_bound_runs_from_the_previous_report_not_from_the_start():
+    """Reports at t = 1 s (moving at 2 m/s) then t = 2 s: the bound is |v| dt + a dt^2 / 2
+    over that one second from the t = 1 s position, not over 2 s from the start."""
+    sc = scene()
+    sup, _ = tick0(sc)
+    start = np.array(sc.uav("uav1").start_m)
+    first = np.zeros(12)
+    first[0:3], first[3] = start + [1.0, 0, 0], 2.0  # 1 m on, at 2 m/s: within reach
+    sup.on_state(UavState("uav1", 1.0, first))
+    reach = 2.0 * 1.0 + 0.5 * MAX_ACCEL_MPS2 + DEVIATION_TOLERANCE_M
+    beyond = first.copy()
+    beyond[0] += reach + 1e-6
+    with pytest.raises(ValueError, match="more than its speed"):
+        sup.on_state(UavState("uav1", 2.0, beyond))
+    within = first.copy()
+    within[0] += reach - 1e-6
+    sup.on_state(UavState("uav1", 2.0, within))
+    assert sup.flown_times("uav1") == [0.0, 1.0, 2.0]
+
+
+def test_a_report_at_the_first_state_of_its_plan_is_on_it():
+    """At the plan's own start time (its first state, index 0) a report on it is no deviation;
+    a report from before its start naming it is one (the plan says nothing of that time)."""
+    sc = scene()
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    a.advance(1.0)  # hovering at its start: plans from t = 1 s
+    sup.on_state(a.state_report(1.0))
+    pid = _approve(sup, a)
+    sup.on_state(UavState("uav1", 1.0, a.state, plan_id=pid))  # index 0 of the plan
+    assert "deviation" not in _kinds(sup, "uav1")
+    sup.on_state(UavState("uav1", 0.0, a.state, plan_id=pid))  # index -1: before it begins
+    assert sup.events[-1]["kind"] == "deviation"
+    assert sup.events[-1]["text"] == f"0 m off plan {pid} at t = 0 s"
