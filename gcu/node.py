@@ -382,8 +382,8 @@ class GcuNode(bus.Node):
         msg = item.msg
         if not isinstance(msg, UavState) or self.supervisor is None:
             return
-        flown = self.supervisor.flown_times(msg.uav_id)
-        if flown and msg.sim_time_s <= flown[-1] + 1e-9:
+        last = self.supervisor.last_report_s(msg.uav_id)
+        if last is not None and msg.sim_time_s <= last + 1e-9:
             return  # a resend, or older than what is recorded
         try:
             self.supervisor.on_state(msg)

@@ -501,6 +501,11 @@ class Supervisor:
         """The times of the UAV's recorded reports, in order."""
         return [row[0] for row in self._uav(uav_id).flown]
 
+    def last_report_s(self, uav_id: str) -> float | None:
+        """The time of the UAV's latest recorded report (None before any), without a copy."""
+        flown = self._uav(uav_id).flown
+        return flown[-1][0] if flown else None
+
     def confirm(self, uav_id: str, plan_id: int) -> None:
         """The UAV answered the turn that approved `plan_id`: it flies it."""
         u = self._uav(uav_id)
