@@ -38,10 +38,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dcuav.common.domain.messages import UavState, Verdict
+from dcuav.common.domain.messages import Envelopes, Observations, UavState, Verdict
 from dcuav.common.domain.scenario import Scenario
 from dcuav.common.net import bus, wire
 from dcuav.common.net.bus import NodeError
+from dcuav.gcu.sensing import WorldSim
 from dcuav.gcu.sim import NegotiationError, RunResult, fly, write_outputs
 from dcuav.gcu.supervisor import Supervisor
 
@@ -119,6 +120,7 @@ class GcuNode(bus.Node):
     # -- lifecycle -----------------------------------------------------------------------------
     def configure(self) -> None:
         self._require("unconfigured")
+        self.world = WorldSim(self.scenario)  # the truth; the supervisor sees what it may
         self.supervisor = Supervisor(self.scenario)
         self._ids = sorted(self.scenario.uav_ids)
         self._peers = {uid: _Peer(uid, solve_times_s=[]) for uid in self._ids}
@@ -135,6 +137,9 @@ class GcuNode(bus.Node):
             inbox.watch(self._session, k.alive_recorder)
             self._pub_clock = self._publisher(k.clock)
             self._pub_obstacles = self._publisher(k.obstacles)
+            if self.scenario.sensing is not None:
+                self._pub_observed = self._publisher(k.observed)
+                self._pub_envelopes = self._publisher(k.envelopes)
             self._pub_events = self._publisher(k.events)
             self._pub_done = self._publisher(k.done)
             self._pub_turn = {uid: self._publisher(k.uav_verdict(uid)) for uid in self._ids}
@@ -159,7 +164,9 @@ class GcuNode(bus.Node):
             self.on_status("started", uavs=len(self._ids), run=self.run_id)
             flight0 = time.perf_counter()
             try:
-                flight = fly(self.scenario, self.supervisor, self)
+                flight = fly(
+                    self.scenario, self.supervisor, self, world=self.world, observer=self._sensed
+                )
             except NegotiationError as exc:
                 raise NodeError(str(exc)) from None
             self.flight_time_s = time.perf_counter() - flight0
@@ -171,7 +178,7 @@ class GcuNode(bus.Node):
         finally:
             self.wall_time_s = time.perf_counter() - wall0
         sup = self.supervisor
-        self.summary = sup.summary()
+        self.summary = sup.summary(self.world.truth)
         self._publish_events()
         self._write_outputs()
         done = wire.RunDone(
@@ -206,6 +213,14 @@ class GcuNode(bus.Node):
                 resend = time.monotonic() + RESEND_DONE_S
             self._handle(self._inbox.get(0.05))
 
+    def _sensed(self, msg) -> None:
+        """fly's observer: with [sensing], what the supervisor took in and believes, for the
+        logger (the rest goes on the bus as the exchange itself)."""
+        if isinstance(msg, Observations):
+            self._pub_observed.put(msg)
+        elif isinstance(msg, Envelopes):
+            self._pub_envelopes.put(msg)
+
     def _stopped(self) -> bool:
         return self._stop is not None and self._stop.is_set()
 
@@ -237,7 +252,7 @@ class GcuNode(bus.Node):
             if k == 0:
                 self._wall0 = time.monotonic()
             self._deadline = self._wall0 + (k + 1) / self.rate_hz
-        self._pub_obstacles.put(self.supervisor.world.snapshot(t))
+        self._pub_obstacles.put(self.world.snapshot(t))
         return True
 
     def states(self, k: int, t: float) -> dict[str, UavState] | None:
@@ -448,6 +463,8 @@ class GcuNode(bus.Node):
             self._peers,
             ticks=self.ticks,
             wall_time_s=self.wall_time_s,
+            world=self.world,
+            scenario=self.scenario,
         )
         write_outputs(
             result,

@@ -40,6 +40,7 @@ import numpy as np
 from dcuav.common.domain.messages import PlanProposal, UavState, Verdict
 from dcuav.common.domain.model import CONTROL_NAMES, ROTOR_NAMES, STATE_NAMES
 from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.sensing import WorldSim
 from dcuav.gcu.supervisor import FlownTrack, Supervisor
 
 # The columns of flown.csv: the UAV, the sample's time, its full state, the controls flown
@@ -65,6 +66,7 @@ class RunResult:
     plans: dict[str, list[dict]]
     ticks: int
     wall_time_s: float
+    sensing: dict | None = None
 
     @property
     def ok(self) -> bool:
@@ -72,14 +74,24 @@ class RunResult:
 
     @classmethod
     def of(
-        cls, sup: Supervisor, summary: dict, uavs: Mapping, *, ticks: int, wall_time_s: float
+        cls,
+        sup: Supervisor,
+        summary: dict,
+        uavs: Mapping,
+        *,
+        ticks: int,
+        wall_time_s: float,
+        world: WorldSim | None = None,
+        scenario: Scenario | None = None,
     ) -> RunResult:
-        """The result of a run the supervisor `sup` watched; `uavs`: per UAV id, whatever
-        counted its plans (`solve_times_s`, `failed_plans`): an agent in this process, the
-        GCU's record of a UAV process."""
+        """The result of a run the supervisor `sup` watched in `world` (the world simulation
+        of `scenario`: with [sensing], the supervisor holds no obstacles); `uavs`: per UAV id,
+        whatever counted its plans (`solve_times_s`, `failed_plans`): an agent in this
+        process, the GCU's record of a UAV process."""
         return cls(
             summary=summary,
-            scenario=sup.scenario.to_dict(),
+            scenario=(scenario or sup.scenario).to_dict(),
+            sensing=world.report() if world is not None else None,
             events=list(sup.events),
             interventions=sup.interventions(),
             solve_times_s={uid: list(u.solve_times_s) for uid, u in uavs.items()},
@@ -171,14 +183,20 @@ def fly(
     link: UavLink,
     *,
     observer: Callable[[object], None] | None = None,
+    world: WorldSim | None = None,
 ) -> Flight:
-    """Run the ticks of `scenario` (module docstring) between `sup` and the UAVs of `link`.
+    """Run the ticks of `scenario` (module docstring) between `sup` and the UAVs of `link`,
+    in `world` (the world simulation: the truth, and with [sensing] the sensors that feed
+    `sup`; default: a new one of `scenario`).
 
     observer: called with every message that passes, in order (per tick the `ObstacleStates`
-    first, then each `UavState`, monitoring `Verdict`, `PlanProposal` and review `Verdict`).
-    Raises `NegotiationError` when a UAV and the GCU do not settle within `max_rounds`.
+    first, then each `UavState`, with [sensing] the `Observations` the supervisor takes in and
+    the `Envelopes` it then believes, then monitoring `Verdict`, `PlanProposal` and review
+    `Verdict`). Raises `NegotiationError` when a UAV and the GCU do not settle within
+    `max_rounds`.
     """
     see = observer if observer is not None else (lambda msg: None)
+    world = world if world is not None else WorldSim(scenario)
     ids = sorted(scenario.uav_ids)
     dt = scenario.dt_s
     last_step = math.ceil(scenario.duration_s / dt - 1e-9)
@@ -190,7 +208,7 @@ def fly(
         if not link.start_tick(k, t):
             return flight
         if observer is not None:
-            see(sup.world.snapshot(t))
+            see(world.snapshot(t))
         states = link.states(k, t)
         if states is None:
             return flight
@@ -201,6 +219,13 @@ def fly(
                     sup.on_state(states[uid])
                 except ValueError as exc:  # implausible: set aside, the run goes on
                     link.refused(uid, "state", exc)
+        observed = world.observe(t, sup.uav_positions())
+        if observed is not None:  # [sensing]: what reaches the supervisor by now
+            see(observed)
+            sup.on_observations(observed)
+            belief = sup.envelopes(t)
+            see(belief)
+            world.score(belief)
         if sup.done(t):
             if t >= scenario.duration_s - 1e-9:
                 done = "duration spent"
@@ -315,6 +340,7 @@ def run_scenario(
     planner: Callable | None = None,
     progress: Callable[[str], None] | None = None,
     observer: Callable[[object], None] | None = None,
+    envelopes: bool = True,
 ) -> RunResult:
     """Fly `scenario` in this process until every goal is reached or duration_s is spent.
 
@@ -322,20 +348,24 @@ def run_scenario(
     unchecked, the baseline); planner: the UAVs' planner (default `dcuav.uav.planner.plan`);
     progress: called with one line per GCU event and one per 10 simulated steps;
     observer: called with every message the loop passes, in order (`fly`), e.g. a
-    recorder's ``record``.
+    recorder's ``record``; envelopes: with [sensing], False gives the naive GCU (the
+    predictions without their envelopes: a baseline of `dcuav bench avoidance --sensing`).
     """
     wall0 = time.perf_counter()
-    sup = Supervisor(scenario, enabled=gcu_enabled)
+    world = WorldSim(scenario)
+    sup = Supervisor(scenario, enabled=gcu_enabled, envelopes=envelopes)
     link = _Agents(scenario, sup, planner, progress)
-    flight = fly(scenario, sup, link, observer=observer)
+    flight = fly(scenario, sup, link, observer=observer, world=world)
     if progress is not None:
         link.show_events()
     return RunResult.of(
         sup,
-        sup.summary(),
+        sup.summary(world.truth),
         link.agents,
         ticks=flight.ticks,
         wall_time_s=time.perf_counter() - wall0,
+        world=world,
+        scenario=scenario,
     )
 
 
@@ -363,6 +393,7 @@ def write_outputs(
         "solve_times_s": result.solve_times_s,
         "plans": result.plans,
         "events": result.events,
+        **({"sensing": result.sensing} if result.sensing is not None else {}),
         **(extra or {}),
     }
     (out / "run.json").write_text(json.dumps(run, indent=1, allow_nan=False) + "\n")

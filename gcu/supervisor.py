@@ -91,6 +91,7 @@ to cover every place it may be, and the GCU acts on the difference:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -100,6 +101,8 @@ from dcuav.common.domain.messages import (
     GOAL_TOLERANCE_M,
     REST_SPEED_MPS,
     Conflict,
+    Envelopes,
+    Observations,
     PlanProposal,
     UavState,
     Verdict,
@@ -107,6 +110,7 @@ from dcuav.common.domain.messages import (
 from dcuav.common.domain.model import ANG, NU, NX, POS, RATE, VEL, get_params, rotor_speeds
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.response import ResponseModel
+from dcuav.gcu.sensing import Tracker, envelopes_message
 from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
 
 CHECK_EPS_M = 1e-9  # approvals demand clearance >= safety radius + this (float round-off)
@@ -397,10 +401,18 @@ class Supervisor:
     UAVs are handled in sorted id order; `monitor` and `done`/`summary` follow that order too.
     """
 
-    def __init__(self, scenario: Scenario, *, enabled: bool | None = None):
-        self.scenario = scenario
+    def __init__(self, scenario: Scenario, *, enabled: bool | None = None, envelopes: bool = True):
         self.settings = SupervisorSettings.from_scenario(scenario, enabled=enabled)
-        self.world = World.from_scenario(scenario)
+        self.tracker: Tracker | None = None
+        self.envelopes_on = envelopes
+        if scenario.sensing is None:  # the oracle: the true motion of every obstacle
+            self.scenario = scenario
+            self.world = World.from_scenario(scenario)
+        else:  # sensed: the obstacles' declared bounds, never their motion (module doc)
+            spec = scenario.sensing
+            self.tracker = Tracker(spec, {o.id: spec.bound_for(o) for o in scenario.obstacles})
+            self.scenario = dataclasses.replace(scenario, obstacles=())
+            self.world = World((), scenario.bounds_min_m, scenario.bounds_max_m)
         lo, hi = self.world.bounds_min_m, self.world.bounds_max_m
         diagonal = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
         self._plausible_lo = np.asarray(lo, float) - diagonal
@@ -451,6 +463,27 @@ class Supervisor:
             u.reached = True
             self._event(u, "reached", f"reached its goal at t = {u.t_s:g} s")
 
+    def on_observations(self, msg: Observations) -> None:
+        """Take in what the sensors saw (with [sensing]): the obstacles of the supervisor's
+        world are now the tracked ones on their predictions, grown by their envelopes
+        (`dcuav.gcu.sensing`). TypeError for anything but `Observations`; ValueError without
+        [sensing]."""
+        if not isinstance(msg, Observations):
+            raise TypeError(f"on_observations takes Observations, got {type(msg).__name__}")
+        if self.tracker is None:
+            raise ValueError("observations for a supervisor without [sensing] (the oracle)")
+        self.tracker.add(msg)
+        t = max(self.t_s, float(msg.sim_time_s))
+        self.world = World(
+            self.tracker.obstacles(t, envelopes=self.envelopes_on),
+            self.world.bounds_min_m,
+            self.world.bounds_max_m,
+        )
+
+    def envelopes(self, t_s: float) -> Envelopes | None:
+        """What the supervisor believes of the obstacles at t_s (None without [sensing])."""
+        return None if self.tracker is None else envelopes_message(self.world, t_s)
+
     def _unphysical(self, u: _Uav, msg: UavState) -> str | None:
         """Why `msg` cannot follow the UAV's previous report (or its start), or None."""
         if u.flown:
@@ -496,6 +529,10 @@ class Supervisor:
         if why and not u.deviation:
             self._event(u, "deviation", why)
         u.deviation = why
+
+    def uav_positions(self) -> np.ndarray:
+        """Every UAV's position (U, 3) as last reported (its start before), in id order."""
+        return np.array([u.state[0:3] for u in self._uavs.values()], dtype=float).reshape(-1, 3)
 
     def flown_times(self, uav_id: str) -> list[float]:
         """The times of the UAV's recorded reports, in order."""
@@ -559,6 +596,10 @@ class Supervisor:
             self._event(u, "conflict", f"monitoring: {self._describe(conflict)}")
             k_abs = conflict.step + offset
             goals, insert_at = self._remaining_goals(u, k_abs)
+            if self.tracker is not None:
+                # Sensed: the goals left were chosen for predictions since replaced; search
+                # from the direct route instead of keeping them.
+                goals, insert_at = np.zeros((0, 3)), 0
             neg = _Negotiation(t_s, "goal", goals, conflict.sim_time_s, from_monitor=True)
             u.negotiation = neg
             neg.queue = self._search_routes(u, goals, insert_at, conflict)
@@ -653,8 +694,10 @@ class Supervisor:
         return cur.safe or cur.conflict.sim_time_s > u.t_s + self.settings.reaction_s
 
     # -- summary -----------------------------------------------------------------------------
-    def summary(self) -> dict:
-        """The run summary of issue 3's contract, from the states the UAVs reported.
+    def summary(self, truth: World | None = None) -> dict:
+        """The run summary of issue 3's contract, from the states the UAVs reported, measured
+        against `truth` (the true obstacles: the world simulation's; without [sensing] the
+        supervisor's own world is the truth, and truth may be left out).
 
         Per UAV: `reached` (at rest within `GOAL_TOLERANCE_M` of its goal at some tick),
         `final_error_m` (last reported position to goal), `min_clearance_m` (exact, over the
@@ -684,7 +727,7 @@ class Supervisor:
                 for oid, f in paths.items()
                 if oid != u.uav_id
             ]
-            world = self.world.with_obstacles(others)
+            world = self._truth(truth).with_obstacles(others)
             check = world.check(flown[:, 0], flown[:, 1:4], s)
             below = check.step_clearance_m < s  # (S, M)
             episodes = int(np.sum(below[0]) + np.sum(below[1:] & ~below[:-1]))
@@ -707,6 +750,13 @@ class Supervisor:
             "sim_time_s": float(self.t_s),
             "uavs": uavs,
         }
+
+    def _truth(self, truth: World | None) -> World:
+        if truth is not None:
+            return truth
+        if self.tracker is not None:
+            raise ValueError("a sensed supervisor does not know the truth: pass truth=")
+        return self.world
 
     def flown_tracks(self) -> dict[str, FlownTrack]:
         """What every UAV flew, at the samples of the summary's `flown` (`FlownTrack`)."""
@@ -962,14 +1012,21 @@ class Supervisor:
             neg.queue = fresh + neg.queue
             neg.base_goals, neg.base_conflict_s = p.intermediate_goals_m, c.sim_time_s
 
-    def _obstacle_of(self, u: _Uav, obstacle_id: str) -> Obstacle | None:
+    def _obstacle_of(self, u: _Uav, obstacle_id: str, t_s: float = 0.0) -> Obstacle | None:
         if obstacle_id.startswith("bounds:"):
             return None
         if obstacle_id.startswith("uav:"):
             return Obstacle.sphere(
                 obstacle_id, self.settings.safety_radius_m, Motion.path([0.0], [np.zeros(3)])
             )
-        return self.world.obstacle(obstacle_id)
+        o = self.world.obstacle(obstacle_id)
+        if o is None or o.inflation is None:
+            return o
+        grow = float(o.inflation.at(t_s))  # a sensed obstacle: as large as its envelope then
+        if o.shape == "sphere":
+            return Obstacle.sphere(o.id, o.radius_m + grow, o.motion)
+        return Obstacle(o.id, "box", o.motion, half_size_m=tuple(h + grow for h in o.half_size_m),
+                        yaw_rad=o.yaw_rad)  # fmt: skip
 
     def _search_routes(
         self, u: _Uav, goals: np.ndarray, insert_at: int, conflict: Conflict
@@ -986,7 +1043,7 @@ class Supervisor:
             for base, at, c, ranks, labels in frontier:
                 cands = candidate_goals(
                     c,
-                    self._obstacle_of(u, c.obstacle_id),
+                    self._obstacle_of(u, c.obstacle_id, c.sim_time_s),
                     safety_radius_m=st.safety_radius_m,
                     margin_m=st.margin_m,
                     dt_s=st.dt_s,
@@ -1117,7 +1174,11 @@ class Supervisor:
 
     def _rank_holds(self, u: _Uav, conflict: Conflict | None) -> list:
         st = self.settings
-        obstacle = self._obstacle_of(u, conflict.obstacle_id) if conflict is not None else None
+        obstacle = (
+            self._obstacle_of(u, conflict.obstacle_id, conflict.sim_time_s)
+            if conflict is not None
+            else None
+        )
         cands = hold_targets(
             u.state,
             conflict,

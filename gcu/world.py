@@ -36,6 +36,16 @@ bound stays sound with the delta of the parts used, only looser), the least part
 lies in [true minimum - ACCEL_TOL_M, true minimum]. The other columns, and every world
 without accelerating obstacles, are computed as before, exactly.
 
+Envelopes (a sensed obstacle, `Inflation`): conservative, within INFLATION_TOL_M. The shape is
+grown by rho(t), non-decreasing in t: the clearance to the envelope is f(r(t)) - rho(t), f the
+clearance to the shape (whose centre moves on the prediction: linear). On a part [t0, t1] the
+value reported is min f(r) - rho(t1) <= f(r(t)) - rho(t) for every t in it: a lower bound. It
+is at most rho(t1) - rho(t0) below the true minimum (at its minimiser t*, f(r(t*)) - rho(t*)
+<= min f(r) - rho(t0)), and every interval is split into parts on which rho grows by at most
+INFLATION_TOL_M (width x the largest rate of growth on the interval <= INFLATION_TOL_M, at
+most `MAX_SUBDIVISIONS` parts; beyond, sound and looser), the same grid
+as for accelerations (an obstacle both accelerating and inflated gets both terms).
+
 Everything is vectorised over (batch of paths) x intervals x obstacles. Clearance is measured
 from the UAV centre to the obstacle surface (negative inside); a path is safe when it is at
 least the required clearance (the safety radius) from every obstacle and every bound.
@@ -45,6 +55,7 @@ safety radius means centres at least 2 x safety_radius_m apart.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -62,6 +73,7 @@ BOUND_FACES = (
 )
 _PAIRS = np.array([(a, b) for a in range(6) for b in range(a + 1, 6)])  # (15, 2)
 ACCEL_TOL_M = 1e-4  # accelerating obstacles: the reported clearance is at most this low
+INFLATION_TOL_M = 0.05  # growing envelopes (sensing): at most this low (module doc)
 MAX_SUBDIVISIONS = 1024  # parts per interval at most (|a| = 100 m/s^2 over 1 s needs 354)
 
 
@@ -144,8 +156,41 @@ class Motion:
 
 
 @dataclass(frozen=True)
+class Inflation:
+    """How far a sensed obstacle may be from its prediction (`dcuav.gcu.sensing`): the shape
+    grown by rho(t) = position_m + velocity_mps tau + accel_mps2 tau^2 / 2, tau = t - t_s
+    clipped to [0, horizon_s] (constant before t_s and after t_s + horizon_s)."""
+
+    t_s: float
+    position_m: float
+    velocity_mps: float
+    accel_mps2: float
+    horizon_s: float
+
+    def __post_init__(self) -> None:
+        for name in ("t_s", "position_m", "velocity_mps", "accel_mps2", "horizon_s"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and (name == "t_s" or v >= 0)):
+                raise ValueError(f"Inflation.{name} must be finite (and >= 0), got {v!r}")
+
+    def max_rate(self, t0_s, t1_s) -> np.ndarray:
+        """The largest growth rate d rho / dt on each [t0_s, t1_s] (...): rho is convex
+        where it grows, so its rate is largest at the end of the growing part."""
+        t0, t1 = np.asarray(t0_s, dtype=float), np.asarray(t1_s, dtype=float)
+        hi = np.minimum(t1, self.t_s + self.horizon_s)
+        grows = hi > np.maximum(t0, self.t_s)
+        return np.where(grows, self.velocity_mps + self.accel_mps2 * (hi - self.t_s), 0.0)
+
+    def at(self, t_s) -> np.ndarray:
+        """rho at times t_s (...): non-decreasing in t."""
+        tau = np.clip(np.asarray(t_s, dtype=float) - self.t_s, 0.0, self.horizon_s)
+        return self.position_m + tau * (self.velocity_mps + 0.5 * self.accel_mps2 * tau)
+
+
+@dataclass(frozen=True)
 class Obstacle:
-    """A sphere (radius_m) or a box (half_size_m (3,), yaw_rad about z) moving by `motion`.
+    """A sphere (radius_m) or a box (half_size_m (3,), yaw_rad about z) moving by `motion`,
+    grown by `inflation` (a sensed obstacle's envelope) when given.
 
     known_from_s: the GCU knows of it from this time on (it exists all along)."""
 
@@ -156,6 +201,7 @@ class Obstacle:
     half_size_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
     known_from_s: float = 0.0
+    inflation: Inflation | None = None
 
     def __post_init__(self) -> None:
         if self.shape == "sphere":
@@ -356,11 +402,12 @@ class World:
         object.__setattr__(self, "_yaw", np.array([o.yaw_rad for o in obs], dtype=float))
         acc = self._packed.acc
         moving = np.zeros(len(obs), bool) if acc is None else np.any(acc != 0, axis=(1, 2))
+        moving |= np.array([o.inflation is not None for o in obs], dtype=bool)
         object.__setattr__(self, "_accel", moving)  # columns computed on a finer grid
-        if acc is not None:
-            object.__setattr__(
-                self, "_accel_packed", _pack([obs[j].motion for j in np.flatnonzero(moving)])
-            )
+        if np.any(moving):
+            fine = [obs[j] for j in np.flatnonzero(moving)]
+            object.__setattr__(self, "_accel_packed", _pack([o.motion for o in fine]))
+            object.__setattr__(self, "_inflations", tuple(o.inflation for o in fine))
 
     @classmethod
     def from_scenario(cls, scenario: Scenario) -> World:
@@ -480,17 +527,34 @@ class World:
             ids=self.ids,
         )
 
+    def _rho(self, t: np.ndarray) -> np.ndarray:
+        """The inflations (..., A) of the finely computed obstacles at times t (...)."""
+        t = np.asarray(t, dtype=float)
+        cols = [np.zeros(t.shape) if f is None else f.at(t) for f in self._inflations]
+        return np.stack(cols, axis=-1)
+
+    def _rho_rate(self, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
+        """The largest growth rate (I,) of any inflation on each interval [t0, t1]."""
+        rates = [f.max_rate(t0, t1) for f in self._inflations if f is not None]
+        return np.max(rates, axis=0) if rates else np.zeros(np.shape(t0))
+
     def _accelerating_minima(self, times, pos, grid):
         """Clearance lower bounds (module doc) and their s (..., I, A) to the A accelerating
-        obstacles on each interval of `grid`: each interval split into n equal parts with
-        |a| h^2 / 8 <= ACCEL_TOL_M (the worst of them), the least part taken."""
+        or inflated obstacles on each interval of `grid`: each interval split into n equal
+        parts with |a| h^2 / 8 <= ACCEL_TOL_M and a growth of the inflation of at most
+        INFLATION_TOL_M (the worst of them), the least part taken."""
         pk = self._accel_packed
         mid = 0.5 * (grid[:-1] + grid[1:])
         j, rows, _, jc, _ = _segments(pk, mid)  # one piece per interval: grid holds the knots
-        a = np.where((j >= 0)[..., None], pk.acc[rows, jc], 0.0).transpose(1, 0, 2)  # (I, A, 3)
+        if pk.acc is None:
+            a = np.zeros((len(mid), len(pk.times), 3))
+        else:
+            a = np.where((j >= 0)[..., None], pk.acc[rows, jc], 0.0).transpose(1, 0, 2)
         width = np.diff(grid)
         worst = np.linalg.norm(a, axis=-1).max(axis=-1)  # (I,)
         need = width * np.sqrt(worst / (8.0 * ACCEL_TOL_M))
+        # rho grows by at most INFLATION_TOL_M on a part: its largest rate x the part's width
+        need = np.maximum(need, width * self._rho_rate(grid[:-1], grid[1:]) / INFLATION_TOL_M)
         parts = np.clip(np.ceil(need), 1, MAX_SUBDIVISIONS).astype(int)
         first = np.cumsum(parts) - parts  # each interval's first part
         k = np.arange(parts.sum()) - np.repeat(first, parts)
@@ -513,6 +577,7 @@ class World:
             half = self._half[self._accel][~sph]
             clear[..., ~sph], s[..., ~sph] = _box_min(q0, dq, half)
         clear -= np.linalg.norm(af, axis=-1) * (h * h / 16.0)[:, None]
+        clear -= self._rho(fine[1:])  # the most the inflation reaches on the part: its end
         t = fine[:-1, None] + s * h[:, None]
         least = np.minimum.reduceat(clear, first, axis=-2)  # (..., I, A)
         where = np.arange(len(h))[:, None]

@@ -132,6 +132,26 @@ def examples():
             safe=False,
         ),  # fmt: skip
         messages.Verdict(uav_id="uav1", plan_id=4, sim_time_s=2.0, decision="approved"),
+        messages.Observations(
+            sim_time_s=1.0,
+            times_s=np.array([0.8, 0.9]),
+            ids=("ball1", "wall"),
+            shapes=("sphere", "box"),
+            half_sizes_m=np.array([[1.5] * 3, [15.0, 0.5, 30.0]]),
+            yaw_rad=np.array([0.0, 0.3]),
+            positions_m=np.array([[7.0, 15.4, 18.0]] * 2),
+        ),
+        messages.Envelopes(
+            sim_time_s=1.0,
+            ids=("ball1",),
+            shapes=("sphere",),
+            positions_m=np.array([[7.0, 15.5, 18.0]]),
+            velocities_mps=np.array([[0.0, 0.5, 0.0]]),
+            half_sizes_m=np.array([[1.5] * 3]),
+            yaw_rad=np.zeros(1),
+            inflation_m=np.array([0.4]),
+            observed_s=np.array([0.9]),
+        ),
         messages.ObstacleStates(
             sim_time_s=1.0,
             ids=("ball1", "wall"),

@@ -13,6 +13,18 @@ Reported: goal-reached rate, collision rate (flights with clearance below the sa
 anywhere), the distribution of each flight's minimum clearance, interventions (conflicts the
 GCU found) and replans per flight, simulated flight time, and the planner's wall time per plan
 and per flight. Targets (issue 3): no flight below the safety radius; >= 99 % goals reached.
+
+``--sensing`` (issue 15): the same room with maneuvering obstacles instead (`random_scene` with
+maneuvering=True): every obstacle changes its acceleration every 2..4 s, to a random one of
+0.3..1 x `--accel` (default `MANEUVER_ACCEL_MPS2` = 0.25 m/s^2, a quarter of what the UAV's
+plans use: it can outrun them; the GCU assumes `ASSUMED` = 1.2 x it), braking to rest when its
+speed would pass 0.8 x the UAV's mean speed; placed as above so that the crossing ones are on
+the straight plan at their crossing time. Each scene is flown three
+ways: by the oracle GCU (the scene without [sensing]: it knows the true motion), by the sensed
+GCU with envelopes (`SENSING`: 10 Hz, 5 cm noise, 0.1 s latency), and by a naive sensed GCU
+(the same estimates, predicted at constant velocity without envelope). Clearance and
+collisions are measured against the true motion in all three. Targets: sensed, no flight below
+the safety radius and >= 99 % goals reached.
 """
 
 from __future__ import annotations
@@ -33,11 +45,31 @@ ROOM_M = (40.0, 40.0, 25.0)
 SAFETY_M = 0.5
 STEPS, DT_S = 10, 1.0
 DURATION_S = 120.0
+# --sensing: the maneuvering obstacles' |a| at most (a quarter of what the UAV's plans use,
+# ~1 m/s^2: it can outrun them), and the bound the GCU assumes (ASSUMED x that)
+MANEUVER_ACCEL_MPS2 = 0.25
+ASSUMED = 1.2
+SENSING = {  # the sensors of --sensing's scenes (max_accel_mps2: ASSUMED x the maneuvers')
+    "rate_hz": 10.0,
+    "position_noise_m": 0.05,
+    "latency_s": 0.1,
+    "range_m": 50.0,
+    "horizon_s": 3.0,
+}
 
 
-def random_scene(seed: int, index: int) -> Scenario:
-    """Scene `index` of the benchmark with `seed` (independent of every other scene)."""
-    rng = np.random.default_rng([seed, index])
+def random_scene(
+    seed: int,
+    index: int,
+    *,
+    maneuvering: bool = False,
+    sensing: bool | None = None,
+    accel_mps2: float = MANEUVER_ACCEL_MPS2,
+) -> Scenario:
+    """Scene `index` of the benchmark with `seed` (independent of every other scene);
+    maneuvering: the obstacles of --sensing, |a| <= accel_mps2; sensing: with `SENSING` as
+    its [sensing] table, assuming ASSUMED x accel_mps2 (default: when maneuvering)."""
+    rng = np.random.default_rng([seed, index] + ([1] if maneuvering else []))
     room = np.array(ROOM_M)
     inset = 3.0
     for _ in range(100):
@@ -53,12 +85,15 @@ def random_scene(seed: int, index: int) -> Scenario:
     for j in range(n_path + n_background):
         for _ in range(20):
             if j < n_path:
-                spec = _random_obstacle(rng, f"obs{j}", nominal, cruise)
+                spec = _random_obstacle(
+                    rng, f"obs{j}", nominal, cruise, maneuver_mps2=maneuvering and accel_mps2
+                )
             else:  # background traffic: anywhere in the room, any time
                 anywhere = rng.uniform(0.0, room, size=(2, 3))
                 spec = _random_obstacle(
-                    rng, f"bg{j - n_path}", anywhere, cruise, t_range=(0.0, 1.0)
-                )
+                    rng, f"bg{j - n_path}", anywhere, cruise, t_range=(0.0, 1.0),
+                    maneuver_mps2=maneuvering and accel_mps2,
+                )  # fmt: skip
             ob = _as_obstacle(spec)
             if _keeps_clear(bounds.with_obstacles([ob]), start, goal):
                 obstacles.append(spec)
@@ -78,12 +113,16 @@ def random_scene(seed: int, index: int) -> Scenario:
         "uav": [{"id": "uav1", "start_m": start.tolist(), "goal_m": goal.tolist()}],
         "obstacle": obstacles,
     }
+    if maneuvering if sensing is None else sensing:
+        data["sensing"] = dict(SENSING, max_accel_mps2=ASSUMED * accel_mps2)
     return Scenario.from_dict(
         data, source=f"dcuav.common.bench.avoidance.random_scene({seed}, {index})"
     )
 
 
-def _random_obstacle(rng, oid: str, nominal: np.ndarray, cruise: float, t_range=None) -> dict:
+def _random_obstacle(
+    rng, oid: str, nominal: np.ndarray, cruise: float, t_range=None, maneuver_mps2=0.0
+) -> dict:
     """An obstacle crossing the path `nominal` ((K, 3) at t = 0, dt, ...) within t_range."""
     lo, hi = t_range if t_range is not None else (2.0, STEPS * DT_S - 1.0)
     t_cross = rng.uniform(lo, hi)
@@ -102,17 +141,49 @@ def _random_obstacle(rng, oid: str, nominal: np.ndarray, cruise: float, t_range=
         size = {"size_m": dims.tolist(), "yaw_rad": float(rng.uniform(-np.pi, np.pi))}
         shape, extent = "box", float(dims.min()) / 2
     centre = at + rng.uniform(-0.5, 0.5, size=3) * extent
+    if not maneuver_mps2:
+        return {
+            "id": oid,
+            "shape": shape,
+            **size,
+            "position_m": (centre - velocity * t_cross).tolist(),
+            "velocity_mps": velocity.tolist(),
+        }
+    rows = _maneuvers(rng, velocity, 0.8 * cruise, maneuver_mps2)
+    moved = Motion.accelerating(np.zeros(3), velocity, rows).position(t_cross)
     return {
         "id": oid,
         "shape": shape,
         **size,
-        "position_m": (centre - velocity * t_cross).tolist(),
+        "position_m": (centre - moved).tolist(),
         "velocity_mps": velocity.tolist(),
+        "accel_mps2": rows,
     }
 
 
+def _maneuvers(rng, velocity: np.ndarray, max_speed: float, a_max: float) -> list[list[float]]:
+    """Piecewise-constant accelerations (module doc) over the run: |a| <= a_max, a new one
+    every 2..4 s, braking to rest when the speed would pass `max_speed`."""
+    rows, t, v = [], 0.0, np.array(velocity, dtype=float)
+    while t < DURATION_S:  # bounded: at least 2 s per row
+        a = rng.normal(size=3)
+        a *= rng.uniform(0.3, 1.0) * a_max / np.linalg.norm(a)
+        h = float(rng.uniform(2.0, 4.0))
+        if np.linalg.norm(v + a * h) > max_speed:  # brake to rest instead
+            speed = float(np.linalg.norm(v))
+            h = max(speed / a_max, 0.5)
+            a = -v / h
+        rows.append([t, *map(float, a)])
+        v = v + a * h
+        t += h
+    return rows
+
+
 def _as_obstacle(spec: dict) -> Obstacle:
-    motion = Motion.constant_velocity(spec["position_m"], spec["velocity_mps"])
+    if "accel_mps2" in spec:
+        motion = Motion.accelerating(spec["position_m"], spec["velocity_mps"], spec["accel_mps2"])
+    else:
+        motion = Motion.constant_velocity(spec["position_m"], spec["velocity_mps"])
     if spec["shape"] == "sphere":
         return Obstacle.sphere(spec["id"], spec["radius_m"], motion)
     return Obstacle.box(spec["id"], spec["size_m"], motion, yaw_rad=spec["yaw_rad"])
@@ -132,15 +203,41 @@ def _pct(values, q) -> float:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else float("nan")
 
 
-def run_avoidance(count: int, seed: int, *, progress=None) -> dict:
-    """Fly `count` random scenes with the GCU on and off; the figures as a dict."""
+MODES = {  # mode: (maneuvering, sensing, GCU enabled, envelopes)
+    "gcu_on": (False, False, True, True),
+    "gcu_off": (False, False, False, True),
+    "oracle": (True, False, True, True),
+    "sensed": (True, True, True, True),
+    "naive": (True, True, True, False),
+}
+
+
+def run_avoidance(
+    count: int,
+    seed: int,
+    *,
+    progress=None,
+    sensing: bool = False,
+    accel_mps2: float = MANEUVER_ACCEL_MPS2,
+) -> dict:
+    """Fly `count` random scenes with the GCU on and off (sensing: the maneuvering scenes,
+    |a| <= accel_mps2, with the oracle, sensed and naive GCUs); the figures as a dict."""
     out = {"count": count, "seed": seed, "safety_radius_m": SAFETY_M, "params": "paper"}
-    for mode, enabled in (("gcu_on", True), ("gcu_off", False)):
+    modes = ("oracle", "sensed", "naive") if sensing else ("gcu_on", "gcu_off")
+    out["modes"] = list(modes)
+    if sensing:
+        out["sensing"] = dict(
+            SENSING, max_accel_mps2=ASSUMED * accel_mps2, maneuver_accel_mps2=accel_mps2
+        )
+    for mode in modes:
+        maneuvering, sensed, enabled, envelopes = MODES[mode]
         flights = []
         wall0 = time.perf_counter()
         for i in range(count):
-            scene = random_scene(seed, i)
-            res = run_scenario(scene, gcu_enabled=enabled)
+            scene = random_scene(
+                seed, i, maneuvering=maneuvering, sensing=sensed, accel_mps2=accel_mps2
+            )
+            res = run_scenario(scene, gcu_enabled=enabled, envelopes=envelopes)
             u = res.summary["uavs"]["uav1"]
             flights.append(
                 {
@@ -192,11 +289,25 @@ def report(fig: dict) -> list[str]:
         f"avoidance benchmark: {fig['count']} random scenes, seed {fig['seed']}, "
         f"safety radius {fig['safety_radius_m']} m, params {fig['params']!r}"
     ]
-    for mode in ("gcu_on", "gcu_off"):
+    names = {
+        "gcu_on": "GCU on ",
+        "gcu_off": "GCU off",
+        "oracle": "oracle GCU",
+        "sensed": "sensed GCU (envelopes)",
+        "naive": "naive sensed GCU (no envelope)",
+    }
+    if "sensing" in fig:
+        sn = fig["sensing"]
+        lines.append(
+            f"maneuvering obstacles (|a| <= {sn['maneuver_accel_mps2']:g} m/s^2); sensors "
+            f"{sn['rate_hz']:g} Hz, noise {sn['position_noise_m']:g} m, latency "
+            f"{sn['latency_s']:g} s, assumed bound {sn['max_accel_mps2']:g} m/s^2"
+        )
+    for mode in fig.get("modes", ("gcu_on", "gcu_off")):
         m = fig[mode]
         c = m["min_clearance_m"]
         lines += [
-            f"{'GCU on ' if mode == 'gcu_on' else 'GCU off'}: "
+            f"{names[mode]}: "
             f"reached {100 * m['reached_rate']:.1f} %, "
             f"collisions {100 * m['collision_rate']:.1f} % of flights",
             f"  min clearance per flight: min {c['min']:.2f} m, p1 {c['p1']:.2f}, "
@@ -210,7 +321,7 @@ def report(fig: dict) -> list[str]:
             f"{m['planning_s_per_flight_median']:.2f} s per flight (median); "
             f"wall {m['wall_time_s']:.1f} s",
         ]
-        if m["failures"] and mode == "gcu_on":
+        if m["failures"] and mode in ("gcu_on", "sensed", "oracle"):
             lines.append(f"  failed scenes (index): {[f['index'] for f in m['failures']]}")
     return lines
 
@@ -222,14 +333,18 @@ def _cmd_avoidance(args) -> int:
         raise CliError(f"--count must be >= 1, got {args.count}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
-    fig = run_avoidance(args.count, args.seed, progress=print)
+    if not 0 < args.accel <= 10:
+        raise CliError(f"--accel must be in (0, 10] m/s^2, got {args.accel}")
+    fig = run_avoidance(
+        args.count, args.seed, progress=print, sensing=args.sensing, accel_mps2=args.accel
+    )
     print("\n".join(report(fig)))
     if args.out:
         path = Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(fig, indent=1) + "\n")
         print(f"figures written to {path}")
-    on = fig["gcu_on"]
+    on = fig["sensed" if args.sensing else "gcu_on"]
     return 0 if on["collision_rate"] == 0 and on["reached_rate"] >= 0.99 else 1
 
 
@@ -242,4 +357,16 @@ def register_bench(sub) -> None:
     p.add_argument("--count", type=int, default=200, help="number of scenes (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
     p.add_argument("--out", help="also write the figures as JSON to this file")
+    p.add_argument(
+        "--sensing",
+        action="store_true",
+        help="maneuvering obstacles, flown by the oracle, sensed and naive sensed GCUs",
+    )
+    p.add_argument(
+        "--accel",
+        type=float,
+        default=MANEUVER_ACCEL_MPS2,
+        help=f"with --sensing: the obstacles' maneuvers at most this in m/s^2 (default "
+        f"{MANEUVER_ACCEL_MPS2:g}; the GCU assumes {ASSUMED:g} x it)",
+    )
     p.set_defaults(func=_cmd_avoidance)

@@ -17,6 +17,8 @@ Exchange (one UAV, lockstep, within one tick at sim time t)::
     ...                           (bounded: the GCU ends every negotiation with approved
                                    or continue within its attempt limits)
     GCU --ObstacleStates--> all   (the world at t, for loggers and displays)
+    GCU --Observations-->   all   (with [sensing]: what its sensors saw, as the supervisor got it)
+    GCU --Envelopes-->      all   (with [sensing]: what the supervisor believes at t)
 
 Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array float64:
 
@@ -40,6 +42,13 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
   reason (human-readable).
 - `ObstacleStates`: sim_time_s, ids (M str), shapes (M of "sphere" | "box"), positions_m (M, 3),
   velocities_mps (M, 3), half_sizes_m (M, 3) (a sphere: its radius thrice), yaw_rad (M,).
+- `Observations` (with ``[sensing]``): sim_time_s (when they reach the supervisor), times_s (K,)
+  (when each was taken), ids, shapes, half_sizes_m (K, 3), yaw_rad (K,), positions_m (K, 3)
+  (observed: noisy).
+- `Envelopes` (with ``[sensing]``): sim_time_s, ids, shapes, positions_m (M, 3) and
+  velocities_mps (M, 3) (estimated, predicted to sim_time_s), half_sizes_m, yaw_rad,
+  inflation_m (M,) (the envelope: the shape grown by this), observed_s (M,) (the estimate's
+  newest observation).
 """
 
 from __future__ import annotations
@@ -345,7 +354,79 @@ class ObstacleStates:
                 raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(self, name))
 
 
-MESSAGE_TYPES = (Conflict, UavState, PlanProposal, Verdict, ObstacleStates)
+def _check_rows(n: str, msg, names: tuple[str, ...]) -> None:
+    """ids and shapes validated and kept as tuples, then every field `names` one row per id."""
+    for i, s in enumerate(msg.ids):
+        _check_str(n, f"ids[{i}]", s)
+    for i, s in enumerate(msg.shapes):
+        _check_str(n, f"shapes[{i}]", s, ("sphere", "box"))
+    object.__setattr__(msg, "ids", tuple(msg.ids))
+    object.__setattr__(msg, "shapes", tuple(msg.shapes))
+    _validate(msg)
+    m = len(msg.ids)
+    for name in names:
+        if len(getattr(msg, name)) != m:
+            raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(msg, name))
+    half = msg.half_sizes_m
+    if not np.all(half > 0):
+        raise MessageError(n, "half_sizes_m", "must be > 0", half)
+
+
+@dataclass(frozen=True)
+class Observations:
+    """Sensors -> GCU (with ``[sensing]``): what reaches the supervisor at `sim_time_s`, each
+    row an observation of one obstacle taken at ``times_s[i]`` (<= sim_time_s): its id, shape,
+    size (a sphere: its radius thrice) and yaw, and its observed, noisy centre."""
+
+    sim_time_s: float
+    times_s: np.ndarray = field(metadata=_shape(None))
+    ids: tuple[str, ...]
+    shapes: tuple[str, ...]
+    half_sizes_m: np.ndarray = field(metadata=_shape(None, 3))
+    yaw_rad: np.ndarray = field(metadata=_shape(None))
+    positions_m: np.ndarray = field(metadata=_shape(None, 3))
+
+    def __post_init__(self) -> None:
+        n = "Observations"
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        _check_rows(n, self, ("times_s", "shapes", "half_sizes_m", "yaw_rad", "positions_m"))
+        if len(self.times_s) and not np.all(self.times_s <= self.sim_time_s):
+            raise MessageError(n, "times_s", "an observation cannot come from the future",
+                               self.times_s)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Envelopes:
+    """GCU -> all (with ``[sensing]``): what the supervisor believes at `sim_time_s`: per
+    obstacle its estimated centre and velocity now, its shape and size, and `inflation_m`, how
+    far the true obstacle may be from that shape now (the envelope: the shape grown by it);
+    `observed_s`: the time of the estimate (its newest observation)."""
+
+    sim_time_s: float
+    ids: tuple[str, ...]
+    shapes: tuple[str, ...]
+    positions_m: np.ndarray = field(metadata=_shape(None, 3))
+    velocities_mps: np.ndarray = field(metadata=_shape(None, 3))
+    half_sizes_m: np.ndarray = field(metadata=_shape(None, 3))
+    yaw_rad: np.ndarray = field(metadata=_shape(None))
+    inflation_m: np.ndarray = field(metadata=_shape(None))
+    observed_s: np.ndarray = field(metadata=_shape(None))
+
+    def __post_init__(self) -> None:
+        n = "Envelopes"
+        _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
+        _check_rows(
+            n, self,
+            ("shapes", "positions_m", "velocities_mps", "half_sizes_m", "yaw_rad",
+             "inflation_m", "observed_s"),
+        )  # fmt: skip
+        if not np.all(self.inflation_m >= 0):
+            raise MessageError(n, "inflation_m", "must be >= 0", self.inflation_m)
+
+
+MESSAGE_TYPES = (
+    Conflict, UavState, PlanProposal, Verdict, ObstacleStates, Observations, Envelopes,
+)  # fmt: skip
 
 
 def to_plain(value: Any) -> Any:

@@ -54,6 +54,21 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     # known_from_s = 0          # optional: the GCU learns of this obstacle at this time only
     #                           # (a pop-up obstacle; it exists all along)
 
+    [sensing]                   # optional: the GCU observes the obstacles (gcu/sensing.py)
+    rate_hz = 10                # observations per second of every obstacle in range
+    position_noise_m = 0.05     # standard deviation of each coordinate of an observed position
+    latency_s = 0.1             # age of an observation when it reaches the supervisor
+    max_accel_mps2 = 0.5        # the bound the GCU may assume (an obstacle's own overrides it)
+    range_m = 50                # optional: obstacles further than this from every UAV unseen
+    horizon_s = 3               # optional (3): the envelopes grow for this long past their
+    #                           # observation, then keep their size (gcu/sensing.py)
+    seed = 0                    # optional (the scenario's seed): the noise's
+
+With ``[sensing]``, every obstacle's true motion must keep within its bound (its own
+``max_accel_mps2``, else the table's): ``accel_mps2`` rows above it are refused, and so are
+waypoint paths of more than one waypoint (they turn at once: unbounded acceleration) and
+``known_from_s`` (what the GCU knows comes from its sensors).
+
 Every problem raises `ScenarioError` naming the file, the key and what is wrong, e.g.
 ``scenarios/case2.toml: obstacle[1] ("ball1").radius_m: must be > 0, got -1.0``, on one line
 (a value is shown in at most 80 characters).
@@ -133,6 +148,8 @@ MAX_ACCEL_ROWS = 1000  # accel_mps2 rows per obstacle, as MAX_WAYPOINTS (a maneu
 # 10 g: above what anything sharing the air sustains (a racing quadrotor pulls a few g); the
 # GCU's check splits each second of it into 354 parts (gcu/world.py, ACCEL_TOL_M)
 MAX_ACCEL_MPS2 = 100.0
+MAX_SENSING_RATE_HZ = 1000.0  # [sensing] rate_hz: a fast radar or a motion-capture system
+MAX_OBSERVATIONS_PER_STEP = 1000  # rate_hz x dt_s: a tick's batch per obstacle stays small
 OUTSIDE_WORLDS = 10.0  # how far outside the world an obstacle may be, in world edges L
 
 
@@ -191,6 +208,23 @@ class ObstacleSpec:
 
 
 @dataclass(frozen=True)
+class SensingSpec:
+    """The GCU's sensors (module docstring, ``[sensing]``); None in a scenario: the oracle."""
+
+    rate_hz: float
+    position_noise_m: float
+    latency_s: float
+    max_accel_mps2: float
+    range_m: float | None = None
+    horizon_s: float = 3.0
+    seed: int = 0
+
+    def bound_for(self, o: ObstacleSpec) -> float:
+        """The acceleration bound the GCU may assume for obstacle `o`."""
+        return self.max_accel_mps2 if o.max_accel_mps2 is None else o.max_accel_mps2
+
+
+@dataclass(frozen=True)
 class GcuSpec:
     """The supervisor's settings (see the module docstring for each key)."""
 
@@ -222,6 +256,7 @@ class Scenario:
     seed: int = 0
     description: str = ""
     source: str = field(default="<dict>", compare=False)
+    sensing: SensingSpec | None = None
 
     # -- constructors ------------------------------------------------------------------------
     @classmethod
@@ -295,6 +330,9 @@ class Scenario:
             ],
             "obstacle": [_obstacle_dict(o) for o in self.obstacles],
         }
+        if self.sensing is not None:
+            sensing = {f.name: getattr(self.sensing, f.name) for f in fields(SensingSpec)}
+            out["sensing"] = {k: v for k, v in sensing.items() if v is not None}
         return out
 
     # -- conveniences ------------------------------------------------------------------------
@@ -348,7 +386,8 @@ def _obstacle_dict(o: ObstacleSpec) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------
 # Validation: one reader, every error names source, key and problem.
-_SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle"}
+_SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle", "sensing"}
+_SENSING_KEYS = {f.name for f in fields(SensingSpec)}
 _SCENARIO_KEYS = {
     "name", "description", "seed", "steps", "dt_s", "params", "duration_s", "safety_radius_m",
 }  # fmt: skip
@@ -492,6 +531,10 @@ class _Reader:
         uavs = self.uavs(top["uav"], lo, hi, safety)
         obstacles = self.obstacles(top.get("obstacle", []), {u.id for u in uavs}, frame)
         self.placements(uavs, obstacles, safety)
+        sensing = None
+        if "sensing" in top:
+            sensing = self.sensing(top["sensing"], seed, dt_s, frame)
+            self.sensed_motions(obstacles, sensing)
         return Scenario(
             name=name,
             description=description,
@@ -507,7 +550,70 @@ class _Reader:
             obstacles=obstacles,
             gcu=gcu,
             source=self.source,
+            sensing=sensing,
         )
+
+    def sensing(self, value: Any, seed: int, dt_s: float, frame: _Frame) -> SensingSpec:
+        t = self.table(
+            value, "sensing", _SENSING_KEYS,
+            {"rate_hz", "position_noise_m", "latency_s", "max_accel_mps2"},
+        )  # fmt: skip
+        rate = self.number(t["rate_hz"], "sensing.rate_hz", gt=0, le=MAX_SENSING_RATE_HZ)
+        noise = self.number(
+            t["position_noise_m"], "sensing.position_noise_m", ge=0, le=frame.edge_m
+        )
+        latency = self.number(t["latency_s"], "sensing.latency_s", ge=0, le=MAX_DURATION_S)
+        accel = self.number(t["max_accel_mps2"], "sensing.max_accel_mps2", ge=0, le=MAX_ACCEL_MPS2)
+        range_m = None
+        if "range_m" in t:
+            range_m = self.number(t["range_m"], "sensing.range_m", gt=0)
+        horizon = self.number(t.get("horizon_s", 3.0), "sensing.horizon_s", gt=0)
+        if not horizon <= MAX_DURATION_S:
+            self.fail("sensing.horizon_s", f"must be <= {MAX_DURATION_S:g}, got {horizon!r}")
+        if not latency + 1.0 / rate < horizon:
+            self.fail(
+                "sensing.horizon_s",
+                f"must exceed latency_s + 1 / rate_hz = {latency + 1.0 / rate:g} s (the age of "
+                f"the newest observation), got {horizon!r}",
+            )
+        if dt_s * rate > MAX_OBSERVATIONS_PER_STEP:
+            self.fail(
+                "sensing.rate_hz",
+                f"at most {MAX_OBSERVATIONS_PER_STEP} observations per dt_s = {dt_s!r}, got "
+                f"{rate!r} Hz",
+            )
+        obs_seed = self.integer(t.get("seed", seed), "sensing.seed", ge=0)
+        return SensingSpec(rate, noise, latency, accel, range_m, horizon, obs_seed)
+
+    def sensed_motions(self, obstacles, sensing: SensingSpec) -> None:
+        """Every obstacle's true motion within the bound the GCU assumes (module docstring)."""
+        for i, o in enumerate(obstacles):
+            key = f'obstacle[{i}] ("{o.id}")'
+            bound = sensing.bound_for(o)
+            if o.waypoints is not None and len(o.waypoints) > 1:
+                self.fail(
+                    f"{key}.waypoints",
+                    "a waypoint path turns at once (unbounded acceleration), which no sensed "
+                    "GCU can bound: with [sensing] give position_m, velocity_mps and accel_mps2",
+                )
+            if o.known_from_s != 0:
+                self.fail(
+                    f"{key}.known_from_s",
+                    "not with [sensing]: the GCU knows what its sensors observe",
+                )
+            for j, row in enumerate(o.accel_mps2 or ()):
+                a = math.hypot(*row[1:])
+                if not a <= bound:
+                    whose = (
+                        "its max_accel_mps2"
+                        if o.max_accel_mps2 is not None
+                        else ("sensing.max_accel_mps2")
+                    )
+                    self.fail(
+                        f"{key}.accel_mps2[{j}]",
+                        f"|a| = {a!r} m/s^2 breaks the bound the GCU assumes ({whose} = "
+                        f"{bound!r} m/s^2)",
+                    )
 
     def gcu(self, value: Any, steps: int, dt_s: float, frame: _Frame) -> GcuSpec:
         allowed = {f.name for f in fields(GcuSpec)}

@@ -12,6 +12,8 @@ key                                 message           from       meaning
 ==================================  ================  =========  ===================================
 ``dcuav/<run>/clock``               `Tick`            GCU        simulated time is now step x dt_s
 ``dcuav/<run>/obstacles``           `ObstacleStates`  GCU        the known obstacles at that time
+``dcuav/<run>/obstacles/observed``  `Observations`    GCU        [sensing]: what its sensors saw
+``dcuav/<run>/obstacles/envelopes`` `Envelopes`       GCU        [sensing]: what it believes
 ``dcuav/<run>/uav/<id>/state``      `UavState`        UAV <id>   its full state at the tick
 ``dcuav/<run>/uav/<id>/verdict``    `Turn`            GCU        its move: monitoring verdict or
                                                                  None (round 0), then the verdict
@@ -257,6 +259,14 @@ class Keys:
         return f"{self.root}/obstacles"
 
     @property
+    def observed(self) -> str:
+        return f"{self.root}/obstacles/observed"
+
+    @property
+    def envelopes(self) -> str:
+        return f"{self.root}/obstacles/envelopes"
+
+    @property
     def events(self) -> str:
         return f"{self.root}/events"
 
@@ -335,6 +345,8 @@ class Keys:
         return {
             self.clock: KeySpec((Tick,)),
             self.obstacles: KeySpec((messages.ObstacleStates,)),
+            self.observed: KeySpec((messages.Observations,)),
+            self.envelopes: KeySpec((messages.Envelopes,)),
             self.events: KeySpec((RunEvent,)),
             self.done: KeySpec((RunDone,)),
         }

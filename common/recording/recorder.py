@@ -25,6 +25,11 @@ Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
     /world/obstacles/{obstacle}             Ellipsoids3D (sphere) | Boxes3D (yawed box)
                                             at each step; static if it never moves (and is
                                             known from the start)
+    /world/observed/{obstacle}              Points3D ([sensing]): each observation the GCU's
+                                            supervisor got, at the time it was taken (noisy)
+    /world/envelopes/{obstacle}             Ellipsoids3D | Boxes3D ([sensing]), translucent:
+                                            what the supervisor believes at each step, the
+                                            shape on its prediction grown by its envelope
     /world/uavs/{uav}/body                  Transform3D (position, attitude) per step, and
                                             per plan on dc_iteration; the body drawn to the
                                             scale of the world (Boxes3D arms and hub,
@@ -132,6 +137,8 @@ _PALETTE = (
     (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
 )  # fmt: skip
 _OBSTACLE_COLOR = (200, 60, 60, 150)
+_OBSERVED_COLOR = (250, 170, 40, 255)  # the sensors' points: amber
+_ENVELOPE_COLOR = (250, 170, 40, 45)  # the envelopes: the same, nearly transparent
 _REJECTED_COLOR = (230, 40, 40)
 _LEVELS = ("TRACE", "DEBUG", "INFO", "WARN", "ERROR", "CRITICAL")
 # Line and point sizes in UI points (the same on screen at any zoom and world size).
@@ -894,6 +901,37 @@ class Recorder:
                 f"obstacles the scenario never moves were reported elsewhere at "
                 f"t={msg.sim_time_s:g} s: {', '.join(moved)} (a recording of another scenario?)"
             )
+
+    def _on_Observations(self, msg) -> None:  # noqa: N802
+        for i, oid in enumerate(msg.ids):
+            t = float(msg.times_s[i])
+            if t < 0:  # the sensors' warm-up before the run (gcu/sensing.py, PRE_RUN_S)
+                continue
+            path = world_path("observed", oid)
+            if path not in self._styled_obstacles:
+                self._styled_obstacles.add(path)
+                self.rec.log(path, rr.Points3D.from_fields(colors=_rgba(_OBSERVED_COLOR),
+                                                           radii=[0.06]), static=True)  # fmt: skip
+            self._row(path, rr.Points3D, t, positions=msg.positions_m[i])
+
+    def _on_Envelopes(self, msg) -> None:  # noqa: N802
+        t = float(msg.sim_time_s)
+        for i, oid in enumerate(msg.ids):
+            path = world_path("envelopes", oid)
+            half = msg.half_sizes_m[i] + msg.inflation_m[i]
+            sphere = msg.shapes[i] == "sphere"
+            kind = rr.Ellipsoids3D if sphere else rr.Boxes3D
+            if path not in self._styled_obstacles:
+                self._styled_obstacles.add(path)
+                self.rec.log(path, kind.from_fields(colors=_rgba(_ENVELOPE_COLOR),
+                                                    fill_mode="Solid",
+                                                    labels=[f"{oid} (envelope)"]),
+                             static=True)  # fmt: skip
+            geometry = {"half_sizes": half}
+            if not sphere:
+                rot = rr.RotationAxisAngle(axis=[0, 0, 1], radians=float(msg.yaw_rad[i]))
+                geometry["rotation_axis_angles"] = rot
+            self._row(path, kind, t, centers=msg.positions_m[i], **geometry)
 
     def _on_UavState(self, msg) -> None:  # noqa: N802
         key = (msg.uav_id, float(msg.sim_time_s))
