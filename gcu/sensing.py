@@ -44,7 +44,11 @@ flight is safe for ever against a bound on acceleration alone. The envelope grow
 prediction. So what an approval guarantees is: the plan clears every place each obstacle can
 be for the next ``horizon_s - latency_s`` seconds or so (then the prediction), and the GCU
 checks every approved flight again at every tick with the new observations (a maneuver that
-leaves the prediction makes a new conflict, and a new plan or a hold). An obstacle that
+leaves the prediction makes a new conflict, and a new plan or a hold). Approvals (and the
+routes and holds the GCU ranks for them) use envelopes that grow one planner step longer,
+``horizon_s + dt_s``, than the ones monitoring checks approved flights against: a plan just
+approved then still clears the envelopes of the next tick, whose window reaches one step
+further, and a maneuver has to show in the observations before it makes a conflict. An obstacle that
 steers at a UAV with more agility than the UAV has can always win; this guarantees only what
 the bound and the horizon allow.
 """
@@ -272,9 +276,13 @@ class Tracker:
         self._estimates[obstacle_id] = best[1]
         return best[1]
 
-    def obstacles(self, t_s: float, *, envelopes: bool = True) -> tuple[Obstacle, ...]:
+    def obstacles(
+        self, t_s: float, *, envelopes: bool = True, horizon_s: float | None = None
+    ) -> tuple[Obstacle, ...]:
         """The supervisor's world at t_s: every tracked obstacle on its prediction, grown by
-        its envelope (`envelopes=False`: the prediction alone, the naive GCU)."""
+        its envelope for horizon_s (default: the spec's; `envelopes=False`: the prediction
+        alone, the naive GCU)."""
+        horizon = self.spec.horizon_s if horizon_s is None else horizon_s
         out = []
         for oid in sorted(self._tracks):
             tr = self._tracks[oid]
@@ -288,7 +296,7 @@ class Tracker:
             inflation = None
             if envelopes:
                 inflation = Inflation(est.t_s, est.position_error_m, est.velocity_error_mps,
-                                      self.bound(oid), self.spec.horizon_s)  # fmt: skip
+                                      self.bound(oid), horizon)  # fmt: skip
             motion = Motion.constant_velocity(est.position_m, est.velocity_mps, est.t_s)
             if tr.shape == "sphere":
                 ob = Obstacle(oid, "sphere", motion, radius_m=float(tr.half[0]),

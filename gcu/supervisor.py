@@ -413,6 +413,7 @@ class Supervisor:
             self.tracker = Tracker(spec, {o.id: spec.bound_for(o) for o in scenario.obstacles})
             self.scenario = dataclasses.replace(scenario, obstacles=())
             self.world = World((), scenario.bounds_min_m, scenario.bounds_max_m)
+            self._monitor_world = self.world
         lo, hi = self.world.bounds_min_m, self.world.bounds_max_m
         diagonal = float(np.linalg.norm(np.asarray(hi, float) - np.asarray(lo, float)))
         self._plausible_lo = np.asarray(lo, float) - diagonal
@@ -474,11 +475,12 @@ class Supervisor:
             raise ValueError("observations for a supervisor without [sensing] (the oracle)")
         self.tracker.add(msg)
         t = max(self.t_s, float(msg.sim_time_s))
-        self.world = World(
-            self.tracker.obstacles(t, envelopes=self.envelopes_on),
-            self.world.bounds_min_m,
-            self.world.bounds_max_m,
-        )
+        lo, hi = self.world.bounds_min_m, self.world.bounds_max_m
+        h, on, track = self.tracker.spec.horizon_s, self.envelopes_on, self.tracker
+        # Approvals look one step further than monitoring (module doc of gcu/sensing.py).
+        ahead = track.obstacles(t, envelopes=on, horizon_s=h + self.settings.dt_s)
+        self.world = World(ahead, lo, hi)
+        self._monitor_world = World(track.obstacles(t, envelopes=on, horizon_s=h), lo, hi)
 
     def envelopes(self, t_s: float) -> Envelopes | None:
         """What the supervisor believes of the obstacles at t_s (None without [sensing])."""
@@ -588,7 +590,8 @@ class Supervisor:
             if u.approved is None:
                 continue
             times, pos, offset = self._remaining(u)
-            check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+            world = self._world_for(u.uav_id, monitor=True)
+            check = world.check(times, pos, self.settings.required_m)
             if check.safe:
                 continue
             u.interventions += 1
@@ -690,7 +693,7 @@ class Supervisor:
         if u.approved is None:
             return False
         times, pos, _ = self._remaining(u)
-        cur = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+        cur = self._world_for(u.uav_id, monitor=True).check(times, pos, self.settings.required_m)
         return cur.safe or cur.conflict.sim_time_s > u.t_s + self.settings.reaction_s
 
     # -- summary -----------------------------------------------------------------------------
@@ -876,9 +879,11 @@ class Supervisor:
             return times, pos
         return np.append(times, times[-1] + h), np.vstack([pos, pos[-1:]])
 
-    def _world_for(self, uav_id: str, t_s: float | None = None) -> World:
-        """What the GCU knows now plus every other UAV's approved plan (or hover)."""
+    def _world_for(self, uav_id: str, t_s: float | None = None, *, monitor=False) -> World:
+        """What the GCU knows now plus every other UAV's approved plan (or hover); sensed,
+        `monitor`: with the envelopes monitoring checks approved flights against."""
         t = self.t_s if t_s is None else t_s
+        known = self._monitor_world if monitor and self.tracker is not None else self.world
         s = self.settings.safety_radius_m
         traffic = []
         for o in self._uavs.values():
@@ -898,7 +903,7 @@ class Supervisor:
             if (o.deviation or o.retired) and o.approved is not None:
                 held = Motion.path([o.t_s], [o.state[0:3]])
                 traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:held", s, held))
-        return self.world.known_at(t).with_obstacles(traffic)
+        return known.known_at(t).with_obstacles(traffic)
 
     def _remaining(self, u: _Uav):
         """Times and positions of the approved flight from the UAV's current time, with the
@@ -1113,7 +1118,7 @@ class Supervisor:
         # Keep flying (or hovering on) the approved flight while it is safe long enough.
         if neg.mode == "goal" and u.approved is not None:
             times, pos, _ = self._remaining(u)
-            cur = self._world_for(u.uav_id).check(times, pos, st.required_m)
+            cur = self._world_for(u.uav_id, monitor=True).check(times, pos, st.required_m)
             if cur.safe or cur.conflict.sim_time_s > u.t_s + st.reaction_s:
                 u.negotiation = None
                 why = (

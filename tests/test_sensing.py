@@ -409,6 +409,7 @@ def _swerve_scene() -> Scenario:
         "id": "swerver", "shape": "sphere", "radius_m": 1.0, "position_m": [37.5, 33, 10],
         "accel_mps2": [[0, 0, 0, 0], [1, 0, -0.5, 0], [5, 0, 0.5, 0], [9, 0, 0, 0]],
     }])  # fmt: skip
+    data["scenario"]["duration_s"] = 90  # it parks on the path: the detour takes a while
     return Scenario.from_dict(data)
 
 
