@@ -230,19 +230,19 @@ class Tracker:
         if not isinstance(msg, Observations):
             raise TypeError(f"Tracker.add takes Observations, got {type(msg).__name__}")
         keep_s = max(WINDOWS_S)
-        for oid in dict.fromkeys(msg.ids):  # bounded: one pass per obstacle in the batch
-            rows = np.array([i for i, x in enumerate(msg.ids) if x == oid])
-            tr = self._tracks.get(oid)
+        if not msg.ids:
+            return
+        names, which = np.unique(np.array(msg.ids, dtype=object), return_inverse=True)
+        order = np.argsort(which, kind="stable")  # the rows of each obstacle, in arrival order
+        groups = np.split(order, np.cumsum(np.bincount(which, minlength=len(names)))[:-1])
+        for oid, rows in zip(names, groups, strict=True):  # bounded: one pass per obstacle
             times, points = msg.times_s[rows], msg.positions_m[rows]
+            last = rows[-1]  # the newest shape and size of it (they do not change in a run)
+            tr = self._tracks.get(oid)
             if tr is None:
-                tr = _Track(msg.shapes[rows[0]], msg.half_sizes_m[rows[0]].copy(),
-                            float(msg.yaw_rad[rows[0]]), np.zeros(0), np.zeros((0, 3)))  # fmt: skip
-                self._tracks[oid] = tr
-            tr.shape, tr.half, tr.yaw = (
-                msg.shapes[rows[-1]],
-                msg.half_sizes_m[rows[-1]].copy(),
-                (float(msg.yaw_rad[rows[-1]])),
-            )
+                tr = self._tracks[oid] = _Track("", np.zeros(3), 0.0, np.zeros(0), np.zeros((0, 3)))
+            tr.shape, tr.half = msg.shapes[last], msg.half_sizes_m[last].copy()
+            tr.yaw = float(msg.yaw_rad[last])
             t_all = np.concatenate([tr.times, times])
             p_all = np.concatenate([tr.points, points])
             order = np.argsort(t_all, kind="stable")

@@ -413,6 +413,7 @@ def _swerve_scene() -> Scenario:
     return Scenario.from_dict(data)
 
 
+@pytest.mark.slow
 def test_a_maneuver_that_would_hit_an_approved_flight_is_caught_before_contact():
     """The first plan is approved (the swerver is at rest 8 m away) and, flown as approved,
     would come below the safety radius of the true swerver (the oracle's own motion); the
@@ -440,6 +441,7 @@ def test_a_maneuver_that_would_hit_an_approved_flight_is_caught_before_contact()
     assert all(0 < o["max_position_error_m"] < 0.5 for o in obstacles.values())
 
 
+@pytest.mark.slow
 def test_the_naive_sensed_gcu_lets_a_maneuver_through_where_the_envelopes_do_not():
     """sensed_swerve flown by the naive GCU (the same estimates, no envelope) comes below the
     safety radius of the true obstacles; with the envelopes it does not (the oracle)."""
@@ -450,6 +452,7 @@ def test_the_naive_sensed_gcu_lets_a_maneuver_through_where_the_envelopes_do_not
     assert oracle.flown_clearance(res.summary, sc, "uav1").min_lower_m >= sc.safety_radius_m
 
 
+@pytest.mark.slow
 def test_the_summary_clearance_is_against_the_truth_and_agrees_with_dense_sampling():
     sc = Scenario.load("sensed_patrol")
     res = run_scenario(sc)
@@ -463,6 +466,7 @@ def test_the_summary_clearance_is_against_the_truth_and_agrees_with_dense_sampli
     assert set(report["obstacles"]) == {o.id for o in sc.obstacles}
 
 
+@pytest.mark.slow
 def test_the_recording_shows_the_observations_and_the_envelopes(tmp_path):
     """A real .rrd of sensed_swerve, read back: every observation (of the run, not the
     warm-up) at its time and place, and at every tick each envelope around the supervisor's

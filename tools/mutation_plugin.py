@@ -62,9 +62,10 @@ def pytest_configure(config: pytest.Config) -> None:
             raise pytest.UsageError(f"mutation_plugin: {path} holds no mutmut trampolines")
 
 
-# Test files whose slow tests start real processes (`dcuav run`): their fast tests judge the
-# supervisor's inputs (physics, deviations, approvals, lost UAVs) in this process, and run.
-PROCESS_TEST_FILES = ("test_faults.py",)
+# Test files whose slow tests are whole runs (real processes, `dcuav run`, or whole scenes in
+# this process): their fast tests judge the supervisor's inputs (physics, deviations,
+# approvals, lost UAVs; observations, envelopes, the truth it must not hold) and run.
+PROCESS_TEST_FILES = ("test_faults.py", "test_sensing.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list) -> None:
