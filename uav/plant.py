@@ -57,7 +57,7 @@ Why not time-varying LQR on the plan's linearisation: the plan's knots (forward 
 are not a trajectory of the continuous dynamics, so the linearisation along them is about a path
 the vehicle cannot follow; the cascade inverts the nonlinear thrust direction exactly at any
 tilt, needs no Riccati sweep per plan (its cost per step is a few scalar operations: the plant
-runs ~40 x faster than real time), and its gains are two bandwidths, set apart (attitude 6 x
+runs ~50 x faster than real time), and its gains are two bandwidths, set apart (attitude 6 x
 position by default, at least 4 x enforced) so that the time-scale separation the cascade
 assumes holds; with the model's Euler rates equal to body rates, the attitude loop is three
 double integrators, where LQR and pole placement coincide up to the choice of weights. Stable
