@@ -326,6 +326,27 @@ class Verdict:
             )
 
 
+def _check_rows(n: str, msg, names: tuple[str, ...]) -> None:
+    """ids and shapes validated and kept as tuples, the arrays validated, every field of
+    `names` one row per id."""
+    for i, s in enumerate(msg.ids):
+        _check_str(n, f"ids[{i}]", s)
+    for i, s in enumerate(msg.shapes):
+        _check_str(n, f"shapes[{i}]", s, ("sphere", "box"))
+    object.__setattr__(msg, "ids", tuple(msg.ids))
+    object.__setattr__(msg, "shapes", tuple(msg.shapes))
+    _validate(msg)
+    m = len(msg.ids)
+    for name in names:
+        if len(getattr(msg, name)) != m:
+            raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(msg, name))
+
+
+def _check_sizes(n: str, half: np.ndarray) -> None:
+    if not np.all(half > 0):
+        raise MessageError(n, "half_sizes_m", "must be > 0", half)
+
+
 @dataclass(frozen=True)
 class ObstacleStates:
     """GCU -> all: every obstacle the GCU knows of at `sim_time_s`."""
@@ -341,35 +362,7 @@ class ObstacleStates:
     def __post_init__(self) -> None:
         n = "ObstacleStates"
         _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
-        for i, s in enumerate(self.ids):
-            _check_str(n, f"ids[{i}]", s)
-        for i, s in enumerate(self.shapes):
-            _check_str(n, f"shapes[{i}]", s, ("sphere", "box"))
-        object.__setattr__(self, "ids", tuple(self.ids))
-        object.__setattr__(self, "shapes", tuple(self.shapes))
-        _validate(self)
-        m = len(self.ids)
-        for name in ("shapes", "positions_m", "velocities_mps", "half_sizes_m", "yaw_rad"):
-            if len(getattr(self, name)) != m:
-                raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(self, name))
-
-
-def _check_rows(n: str, msg, names: tuple[str, ...]) -> None:
-    """ids and shapes validated and kept as tuples, then every field `names` one row per id."""
-    for i, s in enumerate(msg.ids):
-        _check_str(n, f"ids[{i}]", s)
-    for i, s in enumerate(msg.shapes):
-        _check_str(n, f"shapes[{i}]", s, ("sphere", "box"))
-    object.__setattr__(msg, "ids", tuple(msg.ids))
-    object.__setattr__(msg, "shapes", tuple(msg.shapes))
-    _validate(msg)
-    m = len(msg.ids)
-    for name in names:
-        if len(getattr(msg, name)) != m:
-            raise MessageError(n, name, f"must have {m} rows (one per id)", getattr(msg, name))
-    half = msg.half_sizes_m
-    if not np.all(half > 0):
-        raise MessageError(n, "half_sizes_m", "must be > 0", half)
+        _check_rows(n, self, ("shapes", "positions_m", "velocities_mps", "half_sizes_m", "yaw_rad"))
 
 
 @dataclass(frozen=True)
@@ -390,6 +383,7 @@ class Observations:
         n = "Observations"
         _check_number(n, "sim_time_s", self.sim_time_s, ge=0)
         _check_rows(n, self, ("times_s", "shapes", "half_sizes_m", "yaw_rad", "positions_m"))
+        _check_sizes(n, self.half_sizes_m)
         if len(self.times_s) and not np.all(self.times_s <= self.sim_time_s):
             raise MessageError(n, "times_s", "an observation cannot come from the future",
                                self.times_s)  # fmt: skip
@@ -420,6 +414,7 @@ class Envelopes:
             ("shapes", "positions_m", "velocities_mps", "half_sizes_m", "yaw_rad",
              "inflation_m", "observed_s"),
         )  # fmt: skip
+        _check_sizes(n, self.half_sizes_m)
         if not np.all(self.inflation_m >= 0):
             raise MessageError(n, "inflation_m", "must be >= 0", self.inflation_m)
 
