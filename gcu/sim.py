@@ -16,8 +16,9 @@ are processes that receive a turn and answer, so both runtimes call the supervis
 order with the same messages (`dcuav.common.domain.messages`) and give the same summary.
 
 Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of issue 3),
-``flown.csv`` (one row per UAV and sample of the summary's ``flown``: the full state, the
-controls being flown and the rotor speeds, `FLOWN_COLUMNS`) and ``run.json`` (the resolved
+``flown.csv`` (one row per UAV and sample of the summary's ``flown``, a tick or, with the
+rigid-body plant, a 10 Hz sample: the full state, the controls being flown and the rotor
+speeds, `FLOWN_COLUMNS`) and ``run.json`` (the resolved
 scenario that ran, the GCU's event log, interventions, the convergence history of every
 approved plan, and the planner's wall times, which are not deterministic and so stay out of
 the summary). All of it comes from the supervisor, which both runtimes drive the same way, so

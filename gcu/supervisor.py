@@ -14,6 +14,19 @@ It talks only in the messages of `dcuav.common.domain.messages`:
   of the approved plans, at the summary's samples) and every plan approved (flown.csv and
   run.json, `dcuav.gcu.sim.write_outputs`).
 
+The plant (`[plant]`, `dcuav.common.domain.plant_spec`). With the kinematic replay a UAV flies
+its plan's states exactly. With the rigid body it tracks the plan's segments with rounded
+corners, within a tube of `PlantSpec.tube_m` (the module docstring there says why a constant and
+what it covers): every check below then demands clearance >= safety_radius_m + tube, every
+other UAV is a sphere of safety_radius_m + tube (centres stay 2 x (s + tube) apart on the
+plans, so 2 s apart on the flights), a proposal whose corners need more than the tube (its
+`rounding_bound_m` + `TRACKING_SHARE_M`) is refused, a report is a deviation when any of its
+samples (the 10 Hz `UavState.track` and the state) is further than the tube from the plan's
+segment point at its time, and reached / at rest use the plant's goal tolerance and at-rest
+speed (0.3 m, 0.1 m/s). The summary's `flown` then carries every reported sample (10 Hz), and
+`max_tracking_error_m` / `median_tracking_error_m` are over the samples that name a plan: the
+distance to that plan's segment point at the same time (0 for the kinematic replay).
+
 What a check covers. A proposal is checked from its first state to its last, then hovering at
 its end for `hold_horizon_s` (a UAV at rest cannot dodge at once), against the obstacles the
 GCU knows at that time, the world bounds, and every other UAV's approved plan (a sphere of
@@ -108,6 +121,12 @@ from dcuav.common.domain.messages import (
     Verdict,
 )
 from dcuav.common.domain.model import ANG, NU, NX, POS, RATE, VEL, get_params, rotor_speeds
+from dcuav.common.domain.plant_spec import (
+    TRACKING_SHARE_M,
+    goal_tolerance_m,
+    rest_speed_mps,
+    rounding_bound_m,
+)
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.response import ResponseModel
 from dcuav.gcu.sensing import Tracker, envelopes_message
@@ -150,6 +169,10 @@ class SupervisorSettings:
     dt_s: float
     params: str
     duration_s: float
+    rigid: bool = False  # the rigid-body plant (module doc, "The plant")
+    tube_m: float = 0.0
+    goal_tolerance_m: float = GOAL_TOLERANCE_M
+    rest_speed_mps: float = REST_SPEED_MPS
 
     @classmethod
     def from_scenario(cls, sc: Scenario, *, enabled: bool | None = None) -> SupervisorSettings:
@@ -167,11 +190,25 @@ class SupervisorSettings:
             dt_s=sc.dt_s,
             params=sc.params,
             duration_s=sc.duration_s,
+            rigid=sc.plant.model == "rigid_body",
+            tube_m=sc.plant.tube_m,
+            goal_tolerance_m=goal_tolerance_m(sc.plant),
+            rest_speed_mps=rest_speed_mps(sc.plant),
         )
 
     @property
     def required_m(self) -> float:
-        return self.safety_radius_m + CHECK_EPS_M
+        """What every check demands: the safety radius, the tube (0 kinematic), round-off."""
+        return self.safety_radius_m + self.tube_m + CHECK_EPS_M
+
+    @property
+    def traffic_radius_m(self) -> float:
+        """Another UAV's sphere in the checks: the safety radius and its tube."""
+        return self.safety_radius_m + self.tube_m
+
+    @property
+    def deviation_tolerance_m(self) -> float:
+        return self.tube_m if self.rigid else DEVIATION_TOLERANCE_M
 
 
 # ---------------------------------------------------------------------------------------------
@@ -356,6 +393,7 @@ class _Uav:
     flown: list = field(default_factory=list)  # [t_s, x, y, z]
     states: list = field(default_factory=list)  # the full state (12,) at each sample of flown
     flown_plans: list = field(default_factory=list)  # the plan id each sample reports flying
+    errors: list = field(default_factory=list)  # rigid body: the tracking error of each sample
     plans: dict = field(default_factory=dict)  # every approved PlanProposal by plan_id, in order
     approved: PlanProposal | None = None
     approved_safe: bool = True
@@ -383,7 +421,9 @@ class FlownTrack:
     `dcuav.common.domain.model`); controls: (S, 4) the controls flown from each sample on: the
     step of the plan the UAV reports flying at its next sample (at its last sample, of the
     plan the GCU approved last), and hover thrust [m g, 0, 0, 0] where no step of a plan
-    applies (no plan yet, or past its end: the UAV hovers, or coasts on hover thrust);
+    applies (no plan yet, or past its end: the UAV hovers, or coasts on hover thrust); with
+    the rigid body (10 Hz samples), the plan's step the sample lies in: the feed-forward, not
+    the tracking controller's command;
     rotor_speeds_radps: (S, 4) signed, NaN where the rotors cannot produce the control;
     plan_ids: (S,) the plan flown from each sample (-1: none).
     """
@@ -440,29 +480,42 @@ class Supervisor:
         state (module doc, "What is refused"), and nothing is recorded."""
         u = self._uav(msg.uav_id)
         problem = self._implausible(np.asarray(msg.state, float)[None], "UavState.state")
+        track = np.zeros((0, 1 + NX)) if msg.track is None else np.asarray(msg.track, float)
+        if problem is None and len(track):
+            problem = self._implausible(track[:, 1:], "UavState.track")
         if problem is None:
             problem = self._unphysical(u, msg)
         if problem is not None:
             raise ValueError(f"{msg.uav_id}: {problem}")
-        self._follow_plan(u, msg)
+        self._follow_plan(u, msg, track)
         u.state = np.array(msg.state, dtype=float)
         u.t_s = float(msg.sim_time_s)
         self.t_s = max(self.t_s, u.t_s)
         if not u.flown or msg.sim_time_s > u.flown[-1][0]:
-            u.flown.append([float(msg.sim_time_s), *map(float, msg.state[0:3])])
-            u.states.append(u.state.copy())
-            u.flown_plans.append(int(msg.plan_id))
-        at_rest = np.linalg.norm(u.state[3:6]) <= REST_SPEED_MPS
+            for row in track:  # the rigid body's samples since its previous report
+                if not u.flown or row[0] > u.flown[-1][0]:
+                    self._record(u, float(row[0]), row[1:], int(msg.plan_id))
+            self._record(u, float(msg.sim_time_s), u.state, int(msg.plan_id))
+        at_rest = np.linalg.norm(u.state[3:6]) <= self.settings.rest_speed_mps
         if at_rest:
             u.last_rest_m = u.state[0:3].copy()
         if (
             at_rest
-            and np.linalg.norm(u.state[0:3] - u.goal_m) <= GOAL_TOLERANCE_M
+            and np.linalg.norm(u.state[0:3] - u.goal_m) <= self.settings.goal_tolerance_m
             and not u.reached
             and not u.deviation
         ):
             u.reached = True
             self._event(u, "reached", f"reached its goal at t = {u.t_s:g} s")
+
+    def _record(self, u: _Uav, t_s: float, state: np.ndarray, plan_id: int) -> None:
+        """One sample of the flown path (and, rigid body, its tracking error)."""
+        u.flown.append([t_s, *map(float, state[0:3])])
+        u.states.append(np.array(state, dtype=float))
+        u.flown_plans.append(plan_id)
+        plan = u.plans.get(plan_id)
+        if self.settings.rigid and plan is not None:
+            u.errors.append(float(np.linalg.norm(state[0:3] - _segment_point(plan, t_s))))
 
     def on_observations(self, msg: Observations) -> None:
         """Take in what the sensors saw (with [sensing]): the obstacles of the supervisor's
@@ -504,7 +557,7 @@ class Supervisor:
             )
         return None
 
-    def _follow_plan(self, u: _Uav, msg: UavState) -> None:
+    def _follow_plan(self, u: _Uav, msg: UavState, track: np.ndarray) -> None:
         """Compare a report with the plan it names (module doc, "Where the UAVs are")."""
         pid = int(msg.plan_id)
         # Only a report after the approval's time tells what was flown from then on.
@@ -522,6 +575,16 @@ class Supervisor:
         why = ""
         if pid >= 0 and plan is None:
             why = f"flies plan {pid}, which the GCU never approved"
+        elif plan is not None and self.settings.rigid:  # every sample, on the segments
+            times = np.append(track[:, 0], float(msg.sim_time_s))
+            pos = np.vstack([track[:, 1:4], np.asarray(msg.state[0:3], float)[None]])
+            offs = np.linalg.norm(pos - _segment_point(plan, times), axis=1)
+            j = int(np.argmax(offs))
+            if times[0] < plan.sim_time_s - 1e-9 or offs[j] > self.settings.tube_m:
+                why = (
+                    f"{offs[j]:.3g} m off plan {pid} at t = {times[j]:g} s (tube "
+                    f"{self.settings.tube_m:g} m)"
+                )
         elif plan is not None:
             i = int(round((float(msg.sim_time_s) - plan.sim_time_s) / plan.dt_s))
             expected = plan.positions_m[min(max(i, 0), plan.steps)]
@@ -709,8 +772,11 @@ class Supervisor:
         safety_radius_m), `collisions` (episodes of consecutive flown segments closer than
         safety_radius_m to one obstacle, bound or UAV), `replans` (plans the GCU asked for:
         intermediate-goal and hold verdicts), `intermediate_goals_m` (of the approved plans,
-        in order, each once), `flown` ([t_s, x, y, z] at every tick). `ok`: every UAV reached
-        its goal and kept min_clearance_m >= safety_radius_m.
+        in order, each once), `flown` ([t_s, x, y, z] at every tick; with the rigid body at
+        every reported sample, 10 Hz), `max_tracking_error_m` and `median_tracking_error_m`
+        (rigid body: over the flown samples that name a plan, the distance to its segment
+        point at the same time; 0 for the kinematic replay). `ok`: every UAV reached its goal
+        and kept min_clearance_m >= safety_radius_m.
         """
         s = self.settings.safety_radius_m
         samples = {  # a UAV lost before its first report: at its start at t = 0
@@ -743,6 +809,8 @@ class Supervisor:
                 "replans": int(u.replans),
                 "intermediate_goals_m": [list(map(float, g)) for g in u.intermediate_goals],
                 "flown": [list(map(float, row)) for row in samples[u.uav_id]],
+                "max_tracking_error_m": float(max(u.errors, default=0.0)),
+                "median_tracking_error_m": float(np.median(u.errors)) if u.errors else 0.0,
             }
             if u.retired:  # only then: the summary of a run without losses is unchanged
                 uavs[u.uav_id]["lost"] = u.lost
@@ -781,7 +849,8 @@ class Supervisor:
             controls = np.empty((len(times), NU))
             for j, (t, pid) in enumerate(zip(times, flying, strict=True)):
                 plan = u.plans.get(pid)
-                i = -1 if plan is None else int(round((t - plan.sim_time_s) / plan.dt_s))
+                # The plan's step at t (a 10 Hz sample of the rigid body: the step it lies in).
+                i = -1 if plan is None else math.floor((t - plan.sim_time_s) / plan.dt_s + 1e-6)
                 controls[j] = plan.controls[i] if 0 <= i < len(plan.controls) else hover
             out[u.uav_id] = FlownTrack(
                 times_s=times,
@@ -871,6 +940,13 @@ class Supervisor:
         end_speed = float(np.linalg.norm(p.states[-1, VEL]))
         if end_speed > REST_SPEED_MPS:
             return f"states[-1] speed {end_speed:.3g} m/s: the plan must end at rest"
+        if st.rigid:
+            need = rounding_bound_m(p.states, p.dt_s) + TRACKING_SHARE_M
+            if need > st.tube_m:
+                return (
+                    f"its corners need a tube of {need:.3g} m (rounding bound + "
+                    f"{TRACKING_SHARE_M:g} m), more than tube_m = {st.tube_m:g} m"
+                )
         return None
 
     def _path_with_tail(self, times: np.ndarray, pos: np.ndarray):
@@ -884,7 +960,7 @@ class Supervisor:
         `monitor`: with the envelopes monitoring checks approved flights against."""
         t = self.t_s if t_s is None else t_s
         known = self._monitor_world if monitor and self.tracker is not None else self.world
-        s = self.settings.safety_radius_m
+        s = self.settings.traffic_radius_m
         traffic = []
         for o in self._uavs.values():
             if o.uav_id == uav_id:
@@ -1022,7 +1098,7 @@ class Supervisor:
             return None
         if obstacle_id.startswith("uav:"):
             return Obstacle.sphere(
-                obstacle_id, self.settings.safety_radius_m, Motion.path([0.0], [np.zeros(3)])
+                obstacle_id, self.settings.traffic_radius_m, Motion.path([0.0], [np.zeros(3)])
             )
         o = self.world.obstacle(obstacle_id)
         if o is None or o.inflation is None:
@@ -1049,7 +1125,7 @@ class Supervisor:
                 cands = candidate_goals(
                     c,
                     self._obstacle_of(u, c.obstacle_id, c.sim_time_s),
-                    safety_radius_m=st.safety_radius_m,
+                    safety_radius_m=st.traffic_radius_m,  # with the tube (module doc)
                     margin_m=st.margin_m,
                     dt_s=st.dt_s,
                     bounds_min_m=self.world.bounds_min_m,
@@ -1189,7 +1265,7 @@ class Supervisor:
             conflict,
             obstacle,
             u.last_rest_m if u.last_rest_m is not None else u.state[0:3],
-            safety_radius_m=st.safety_radius_m,
+            safety_radius_m=st.traffic_radius_m,  # with the tube (module doc)
             margin_m=st.margin_m,
             steps=st.steps,
             dt_s=st.dt_s,
@@ -1212,3 +1288,12 @@ class Supervisor:
             ),
         )
         return [cands[i] for i in order]
+
+
+def _segment_point(plan: PlanProposal, times_s):
+    """The plan's point on its straight segments at times_s ((n,) -> (n, 3); a scalar -> (3,)),
+    held at its last position after its end (and at its first before its start)."""
+    t = np.atleast_1d(np.asarray(times_s, dtype=float))
+    pos = plan.positions_m
+    out = np.column_stack([np.interp(t, plan.times_s, pos[:, j]) for j in range(3)])
+    return out if np.ndim(times_s) else out[0]

@@ -1,5 +1,6 @@
 """Every shipped scenario flies in-process and is ok; the written summary is read back and
-checked on its own (the contract's keys, the goal, the clearance of the flown path)."""
+checked on its own (the contract's keys, the goal, the clearance of the flown path: with the
+rigid-body plant, its 10 Hz samples)."""
 
 from __future__ import annotations
 
@@ -11,13 +12,14 @@ import pytest
 import safety_oracle as oracle
 
 from dcuav.common.cli import main
+from dcuav.common.domain.plant_spec import goal_tolerance_m, samples_per_tick
 from dcuav.common.domain.scenario import Scenario, shipped
 from dcuav.gcu.sim import run_scenario, write_outputs
 
 TOP_KEYS = {"scenario", "ok", "sim_time_s", "uavs"}
 UAV_KEYS = {
     "reached", "final_error_m", "collisions", "min_clearance_m", "replans", "intermediate_goals_m",
-    "flown",
+    "flown", "max_tracking_error_m", "median_tracking_error_m",
 }  # fmt: skip
 
 
@@ -26,12 +28,21 @@ def verify_summary(summary: dict, sc: Scenario) -> None:
     assert set(summary) == TOP_KEYS
     assert summary["scenario"] == sc.name
     s = sc.safety_radius_m
+    rigid = sc.plant.model == "rigid_body"
+    # A sample at every planner step; with the rigid body, 10 Hz or more.
+    spacing = sc.dt_s / samples_per_tick(sc.dt_s) if rigid else sc.dt_s
     paths = {}
     for uid, u in summary["uavs"].items():
         assert set(u) == UAV_KEYS
         flown = np.array(u["flown"], dtype=float)
         assert flown.shape[1] == 4 and flown[0, 0] == 0.0
-        assert np.allclose(np.diff(flown[:, 0]), sc.dt_s)  # a sample at every planner step
+        assert np.allclose(np.diff(flown[:, 0]), spacing)
+        assert spacing <= (0.1 + 1e-12 if rigid else sc.dt_s)
+        assert 0 <= u["median_tracking_error_m"] <= u["max_tracking_error_m"]
+        if rigid:  # inside the tube the GCU checked with
+            assert u["max_tracking_error_m"] <= sc.plant.tube_m
+        else:
+            assert u["max_tracking_error_m"] == 0.0
         assert np.allclose(flown[0, 1:], sc.uav(uid).start_m)
         paths[uid] = flown
     for uid, u in summary["uavs"].items():
@@ -45,7 +56,9 @@ def verify_summary(summary: dict, sc: Scenario) -> None:
         error = float(np.linalg.norm(flown[-1, 1:4] - sc.uav(uid).goal_m))
         assert error == pytest.approx(u["final_error_m"], abs=1e-9)
     ok = all(
-        u["reached"] and u["final_error_m"] <= 0.1 and u["min_clearance_m"] >= s
+        u["reached"]
+        and u["final_error_m"] <= goal_tolerance_m(sc.plant)
+        and u["min_clearance_m"] >= s
         for u in summary["uavs"].values()
     )
     assert summary["ok"] == ok

@@ -805,7 +805,8 @@ def test_summary_keys_are_the_contract():
     assert summary["scenario"] == "t" and summary["sim_time_s"] == 0.0
     assert set(summary["uavs"]) == {"a", "b"}
     keys = {"reached", "final_error_m", "collisions", "min_clearance_m", "replans",
-            "intermediate_goals_m", "flown"}  # fmt: skip
+            "intermediate_goals_m", "flown", "max_tracking_error_m",
+            "median_tracking_error_m"}  # fmt: skip
     assert all(set(u) == keys for u in summary["uavs"].values())
     # b, never reported: its start held over one step, 1 m from the y_max and z_max bounds.
     assert summary["uavs"]["b"]["min_clearance_m"] == 1.0

@@ -831,7 +831,8 @@ def test_to_plain():
     plain = messages.to_plain({1: [state], "t": (np.float64(2.5), np.int64(3)), "x": None})
     assert plain == {
         "1": [{"type": "UavState", "uav_id": "u1", "sim_time_s": 1.0,
-               "state": list(map(float, range(12))), "plan_id": -1, "reached": False}],
+               "state": list(map(float, range(12))), "plan_id": -1, "reached": False,
+               "track": None}],
         "t": [2.5, 3],
         "x": None,
     }  # fmt: skip

@@ -6,11 +6,27 @@ It talks only in the messages of `dcuav.common.domain.messages`: `state_report(t
 `on_verdict(Verdict)` stores an approval or plans what the GCU asks (through intermediate
 goals, or to a hold point) and returns that `PlanProposal`; `advance(t_next)` flies one step.
 
-Flying. The approved plan is flown state by state: after each step of dt_s the UAV is in the
-next planned state (the planner's states satisfy forward-Euler dynamics to its residual,
-`PlanProposal.max_residual`), so what the GCU checked is exactly what is flown. Past the end
-of its plan (at rest, by the hard terminal constraint) it hovers there. With no approved plan
-it never flies anything of its own: at rest it hovers, moving it coasts (hover thrust).
+Flying, with the scenario's plant (`[plant] model`, `dcuav.common.domain.plant_spec`):
+
+- "kinematic" (the default): the approved plan is flown state by state: after each step of
+  dt_s the UAV is in the next planned state (the planner's states satisfy forward-Euler
+  dynamics to its residual, `PlanProposal.max_residual`), so what the GCU checked is exactly
+  what is flown. Past the end of its plan (at rest, by the hard terminal constraint) it hovers
+  there. With no approved plan it never flies anything of its own: at rest it hovers, moving
+  it coasts (hover thrust).
+- "rigid_body": one `dcuav.uav.plant.Plant` (true parameters, drag, its own Gauss-Markov wind,
+  seeded from [wind] seed and the UAV's index in the scenario) and one `TrackingController`
+  (its integral kept across plans) for the whole run. `advance` integrates rate_hz x dt_s RK4
+  steps, the controller tracking the approved plan's segments with rounded corners
+  (`dcuav.uav.plant.build_reference`, built for the step's times: a new plan is followed from
+  the tick it was approved at); past the plan's end the reference rests at its last position;
+  with no plan ever approved, at the position where the UAV then was. `state_report` gives
+  the TRUE state of the plant (no estimator) and, in `UavState.track`, the samples flown
+  since the previous report (10 Hz: `samples_per_tick`). New plans start from that true state.
+  At rest means at most `RIGID_REST_SPEED_MPS` (0.1 m/s: gusts keep the vehicle moving by a
+  few cm/s), reached at rest within `RIGID_GOAL_TOLERANCE_M` (0.3 m) of the goal. A plan
+  that is over while the vehicle still settles onto its end (the rounded last corner reaches
+  rest about smoothing_s after the last knot) wants no new plan until it is at rest.
 
 Routes. Planning "through intermediate goals g_1..g_K then to the goal" is K+1 calls of
 `dcuav.uav.planner.plan`, each leg from the full state where the last one ended (at rest at g_i,
@@ -19,18 +35,14 @@ as the paper's T1 = [T_d1, T_d2, T_d]), N steps each.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
 
-from dcuav.common.domain.messages import (
-    GOAL_TOLERANCE_M,
-    REST_SPEED_MPS,
-    PlanProposal,
-    UavState,
-    Verdict,
-)
-from dcuav.common.domain.model import NX, euler_step, get_params
+from dcuav.common.domain.messages import PlanProposal, UavState, Verdict
+from dcuav.common.domain.model import NX, PSI, euler_step, get_params
+from dcuav.common.domain.plant_spec import goal_tolerance_m, rest_speed_mps, samples_per_tick
 from dcuav.common.domain.scenario import Scenario
 
 
@@ -59,15 +71,39 @@ class UavAgent:
         self._next_id = 0
         self.solve_times_s: list[float] = []  # wall time of every planner call (informative)
         self.failed_plans = 0
+        self.plant_spec = scenario.plant
+        self.rigid = scenario.plant.model == "rigid_body"
+        self._rest_speed = rest_speed_mps(scenario.plant)
+        self._goal_tolerance = goal_tolerance_m(scenario.plant)
+        self._unreported: list[np.ndarray] = []  # rigid body: [t, state] since the last report
+        if self.rigid:
+            self._start_plant(scenario, uav_id)
+
+    def _start_plant(self, scenario: Scenario, uav_id: str) -> None:
+        from dcuav.uav.plant import Plant, TrackingController
+
+        spec = scenario.plant
+        index = list(scenario.uav_ids).index(uav_id)
+        seed = int(np.random.SeedSequence([spec.wind.seed, index]).generate_state(1)[0])
+        spec = dataclasses.replace(spec, wind=dataclasses.replace(spec.wind, seed=seed))
+        self.plant = Plant(spec, self.state, params=self.params, t0_s=self.t_s)
+        self.controller = TrackingController(
+            get_params(self.params), max_thrust_to_weight=spec.max_thrust_to_weight
+        )
+        self._steps_per_tick = round(spec.rate_hz * self.dt_s)
+        self._sample_every = self._steps_per_tick // samples_per_tick(self.dt_s)
+        self._rest_plan: tuple[np.ndarray, np.ndarray, float] | None = None
+        self.saturated_steps = 0
+        self.control_steps = 0
 
     # -- state -------------------------------------------------------------------------------
     @property
     def at_rest(self) -> bool:
-        return bool(np.linalg.norm(self.state[3:6]) <= REST_SPEED_MPS)
+        return bool(np.linalg.norm(self.state[3:6]) <= self._rest_speed)
 
     @property
     def reached(self) -> bool:
-        near = np.linalg.norm(self.state[0:3] - self.goal_m) <= GOAL_TOLERANCE_M
+        near = np.linalg.norm(self.state[0:3] - self.goal_m) <= self._goal_tolerance
         return bool(near and self.at_rest)
 
     @property
@@ -75,22 +111,32 @@ class UavAgent:
         return self.approved is None or self._index >= self.approved.steps
 
     def state_report(self, t_s: float | None = None) -> UavState:
+        """The state now (the plant's true state with the rigid body) and, with the rigid body,
+        the samples flown since the previous report (then forgotten: one report per tick)."""
         if t_s is not None and abs(t_s - self.t_s) > 1e-9:
             raise ValueError(f"{self.uav_id}: asked for t = {t_s} s, the UAV is at {self.t_s} s")
+        track = None
+        if self.rigid:
+            track = np.array(self._unreported).reshape(-1, 1 + NX)
+            self._unreported = []
         return UavState(
             uav_id=self.uav_id,
             sim_time_s=self.t_s,
             state=self.state.copy(),
             plan_id=-1 if self.approved is None else self.approved.plan_id,
             reached=self.reached,
+            track=track,
         )
 
     def wants_plan(self) -> bool:
-        """No approved plan, its plan is over short of the goal, or it holds at rest."""
+        """No approved plan, its plan is over short of the goal (with the rigid body: once at
+        rest, not while it settles onto the plan's end), or it holds at rest."""
         if self.reached:
             return False
-        if self.plan_exhausted:
+        if self.approved is None:
             return True
+        if self.plan_exhausted:
+            return self.at_rest or not self.rigid
         return self.approved.purpose == "hold" and self.at_rest
 
     # -- exchange ----------------------------------------------------------------------------
@@ -132,7 +178,11 @@ class UavAgent:
                 f"{self.uav_id}: advance to {t_next_s} s from {self.t_s} s is not one step"
             )
         self._pending.clear()
-        if not self.plan_exhausted:
+        if self.rigid:
+            self._fly_plant(float(t_next_s))
+            if not self.plan_exhausted:
+                self._index += 1
+        elif not self.plan_exhausted:
             self._index += 1
             self.state = np.array(self.approved.states[self._index])
         elif not self.at_rest:
@@ -140,6 +190,40 @@ class UavAgent:
             hover = np.array([p.m * p.g, 0.0, 0.0, 0.0])
             self.state = euler_step(self.state, hover, self.dt_s, p)
         self.t_s = float(t_next_s)
+
+    def _fly_plant(self, t_next_s: float) -> None:
+        """One tick of the rigid body: rate_hz x dt_s RK4 steps under the tracking controller."""
+        from dcuav.uav.plant import build_reference
+
+        if self.approved is not None:
+            X, U, t0 = self.approved.states, self.approved.controls, self.approved.sim_time_s
+        else:  # nothing approved yet: rest where it is (then, and from then on)
+            if self._rest_plan is None:
+                x = np.zeros(NX)
+                x[0:3], x[PSI] = self.state[0:3], self.state[PSI]
+                p = get_params(self.params)
+                self._rest_plan = (np.stack([x, x]), np.array([[p.m * p.g, 0, 0, 0]]), self.t_s)
+            X, U, t0 = self._rest_plan
+        n = self._steps_per_tick
+        t = self.t_s
+        times = t + (t_next_s - t) * np.arange(n) / n
+        gains = self.controller.gains
+        ref = build_reference(
+            X, U, self.dt_s, t0, times, get_params(self.params),
+            smoothing_s=min(gains.smoothing_s, self.dt_s / 2),
+        )  # fmt: skip
+        self.controller.follow(ref)
+        h = self.plant.h
+        for i in range(n):
+            if i and i % self._sample_every == 0:
+                self._unreported.append(np.concatenate([[times[i]], self.plant.x]))
+            u, saturated = self.controller.command(i, self.plant.x, h)
+            self.saturated_steps += bool(saturated)
+            self.control_steps += 1
+            self.plant.step(u)
+            if not np.all(np.isfinite(self.plant.x)):
+                raise FloatingPointError(f"{self.uav_id}: plant state not finite at {times[i]} s")
+        self.state = self.plant.x.copy()
 
     # -- planning ----------------------------------------------------------------------------
     def _plan_route(self, goals: np.ndarray, target: np.ndarray, purpose: str) -> PlanProposal:

@@ -9,7 +9,9 @@ run ends; ``shutdown()`` closes everything (always, in ``finally``).
 What it does with each message (the agent decides; the node only carries):
 
 - `wire.Tick` (step k): fly to t_k (`UavAgent.advance`, one step of dt_s at a time; none at
-  step 0) and report `UavState`. A repeated tick is answered with the same report, an older
+  step 0; with a rigid-body plant the agent integrates it over the step) and report
+  `UavState` (with the rigid body: the true state, and the 10 Hz samples since the last
+  report in its ``track``). A repeated tick is answered with the same report, an older
   one is dropped and counted. A tick up to `MAX_TICK_GAP` steps further on than the next
   (real time: the ticks between were lost) is flown to step by step: the vehicle
   does not stop in the air because its clock messages did; it flies what the GCU approved

@@ -80,7 +80,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -95,106 +95,19 @@ from dcuav.common.domain.model import (
     get_params,
     model_constants,
 )
+from dcuav.common.domain.plant_spec import (  # noqa: F401  (re-exported: the plant's settings)
+    MIN_RATE_HZ,
+    PLANT_MODELS,
+    RIGID_GOAL_TOLERANCE_M,
+    RIGID_REST_SPEED_MPS,
+    SMOOTHING_S,
+    PlantSpec,
+    WindSpec,
+    _finite,
+)
 
-PLANT_MODELS = ("kinematic", "rigid_body")
 REFERENCES = ("smoothed", "polygon")
-MIN_RATE_HZ = 50.0
-# A rigid-body UAV is "at rest" at most this fast: gusts of 0.6 m/s keep it moving by a few cm/s
-# (the planner's legs end at 0 m/s; `dcuav.common.domain.messages.REST_SPEED_MPS` is 1e-6 for the
-# kinematic replay).
-RIGID_REST_SPEED_MPS = 0.1
-RIGID_GOAL_TOLERANCE_M = 0.3  # issue 16: at most 0.3 m for the rigid body in its wind
 _E3 = np.array([0.0, 0.0, 1.0])
-
-
-def _finite(obj, name: str, value, low: float | None = None, strict: bool = False) -> float:
-    where = f"{type(obj).__name__}.{name}"
-    if isinstance(value, bool) or not isinstance(value, int | float | np.integer | np.floating):
-        raise ValueError(f"{where} must be a number, got {value!r}")
-    value = float(value)
-    if not np.isfinite(value):
-        raise ValueError(f"{where} must be finite, got {value!r}")
-    if low is not None and (value <= low if strict else value < low):
-        raise ValueError(f"{where} must be {'>' if strict else '>='} {low:g}, got {value!r}")
-    return value
-
-
-@dataclass(frozen=True)
-class WindSpec:
-    """The wind (issue 16's [wind] table): mean_mps (3,) earth frame, m/s; gusts a first-order
-    Gauss-Markov process per axis with stationary standard deviation gust_std_mps (m/s) and
-    correlation time gust_time_s (s); seed of its random numbers (the same seed, the same wind).
-    """
-
-    mean_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    gust_std_mps: float = 0.0
-    gust_time_s: float = 2.0
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        mean = np.asarray(self.mean_mps, dtype=float) if _numeric_seq(self.mean_mps) else None
-        if mean is None or mean.shape != (3,) or not np.all(np.isfinite(mean)):
-            raise ValueError(f"WindSpec.mean_mps must be 3 finite numbers, got {self.mean_mps!r}")
-        object.__setattr__(self, "mean_mps", tuple(float(v) for v in mean))
-        object.__setattr__(
-            self, "gust_std_mps", _finite(self, "gust_std_mps", self.gust_std_mps, 0.0)
-        )
-        object.__setattr__(
-            self, "gust_time_s", _finite(self, "gust_time_s", self.gust_time_s, 0.0, strict=True)
-        )
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer):
-            raise ValueError(f"WindSpec.seed must be an integer, got {self.seed!r}")
-        if self.seed < 0:
-            raise ValueError(f"WindSpec.seed must be >= 0, got {self.seed!r}")
-
-
-def _numeric_seq(value) -> bool:
-    try:
-        return all(
-            not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
-            for v in value
-        )
-    except TypeError:
-        return False
-
-
-@dataclass(frozen=True)
-class PlantSpec:
-    """The plant (issue 16's [plant] table).
-
-    model: "kinematic" (replays the plan, today's behaviour) or "rigid_body". rate_hz: RK4 and
-    control rate, >= 50. mass_error, inertia_error: the true mass (Ix, Iy, Iz) is (1 + error) x
-    the planner's, error > -1. drag_n_per_mps: linear drag on the air-relative velocity, N per
-    m/s, >= 0. max_thrust_to_weight: the rotors' total thrust at top speed over the planner's
-    weight m g (> 1; inf: no top speed; not in the issue's table). wind: `WindSpec`.
-    """
-
-    model: str = "kinematic"
-    rate_hz: float = 100.0
-    mass_error: float = 0.0
-    inertia_error: float = 0.0
-    drag_n_per_mps: float = 0.0
-    max_thrust_to_weight: float = 2.0
-    wind: WindSpec = field(default_factory=WindSpec)
-
-    def __post_init__(self) -> None:
-        if self.model not in PLANT_MODELS:
-            raise ValueError(f"PlantSpec.model must be one of {PLANT_MODELS}, got {self.model!r}")
-        object.__setattr__(self, "rate_hz", _finite(self, "rate_hz", self.rate_hz, MIN_RATE_HZ))
-        for name in ("mass_error", "inertia_error"):
-            object.__setattr__(self, name, _finite(self, name, getattr(self, name), -1.0, True))
-        object.__setattr__(
-            self, "drag_n_per_mps", _finite(self, "drag_n_per_mps", self.drag_n_per_mps, 0.0)
-        )
-        ttw = self.max_thrust_to_weight
-        if not (isinstance(ttw, int | float) and not isinstance(ttw, bool) and ttw > 1):
-            raise ValueError(f"PlantSpec.max_thrust_to_weight must be > 1, got {ttw!r}")
-        if not isinstance(self.wind, WindSpec):
-            raise ValueError(f"PlantSpec.wind must be a WindSpec, got {self.wind!r}")
-
-    @property
-    def step_s(self) -> float:
-        return 1.0 / self.rate_hz
 
 
 def true_params(p: Params, spec: PlantSpec) -> Params:
@@ -491,7 +404,7 @@ class TrackingGains:
     attitude_bandwidth_radps: float = 15.0
     max_tilt_rad: float = 0.6
     integral_limit_m_s: float = 2.0
-    smoothing_s: float = 0.5
+    smoothing_s: float = SMOOTHING_S
 
     def __post_init__(self) -> None:
         for name in (f.name for f in dataclasses.fields(self)):

@@ -25,8 +25,10 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
 - `Conflict`: sim_time_s, step, obstacle_id, clearance_m, uav_position_m (3,),
   uav_velocity_mps (3,), obstacle_position_m (3,), obstacle_velocity_mps (3,).
 - `UavState`: uav_id, sim_time_s, state (12,) [layout of `dcuav.common.domain.model`], plan_id (the
-  approved
-  plan being flown, -1: none), reached.
+  approved plan being flown, -1: none), reached, track (M, 13) or None: with a rigid-body
+  plant, the samples [t_s, state (12,)] of the path flown since the previous report (after it,
+  before sim_time_s, in time order; `dcuav.common.domain.plant_spec.samples_per_tick` - 1 per
+  tick), all true states; None with the kinematic replay.
 - `PlanProposal`: uav_id, plan_id (per-UAV counter), sim_time_s (time of states[0]), dt_s,
   purpose ("goal" | "hold"), target_m (3,) (the end of the last leg), intermediate_goals_m (K, 3),
   leg_ends (K+1 ints: index in `states` where each leg ends), states (S+1, 12), controls (S, 4),
@@ -187,6 +189,7 @@ class UavState:
     state: np.ndarray = field(metadata=_shape(12))
     plan_id: int = -1
     reached: bool = False
+    track: np.ndarray | None = field(default=None, metadata=_shape(None, 13) | {"optional": True})
 
     def __post_init__(self) -> None:
         n = "UavState"
@@ -195,6 +198,12 @@ class UavState:
         _check_int(n, "plan_id", self.plan_id, ge=-1)
         _check_bool(n, "reached", self.reached)
         _validate(self)
+        if self.track is not None and len(self.track):
+            t = self.track[:, 0]
+            if np.any(np.diff(t) <= 0) or t[-1] >= self.sim_time_s:
+                raise MessageError(
+                    n, "track", "sample times must increase and precede sim_time_s", t
+                )
 
     @property
     def position_m(self) -> np.ndarray:

@@ -64,6 +64,26 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     #                           # observation, then keep their size (gcu/sensing.py)
     seed = 0                    # optional (the scenario's seed): the noise's
 
+    [plant]                     # optional: how a UAV flies (dcuav.common.domain.plant_spec)
+    model = "rigid_body"        # "kinematic" (default: replays its plan's states, no wind) or
+    #                           # "rigid_body": the 12-state model integrated by RK4 under a
+    #                           # tracking controller (dcuav.uav.plant)
+    rate_hz = 100               # optional (100): RK4 and control rate, >= 50; rate_hz x dt_s
+    #                           # a whole multiple of ceil(10 x dt_s) (the 10 Hz samples)
+    mass_error = 0.1            # optional (0): true mass = (1 + mass_error) x the planner's
+    inertia_error = 0.1         # optional (0): the same for Ix, Iy, Iz
+    drag_n_per_mps = 0.1        # optional (0): linear drag on the air-relative velocity
+    max_thrust_to_weight = 2.0  # optional (2): the rotors' top thrust over the planner's weight
+    tube_m = 0.5                # optional (0.5 for rigid_body, 0 for kinematic): the GCU's
+    #                           # tracking tube, added to the safety radius in every check
+
+    [wind]                      # optional, only with model = "rigid_body"
+    mean_mps = [1.0, -0.5, 0.0] # optional (0): the mean wind, earth frame
+    gust_std_mps = 0.6          # optional (0): stationary std of each gust component, a
+    gust_time_s = 2.0           # first-order Gauss-Markov process of this correlation time
+    seed = 7                    # optional (the scenario's seed); each UAV's gusts are seeded
+    #                           # from it and the UAV's index (independent per UAV)
+
 With ``[sensing]``, every obstacle's true motion must keep within its bound (its own
 ``max_accel_mps2``, else the table's): ``accel_mps2`` rows above it are refused, and so are
 waypoint paths of more than one waypoint (they turn at once: unbounded acceleration) and
@@ -124,6 +144,14 @@ from pathlib import Path
 from typing import Any
 
 from dcuav.common.domain.model import PARAM_SETS
+from dcuav.common.domain.plant_spec import (
+    DEFAULT_TUBE_M,
+    MIN_RATE_HZ,
+    PLANT_MODELS,
+    PlantSpec,
+    WindSpec,
+    samples_per_tick,
+)
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "scenarios"  # dcuav.scenarios
 NAME_PATTERN = "[A-Za-z0-9_-]{1,64}"  # scenario, UAV and run names: one Zenoh key chunk each
@@ -151,6 +179,10 @@ MAX_ACCEL_MPS2 = 100.0
 MAX_SENSING_RATE_HZ = 1000.0  # [sensing] rate_hz: a fast radar or a motion-capture system
 MAX_OBSERVATIONS_PER_STEP = 1000  # rate_hz x dt_s: a tick's batch per obstacle stays small
 OUTSIDE_WORLDS = 10.0  # how far outside the world an obstacle may be, in world edges L
+MAX_PLANT_RATE_HZ = 10_000.0  # [plant] rate_hz: plant steps per simulated second (bounded work)
+MAX_MODEL_ERROR = 1.0  # [plant] mass_error, inertia_error within (-1, 1]: up to twice the model
+MAX_DRAG_N_PER_MPS = 100.0  # [plant] drag_n_per_mps
+MAX_WIND_MPS = 50.0  # [wind] each mean component and the gusts' std: a storm
 
 
 class ScenarioError(ValueError):
@@ -257,6 +289,7 @@ class Scenario:
     description: str = ""
     source: str = field(default="<dict>", compare=False)
     sensing: SensingSpec | None = None
+    plant: PlantSpec = field(default_factory=PlantSpec)
 
     # -- constructors ------------------------------------------------------------------------
     @classmethod
@@ -333,6 +366,19 @@ class Scenario:
         if self.sensing is not None:
             sensing = {f.name: getattr(self.sensing, f.name) for f in fields(SensingSpec)}
             out["sensing"] = {k: v for k, v in sensing.items() if v is not None}
+        if self.plant != PlantSpec():  # left out at the default: run.json as before [plant]
+            pl = self.plant
+            out["plant"] = {
+                "model": pl.model, "rate_hz": pl.rate_hz, "mass_error": pl.mass_error,
+                "inertia_error": pl.inertia_error, "drag_n_per_mps": pl.drag_n_per_mps,
+                "max_thrust_to_weight": pl.max_thrust_to_weight, "tube_m": pl.tube_m,
+            }  # fmt: skip
+            if pl.wind != WindSpec():
+                w = pl.wind
+                out["wind"] = {
+                    "mean_mps": list(w.mean_mps), "gust_std_mps": w.gust_std_mps,
+                    "gust_time_s": w.gust_time_s, "seed": w.seed,
+                }  # fmt: skip
         return out
 
     # -- conveniences ------------------------------------------------------------------------
@@ -386,7 +432,12 @@ def _obstacle_dict(o: ObstacleSpec) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------
 # Validation: one reader, every error names source, key and problem.
-_SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle", "sensing"}
+_SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle", "sensing", "plant", "wind"}
+_PLANT_KEYS = {
+    "model", "rate_hz", "mass_error", "inertia_error", "drag_n_per_mps", "max_thrust_to_weight",
+    "tube_m",
+}  # fmt: skip
+_WIND_KEYS = {"mean_mps", "gust_std_mps", "gust_time_s", "seed"}
 _SENSING_KEYS = {f.name for f in fields(SensingSpec)}
 _SCENARIO_KEYS = {
     "name", "description", "seed", "steps", "dt_s", "params", "duration_s", "safety_radius_m",
@@ -535,6 +586,7 @@ class _Reader:
         if "sensing" in top:
             sensing = self.sensing(top["sensing"], seed, dt_s, frame)
             self.sensed_motions(obstacles, sensing)
+        plant = self.plant(top.get("plant"), top.get("wind"), seed, dt_s, frame)
         return Scenario(
             name=name,
             description=description,
@@ -551,7 +603,60 @@ class _Reader:
             gcu=gcu,
             source=self.source,
             sensing=sensing,
+            plant=plant,
         )
+
+    def plant(self, value: Any, wind: Any, seed: int, dt_s: float, frame: _Frame) -> PlantSpec:
+        if value is None and wind is None:
+            return PlantSpec()
+        t = self.table({} if value is None else value, "plant", _PLANT_KEYS, set())
+        model = self.string(t.get("model", "kinematic"), "plant.model")
+        if model not in PLANT_MODELS:
+            self.fail("plant.model", f"must be one of {list(PLANT_MODELS)}, got {_shown(model)}")
+        if wind is not None and model != "rigid_body":
+            self.fail("wind", 'needs [plant] model = "rigid_body" (the kinematic replay has none)')
+        rate = self.number(
+            t.get("rate_hz", 100.0), "plant.rate_hz", ge=MIN_RATE_HZ, le=MAX_PLANT_RATE_HZ
+        )
+        per_tick, samples = rate * dt_s, samples_per_tick(dt_s)
+        whole = round(per_tick)
+        if abs(per_tick - whole) > 1e-9 * max(1.0, per_tick) or whole % samples:
+            self.fail(
+                "plant.rate_hz",
+                f"rate_hz x dt_s must be a whole multiple of {samples} (plant steps per tick, "
+                f"{samples} samples of the flown path each), got {per_tick!r}",
+            )
+        errors = {}
+        for key in ("mass_error", "inertia_error"):
+            errors[key] = self.number(t.get(key, 0.0), f"plant.{key}", le=MAX_MODEL_ERROR)
+            if not errors[key] > -1:
+                self.fail(f"plant.{key}", f"must be > -1, got {errors[key]!r}")
+        drag = self.number(
+            t.get("drag_n_per_mps", 0.0), "plant.drag_n_per_mps", ge=0, le=MAX_DRAG_N_PER_MPS
+        )
+        ttw = self.number(t.get("max_thrust_to_weight", 2.0), "plant.max_thrust_to_weight", gt=1)
+        default_tube = DEFAULT_TUBE_M if model == "rigid_body" else 0.0
+        tube = self.number(t.get("tube_m", default_tube), "plant.tube_m", ge=0, le=frame.edge_m)
+        w = self.table({} if wind is None else wind, "wind", _WIND_KEYS, set())
+        mean = self.vector(w.get("mean_mps", [0.0, 0.0, 0.0]), "wind.mean_mps")
+        for i, m in enumerate(mean):
+            if not abs(m) <= MAX_WIND_MPS:
+                self.fail(f"wind.mean_mps[{i}]", f"must be within +-{MAX_WIND_MPS:g}, got {m!r}")
+        std = self.number(w.get("gust_std_mps", 0.0), "wind.gust_std_mps", ge=0, le=MAX_WIND_MPS)
+        gust_time = self.number(
+            w.get("gust_time_s", 2.0), "wind.gust_time_s", gt=0, le=MAX_DURATION_S
+        )
+        wind_seed = self.integer(w.get("seed", seed), "wind.seed", ge=0)
+        try:
+            return PlantSpec(
+                model=model, rate_hz=rate, mass_error=errors["mass_error"],
+                inertia_error=errors["inertia_error"], drag_n_per_mps=drag,
+                max_thrust_to_weight=ttw, tube_m=tube,
+                wind=WindSpec(mean_mps=mean, gust_std_mps=std, gust_time_s=gust_time,
+                              seed=wind_seed),
+            )  # fmt: skip
+        except ValueError as exc:  # what the reader above let through (it should not)
+            self.fail("plant", str(exc))
 
     def sensing(self, value: Any, seed: int, dt_s: float, frame: _Frame) -> SensingSpec:
         t = self.table(

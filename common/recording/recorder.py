@@ -938,6 +938,9 @@ class Recorder:
         if key in self._seen_states:
             return
         self._seen_states.add(key)
+        if msg.track is not None:  # a rigid-body UAV's samples since its previous report
+            for row in msg.track:
+                self.log_uav_state(msg.uav_id, float(row[0]), row[1:])
         self.log_uav_state(msg.uav_id, msg.sim_time_s, msg.state)
         plan = self._approved.get(msg.uav_id)
         if plan is None or plan.plan_id != msg.plan_id:

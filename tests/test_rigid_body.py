@@ -1,0 +1,261 @@
+"""The rigid-body plant wired into a run (issue 16): the [plant] and [wind] tables, the UAV
+flying the plant and reporting its true path at 10 Hz, the GCU's tube (approvals, deviations)
+and the summary's tracking errors; the kinematic default unchanged."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+
+from dcuav.common.domain.messages import UavState
+from dcuav.common.domain.plant_spec import (
+    DEFAULT_TUBE_M,
+    RIGID_GOAL_TOLERANCE_M,
+    TRACKING_SHARE_M,
+    PlantSpec,
+    WindSpec,
+    rounding_bound_m,
+)
+from dcuav.common.domain.scenario import Scenario, ScenarioError
+from dcuav.gcu.sim import run_scenario
+from dcuav.gcu.supervisor import DEVIATION_TOLERANCE_M, Supervisor
+from dcuav.uav.agent import UavAgent
+
+ISSUE_PLANT = {
+    "model": "rigid_body", "rate_hz": 100, "mass_error": 0.1, "inertia_error": 0.1,
+    "drag_n_per_mps": 0.1,
+}  # fmt: skip
+ISSUE_WIND = {"mean_mps": [1.0, -0.5, 0.0], "gust_std_mps": 0.6, "gust_time_s": 2.0, "seed": 7}
+
+
+def scene_data(*, plant=None, wind=None, obstacles=()) -> dict:
+    """One UAV flying 20 m along y in an empty 30 m cube (plus `obstacles`)."""
+    data = {
+        "scenario": {"name": "t", "steps": 10, "dt_s": 1.0, "params": "paper",
+                     "duration_s": 60, "safety_radius_m": 0.5},
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [30, 30, 30]},
+        "uav": [{"id": "a", "start_m": [5, 5, 5], "goal_m": [5, 25, 5]}],
+        "obstacle": list(obstacles),
+    }  # fmt: skip
+    if plant is not None:
+        data["plant"] = dict(plant)
+    if wind is not None:
+        data["wind"] = dict(wind)
+    return data
+
+
+def scene(**kw) -> Scenario:
+    return Scenario.from_dict(scene_data(**kw))
+
+
+# ---------------------------------------------------------------------------------------------
+# The tables
+def test_the_tables_map_onto_the_plant_spec_and_round_trip():
+    sc = scene(plant=ISSUE_PLANT, wind=ISSUE_WIND)
+    assert sc.plant == PlantSpec(
+        model="rigid_body", rate_hz=100.0, mass_error=0.1, inertia_error=0.1,
+        drag_n_per_mps=0.1, tube_m=DEFAULT_TUBE_M,
+        wind=WindSpec(mean_mps=(1.0, -0.5, 0.0), gust_std_mps=0.6, gust_time_s=2.0, seed=7),
+    )  # fmt: skip
+    assert Scenario.from_dict(sc.to_dict()) == sc
+    shipped = Scenario.load("windy_case2")
+    assert Scenario.from_dict(shipped.to_dict()) == shipped
+    assert shipped.plant.model == "rigid_body" and shipped.plant.wind.gust_std_mps == 0.6
+
+
+def test_without_the_tables_the_plant_is_the_kinematic_replay_and_not_recorded():
+    sc = scene()
+    assert sc.plant == PlantSpec() and sc.plant.model == "kinematic" and sc.plant.tube_m == 0
+    assert "plant" not in sc.to_dict() and "wind" not in sc.to_dict()  # run.json as before
+    assert "plant" not in Scenario.load("case2").to_dict()
+    # The wind seed defaults to the scenario's.
+    data = scene_data(plant={"model": "rigid_body"}, wind={"gust_std_mps": 0.1})
+    data["scenario"]["seed"] = 11
+    assert Scenario.from_dict(data).plant.wind.seed == 11
+
+
+@pytest.mark.parametrize(
+    ("plant", "wind", "key", "problem"),
+    [
+        ({"model": "quad"}, None, "plant.model", "must be one of"),
+        ({"model": "rigid_body", "rate_hz": 40}, None, "plant.rate_hz", "must be >= 50"),
+        ({"model": "rigid_body", "rate_hz": 105}, None, "plant.rate_hz", "whole multiple of 10"),
+        ({"model": "rigid_body", "rate_hz": True}, None, "plant.rate_hz", "must be a number"),
+        ({"model": "rigid_body", "mass_error": -1}, None, "plant.mass_error", "must be > -1"),
+        ({"model": "rigid_body", "inertia_error": 3}, None, "plant.inertia_error", "<= 1"),
+        ({"model": "rigid_body", "drag_n_per_mps": -0.1}, None, "plant.drag_n_per_mps", ">= 0"),
+        ({"model": "rigid_body", "tube_m": -1}, None, "plant.tube_m", "must be >= 0"),
+        ({"model": "rigid_body", "max_thrust_to_weight": 1}, None,
+         "plant.max_thrust_to_weight", "must be > 1"),
+        ({"model": "rigid_body", "mass": 1}, None, "plant.mass", "unknown key"),
+        (None, {"mean_mps": [1, 0, 0]}, "wind", 'needs [plant] model = "rigid_body"'),
+        ({"model": "kinematic"}, {"seed": 1}, "wind", 'needs [plant] model = "rigid_body"'),
+        ({"model": "rigid_body"}, {"mean_mps": [1, 0]}, "wind.mean_mps", "list of 3 numbers"),
+        ({"model": "rigid_body"}, {"mean_mps": [1, 0, 99]}, "wind.mean_mps[2]", "within +-50"),
+        ({"model": "rigid_body"}, {"gust_std_mps": -0.6}, "wind.gust_std_mps", "must be >= 0"),
+        ({"model": "rigid_body"}, {"gust_time_s": 0}, "wind.gust_time_s", "must be > 0"),
+        ({"model": "rigid_body"}, {"seed": -1}, "wind.seed", "must be >= 0"),
+        ({"model": "rigid_body"}, {"gusts": 1}, "wind.gusts", "unknown key"),
+        ("rigid_body", None, "plant", "must be a table"),
+    ],
+)  # fmt: skip
+def test_a_bad_table_is_one_line_naming_the_key(plant, wind, key, problem):
+    with pytest.raises(ScenarioError) as exc:
+        scene(plant=plant, wind=wind) if not isinstance(plant, str) else Scenario.from_dict(
+            {**scene_data(), "plant": plant}
+        )
+    assert exc.value.key == key, str(exc.value)
+    assert problem in str(exc.value) and "\n" not in str(exc.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# The UAV
+def test_the_kinematic_agent_reports_no_track():
+    agent = UavAgent(scene(), "a")
+    assert agent.state_report(0.0).track is None
+
+
+def test_the_rigid_body_agent_flies_its_plan_and_reports_its_true_path_at_10_hz():
+    sc = scene(plant=ISSUE_PLANT, wind=ISSUE_WIND)
+    agent, sup = UavAgent(sc, "a"), Supervisor(sc)
+    first = agent.state_report(0.0)
+    assert first.track.shape == (0, 13)
+    sup.on_state(first)
+    verdict = sup.review(agent.propose())
+    assert verdict.decision == "approved"
+    assert agent.on_verdict(verdict) is None
+    plan = agent.approved
+    for k in (1, 2, 3):
+        agent.advance(float(k))
+        report = agent.state_report(float(k))
+        assert report.track.shape == (9, 13)  # 10 Hz: 9 samples between ticks, then the tick
+        np.testing.assert_allclose(report.track[:, 0], k - 1 + np.arange(1, 10) / 10, atol=1e-12)
+        # A real plant: not the plan's knot, yet within the tube of its segments.
+        off = float(np.linalg.norm(report.state[0:3] - plan.states[k, 0:3]))
+        assert 1e-6 < off < sc.plant.tube_m
+        sup.on_state(report)
+    assert agent.state_report(3.0).track.shape == (0, 13)  # reported once
+    assert "deviation" not in [e["kind"] for e in sup.events]
+    track = sup.flown_tracks()["a"]
+    assert len(track.times_s) == 1 + 3 * 10 and np.allclose(np.diff(track.times_s), 0.1)
+
+
+def test_a_rigid_body_run_is_reproducible_and_inside_its_tube():
+    sc = scene(plant=ISSUE_PLANT, wind=ISSUE_WIND)
+    first, second = run_scenario(sc).summary, run_scenario(sc).summary
+    assert first == second and first["ok"]
+    u = first["uavs"]["a"]
+    assert 0 < u["median_tracking_error_m"] < u["max_tracking_error_m"] <= sc.plant.tube_m
+    assert u["final_error_m"] <= RIGID_GOAL_TOLERANCE_M
+    flown = np.array(u["flown"])
+    assert np.allclose(np.diff(flown[:, 0]), 0.1)
+    # Another wind seed, another flight.
+    other = copy.deepcopy(sc.to_dict())
+    other["wind"]["seed"] = 8
+    assert run_scenario(Scenario.from_dict(other)).summary["uavs"]["a"]["flown"] != u["flown"]
+
+
+def test_the_kinematic_summary_has_zero_tracking_errors():
+    u = run_scenario(scene()).summary["uavs"]["a"]
+    assert u["max_tracking_error_m"] == 0.0 and u["median_tracking_error_m"] == 0.0
+    assert np.allclose(np.diff(np.array(u["flown"])[:, 0]), 1.0)
+
+
+# ---------------------------------------------------------------------------------------------
+# The GCU
+# A ball whose surface is 0.75 m from the straight path x = 5, z = 5: clear of the safety
+# radius (0.5 m), inside the safety radius plus the tube (1.0 m).
+BALL = {"id": "ball", "shape": "sphere", "radius_m": 1.0, "position_m": [6.75, 15, 5]}
+
+
+def _first_verdict(sc: Scenario):
+    agent, sup = UavAgent(sc, "a"), Supervisor(sc)
+    sup.on_state(agent.state_report(0.0))
+    return sup.review(agent.propose())
+
+
+def test_approvals_demand_the_safety_radius_plus_the_tube():
+    kinematic = _first_verdict(scene(obstacles=[BALL]))
+    assert kinematic.decision == "approved" and kinematic.safe
+    assert 0.5 <= kinematic.min_clearance_m < 1.0  # the straight plan passes the ball there
+    rigid = _first_verdict(scene(plant=ISSUE_PLANT, obstacles=[BALL]))
+    assert rigid.decision != "approved"
+    assert rigid.conflict is not None and rigid.conflict.obstacle_id == "ball"
+    assert rigid.conflict.clearance_m == pytest.approx(kinematic.min_clearance_m, abs=1e-6)
+
+
+def test_a_plan_whose_corners_need_more_than_the_tube_is_refused():
+    sc = scene(plant={**ISSUE_PLANT, "tube_m": 0.05})  # less than the controller's share alone
+    agent, sup = UavAgent(sc, "a"), Supervisor(sc)
+    sup.on_state(agent.state_report(0.0))
+    proposal = agent.propose()
+    assert rounding_bound_m(proposal.states, proposal.dt_s) + TRACKING_SHARE_M > 0.05
+    assert sup.review(proposal).decision != "approved"
+    assert "its corners need a tube" in sup.events[0]["text"]
+
+
+def _approved(sc: Scenario):
+    agent, sup = UavAgent(sc, "a"), Supervisor(sc)
+    sup.on_state(agent.state_report(0.0))
+    verdict = sup.review(agent.propose())
+    assert verdict.decision == "approved"
+    agent.on_verdict(verdict)
+    sup.confirm("a", verdict.plan_id)
+    return agent.approved, sup
+
+
+def _report(plan, t_s: float, offset_m: float, track_offset_m: float = 0.0) -> UavState:
+    """A report on the plan's segments at t_s, `offset_m` off along x; its 10 Hz track too,
+    `track_offset_m` off."""
+
+    def at(t):
+        x = np.zeros(12)
+        x[0:3] = [np.interp(t, plan.times_s, plan.states[:, j]) for j in range(3)]
+        x[3:6] = plan.states[int(t), 3:6]
+        return x
+
+    state = at(t_s)
+    state[0] += offset_m
+    times = t_s - 1 + np.arange(1, 10) / 10
+    shift = np.zeros(12)
+    shift[0] = track_offset_m
+    track = np.array([np.concatenate([[t], at(t) + shift]) for t in times])
+    return UavState(uav_id="a", sim_time_s=t_s, state=state, plan_id=plan.plan_id, track=track)
+
+
+@pytest.mark.parametrize(("offset", "track_offset", "deviates"), [
+    (0.45, 0.0, False),  # inside the 0.5 m tube: no deviation (the kinematic tolerance is 0.1)
+    (0.55, 0.0, True),  # outside it at the tick
+    (0.0, 0.6, True),  # outside it between ticks: the 10 Hz samples are checked too
+])  # fmt: skip
+def test_a_report_outside_the_tube_is_a_deviation_and_a_replan_from_there(
+    offset, track_offset, deviates
+):
+    assert DEVIATION_TOLERANCE_M < 0.45
+    plan, sup = _approved(scene(plant=ISSUE_PLANT))
+    sup.on_state(_report(plan, 1.0, offset, track_offset))
+    kinds = [e["kind"] for e in sup.events]
+    assert ("deviation" in kinds) == deviates, sup.events
+    verdicts = sup.monitor(1.0)
+    if deviates:
+        assert [v.decision for v in verdicts] == ["hold"]  # to its goal, from where it is
+        assert "deviation" in verdicts[0].reason
+        np.testing.assert_allclose(verdicts[0].hold_target_m, [5, 25, 5])
+    else:
+        assert verdicts == []
+
+
+def test_reached_uses_the_plants_goal_tolerance():
+    plan, sup = _approved(scene(plant=ISSUE_PLANT))
+    end = plan.steps
+    x = np.zeros(12)
+    x[0:3] = plan.states[-1, 0:3] + [0.25, 0, 0]  # 0.25 m off the goal, at rest
+    x[3:6] = [0.05, 0, 0]  # gusts keep it moving a little: at rest below 0.1 m/s
+    sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=x, plan_id=plan.plan_id))
+    assert sup.summary()["uavs"]["a"]["reached"] is True
+    # The kinematic replay keeps 0.1 m (and 1e-6 m/s).
+    plan, sup = _approved(scene())
+    sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=x, plan_id=plan.plan_id))
+    assert sup.summary()["uavs"]["a"]["reached"] is False
