@@ -259,3 +259,22 @@ def test_reached_uses_the_plants_goal_tolerance():
     plan, sup = _approved(scene())
     sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=x, plan_id=plan.plan_id))
     assert sup.summary()["uavs"]["a"]["reached"] is False
+
+
+def test_starts_and_goals_keep_the_tube_too():
+    """Starts within safety radius + tube of an obstacle, or two starts (goals) within twice
+    that, would be in conflict at once: refused with the rigid body, as without the tube."""
+    near_ball = {**BALL, "position_m": [5, 6.75, 5]}  # its surface 0.75 m from the start
+    assert scene(obstacles=[near_ball]).plant.tube_m == 0  # fine for the replay
+    with pytest.raises(ScenarioError) as exc:
+        scene(plant=ISSUE_PLANT, obstacles=[near_ball])
+    assert exc.value.key == 'uav[0] ("a").start_m'
+    assert "less than safety_radius_m + plant.tube_m = 1.0" in str(exc.value)
+    data = scene_data(plant=ISSUE_PLANT)
+    data["uav"].append({"id": "b", "start_m": [6.5, 5, 5], "goal_m": [15, 25, 5]})
+    with pytest.raises(ScenarioError) as exc:
+        Scenario.from_dict(data)
+    assert exc.value.key == 'uav[1] ("b").start_m'
+    assert "2 x (safety_radius_m + plant.tube_m) = 2.0" in str(exc.value)
+    del data["plant"]
+    assert len(Scenario.from_dict(data).uavs) == 2  # 1.5 m apart: fine for the replay

@@ -76,6 +76,7 @@ Schema (SI units, the unit in every name; `[gcu]` and every key marked optional 
     max_thrust_to_weight = 2.0  # optional (2): the rotors' top thrust over the planner's weight
     tube_m = 0.5                # optional (0.5 for rigid_body, 0 for kinematic): the GCU's
     #                           # tracking tube, added to the safety radius in every check
+    #                           # (and in the placement of starts and goals, below)
 
     [wind]                      # optional, only with model = "rigid_body"
     mean_mps = [1.0, -0.5, 0.0] # optional (0): the mean wind, earth frame
@@ -587,6 +588,8 @@ class _Reader:
             sensing = self.sensing(top["sensing"], seed, dt_s, frame)
             self.sensed_motions(obstacles, sensing)
         plant = self.plant(top.get("plant"), top.get("wind"), seed, dt_s, frame)
+        if plant.tube_m > 0:
+            self.tube_placements(uavs, obstacles, safety, plant.tube_m)
         return Scenario(
             name=name,
             description=description,
@@ -982,6 +985,33 @@ class _Reader:
                             f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
                             f"{what}, less than 2 x safety_radius_m = {2 * safety!r} (the "
                             f"separation the GCU keeps)",
+                        )
+
+    def tube_placements(self, uavs, obstacles, safety: float, tube: float) -> None:
+        """With a tracking tube the GCU keeps every UAV safety_radius_m + tube_m from the
+        obstacles and 2 x that from the others: starts (and goals) closer are refused, as
+        `placements` refuses them without the tube."""
+        need = safety + tube
+        for i, u in enumerate(uavs):
+            for j, o in enumerate(obstacles):
+                clearance = _clearance(u.start_m, o, _position_at_zero(o))
+                if clearance < need:
+                    self.fail(
+                        f'uav[{i}] ("{u.id}").start_m',
+                        f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
+                        f'obstacle[{j}] ("{o.id}") at t = 0, less than safety_radius_m + '
+                        f"plant.tube_m = {need!r}",
+                    )
+        for what in ("start_m", "goal_m"):
+            for i, a in enumerate(uavs):
+                for k, b in enumerate(uavs[:i]):
+                    gap = math.dist(getattr(a, what), getattr(b, what))
+                    if gap < 2 * need:
+                        self.fail(
+                            f'uav[{i}] ("{a.id}").{what}',
+                            f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
+                            f"{what}, less than 2 x (safety_radius_m + plant.tube_m) = "
+                            f"{2 * need!r} (the separation the GCU keeps)",
                         )
 
 
