@@ -278,3 +278,24 @@ def test_starts_and_goals_keep_the_tube_too():
     assert "2 x (safety_radius_m + plant.tube_m) = 2.0" in str(exc.value)
     del data["plant"]
     assert len(Scenario.from_dict(data).uavs) == 2  # 1.5 m apart: fine for the replay
+
+
+def test_in_a_storm_the_flight_leaves_the_tube_and_the_gcu_replans_from_there():
+    """windy_case2 in gusts of 2 m/s with +40 % mass and drag 0.5 N s/m, tube 0.4 m: the
+    vehicle is blown out of the tube; each deviation is answered at once by a replan from the
+    reported state (the existing logic), and the flown path stays clear."""
+    data = Scenario.load("windy_case2").to_dict()
+    data["wind"]["gust_std_mps"] = 2.0
+    data["plant"].update(tube_m=0.4, mass_error=0.4, drag_n_per_mps=0.5)
+    sc = Scenario.from_dict(data)
+    res = run_scenario(sc)
+    events = res.events
+    deviations = [i for i, e in enumerate(events) if e["kind"] == "deviation"]
+    assert deviations and all("(tube 0.4 m)" in events[i]["text"] for i in deviations)
+    for i in deviations:  # the next event of the UAV: a verdict to plan again from there
+        after = events[i + 1]
+        assert after["kind"] in ("intermediate_goals", "hold"), after
+        assert after["text"].startswith("plan again from where it is"), after
+    u = res.summary["uavs"]["uav1"]
+    assert u["max_tracking_error_m"] > sc.plant.tube_m  # what the tube did not contain
+    assert res.summary["ok"] and u["collisions"] == 0
