@@ -5,6 +5,7 @@ and the summary's tracking errors; the kinematic default unchanged."""
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
@@ -299,3 +300,27 @@ def test_in_a_storm_the_flight_leaves_the_tube_and_the_gcu_replans_from_there():
     u = res.summary["uavs"]["uav1"]
     assert u["max_tracking_error_m"] > sc.plant.tube_m  # what the tube did not contain
     assert res.summary["ok"] and u["collisions"] == 0
+
+
+def _recorded(name: str, out):
+    from test_recording import read_rows
+
+    from dcuav.common.cli import main
+
+    assert main(["run", name, "--in-process", "--out", str(out), "--quiet"]) in (0, 1)
+    return read_rows(out / "recording.rrd"), json.loads((out / "summary.json").read_text())
+
+
+def test_the_recording_shows_the_tube_the_wind_and_the_10_hz_flown_path(tmp_path):
+    pytest.importorskip("rerun")
+    from test_recording import with_component
+
+    rows, summary = _recorded("windy_case2", tmp_path / "windy")
+    tube = with_component(rows["/world/uavs/uav1/body/tube"], "Ellipsoids3D:half_sizes")
+    assert tube and tube[0]["Ellipsoids3D:half_sizes"] == [[1.0, 1.0, 1.0]]  # 0.5 + 0.5 m
+    wind = with_component(rows["/world/wind"], "Arrows3D:vectors")
+    assert wind[0]["static"] and wind[0]["Arrows3D:vectors"] == [[1.0, -0.5, 0.0]]
+    flown = with_component(rows["/world/uavs/uav1/flown"], "Points3D:positions")
+    assert len(flown) == len(summary["uavs"]["uav1"]["flown"])  # every 10 Hz sample
+    rows, _ = _recorded("case1", tmp_path / "case1")  # the replay: neither
+    assert "/world/uavs/uav1/body/tube" not in rows and "/world/wind" not in rows

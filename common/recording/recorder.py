@@ -36,6 +36,12 @@ Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
                                             Ellipsoids3D rotors, Arrows3D thrust axis,
                                             Points3D: the id above it) with the first pose
     /world/uavs/{uav}/body/safety           Ellipsoids3D wireframe: the safety sphere
+    /world/uavs/{uav}/body/tube             Ellipsoids3D wireframe, fainter (rigid-body
+                                            plant only): safety radius + tracking tube,
+                                            the sphere the GCU's checks keep clear
+    /world/wind                             Arrows3D (rigid-body plant with [wind]) static:
+                                            the mean wind, 1 m per m/s, from the world's
+                                            centre, labelled with its speed and gusts
     /world/uavs/{uav}/flown                 Points3D + LineStrips3D: the point reached and
                                             the segment flown, one row per step (the view
                                             shows their history: the file grows linearly);
@@ -243,6 +249,7 @@ class _UavTrack:
     color: tuple[int, int, int]
     arm_m: float  # drawn arm length of the body
     safety_radius_m: float = 0.0
+    tube_m: float = 0.0  # the GCU's tracking tube (rigid-body plant), drawn around the body
     last_point: np.ndarray | None = None
     dc_iterations: int = 0  # next free index on the dc_iteration timeline
     plans: int = 0
@@ -392,16 +399,20 @@ class Recorder:
             static=True,
         )
 
-    def add_uav(self, uav_id: str, start_m, goal_m, *, safety_radius_m: float = 0.0) -> None:
-        """Register a UAV: its colour, start, goal, the styles of its body, paths and series.
+    def add_uav(
+        self, uav_id: str, start_m, goal_m, *, safety_radius_m: float = 0.0, tube_m: float = 0.0
+    ) -> None:
+        """Register a UAV: its colour, start, goal, the styles of its body, paths and series
+        (tube_m > 0: the sphere of safety_radius_m + tube_m around it too).
 
         The body is drawn with arms `BODY_SCALE` of the world's largest side (`log_world`
         first) and shown with its first pose (`log_uav_state`), never without one.
         """
         color = _PALETTE[len(self._uavs) % len(_PALETTE)]
         self._uavs[uav_id] = _UavTrack(
-            color=color, arm_m=self._arm_m, safety_radius_m=float(safety_radius_m)
-        )
+            color=color, arm_m=self._arm_m, safety_radius_m=float(safety_radius_m),
+            tube_m=float(tube_m),
+        )  # fmt: skip
         rgba, light, dark = _rgba(color), _tint(color, 0.55), tuple(c * 3 // 5 for c in color)
         start, goal = _vec3(start_m, "start_m"), _vec3(goal_m, "goal_m")
         log = self.rec.log
@@ -433,6 +444,12 @@ class Recorder:
             log(
                 world_path("uavs", uav_id, "body", "safety"),
                 rr.Ellipsoids3D.from_fields(colors=_rgba((*color, 60)), fill_mode="MajorWireframe"),
+                static=True,
+            )
+        if tube_m > 0:
+            log(
+                world_path("uavs", uav_id, "body", "tube"),
+                rr.Ellipsoids3D.from_fields(colors=_rgba((*color, 25)), fill_mode="MajorWireframe"),
                 static=True,
             )
         log(
@@ -645,6 +662,14 @@ class Recorder:
                 indexes=[index],
                 columns=rr.Ellipsoids3D.columns(half_sizes=[[track.safety_radius_m] * 3]),
             )
+        if track.tube_m > 0:
+            self.rec.send_columns(
+                world_path("uavs", uav_id, "body", "tube"),
+                indexes=[index],
+                columns=rr.Ellipsoids3D.columns(
+                    half_sizes=[[track.safety_radius_m + track.tube_m] * 3]
+                ),
+            )
         track.body_drawn_on.add(index.timeline_name())
 
     def log_controls(self, uav_id: str, t_s: float, controls, rotor_speeds=None) -> None:
@@ -823,8 +848,21 @@ class Recorder:
         recorder.log_world(scenario.bounds_min_m, scenario.bounds_max_m)
         for uav in scenario.uavs:
             recorder.add_uav(
-                uav.id, uav.start_m, uav.goal_m, safety_radius_m=scenario.safety_radius_m
-            )
+                uav.id, uav.start_m, uav.goal_m, safety_radius_m=scenario.safety_radius_m,
+                tube_m=scenario.plant.tube_m,
+            )  # fmt: skip
+        wind = scenario.plant.wind
+        if scenario.plant.model == "rigid_body" and any(wind.mean_mps):
+            centre = (np.asarray(scenario.bounds_min_m) + np.asarray(scenario.bounds_max_m)) / 2
+            speed = float(np.linalg.norm(wind.mean_mps))
+            rec.log(
+                "/world/wind",
+                rr.Arrows3D(
+                    vectors=[wind.mean_mps], origins=[centre], colors=_rgba((90, 140, 200)),
+                    labels=[f"wind {speed:.2g} m/s, gusts {wind.gust_std_mps:g} m/s"],
+                ),
+                static=True,
+            )  # fmt: skip
         for ob in scenario.obstacles:
             # Obstacles that never move and are known from the start: static, so the 3D view
             # shows them on every timeline (their states in the messages are then checked).
