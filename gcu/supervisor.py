@@ -86,7 +86,8 @@ to cover every place it may be, and the GCU acts on the difference:
 - A report that moves further from the previous one than its speed and `MAX_ACCEL_MPS2`
   allow is refused as not physical (ValueError from `on_state`, nothing recorded): a forged
   state 40 m on, at the goal, neither moves the UAV nor makes it reach its goal.
-- A report further than `DEVIATION_TOLERANCE_M` from the plan the UAV says it flies (or naming
+- A report further than `DEVIATION_TOLERANCE_M` (rigid body: the tube, at any of its
+  samples) from the plan the UAV says it flies (or naming
   a plan the GCU never approved) is a deviation: recorded (it is where the UAV is), an event,
   no goal reached while it lasts, and at the next `monitor` a conflict: the UAV is asked to
   plan again from where it is (an "intermediate_goals" verdict with the goals it has left on
@@ -141,7 +142,7 @@ MAX_ATTITUDE = 1e3  # rad for the angles, rad/s for the rates
 # Consistency of what a UAV reports with what it was approved to fly (module doc, "Where the
 # UAVs are"). A UAV replaying its plan reports its states to round-off (~1e-12 m); anything
 # further than this from the plan it says it flies means it is not where the others' checks
-# put it. A tracking controller's error (a real plant) has to stay inside it or widen it.
+# put it. With the rigid-body plant the tracking tube replaces it (`deviation_tolerance_m`).
 DEVIATION_TOLERANCE_M = 0.1
 # Between two reports a vehicle moves at most |v0| dt + a dt^2 / 2 + DEVIATION_TOLERANCE_M,
 # with |a| <= this: 3 g, above what the paper's quadrotor can do (its plans accelerate at
@@ -208,6 +209,7 @@ class SupervisorSettings:
 
     @property
     def deviation_tolerance_m(self) -> float:
+        """How far a report may be from its plan: the tube with the rigid body."""
         return self.tube_m if self.rigid else DEVIATION_TOLERANCE_M
 
 
@@ -580,7 +582,7 @@ class Supervisor:
             pos = np.vstack([track[:, 1:4], np.asarray(msg.state[0:3], float)[None]])
             offs = np.linalg.norm(pos - _segment_point(plan, times), axis=1)
             j = int(np.argmax(offs))
-            if times[0] < plan.sim_time_s - 1e-9 or offs[j] > self.settings.tube_m:
+            if times[0] < plan.sim_time_s - 1e-9 or offs[j] > self.settings.deviation_tolerance_m:
                 why = (
                     f"{offs[j]:.3g} m off plan {pid} at t = {times[j]:g} s (tube "
                     f"{self.settings.tube_m:g} m)"
@@ -589,7 +591,7 @@ class Supervisor:
             i = int(round((float(msg.sim_time_s) - plan.sim_time_s) / plan.dt_s))
             expected = plan.positions_m[min(max(i, 0), plan.steps)]
             off = float(np.linalg.norm(np.asarray(msg.state[0:3], float) - expected))
-            if i < 0 or off > DEVIATION_TOLERANCE_M:
+            if i < 0 or off > self.settings.deviation_tolerance_m:
                 why = f"{off:.3g} m off plan {pid} at t = {float(msg.sim_time_s):g} s"
         if why and not u.deviation:
             self._event(u, "deviation", why)

@@ -138,9 +138,14 @@ def test_the_rigid_body_agent_flies_its_plan_and_reports_its_true_path_at_10_hz(
         assert 1e-6 < off < sc.plant.tube_m
         sup.on_state(report)
     assert agent.state_report(3.0).track.shape == (0, 13)  # reported once
+    agent.advance(4.0)  # a tick flown through without a report (a lost tick, uav/node.py)
+    agent.advance(5.0)
+    report = agent.state_report(5.0)
+    np.testing.assert_allclose(report.track[:, 0], 3 + np.arange(1, 20) / 10, atol=1e-12)
+    sup.on_state(report)
     assert "deviation" not in [e["kind"] for e in sup.events]
     track = sup.flown_tracks()["a"]
-    assert len(track.times_s) == 1 + 3 * 10 and np.allclose(np.diff(track.times_s), 0.1)
+    assert len(track.times_s) == 1 + 5 * 10 and np.allclose(np.diff(track.times_s), 0.1)
 
 
 def test_a_rigid_body_run_is_reproducible_and_inside_its_tube():

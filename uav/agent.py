@@ -76,6 +76,7 @@ class UavAgent:
         self._rest_speed = rest_speed_mps(scenario.plant)
         self._goal_tolerance = goal_tolerance_m(scenario.plant)
         self._unreported: list[np.ndarray] = []  # rigid body: [t, state] since the last report
+        self._reported_s = 0.0  # the time of the last report
         if self.rigid:
             self._start_plant(scenario, uav_id)
 
@@ -119,6 +120,7 @@ class UavAgent:
         if self.rigid:
             track = np.array(self._unreported).reshape(-1, 1 + NX)
             self._unreported = []
+            self._reported_s = self.t_s
         return UavState(
             uav_id=self.uav_id,
             sim_time_s=self.t_s,
@@ -206,6 +208,8 @@ class UavAgent:
             X, U, t0 = self._rest_plan
         n = self._steps_per_tick
         t = self.t_s
+        if t > self._reported_s + 1e-9:  # a tick flown through without a report: its state too
+            self._unreported.append(np.concatenate([[t], self.plant.x]))
         times = t + (t_next_s - t) * np.arange(n) / n
         gains = self.controller.gains
         ref = build_reference(

@@ -28,7 +28,8 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
   approved plan being flown, -1: none), reached, track (M, 13) or None: with a rigid-body
   plant, the samples [t_s, state (12,)] of the path flown since the previous report (after it,
   before sim_time_s, in time order; `dcuav.common.domain.plant_spec.samples_per_tick` - 1 per
-  tick), all true states; None with the kinematic replay.
+  tick, and the state at each tick flown through without a report), all true states; None
+  with the kinematic replay.
 - `PlanProposal`: uav_id, plan_id (per-UAV counter), sim_time_s (time of states[0]), dt_s,
   purpose ("goal" | "hold"), target_m (3,) (the end of the last leg), intermediate_goals_m (K, 3),
   leg_ends (K+1 ints: index in `states` where each leg ends), states (S+1, 12), controls (S, 4),
