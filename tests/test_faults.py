@@ -432,3 +432,31 @@ def test_a_report_at_the_first_state_of_its_plan_is_on_it():
     sup.on_state(UavState("uav1", 0.0, a.state, plan_id=pid))  # index -1: before it begins
     assert sup.events[-1]["kind"] == "deviation"
     assert sup.events[-1]["text"] == f"0 m off plan {pid} at t = 0 s"
+
+
+def test_a_report_is_compared_with_the_plan_state_of_its_time_at_any_dt():
+    """dt_s = 0.5 s: the report at t = 3 s is compared with the plan's state 6 (t / dt), so a
+    UAV on its plan is no deviation there; the same state reported at t = 3.5 s (state 7
+    expected) is one. (State 6 is far from states 2 and 7, where a wrong index would look.)"""
+    sc = Scenario.from_dict(
+        {
+            "scenario": {"name": "t", "steps": 10, "dt_s": 0.5, "params": "paper",
+                         "duration_s": 30.0, "safety_radius_m": 0.5},
+            "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [40, 40, 25]},
+            "uav": [{"id": "uav1", "start_m": [5, 5, 5], "goal_m": [25, 25, 10]}],
+        }
+    )  # fmt: skip
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    pid = _approve(sup, a)
+    plan = a.approved
+    for k in range(1, 7):  # bounded: six steps of 0.5 s
+        a.advance(0.5 * k)
+    assert np.array_equal(a.state, plan.states[6])
+    for other in (2, 7):
+        assert np.linalg.norm(plan.states[other, 0:3] - a.state[0:3]) > DEVIATION_TOLERANCE_M
+    sup.on_state(a.state_report(3.0))
+    assert "deviation" not in _kinds(sup, "uav1")
+    sup.on_state(UavState("uav1", 3.5, plan.states[6], plan_id=pid))
+    assert sup.events[-1]["kind"] == "deviation"
+    assert sup.events[-1]["text"].endswith(f"m off plan {pid} at t = 3.5 s")

@@ -98,7 +98,7 @@ def test_a_safe_plan_is_approved_as_proposed():
     a = agents["uav1"]
     p = a.propose()
     v = sup.review(p)
-    assert v.decision == "approved" and v.safe and v.plan_id == p.plan_id
+    assert v.decision == "approved" and v.safe and v.plan_id == p.plan_id and v.attempt == 0
     assert v.min_clearance_m >= 0.5
     clr = oracle.clearance(*plan_with_tail(p), oracle.scene_from_scenario(sup.scenario))
     assert clr.min_lower_m >= 0.5  # proven by the oracle: free space, 5 m from the floor
@@ -124,6 +124,7 @@ def test_a_conflict_gets_an_intermediate_goal_and_the_replan_is_safe():
     assert p.leg_ends == (10, 20) and p.states.shape == (21, 12)
     v2 = sup.review(p)
     assert v2.decision == "approved" and v2.safe
+    assert (v.attempt, v2.attempt) == (1, 1)  # one proposal refused before the approval
     # The approved flight, checked independently (the oracle, not the GCU's own world), keeps
     # the safety radius all along: the certified lower bound is >= 0.5 m, a proof.
     clr = oracle.clearance(*plan_with_tail(p), oracle.scene_from_scenario(sup.scenario))
@@ -995,14 +996,17 @@ def test_the_run_is_done_at_its_duration_not_before():
     assert not sup.done(19.5) and sup.done(20.0)
 
 
-def test_when_no_hold_can_be_flown_the_uav_keeps_its_plan():
+@pytest.mark.parametrize("max_holds", [4, 2])
+def test_when_no_hold_can_be_flown_the_uav_keeps_its_plan(max_holds):
     """A planner that never converges: every proposal is refused as unflyable, so after the
-    holds are spent the verdict is "continue" with the current plan (none: -1), not safe."""
+    holds are spent the verdict is "continue" with the current plan (none: -1), not safe. At
+    rest with no conflict there are 4 hold points: with max_hold_attempts 2, 2 are left
+    untried."""
 
     def failing(*args, **kwargs):
         return dataclasses.replace(plan(*args, **kwargs), converged=False)
 
-    sc = scene(duration_s=1.0)
+    sc = scene(duration_s=1.0, max_hold_attempts=max_holds)
     msgs = []
     res = run_scenario(sc, planner=failing, observer=msgs.append)
     verdicts = [m for m in msgs if isinstance(m, Verdict)]
@@ -1012,7 +1016,166 @@ def test_when_no_hold_can_be_flown_the_uav_keeps_its_plan():
     assert res.events[-1]["kind"] == "continue"
     assert res.events[-1]["text"] == "no flyable hold was proposed"
     holds = [v for v in verdicts if v.decision == "hold"]
-    assert len(holds) == sc.gcu.max_hold_attempts
+    assert len(holds) == sc.gcu.max_hold_attempts == max_holds
     assert all(
         "the planner did not converge" in e["text"] for e in res.events if e["kind"] == "rejected"
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# The goal rule's helpers in full: every candidate, its label and rank, from numbers worked out
+# here (module doc, the intermediate-goal rule), and each threshold at its value.
+_FAN = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
+
+
+def test_every_candidate_goal_behind_a_crossing_box():
+    """A box of half sizes (1, 2, 3) at c crossing a +x path at 3 m/s along +y (and 0.5 m/s
+    along the path): e1 = -y (behind it), e2 = d x e1 = -z, so the fan direction at angle a
+    is (0, -cos a, -sin a), the box's extent along it 2 |cos a| + 3 |sin a|, the margin
+    0.5 + |v| dt; then "yield" back along -x past its x extent 1. z is clipped at 17 - 1."""
+    ob = Obstacle.box("o", [2.0, 4.0, 6.0], Motion.path([0.0], [[10.0, 10.0, 10.0]]))
+    c = np.array([10.0, 10.0, 10.0])
+    v = np.array([0.5, 3.0, 0.0])
+    conflict = _conflict([8.5, 10.3, 10.2], [2, 0, 0], c, [2, 0, 0], vo=v)
+    hi = np.array([40.0, 40.0, 17.0])
+    rule = dict(RULE, bounds_min_m=np.zeros(3), bounds_max_m=hi, dt_s=2.0)
+    got = candidate_goals(conflict, ob, **rule)
+    inset, m = 0.5 + 0.5, 0.5 + math.sqrt(9.25) * 2.0
+    want = []
+    for k in (1.0, 2.0):
+        for a in _FAN:
+            ca, sa = math.cos(math.radians(a)), math.sin(math.radians(a))
+            e = np.array([0.0, -ca, -sa])
+            want.append(
+                (
+                    f"behind {a:+.0f} deg x{k:.0f}",
+                    c + (k * (2 * abs(ca) + 3 * abs(sa) + 0.5) + m) * e,
+                )
+            )
+        want.append((f"yield x{k:.0f}", c - (k * (1.0 + 0.5) + m) * np.array([1.0, 0, 0])))
+    assert [g.label for g in got] == [w[0] for w in want]
+    assert [g.rank for g in got] == list(range(len(want)))
+    for g, (label, point) in zip(got, want, strict=True):
+        np.testing.assert_allclose(
+            g.point_m, np.clip(point, inset, hi - inset), atol=1e-12, err_msg=label
+        )
+    assert got[4].point_m[2] == 16.0  # -90 deg: straight up, clipped to hi - inset
+
+
+def test_every_candidate_goal_on_the_own_side_of_a_slow_obstacle():
+    """An obstacle slower across the path than MIN_CROSSING_SPEED_MPS: e1 is the UAV's side
+    (rel = p - c across the path, here +z), e2 = d x e1 = +x x +z = -y; a sphere's extent is
+    its radius in every direction."""
+    ob = Obstacle.sphere("o", 1.5, Motion.path([0.0], [np.zeros(3)]))
+    v = np.array([0.0, 0.1, 0.0])
+    conflict = _conflict([-2.0, 0.0, 0.7], [1.0, 0, 0], [0, 0, 0], [1.0, 0, 0], vo=v)
+    got = candidate_goals(conflict, ob, **RULE)
+    m = 0.5 + 0.1 * 1.0
+    want = []
+    for k in (1.0, 2.0):
+        for a in _FAN:
+            ca, sa = math.cos(math.radians(a)), math.sin(math.radians(a))
+            want.append(
+                (f"own side {a:+.0f} deg x{k:.0f}", (k * 2.0 + m) * np.array([0.0, -sa, ca]))
+            )
+        want.append((f"yield x{k:.0f}", -(k * 2.0 + m) * np.array([1.0, 0, 0])))
+    assert [g.label for g in got] == [w[0] for w in want]
+    for g, (label, point) in zip(got, want, strict=True):
+        np.testing.assert_allclose(g.point_m, point, atol=1e-12, err_msg=label)
+
+
+def test_goal_rule_thresholds_at_their_values():
+    """Each threshold of the rule at its value and just below it (the rule's `<`): a crossing
+    speed of exactly MIN_CROSSING_SPEED_MPS is crossing; a UAV speed, fallback direction or
+    offset across the path of exactly 1e-6 counts as one."""
+    from dcuav.gcu.supervisor import MIN_CROSSING_SPEED_MPS
+
+    ob = Obstacle.sphere("o", 1.0, Motion.path([0.0], [np.zeros(3)]))
+    below = np.nextafter
+
+    def first(uav_p, uav_v, vo=(0, 0, 0), **kw):
+        return candidate_goals(_conflict(uav_p, uav_v, [0, 0, 0], uav_v, vo=vo), ob, **RULE, **kw)
+
+    at, under = MIN_CROSSING_SPEED_MPS, below(MIN_CROSSING_SPEED_MPS, 0.0)
+    assert first([0, 0, 0.4], [1, 0, 0], vo=[0, at, 0])[0].label == "behind +0 deg x1"
+    assert first([0, 0, 0.4], [1, 0, 0], vo=[0, under, 0])[0].label == "own side +0 deg x1"
+
+    def yield_direction(cands):
+        g = [c for c in cands if c.label == "yield x1"][0].point_m
+        return np.round(-g / np.linalg.norm(g), 12).tolist()  # d: the yield goal is at -d
+
+    fallback = np.array([0.0, 3.0, 0.0])
+    assert yield_direction(first([0, 0, 0.4], [1e-6, 0, 0], fallback_direction=fallback)) == [
+        1,
+        0,
+        0,
+    ]
+    slow = [below(1e-6, 0.0), 0, 0]
+    assert yield_direction(first([0, 0, 0.4], slow, fallback_direction=fallback)) == [0, 1, 0]
+    tiny = np.array([0.0, 1e-6, 0.0])
+    assert yield_direction(first([0, 0, 0.4], [0, 0, 0], fallback_direction=tiny)) == [0, 1, 0]
+    tinier = np.array([0.0, below(1e-6, 0.0), 0.0])
+    assert yield_direction(first([0, 0, 0.4], [0, 0, 0], fallback_direction=tinier)) == [0, 0, 1]
+    # At the centre, at rest, no fallback: +x.
+    assert yield_direction(first([0, 0, 0], [0, 0, 0])) == [1, 0, 0]
+    assert yield_direction(first([0, 0, below(1e-6, 0.0)], [0, 0, 0])) == [1, 0, 0]
+    assert yield_direction(first([0, 0, 1e-6], [0, 0, 0])) == [0, 0, 1]  # d = p - c
+    # Across the path (d = +x): an offset of exactly 1e-6 is a side, less is none (narrow side).
+    assert first([0, 0, 1e-6], [1, 0, 0])[0].label == "own side +0 deg x1"
+    assert first([0, 0, below(1e-6, 0.0)], [1, 0, 0])[0].label == "narrow side +0 deg x1"
+
+
+def test_hold_targets_thresholds_and_a_bound_in_conflict():
+    """ "stop ahead" only above REST_SPEED_MPS; a UAV at the obstacle's centre (|p - c| below
+    1e-6) retreats across its own motion (`_perpendicular`), one 1e-6 off retreats away from
+    it; a world bound in conflict (no obstacle) has no extent: the retreat is inset + the
+    distance the bound's "obstacle" covers in a step (it does not move: 0)."""
+    from dcuav.common.domain.messages import REST_SPEED_MPS
+    from dcuav.gcu.supervisor import hold_targets
+
+    s, margin, steps, dt = 0.5, 0.5, 10, 2.0
+    inset = s + margin
+    p = np.zeros(3)  # at the origin: p - c below is exact
+    rule = dict(
+        safety_radius_m=s, margin_m=margin, steps=steps, dt_s=dt, bounds_min_m=np.full(3, -40.0),
+        bounds_max_m=np.full(3, 40.0),
+    )  # fmt: skip
+    rest = np.array([5.0, 5.0, 5.0])
+
+    def targets(v, conflict=None, obstacle=None):
+        state = np.concatenate([p, v, np.zeros(6)])
+        return {g.label: g.point_m for g in hold_targets(state, conflict, obstacle, rest, **rule)}
+
+    assert "stop ahead" not in targets([REST_SPEED_MPS, 0, 0])
+    faster = np.nextafter(REST_SPEED_MPS, 1.0)
+    ahead = targets([faster, 0, 0])["stop ahead"]
+    np.testing.assert_allclose(ahead, p + [0.3 * steps * dt * faster, 0, 0], rtol=0, atol=1e-12)
+    ob = Obstacle.sphere("o", 1.0, Motion.path([0.0], [p]))
+    vo = np.array([0.0, 0.0, 0.25])
+    reach = 1.0 + inset
+    for c, v, away in (
+        (p, [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]),  # at the centre, climbing: across it is +x
+        (p, [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]),  # along +x: across it is up
+        (p, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0]),  # at rest: across +x, up
+        (p - [0.0, 1e-6, 0.0], [0.0, 0.0, 1.0], [0.0, 1.0, 0.0]),  # 1e-6 off: away from it
+        (p - [0.0, np.nextafter(1e-6, 0.0), 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]),
+    ):
+        conflict = _conflict(p, v, c, v, vo=vo)
+        got = targets(v, conflict, ob)
+        for k in (1, 2):
+            want = p + np.array(away) * (k * reach + 0.25 * dt)
+            np.testing.assert_allclose(got[f"retreat x{k}"], want, atol=1e-9, err_msg=(c, v, k))
+    bound = Conflict(0.0, 0, "bounds:z_max", 0.1, p, np.zeros(3), p + [0, 0, 40.0], np.zeros(3))
+    got = targets([0.0, 0, 0], bound, None)
+    for k in (1, 2):
+        np.testing.assert_allclose(got[f"retreat x{k}"], p - [0, 0, k * inset], atol=1e-12)
+    assert list(got) == [
+        "hold here",
+        "retreat x1",
+        "retreat x2",
+        "back to last rest point",
+        "up",
+        "down",
+    ]
+    np.testing.assert_allclose(got["up"], p + [0, 0, 2 * inset], atol=1e-12)
+    np.testing.assert_allclose(got["down"], p - [0, 0, 2 * inset], atol=1e-12)

@@ -699,6 +699,8 @@ def _obstacles(ids=("a",), shapes=("box",), rows=1, t=0.0):
          "Verdict.plan_id: must be an integer >= -1 (got -2)"),
         (lambda: messages.Verdict("u", 0, 0.0, "approved", safe=1),
          "Verdict.safe: must be a bool (got 1)"),
+        (lambda: messages.Verdict("u", 0, -1.0, "approved"),
+         "Verdict.sim_time_s: must be >= 0 (got -1.0)"),
         (lambda: _proposal(max_residual=-1.0),
          "PlanProposal.max_residual: must be >= 0 (got -1.0)"),
         (lambda: _proposal(max_residual=math.nan),
@@ -1349,6 +1351,156 @@ def test_the_bounds_of_decoding_at_their_limits():
     assert problem(_body(states=wide)).startswith("array: unreadable header (")
 
 
+def _one_value_per_first_byte() -> list[tuple[object, bytes]]:
+    """Values packed by msgpack itself whose first bytes are every byte but 0xc1 (unused)."""
+    values: list[tuple[object, dict]] = [(i, {}) for i in range(-32, 128)]  # fixints
+    values += [({f"k{j}": None for j in range(n)}, {}) for n in range(16)]  # fixmap
+    values += [([None] * n, {}) for n in range(16)]  # fixarray
+    values += [("a" * n, {}) for n in (*range(32), 40, 256, 65536)]  # fixstr, str 8/16/32
+    values += [(v, {}) for v in (None, False, True, 1.5, 200, 60000, 2**32 - 1, 2**40)]
+    values += [(v, {}) for v in (-100, -1000, -100000, -(2**40))]  # int 8..64
+    values += [(1.5, {"use_single_float": True})]
+    values += [(b"x" * n, {"use_bin_type": True}) for n in (1, 256, 65536)]  # bin 8/16/32
+    values += [(msgpack.ExtType(1, b"x" * n), {}) for n in (1, 2, 3, 4, 8, 16, 256, 65536)]
+    values += [([None] * 65536, {}), ({f"k{j}": None for j in range(65536)}, {})]  # 16/32
+    values += [([None] * 16, {}), ({f"k{j}": None for j in range(16)}, {})]
+    return [(v, msgpack.packb(v, **kw)) for v, kw in values]
+
+
+def test_the_scan_reads_every_first_byte_as_msgpack_packs_it():
+    """`wire._formats()` (the scan's table, built at import: built here again) against what
+    msgpack itself writes: for every first byte, the length of a scalar, string or ext, or
+    the count of an array's items or a map's pairs and where they start."""
+    table = wire._formats()
+    assert table == wire._FORMATS
+    examples = _one_value_per_first_byte()
+    assert {packed[0] for _, packed in examples} == set(range(256)) - {0xC1}
+    for value, packed in examples:
+        kind, size, n = table[packed[0]]
+        if size:
+            n = int.from_bytes(packed[1 : 1 + size], "big")
+        if kind == wire._SKIP:
+            assert 1 + size + n == len(packed), (packed[:8], table[packed[0]])
+        elif kind == wire._EXT:
+            assert (packed[1 + size], 1 + size + 1 + n) == (1, len(packed)), packed[:8]
+        else:
+            assert kind == (wire._ARRAY if isinstance(value, list) else wire._MAP), packed[:8]
+            items = value if isinstance(value, list) else [x for kv in value.items() for x in kv]
+            assert n == len(value)
+            assert packed[1 + size :] == b"".join(msgpack.packb(x) for x in items), packed[:8]
+    assert table[0xC1] == (wire._BAD, 0, 0)
+    with pytest.raises(msgpack.UnpackException):  # msgpack refuses it too
+        msgpack.unpackb(b"\xc1")
+
+
+@pytest.mark.parametrize(
+    ("payload", "text"),
+    [
+        (b"", "payload: not msgpack (cut short at byte 0)"),
+        (b"\xd4", "payload: not msgpack (cut short at byte 1)"),  # fixext: no type byte
+        (b"\xc7\x05", "payload: not msgpack (cut short at byte 2)"),  # ext 8: no type byte
+        (b"\xd4\x01", "payload: not msgpack (cut short at byte 2)"),  # no data byte
+        (b"\x92\xd4\x01", "payload: not msgpack (cut short at byte 3)"),
+        (b"\xa5ab", "payload: not msgpack (cut short at byte 3)"),  # a string cut short
+        (b"\x92\x01", "payload: not msgpack (cut short at byte 2)"),  # an item missing
+        (b"\x81\xa1a", "payload: not msgpack (cut short at byte 3)"),  # a map value missing
+        (b"\xdc\x00", "payload: not msgpack (cut short at byte 2)"),  # a length cut short
+        (b"\xd4\x7f\x00", "ext: unknown msgpack ext type 127"),  # type bytes are signed
+        (b"\xd4\x80\x00", "ext: unknown msgpack ext type -128"),
+        (b"\x91\x90", None),  # the scan passes these: msgpack and the codec judge them
+        (b"\xc7\x00\x01", None),
+        (b"\x01\x02", None),  # a byte after the value: msgpack's to refuse
+    ],
+)  # fmt: skip
+def test_the_scan_rejects_a_value_cut_short_anywhere(payload, text):
+    if text is None:
+        assert wire._scan(payload) is None
+        with pytest.raises(wire.WireError):
+            wire.decode(payload)
+        return
+    with pytest.raises(wire.WireError) as info:
+        wire._scan(payload)
+    assert str(info.value) == text
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(payload)
+    assert str(info.value) == text
+
+
+@dataclasses.dataclass(frozen=True)
+class _FloatTable:
+    table: dict[str, float]
+
+
+def test_a_map_of_floats_goes_on_the_wire_as_floats():
+    """`_to_wire` converts a map's values by its value hint: an int given for a float goes
+    out as a msgpack float (0xcb), not as an int."""
+    codec = wire.Codec(_FloatTable)
+    payload = codec.encode(_FloatTable({"a": 1, "b": 2.5}))
+    table = msgpack.unpackb(payload, raw=False)["body"]["table"]
+    assert table == {"a": 1.0, "b": 2.5} and type(table["a"]) is float
+    assert b"\xa1a" + msgpack.packb(1.0) in payload  # "a": float 1.0, not int 1
+
+
+def test_a_map_key_that_is_not_a_string_is_named_with_it():
+    """msgpack's strict_map_key lets bytes keys through: the field's converter refuses them
+    and shows the key (a codec built here: its converters are made when it is built)."""
+    body = {"table": {b"k": ["x"]}}
+    payload = msgpack.packb({"v": 1, "type": "_Keyed", "body": body}, use_bin_type=True)
+    with pytest.raises(wire.WireError) as info:
+        wire.Codec(_Keyed).decode(payload)
+    assert str(info.value) == "_Keyed.table: keys must be strings (got b'k')"
+
+
+def test_bounds_of_number_fields_name_the_value():
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(wire.encode(wire.Tick(1, -1.0)))
+    assert str(info.value) == "Tick.sim_time_s: must be >= 0.0 (got -1.0)"
+    with pytest.raises(wire.WireError) as info:
+        wire.Codec(_Mixed, _Probe).decode(wire.Codec(_Mixed, _Probe).encode(_Mixed(fraction=1.5)))
+    assert str(info.value) == "_Mixed.fraction: must be <= 1.0 (got 1.5)"
+
+
+def _stack_depth() -> int:
+    frame, n = sys._getframe(), 0
+    while frame is not None and n < 10_000:  # bounded: a stack is far shorter
+        frame, n = frame.f_back, n + 1
+    return n
+
+
+def test_a_stack_too_short_for_the_value_is_a_wire_error():
+    """The scan keeps nesting within MAX_DEPTH, so the type-directed decoder runs out of stack
+    only when it is called with little stack left: that RecursionError is a WireError too.
+    The error for a value 25 lists deep needs a frame per level (its text is built piece by
+    piece), the decoder's own error only a few: with the stack cut ever less short (how many
+    frames a call takes depends on the interpreter and on tools that wrap functions), decoding
+    first fails before it starts, then gives that WireError, and given enough stack the
+    value's own error."""
+    payload = msgpack.packb({"v": 1, "type": "Tick", "body": {"step": 1, "sim_time_s": "HOLE"}})
+    payload = payload.replace(msgpack.packb("HOLE"), b"\x91" * 25 + b"\x00")
+    limit = sys.getrecursionlimit()
+    outcomes = []
+    try:
+        for extra in range(4, 400):  # bounded: a few hundred frames are plenty
+            try:
+                sys.setrecursionlimit(_stack_depth() + extra)  # refused below the depth now
+                wire.decode(payload)
+                outcomes.append("decoded")
+            except RecursionError:
+                outcomes.append("no stack")
+            except wire.WireError as exc:
+                outcomes.append(str(exc))
+            finally:
+                sys.setrecursionlimit(limit)
+            if outcomes[-1].startswith("Tick.sim_time_s"):
+                break
+    finally:
+        sys.setrecursionlimit(limit)
+    assert outcomes[-1].startswith("Tick.sim_time_s: must be a number (got [[[[")
+    shown = [o for o in outcomes if o != "no stack"]
+    assert shown[0] == "payload: nested too deeply", outcomes
+    assert set(shown[:-1]) == {"payload: nested too deeply"}, outcomes
+
+
 @dataclasses.dataclass(frozen=True)
 class _Keyed:
     table: dict[str, tuple[str, ...]]
@@ -1386,6 +1538,35 @@ def test_error_texts_stay_short_whatever_the_value():
     # Measured: ~0.2 s on this 2-core shared machine (mostly msgpack packing the 12 MB); before
     # the bounds the paths alone copied the 1 MiB key 2000 times.
     assert time.process_time() - started < 2.0
+
+
+def test_error_text_limits_at_their_values():
+    """Each cut of a WireError's text at its limit and one past it: the field path at 200
+    characters, the problem at MAX_ERROR_CHARS - 300 = 700, the value shown at 80 (a cut
+    text ends in "..." within the limit); the whole text then stays within MAX_ERROR_CHARS."""
+    assert wire._MAX_PROBLEM_CHARS == 700
+    assert wire._clip("x" * 10, 10) == "x" * 10
+    assert wire._clip("x" * 11, 10) == "x" * 7 + "..."
+    assert wire.WireError("f" * 200, "p").field == "f" * 200
+    assert wire.WireError("f" * 201, "p").field == "f" * 197 + "..."
+    assert wire.WireError("f", "p" * 700).problem == "p" * 700
+    assert wire.WireError("f", "p" * 701).problem == "p" * 697 + "..."
+    assert str(wire.WireError("f", "p")) == "f: p"  # no value: nothing shown
+    assert str(wire.WireError("f", "p", None)) == "f: p (got None)"
+    fits = "a" * 78  # its repr: exactly 80 characters
+    assert wire._short_repr(fits) == repr(fits)
+    assert wire._short_repr(fits + "a") == repr(fits + "a")[:77] + "..."
+    # Pieces that reach exactly 80 characters and go on: still cut, at 77 + "...".
+    at_80 = ["a" * 75, 1]  # "[", "'a...a'" (77), ", " (80), "1"
+    assert wire._short_repr(at_80) == repr(at_80)[:77] + "..."
+    # A long string or bytes is cut before repr: its first 80 characters, then 77 shown.
+    for long in ("b" * 10**6, b"b" * 10**6, bytearray(b"b" * 10**6)):
+        assert wire._short_repr(long) == repr(long[:80])[:77] + "..."
+    assert wire._short_repr({"k": (1,), "j": [(2, 3)]}) == "{'k': (1,), 'j': [(2, 3)]}"
+    assert wire._short_repr({}) == "{}"
+    assert wire._short_repr(10**5000).startswith("<int: ValueError>")
+    worst = wire.WireError("f" * 10**4, "p" * 10**4, "v" * 10**4)
+    assert len(str(worst)) == 200 + 2 + 700 + len(" (got ") + 80 + 1 <= wire.MAX_ERROR_CHARS
 
 
 @pytest.mark.parametrize(

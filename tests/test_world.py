@@ -358,6 +358,9 @@ def test_obstacle_constructors_default_to_no_yaw_known_from_the_start():
     m = Motion.path([0], [[0, 0, 0]])  # integers in, floats kept
     assert m.times_s.dtype == float and m.positions_m.dtype == float
     assert not m.times_s.flags.writeable and not m.positions_m.flags.writeable
+    assert not m.velocity_before_mps.flags.writeable and not m.velocity_after_mps.flags.writeable
+    acc = Motion.accelerating([0, 0, 0], [1, 0, 0], [[0.0, 1, 0, 0], [1.0, 0, 0, 0]])
+    assert not acc.accelerations_mps2.flags.writeable
     spec = ObstacleSpec("b", "box", size_m=(2, 2, 2), position_m=(0, 0, 0), known_from_s=3.0)
     assert Obstacle.from_spec(spec).known_from_s == 3.0
     box = Obstacle.box("b", [2, 4, 6], m)
