@@ -1179,3 +1179,92 @@ def test_hold_targets_thresholds_and_a_bound_in_conflict():
     ]
     np.testing.assert_allclose(got["up"], p + [0, 0, 2 * inset], atol=1e-12)
     np.testing.assert_allclose(got["down"], p - [0, 0, 2 * inset], atol=1e-12)
+
+
+def test_a_failed_goal_proposal_that_got_further_is_searched_on_from_its_conflict():
+    """`_learn`: the straight plan meets ball A at t = 5 s; a plan via a goal g high on the
+    side passes A but meets ball B (placed on that plan's second leg) at t = 15 s, later than
+    A: the GCU searches on from B's conflict and keeps g, the new goal after it (B is on the
+    second leg)."""
+    start, goal = [5, 5, 5], np.array([25.0, 25.0, 10.0])
+    a_at = plan(start, goal).states[5, 0:3]
+    g = np.array([15.0, 5.0, 20.0])
+    _, probe = tick0(scene())
+    b_at = probe["uav1"]._plan_route([g], goal, "goal").states[15, 0:3]
+    sup, agents = tick0(scene([sphere("A", a_at), sphere("B", b_at)]))
+    a = agents["uav1"]
+    v0 = sup.review(a.propose())
+    assert (v0.decision, v0.conflict.obstacle_id, v0.conflict.sim_time_s) == (
+        "intermediate_goals",
+        "A",
+        5.0,
+    )
+    assert v0.intermediate_goals_m.shape == (1, 3)
+    via_g = a._plan_route([g], goal, "goal")
+    v1 = sup.review(via_g)
+    assert (v1.decision, v1.conflict.obstacle_id, v1.conflict.sim_time_s) == (
+        "intermediate_goals",
+        "B",
+        15.0,
+    )
+    assert v1.intermediate_goals_m.shape == (2, 3)
+    np.testing.assert_array_equal(v1.intermediate_goals_m[0], g)
+    assert v1.attempt == 2
+
+
+def test_routes_are_predicted_against_the_safety_radius_plus_half_the_margin():
+    """`_search_routes` (module doc, 4): every route's predicted path (the response model
+    through its goals, with the hover tail) checked against safety radius + margin / 2 (here
+    0.5 + 0.25); a route clear of that bar is tier 0, the tier-0 routes come first by the
+    number of goals and then the rule's order. The routes here pass ball A at 0.84 to 2.5 m:
+    a bar of 1.5 m (0.5 + 0.5 / 0.5) would make some of them unsafe."""
+    start, goal = [5, 5, 5], np.array([25.0, 25.0, 10.0])
+    sup, agents = tick0(scene([sphere("A", plan(start, goal).states[5, 0:3])], margin_m=0.5))
+    u = sup._uavs["uav1"]
+    world = sup._world_for("uav1")
+    p0 = agents["uav1"].propose()
+    conflict = world.check(*plan_with_tail(p0), sup.settings.required_m).conflict
+    routes = sup._search_routes(u, np.zeros((0, 3)), 0, conflict)
+    assert len(routes) == sup.settings.max_attempts
+    bar = sup.settings.required_m + 0.25
+    for r in routes:
+        path = sup.response.chain(u.state, r.goals[None], u.goal_m)[0]
+        times = u.t_s + sup.settings.dt_s * np.arange(len(path))
+        check = world.check(*plan_with_tail_of(times, path, sup.settings.hold_horizon_s), bar)
+        assert r.min_clearance_m == pytest.approx(check.min_clearance_m, abs=1e-9)
+        assert r.first_conflict_s == (math.inf if check.safe else check.conflict.sim_time_s)
+        near = check.min_clearance_m >= sup.settings.required_m
+        assert r.tier == (0 if check.safe else 1 if near else 2)
+    assert all(r.tier == 0 for r in routes)
+    assert min(r.min_clearance_m for r in routes) < 1.5  # a wrong bar would show
+    keys = [(len(r.goals), r.ranks) for r in routes]
+    assert keys == sorted(keys)
+
+
+@pytest.mark.parametrize(("k", "decision"), [(6, "hold"), (7, "continue")])
+def test_no_safe_route_keeps_the_plan_only_if_its_conflict_is_beyond_the_reaction_time(k, decision):
+    """`_fallback` (module doc, Fallback): ball A, known from t = 1 s, sits on the approved
+    plan's state k; at t = 1 s a proposal fails and no route is left (max_attempts 1). The
+    approved plan's conflict at t = k s is then exactly reaction_s (5 s) ahead for k = 6: not
+    beyond it, a hold; for k = 7 beyond it: keep flying the plan, reported not safe."""
+    start, goal = [5, 5, 5], np.array([25.0, 25.0, 10.0])
+    a_at = plan(start, goal).states[k, 0:3]
+    sc = scene([sphere("A", a_at, known_from_s=1.0)], max_attempts=1, reaction_s=5.0)
+    sup, agents = tick0(sc)
+    a = agents["uav1"]
+    v0 = sup.review(a.propose())
+    assert v0.decision == "approved"  # A is not known yet
+    a.on_verdict(v0)
+    sup.confirm("uav1", v0.plan_id)
+    a.advance(1.0)
+    sup.on_state(a.state_report(1.0))
+    times, pos, _ = sup._remaining(sup._uavs["uav1"])
+    cur = sup._world_for("uav1").check(times, pos, sup.settings.required_m)
+    assert (cur.conflict.obstacle_id, cur.conflict.sim_time_s) == ("A", float(k))
+    v1 = sup.review(a._plan_route(np.zeros((0, 3)), goal, "goal"))
+    assert (v1.decision, v1.safe) == (decision, False)
+    if decision == "continue":
+        assert v1.plan_id == v0.plan_id and v1.conflict.sim_time_s == k
+        assert v1.reason.endswith("clearance -1.50 m: retry next tick)")
+    else:
+        assert v1.reason == "no safe route: hold here"
