@@ -1268,3 +1268,75 @@ def test_no_safe_route_keeps_the_plan_only_if_its_conflict_is_beyond_the_reactio
         assert v1.reason.endswith("clearance -1.50 m: retry next tick)")
     else:
         assert v1.reason == "no safe route: hold here"
+
+
+def _negotiate(sup: Supervisor, a: UavAgent) -> PlanProposal:
+    """`a`'s proposals reviewed until one is approved (bounded), the approval confirmed."""
+    msg = a.propose()
+    for _ in range(20):  # bounded: a negotiation takes a few rounds
+        if msg is None:
+            break
+        v = sup.review(msg)
+        msg = a.on_verdict(v)
+        if v.decision == "approved":
+            sup.confirm(a.uav_id, v.plan_id)
+    assert msg is None
+    return a.approved
+
+
+@pytest.mark.parametrize(("k", "decision"), [(6, "hold"), (15, "continue")])
+def test_monitoring_with_no_goal_left_to_add_falls_back(k, decision):
+    """`monitor` -> `_fallback`: with max_intermediate_goals 1 the approved plan (via one goal,
+    round ball A) has no room for another, so a conflict monitoring finds (ball B, known from
+    t = 1 s, on the plan's state k) has no route: far ahead (t = 15 s) the UAV keeps its plan,
+    not safe; near (t = 5 s, less than reaction_s ahead) it holds."""
+    start, goal = [5, 5, 5], np.array([25.0, 25.0, 10.0])
+    a_ball = sphere("A", plan(start, goal).states[5, 0:3])
+    sup0, probe = tick0(scene([a_ball], max_intermediate_goals=1))
+    via = _negotiate(sup0, probe["uav1"])
+    assert via.intermediate_goals_m.shape == (1, 3) and via.leg_ends == (10, 20)
+    b_ball = sphere("B", via.states[k, 0:3], known_from_s=1.0)
+    sup, agents = tick0(scene([a_ball, b_ball], max_intermediate_goals=1))
+    a = agents["uav1"]
+    approved = _negotiate(sup, a)
+    assert np.array_equal(approved.states, via.states)  # B is not known yet: the same plan
+    a.advance(1.0)
+    sup.on_state(a.state_report(1.0))
+    (v,) = sup.monitor(1.0)
+    assert (v.decision, v.safe, v.plan_id, v.conflict.obstacle_id) == (
+        decision, False, approved.plan_id, "B"
+    )  # fmt: skip
+    if decision == "continue":
+        assert v.reason.startswith(f"no safe route found; keep flying plan {approved.plan_id}")
+    else:
+        assert v.reason == "no safe route: hold here"
+    assert sup.interventions()["uav1"] == 2  # A at t = 0, B now
+
+
+def test_a_deviating_uav_replans_through_its_goals_and_that_negotiation_goes_on():
+    """`_replan_from_here`: uav1, approved via one goal g round ball A, is 0.2 m off its plan
+    at t = 1 s; monitoring asks it to plan again from there through g. Ball B (known from
+    t = 1 s, on the plan's state 15) is in the way of that plan: the negotiation started by
+    the deviation goes on (its goals are the base, a search from B's later conflict keeps
+    g and adds one after it), and it counts as that one intervention, not a new one."""
+    start, goal = [5, 5, 5], np.array([25.0, 25.0, 10.0])
+    a_ball = sphere("A", plan(start, goal).states[5, 0:3])
+    sup0, probe = tick0(scene([a_ball]))
+    via = _negotiate(sup0, probe["uav1"])
+    b_ball = sphere("B", via.states[15, 0:3], known_from_s=1.0)
+    sup, agents = tick0(scene([a_ball, b_ball]))
+    a = agents["uav1"]
+    approved = _negotiate(sup, a)
+    g = approved.intermediate_goals_m[0]
+    a.advance(1.0)
+    a.state = a.state + np.r_[0.0, 0.0, 0.2, np.zeros(9)]  # pushed up, beyond the tolerance
+    sup.on_state(a.state_report(1.0))
+    (v,) = sup.monitor(1.0)
+    assert v.decision == "intermediate_goals" and v.reason.startswith("deviation: 0.2 m off")
+    np.testing.assert_array_equal(v.intermediate_goals_m, [g])
+    assert sup.interventions()["uav1"] == 2  # A at t = 0, the deviation now
+    v2 = sup.review(a.on_verdict(v))
+    assert (v2.decision, v2.conflict.obstacle_id, v2.attempt) == ("intermediate_goals", "B", 1)
+    assert v2.intermediate_goals_m.shape == (2, 3)
+    np.testing.assert_array_equal(v2.intermediate_goals_m[0], g)
+    assert sup.interventions()["uav1"] == 2
