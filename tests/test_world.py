@@ -514,3 +514,19 @@ def test_checks_against_accelerating_obstacles_are_a_lower_bound_within_the_tole
         at = oracle.clearance_at(c.sim_time_s, c.uav_position_m, body)
         assert c.clearance_m <= at + 1e-9 and at - c.clearance_m <= ACCEL_TOL_M + 1e-9
         assert np.all(chk.step_clearance_m[: c.step] >= 0.5)
+
+
+def test_a_path_parallel_to_a_bound_face_meets_it_at_the_start_of_each_interval():
+    """Flying level 0.3 m above the floor (0.5 m required): the distance to z_min is the same
+    all along an interval, so its minimum is placed at the interval's start, the earliest
+    time it holds, and the first conflict is at t = 0, where the path starts."""
+    w = World((), np.zeros(3), np.full(3, 10.0))
+    times = np.array([0.0, 1.0, 2.0])
+    path = np.array([[1.0, 5, 0.3], [2.0, 5, 0.3], [3.0, 5, 0.3]])
+    ic = w.interval_clearance(times, path[None])
+    z_min = ic.ids.index("bounds:z_min")
+    np.testing.assert_array_equal(ic.clearance_m[0, :, z_min], [0.3, 0.3])
+    np.testing.assert_array_equal(ic.t_min_s[0, :, z_min], [0.0, 1.0])
+    c = w.check(times, path, 0.5).conflict
+    assert (c.obstacle_id, c.sim_time_s, c.step) == ("bounds:z_min", 0.0, 0)
+    np.testing.assert_array_equal(c.uav_position_m, path[0])
