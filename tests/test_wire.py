@@ -1403,6 +1403,7 @@ def test_the_scan_reads_every_first_byte_as_msgpack_packs_it():
         (b"\x92\xd4\x01", "payload: not msgpack (cut short at byte 3)"),
         (b"\xa5ab", "payload: not msgpack (cut short at byte 3)"),  # a string cut short
         (b"\x92\x01", "payload: not msgpack (cut short at byte 2)"),  # an item missing
+        (b"\x92\x90", "payload: not msgpack (cut short at byte 2)"),  # after a nested one
         (b"\x81\xa1a", "payload: not msgpack (cut short at byte 3)"),  # a map value missing
         (b"\xdc\x00", "payload: not msgpack (cut short at byte 2)"),  # a length cut short
         (b"\xd4\x7f\x00", "ext: unknown msgpack ext type 127"),  # type bytes are signed
