@@ -77,8 +77,8 @@ AUDIT_MUTANTS = (
     AuditMutant(
         "approval threshold 0.9 x the safety radius",
         "gcu/supervisor.py",
-        "return self.safety_radius_m + CHECK_EPS_M",
-        "return 0.9 * self.safety_radius_m + CHECK_EPS_M",
+        "return self.safety_radius_m + self.tube_m + CHECK_EPS_M",
+        "return 0.9 * self.safety_radius_m + self.tube_m + CHECK_EPS_M",
     ),
     AuditMutant(
         "hover tail dropped from every check",
