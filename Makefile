@@ -44,3 +44,34 @@ mutation: $(STAMP)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
+
+# make compose [SCENARIO=crossing]: the scenario flown by the compose stack on this machine's
+# Docker engine, without a registry (docs/compose.md): the base image from debootstrap (once),
+# the wheelhouse from the host's .venv, fresh credentials, then the README's
+# `docker compose up --build --exit-code-from gcu`; ends with the GCU's exit code.
+# make wheels: the wheelhouse only; make image: the base and project images only.
+# make compose-clean: remove the images (the next make compose starts cold).
+.PHONY: compose wheels image compose-clean
+WHEELS := docker/wheels/.stamp
+DCUAV_BASE_IMAGE ?= dcuav-base:bookworm
+DOCKER_COMPOSE := $(shell docker compose version >/dev/null 2>&1 && echo "docker compose" || echo docker-compose)
+
+$(WHEELS): pyproject.toml $(STAMP)
+	$(BIN)/python -m pip freeze --exclude-editable > docker/wheels/constraints.txt
+	$(BIN)/python -m pip wheel --quiet --wheel-dir docker/wheels \
+		--constraint docker/wheels/constraints.txt . 'setuptools>=77'
+	rm -f docker/wheels/dcuav-*.whl
+	touch $@
+
+wheels: $(WHEELS)
+
+compose: $(WHEELS)
+	docker/compose.sh $(SCENARIO)
+
+image: $(WHEELS)
+	docker/build-base.sh $(DCUAV_BASE_IMAGE)
+	DCUAV_BASE_IMAGE=$(DCUAV_BASE_IMAGE) DCUAV_PIP_INSTALL_ARGS="--no-index --find-links /wheels" \
+		$(DOCKER_COMPOSE) -p dcuav build
+
+compose-clean:
+	-docker rmi dcuav:0.1.0 $(DCUAV_BASE_IMAGE)

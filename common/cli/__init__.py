@@ -24,6 +24,8 @@ COMMANDS = {
     "report": "dcuav.common.cli.report",
     "auth": "dcuav.common.cli.auth",  # credentials and the hub's access control for a run
     **SERVICE_COMMANDS,  # gcu, uav, record: the processes of a run
+    "router": "dcuav.common.runtime.router",  # the zenoh router of a compose stack
+    "health": "dcuav.common.runtime.router",  # a container's health check
     "bench": "dcuav.common.bench",  # bench planner | avoidance | runtime | recording
 }
 COMMAND_MODULES = tuple(dict.fromkeys(COMMANDS.values()))
