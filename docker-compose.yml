@@ -51,7 +51,7 @@ services:
     security_opt: ["no-new-privileges:true"]
     environment:
       DCUAV_ZENOH_LISTEN: "tcp/[::]:7447"
-    volumes: ["./secrets/${DCUAV_SCENARIO:-case2}/users.txt:/run/secrets/dcuav/users.txt:ro", "./secrets/${DCUAV_SCENARIO:-case2}/acl.json5:/run/secrets/dcuav/acl.json5:ro"]
+    volumes: ["${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/users.txt:/run/secrets/dcuav/users.txt:ro", "${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/acl.json5:/run/secrets/dcuav/acl.json5:ro"]
     command: ["router", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   gcu:
@@ -64,7 +64,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./runs:/runs", "./secrets/${DCUAV_SCENARIO:-case2}/gcu.json:/run/secrets/dcuav/gcu.json:ro"]
+    volumes: ["${DCUAV_RUNS:-./runs}:/runs", "${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/gcu.json:/run/secrets/dcuav/gcu.json:ro"]
     command: ["gcu", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--auth", "/run/secrets/dcuav", "--expect-recorder", "--out", "/runs/${DCUAV_SCENARIO:-case2}"]
 
   logger:
@@ -77,7 +77,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./runs:/runs", "./secrets/${DCUAV_SCENARIO:-case2}/recorder.json:/run/secrets/dcuav/recorder.json:ro"]
+    volumes: ["${DCUAV_RUNS:-./runs}:/runs", "${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/recorder.json:/run/secrets/dcuav/recorder.json:ro"]
     command: ["record", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--auth", "/run/secrets/dcuav", "--out", "/runs/${DCUAV_SCENARIO:-case2}/recording.rrd"]
 
   uav1:
@@ -90,7 +90,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./secrets/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV1_ID:-uav1}.json:/run/secrets/dcuav/${DCUAV_UAV1_ID:-uav1}.json:ro"]
+    volumes: ["${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV1_ID:-uav1}.json:/run/secrets/dcuav/${DCUAV_UAV1_ID:-uav1}.json:ro"]
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV1_ID:-uav1}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav2:
@@ -104,7 +104,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./secrets/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV2_ID:-uav2}.json:/run/secrets/dcuav/${DCUAV_UAV2_ID:-uav2}.json:ro"]
+    volumes: ["${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV2_ID:-uav2}.json:/run/secrets/dcuav/${DCUAV_UAV2_ID:-uav2}.json:ro"]
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV2_ID:-uav2}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav3:
@@ -118,7 +118,7 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./secrets/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV3_ID:-uav3}.json:/run/secrets/dcuav/${DCUAV_UAV3_ID:-uav3}.json:ro"]
+    volumes: ["${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV3_ID:-uav3}.json:/run/secrets/dcuav/${DCUAV_UAV3_ID:-uav3}.json:ro"]
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV3_ID:-uav3}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav4:
@@ -132,5 +132,5 @@ services:
     environment:
       DCUAV_ZENOH_MODE: client
       DCUAV_ZENOH_CONNECT: tcp/router:7447
-    volumes: ["./secrets/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV4_ID:-uav4}.json:/run/secrets/dcuav/${DCUAV_UAV4_ID:-uav4}.json:ro"]
+    volumes: ["${DCUAV_SECRETS:-./secrets}/${DCUAV_SCENARIO:-case2}/${DCUAV_UAV4_ID:-uav4}.json:/run/secrets/dcuav/${DCUAV_UAV4_ID:-uav4}.json:ro"]
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV4_ID:-uav4}", "--allow-remote", "--auth", "/run/secrets/dcuav"]

@@ -12,7 +12,9 @@
 #    (DCUAV_UID/DCUAV_GID = your uid/gid), the project image on the local base and wheels;
 # 4. `down` (containers and network removed; the images stay cached), whatever happened.
 # Exits with the GCU's exit code (0: the run is ok). Environment: COMPOSE_PROJECT_NAME
-# (default dcuav), DCUAV_BASE_IMAGE (default dcuav-base:bookworm), PYTHON (default .venv/bin/python).
+# (default dcuav), DCUAV_RUNS and DCUAV_SECRETS (the host folders of the runs and of the
+# credentials, default ./runs and ./secrets), DCUAV_BASE_IMAGE (default dcuav-base:bookworm),
+# PYTHON (default .venv/bin/python).
 set -eu
 SCENARIO=${1:?usage: docker/compose.sh SCENARIO [compose up arguments]}
 shift
@@ -29,8 +31,10 @@ export DCUAV_UID DCUAV_GID
 settings=$("$PYTHON" docker/compose_env.py "$SCENARIO") || exit 2
 eval "export $(echo "$settings" | tr '\n' ' ')"
 docker/build-base.sh "$DCUAV_BASE_IMAGE"
-mkdir -p runs secrets
-"$DCUAV" auth "$SCENARIO" --out "secrets/$SCENARIO" >/dev/null
+export DCUAV_RUNS=${DCUAV_RUNS:-./runs}
+export DCUAV_SECRETS=${DCUAV_SECRETS:-./secrets}
+mkdir -p "$DCUAV_RUNS" "$DCUAV_SECRETS"
+"$DCUAV" auth "$SCENARIO" --out "$DCUAV_SECRETS/$SCENARIO" >/dev/null
 down() { $COMPOSE down --remove-orphans --timeout 10 >/dev/null 2>&1 || true; }
 trap 'down; exit 130' INT TERM
 echo "compose: $COMPOSE up --build --exit-code-from gcu (project $COMPOSE_PROJECT_NAME, scenario $SCENARIO${COMPOSE_PROFILES:+, profile $COMPOSE_PROFILES})"
@@ -38,5 +42,5 @@ code=0
 $COMPOSE up --build --exit-code-from gcu "$@" || code=$?
 trap - INT TERM
 down
-echo "compose: the GCU exited $code; the run is in runs/$SCENARIO/"
+echo "compose: the GCU exited $code; the run is in $DCUAV_RUNS/$SCENARIO/"
 exit $code
