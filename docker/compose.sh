@@ -14,7 +14,8 @@
 # Exits with the GCU's exit code (0: the run is ok). Environment: COMPOSE_PROJECT_NAME
 # (default dcuav), DCUAV_RUNS and DCUAV_SECRETS (the host folders of the runs and of the
 # credentials, default ./runs and ./secrets), DCUAV_BASE_IMAGE (default dcuav-base:bookworm),
-# PYTHON (default .venv/bin/python).
+# PYTHON (default .venv/bin/python), DCUAV_TLS (non-empty: mutual TLS between the containers,
+# docker/compose.tls.yml, with certificates from docker/make-tls.sh).
 set -eu
 SCENARIO=${1:?usage: docker/compose.sh SCENARIO [compose up arguments]}
 shift
@@ -35,9 +36,13 @@ export DCUAV_RUNS=${DCUAV_RUNS:-./runs}
 export DCUAV_SECRETS=${DCUAV_SECRETS:-./secrets}
 mkdir -p "$DCUAV_RUNS" "$DCUAV_SECRETS"
 "$DCUAV" auth "$SCENARIO" --out "$DCUAV_SECRETS/$SCENARIO" >/dev/null
+if [ -n "${DCUAV_TLS:-}" ]; then  # mutual TLS between the containers: docker/compose.tls.yml
+    PYTHON=$PYTHON docker/make-tls.sh "$SCENARIO" "$DCUAV_SECRETS/$SCENARIO/tls" >/dev/null
+    export COMPOSE_FILE=docker-compose.yml:docker/compose.tls.yml
+fi
 down() { $COMPOSE down --remove-orphans --timeout 10 >/dev/null 2>&1 || true; }
 trap 'down; exit 130' INT TERM
-echo "compose: $COMPOSE up --build --exit-code-from gcu (project $COMPOSE_PROJECT_NAME, scenario $SCENARIO${COMPOSE_PROFILES:+, profile $COMPOSE_PROFILES})"
+echo "compose: $COMPOSE up --build --exit-code-from gcu (project $COMPOSE_PROJECT_NAME, scenario $SCENARIO${COMPOSE_PROFILES:+, profile $COMPOSE_PROFILES}${DCUAV_TLS:+, TLS})"
 code=0
 $COMPOSE up --build --exit-code-from gcu "$@" || code=$?
 trap - INT TERM

@@ -1,15 +1,16 @@
 """docker-compose.yml, .env.example and the Dockerfile, tested without a Docker engine (issue 6).
 
-These machines have the docker client but no engine and cannot pull images, so nothing here
-builds the image or starts a container. Instead:
+The stack on a real engine (built, flown, killed, cut off) is tests/test_docker.py (issue 18);
+this file needs no engine and checks what that one cannot cheaply:
 
 - The stack as local processes (`test_compose_stack_as_local_processes`): docker-compose.yml is
   read, every active service's ``command`` (after the Dockerfile's ENTRYPOINT, ``dcuav`` being
   this environment's console script) runs as a local process with the service's
-  ``environment`` on top of the Dockerfile's ENV. A Zenoh router opened in this process (mode
-  router, listening on a free 127.0.0.1 port, multicast scouting off) stands in for the
-  ``eclipse/zenoh`` container; ``tcp/router:7447`` is rewritten to its loopback endpoint and
-  each bind mount's container path (``/runs``) to a folder under tmp_path. As with
+  ``environment`` on top of the Dockerfile's ENV, the router (``dcuav router``) too, on a free
+  127.0.0.1 port: ``tcp/router:7447`` and ``tcp/[::]:7447`` are rewritten to it. Each service
+  sees a folder of its own standing for its container's file system, holding only its bind
+  mounts (``/runs``, and its credentials from `dcuav auth` under /run/secrets/dcuav), so a
+  service that needed another's file would fail here. As with
   ``docker compose up --exit-code-from gcu`` (which implies ``--abort-on-container-exit``), the
   first service to exit stops the others with SIGTERM (SIGKILL after compose's default 10 s
   grace), and the stack's result is the GCU's exit code. Checked: exit code 0, summary.json
@@ -22,9 +23,10 @@ builds the image or starts a container. Instead:
   ``${VARIABLE}`` is documented in .env.example with the same default; endpoints, image tag
   and mounts fit together.
 
-Not covered here: that the image builds (pip resolving on a real network), that zenohd in the
-``eclipse/zenoh`` image accepts the router's arguments, Docker's DNS and bind-mount
-permissions, and ``user:`` / ``init:`` (ignored by the local run).
+Not covered here (tests/test_docker.py covers them on an engine): that the image builds,
+Docker's DNS and bind-mount permissions, ``user:`` / ``init:`` / ``cap_drop`` (ignored by the
+local run). Not covered anywhere here: the official ``eclipse/zenoh`` image
+(docker/compose.zenohd.yml), which cannot be pulled on these machines.
 
 docker-compose.yml is kept to a strict YAML subset that `read_strict_yaml` reads without
 PyYAML: block mappings, scalars (double-quoted, ``true``/``false``, plain strings that YAML
@@ -62,7 +64,9 @@ COMPOSE = ROOT / "docker-compose.yml"
 DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 ENV_EXAMPLE = ROOT / ".env.example"
-ROUTER_IMAGE = "eclipse/zenoh"
+ROUTER_IMAGE = "eclipse/zenoh"  # the official router image: docker/compose.zenohd.yml
+IMAGE = "dcuav:0.1.0"  # the project image, every service's
+ZENOHD_OVERRIDE = ROOT / "docker" / "compose.zenohd.yml"
 STACK_TIMEOUT_S = 240.0  # a whole scenario on 2 busy cores; case2 takes ~2 s, crossing ~4 s
 GRACE_S = 10.0  # compose's default stop_grace_period
 POS_ATOL_M = 1e-4  # Rerun stores positions as float32 (60 m: ~4e-6 m rounding)
@@ -331,19 +335,22 @@ def active_services(env: dict[str, str]) -> dict[str, dict]:
 
 
 def router_of(services: dict[str, dict]) -> tuple[str, int]:
-    """The router service's name and the port it listens on (``--listen tcp/[::]:PORT``)."""
-    routers = [n for n, s in services.items() if str(s.get("image", "")).startswith(ROUTER_IMAGE)]
-    assert len(routers) == 1, f"one {ROUTER_IMAGE} service expected, got {routers}"
+    """The router service's name and the port it listens on (``tcp/[::]:PORT``, from
+    ``DCUAV_ZENOH_LISTEN`` or ``--listen``)."""
+    routers = [n for n, s in services.items() if (s.get("command") or [""])[0] == "router"]
+    assert len(routers) == 1, f"one `dcuav router` service expected, got {routers}"
     args = services[routers[0]]["command"]
     listen = [args[i + 1] for i, a in enumerate(args) if a in ("--listen", "-l")]
-    assert len(listen) == 1, f"router listens on {listen}"
+    listen = listen or [services[routers[0]].get("environment", {}).get("DCUAV_ZENOH_LISTEN")]
+    assert len(listen) == 1 and listen[0], f"router listens on {listen}"
     m = re.fullmatch(r"tcp/\[::\]:([0-9]+)", listen[0])
     assert m, f"router listen endpoint {listen[0]!r}: expected tcp/[::]:PORT"
     return routers[0], int(m.group(1))
 
 
 def dcuav_services(services: dict[str, dict]) -> dict[str, dict]:
-    return {n: s for n, s in services.items() if "build" in s}
+    """Every service of the project's image (the router included)."""
+    return {n: s for n, s in services.items() if s.get("image") == IMAGE}
 
 
 def service_argv(svc: dict, dockerfile: Dockerfile) -> list[str]:
@@ -357,8 +364,9 @@ def bind_mounts(svc: dict) -> dict[str, str]:
     """container path -> host path of the service's bind mounts."""
     out = {}
     for spec in svc.get("volumes", []):
-        host, container = spec.split(":")[:2]
+        host, container, *mode = spec.split(":")
         assert host.startswith(("./", "/")), f"{spec}: only bind mounts are expected"
+        assert mode in ([], ["ro"], ["rw"]), spec
         out[container] = host
     return out
 
@@ -413,13 +421,17 @@ def _dockerignore_allows(path: str) -> bool:
     lines = [ln.strip() for ln in DOCKERIGNORE.read_text().splitlines()]
     rules = [ln for ln in lines if ln and not ln.startswith("#")]
     assert rules[0] == "*", ".dockerignore is expected to be an allow-list starting with '*'"
-    top = path.strip("/").split("/")[0]
-    return f"!{top}" in rules
+    path = path.strip("/")
+    allowed = [r[1:].strip("/") for r in rules if r.startswith("!")]
+    return any(path == a or path.startswith(a + "/") for a in allowed)
 
 
 def test_dockerfile_copies_only_what_exists():
     df = Dockerfile.read()
-    assert df.all("FROM") == ["python:3.11-slim"]
+    # The base image is a build argument (a local one where no registry answers:
+    # docs/compose.md), python:3.11-slim by default, for the build stage and the image alike.
+    assert df.instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim"), df.instructions[0]
+    assert df.all("FROM") == ["${BASE_IMAGE} AS build", "${BASE_IMAGE}"]
     copies = df.copies()
     sources = [s for srcs, _ in copies for s in srcs]
     for src in sources:
@@ -440,7 +452,7 @@ def test_dockerfile_copies_only_what_exists():
 
 def test_dockerfile_installs_the_project_and_runs_as_a_user():
     df = Dockerfile.read()
-    installs = [r for r in df.all("RUN") if re.search(r"\bpip install \.(\s|$)", r)]
+    installs = [r for r in df.all("RUN") if re.search(r"\bpip install (\$\w+ )?\.(\s|$)", r)]
     assert installs, "no `pip install .` (the project from its own pyproject.toml)"
     assert not any("[test]" in r or "-e " in r for r in df.all("RUN")), "test extra or editable"
     users = [(i, rest) for i, (k, rest) in enumerate(df.instructions) if k == "USER"]
@@ -480,6 +492,8 @@ def test_dockerfile_sources_build_the_package(tmp_path):
     context = tmp_path / "image" / workdir[-1].lstrip("/")
     context.mkdir(parents=True)
     for sources, dest in df.copies():
+        if dest.startswith("/"):
+            continue  # not the sources (the wheelhouse, a script of the build stage)
         target = context / dest
         for src in sources:
             path = ROOT / src
@@ -522,59 +536,147 @@ def _console_script(name: str) -> str:
 
 # ---------------------------------------------------------------------------------------------
 # Consistency of the compose file.
-def test_compose_pins_the_router_of_the_python_library():
+def test_compose_routes_through_dcuav_router_and_pins_the_official_image():
+    """The router is `dcuav router` from the project image (the image every service runs,
+    built by this service), enforcing the credentials; the official image, the documented
+    alternative (docker/compose.zenohd.yml), is pinned at the Python library's version."""
     services = compose_file()["services"]
     name, port = router_of(services)
+    router = services[name]
+    assert router["image"] == IMAGE and router["build"]["context"] == "."
+    assert set(router["build"]["args"]) == {"BASE_IMAGE", "PIP_INSTALL_ARGS"}
+    assert [n for n, s in services.items() if "build" in s] == [name], "one build, one image"
+    assert {s["image"] for s in services.values()} == {IMAGE}
+    assert "--auth" in router["command"] and "--insecure" not in router["command"]
+    assert router.get("init") is True and port == 7447
     version = importlib.metadata.version("eclipse-zenoh")
-    assert services[name]["image"] == f"{ROUTER_IMAGE}:{version}"
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
     assert f"eclipse-zenoh=={version}" in project["project"]["dependencies"]
-    assert "--no-multicast-scouting" in services[name]["command"]
-    assert services[name].get("init") is True, "zenohd as PID 1 would ignore SIGTERM"
-    assert port == 7447
+    official = read_strict_yaml(ZENOHD_OVERRIDE.read_text())["services"][name]
+    assert official["image"] == f"{ROUTER_IMAGE}:{version}"
+    assert official["build"]["args"] == {"ZENOH_VERSION": version}
+    zenohd = (ROOT / official["build"]["context"] / "Dockerfile").read_text()
+    assert "FROM eclipse/zenoh:${ZENOH_VERSION}" in zenohd
+    assert "--no-multicast-scouting" in official["command"]
+    assert official.get("init") is True, "zenohd as PID 1 would ignore SIGTERM"
+    assert "tcp/[::]:7447" in official["command"]
+
+
+def test_compose_services_run_unprivileged_with_their_own_credentials():
+    """Every container runs as the host user without capabilities; each mounts, read-only,
+    only its own role's file of `dcuav auth` (the router: the dictionary and the ACL)."""
+    from dcuav.common.domain.scenario import Scenario
+
+    env = env_set("crossing")
+    services = active_services(env)
+    scenario = Scenario.load(env["DCUAV_SCENARIO"])
+    for name, svc in services.items():
+        assert svc["user"] == "1000:1000" and svc["cap_drop"] == ["ALL"], name
+        assert svc["security_opt"] == ["no-new-privileges:true"], name
+        args = svc["command"]
+        role = {"gcu": "gcu", "record": "recorder", "router": None}.get(args[0])
+        if args[0] == "uav":
+            role = args[args.index("--id") + 1]
+        wanted = ["users.txt", "acl.json5"] if role is None else [f"{role}.json"]
+        secrets_dir = f"./secrets/{scenario.name}"
+        expected = {f"/run/secrets/dcuav/{f}": f"{secrets_dir}/{f}" for f in wanted}
+        mounts = {c: h for c, h in bind_mounts(svc).items() if c.startswith("/run/secrets/")}
+        assert mounts == expected, (name, mounts)
+        assert all(v.endswith(":ro") for v in svc["volumes"] if "/run/secrets/" in v), name
+        assert args[args.index("--auth") + 1] == "/run/secrets/dcuav", name
+    assert sorted(a["command"][3] for a in services.values() if a["command"][0] == "uav") == sorted(
+        scenario.uav_ids
+    )
+
+
+def container_root(svc: dict, host_dir: Path, root: Path) -> Path:
+    """`root`, made to stand for the service's container file system: a symbolic link per
+    bind mount (its host path resolved against `host_dir`), nothing else."""
+    for container, host in bind_mounts(svc).items():
+        link = root / container.lstrip("/")
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to((host_dir / host).resolve())
+    return root
+
+
+def localize(svc: dict, text: str, root: Path, endpoint: str | None = None) -> str:
+    """`text` (an argument or environment value) as seen from `root`: a path in or above a
+    bind mount moved under `root`; the router's endpoints replaced by `endpoint`."""
+    if endpoint is not None:
+        for name in ("router", "[::]"):
+            text = text.replace(f"tcp/{name}:7447", endpoint)
+    for container in bind_mounts(svc):
+        if (
+            text == container
+            or text.startswith(container + "/")
+            or container.startswith(text + "/")
+        ):
+            return str(root) + text
+    return text
+
+
+def _fresh_env(monkeypatch, svc: dict, root: Path) -> None:
+    for key in [k for k in os.environ if k.startswith("DCUAV_")]:
+        monkeypatch.delenv(key)
+    for key, value in svc.get("environment", {}).items():
+        monkeypatch.setenv(key, localize(svc, str(value), root))
 
 
 @pytest.mark.parametrize("env_name", ENV_SETS)
-def test_compose_commands_parse_and_fit_together(env_name, monkeypatch):
+def test_compose_commands_parse_and_fit_together(env_name, monkeypatch, tmp_path):
     """Every service's command parses with dcuav's argparse and resolves (flags, then its
-    environment) to a client of the router; the UAV services fly each UAV of the scenario
-    once; the GCU and the logger write into the same bind-mounted folder."""
+    environment, with only its own mounts) to a client of the router with its role's
+    credentials, or to the router enforcing the run's access control; the UAV services fly
+    each UAV of the scenario once; the GCU and the logger write into the same bind-mounted
+    folder."""
     from dcuav.common.cli import build_parser
     from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.net import auth
+    from dcuav.common.runtime.router import router_config
     from dcuav.common.runtime.services import bus_config
 
     env = env_set(env_name)
     services = active_services(env)
     router, port = router_of(services)
+    scenario = Scenario.load(env["DCUAV_SCENARIO"])
+    auth.write(tmp_path / "secrets" / scenario.name, scenario.uav_ids)
+    (tmp_path / "runs").mkdir()
     df = Dockerfile.read()
     by_command: dict[str, list[tuple[str, object]]] = defaultdict(list)
     for name, svc in dcuav_services(services).items():
-        assert svc["build"] == ".", f"{name}: built from this Dockerfile"
-        assert router in svc.get("depends_on", []), f"{name}: depends on {router}"
-        argv = service_argv(svc, df)
+        if name != router:
+            assert router in svc.get("depends_on", []), f"{name}: depends on {router}"
+        root = container_root(svc, tmp_path, tmp_path / "roots" / name)
+        argv = [localize(svc, a, root) for a in service_argv(svc, df)]
         assert argv[0] == "dcuav", f"{name}: {argv}"
         try:
             args = build_parser().parse_args(argv[1:])
         except SystemExit as exc:
             pytest.fail(f"{name}: `{shlex.join(argv)}` does not parse (exit {exc.code})")
-        for key in [k for k in os.environ if k.startswith("DCUAV_")]:
-            monkeypatch.delenv(key)
-        for key, value in svc.get("environment", {}).items():
-            monkeypatch.setenv(key, str(value))
+        _fresh_env(monkeypatch, svc, root)
+        if args.command == "router":
+            cfg = router_config(args)
+            assert cfg["mode"] == "router" and cfg["listen"]["endpoints"] == [f"tcp/[::]:{port}"]
+            assert cfg["access_control"]["enabled"] and cfg["scouting"]["multicast"] == {
+                "enabled": False
+            }
+            continue
         bus = bus_config(args, default_mode="peer" if args.command == "gcu" else "client")
         assert bus.mode == "client" and bus.connect == (f"tcp/{router}:{port}",), (name, bus)
+        assert bus.auth is not None and bus.auth.dictionary_file is None, name  # a client
         by_command[args.command].append((name, args))
     assert sorted(by_command) == ["gcu", "record", "uav"], sorted(by_command)
     (gcu_name, gcu), (logger_name, logger) = by_command["gcu"][0], by_command["record"][0]
-    scenario = Scenario.load(env["DCUAV_SCENARIO"])
     assert {a.scenario for cmd in by_command.values() for _, a in cmd} == {scenario.name}
     flown = sorted(a.uav_id for _, a in by_command["uav"])
     assert flown == sorted(scenario.uav_ids), f"UAV services fly {flown}"
     assert gcu.expect_recorder, "the GCU must not start the clock before the logger listens"
-    assert logger.out.parent == gcu.out, "the recording goes next to summary.json"
+    # The same host folder, through each container's own mount.
+    assert logger.out.parent.resolve() == gcu.out.resolve(), "the recording beside summary.json"
     for name, path in ((gcu_name, gcu.out), (logger_name, logger.out)):
         mounts = bind_mounts(services[name])
-        assert any(path.is_relative_to(c) for c in mounts), f"{name}: {path} not in {mounts}"
+        root = tmp_path / "roots" / name
+        assert any(path.is_relative_to(str(root) + c) for c in mounts), f"{name}: {path}"
 
 
 def test_compose_environment_is_read_by_the_code():
@@ -613,45 +715,6 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-class PythonRouter:
-    """A zenoh router in this process in place of the eclipse/zenoh container: listening on a
-    free loopback port, multicast scouting off. `router_args` are the container's zenohd
-    arguments: its listener is replaced by `endpoint`; any argument not emulated fails."""
-
-    EMULATED = ("--no-multicast-scouting",)
-
-    def __init__(self, router_args: list[str]) -> None:
-        import zenoh
-
-        it = iter(router_args)
-        for arg in it:
-            if arg in ("--listen", "-l"):
-                next(it)
-            else:
-                assert arg in self.EMULATED, f"zenohd argument {arg!r} is not emulated here"
-        self._session, error = None, None
-        for _ in range(5):  # a free port can be taken between probing and listening
-            self.endpoint = f"tcp/127.0.0.1:{_free_port()}"
-            config = {
-                "mode": "router",
-                "listen": {"endpoints": [self.endpoint]},
-                "scouting": {"multicast": {"enabled": False}, "delay": 0},
-                "adminspace": {"enabled": False},
-            }
-            try:
-                self._session = zenoh.open(zenoh.Config.from_json5(json.dumps(config)))
-                break
-            except zenoh.ZError as exc:
-                error = exc
-        assert self._session is not None, f"the router did not open: {error}"
-
-    def close(self) -> None:
-        """Stop routing (idempotent), as compose stops the router container."""
-        session, self._session = self._session, None
-        if session is not None:
-            session.close()
-
-
 @dataclass
 class StackRun:
     codes: dict[str, int]  # every service's exit code (negative: killed by that signal)
@@ -669,40 +732,41 @@ class StackRun:
 
 
 def run_stack(env: dict[str, str], tmp_path: Path) -> StackRun:
-    """`docker compose up --exit-code-from gcu` with `env`, as local processes."""
+    """`docker compose up --exit-code-from gcu` with `env`, as local processes (the router
+    first, as compose starts it first)."""
+    from dcuav.common.domain.scenario import Scenario
+    from dcuav.common.net import auth
+
     services = active_services(env)
     router_name, port = router_of(services)
+    scenario = Scenario.load(env["DCUAV_SCENARIO"])
+    auth.write(tmp_path / "secrets" / scenario.name, scenario.uav_ids)
     df = Dockerfile.read()
     runs = tmp_path / "runs"
+    runs.mkdir()
     logs_dir = tmp_path / "logs"
     logs_dir.mkdir()
     base_env = {k: v for k, v in os.environ.items() if not k.startswith("DCUAV_")}
     # NUMBA_CACHE_DIR names a directory of the image; here the kernels' in-tree cache (made
-    # ready by conftest.py) serves instead.
-    base_env.update({k: v for k, v in df.env().items() if k != "NUMBA_CACHE_DIR"})
+    # ready by conftest.py) serves instead. PATH is the image's: this environment's instead.
+    skip = ("NUMBA_CACHE_DIR", "PATH")
+    base_env.update({k: v for k, v in df.env().items() if k not in skip})
     procs: dict[str, subprocess.Popen] = {}
     logs: dict[str, Path] = {}
     exits: queue.Queue = queue.Queue()
     codes: dict[str, int] = {}
     killed: list[str] = []
-    router = PythonRouter(services[router_name]["command"])
-    target = f"tcp/{router_name}:{port}"
-
-    def local(svc: dict, text: str) -> str:
-        text = text.replace(target, router.endpoint)
-        for container, host in bind_mounts(svc).items():
-            assert host == "./runs", f"unexpected bind mount {host}:{container}"
-            if text == container or text.startswith(container + "/"):
-                text = str(runs) + text[len(container) :]
-        return text
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    ordered = sorted(dcuav_services(services).items(), key=lambda kv: kv[0] != router_name)
 
     try:
-        for name, svc in dcuav_services(services).items():
-            argv = [local(svc, a) for a in service_argv(svc, df)]
+        for name, svc in ordered:
+            root = container_root(svc, tmp_path, tmp_path / "roots" / name)
+            argv = [localize(svc, a, root, endpoint) for a in service_argv(svc, df)]
             argv[0] = _console_script(argv[0])
             proc_env = dict(base_env)
             environment = svc.get("environment", {}).items()
-            proc_env.update({k: local(svc, str(v)) for k, v in environment})
+            proc_env.update({k: localize(svc, str(v), root, endpoint) for k, v in environment})
             logs[name] = logs_dir / f"{name}.log"
             with logs[name].open("w") as log:
                 procs[name] = subprocess.Popen(
@@ -726,7 +790,6 @@ def run_stack(env: dict[str, str], tmp_path: Path) -> StackRun:
             if name not in codes:
                 with contextlib.suppress(ProcessLookupError):
                     proc.send_signal(signal.SIGTERM)
-        router.close()
         deadline = time.monotonic() + GRACE_S
         while len(codes) < len(procs):
             try:
@@ -741,7 +804,6 @@ def run_stack(env: dict[str, str], tmp_path: Path) -> StackRun:
                 proc.kill()
         for name, proc in procs.items():
             codes.setdefault(name, proc.wait(timeout=GRACE_S))
-        router.close()
     return StackRun(codes, first, killed, logs, runs)
 
 

@@ -51,8 +51,8 @@ STACK_TIMEOUT_S = 300.0  # one stack from `up` to the GCU's exit, 2 busy cores
 BUILD_TIMEOUT_S = 1800.0  # debootstrap + the image, cold
 STOP_S = 10.0  # compose's default grace period: every container stopped within it
 CUT_S = 3.0  # how long the UAV is cut off (less than the 10 s lease: slow, not dead)
-CROSSING = {"COMPOSE_PROFILES": "multi", "DCUAV_SCENARIO": "crossing", **{
-    f"DCUAV_UAV{i}_ID": u for i, u in enumerate(["east", "north", "west", "south"], 1)}}  # fmt: skip
+CROSSING = {"COMPOSE_PROFILES": "multi", "DCUAV_SCENARIO": "crossing"}
+CROSSING |= {f"DCUAV_UAV{i}_ID": u for i, u in enumerate(["east", "north", "west", "south"], 1)}
 CASE2 = {"COMPOSE_PROFILES": "", "DCUAV_SCENARIO": "case2", "DCUAV_UAV1_ID": "uav1"}
 
 
@@ -155,7 +155,8 @@ class Stack:
 
     def network(self) -> str:
         (net,) = _labelled("network", self.project)
-        return _run(["docker", "network", "inspect", "--format", "{{.Name}}", net], 60).stdout.strip()
+        fmt = ["--format", "{{.Name}}"]
+        return _run(["docker", "network", "inspect", *fmt, net], 60).stdout.strip()
 
     def logs(self) -> str:
         return self.compose("logs", "--no-color", check=False).stdout[-8000:]
@@ -358,8 +359,8 @@ def test_a_uav_cut_off_the_network_holds_and_the_run_says_so(stacks, tmp_path):
 
 
 def _running(stack: Stack) -> list[str]:
-    return _run(["docker", "ps", "-q", "--filter",
-                 f"label=com.docker.compose.project={stack.project}"], 60).stdout.split()  # fmt: skip
+    label = f"label=com.docker.compose.project={stack.project}"
+    return _run(["docker", "ps", "-q", "--filter", label], 60).stdout.split()
 
 
 def _exit_codes(stack: Stack) -> dict[str, int]:

@@ -54,7 +54,8 @@ def register(sub) -> None:
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help=f"endpoint to listen on, repeatable (env DCUAV_ZENOH_LISTEN; default {DEFAULT_LISTEN})",
+        help="endpoint to listen on, repeatable (env DCUAV_ZENOH_LISTEN, comma-separated; "
+        f"default {DEFAULT_LISTEN})",
     )
     p.add_argument("--lease-ms", type=int, default=None, help="lease (env DCUAV_ZENOH_LEASE_MS)")
     p.add_argument("--allow-remote", action="store_true", help="permit non-loopback endpoints")
@@ -63,7 +64,8 @@ def register(sub) -> None:
         type=Path,
         default=None,
         metavar="DIR",
-        help=f"enforce DIR/users.txt and DIR/acl.json5 (written by `dcuav auth`; env {ENV_AUTH_DIR})",
+        help="enforce DIR/users.txt and DIR/acl.json5 (written by `dcuav auth`; "
+        f"env {ENV_AUTH_DIR})",
     )
     p.add_argument(
         "--tls",
@@ -112,7 +114,9 @@ def hub_section(auth_dir: Path) -> dict:
         section = zenoh.Config.from_file(str(acl_path)).get_json("access_control")
     except Exception as exc:  # noqa: BLE001 - zenoh.ZError or a parse error: say where
         reason = " ".join(str(exc).split())[:200]
-        raise CliError(f"--auth: {acl_path}: not a zenoh access_control section ({reason})") from None
+        raise CliError(
+            f"--auth: {acl_path}: not a zenoh access_control section ({reason})"
+        ) from None
     acl = json.loads(section)
     if not (isinstance(acl, dict) and acl.get("enabled")):
         raise CliError(f"--auth: {acl_path}: access_control is not enabled")

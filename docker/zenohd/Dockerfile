@@ -1,0 +1,5 @@
+# The official Zenoh router image, as the router service of docker/compose.zenohd.yml: nothing
+# is added (compose builds this instead of pulling, so that the override can replace the
+# router service's build of the project image).
+ARG ZENOH_VERSION=1.10.2
+FROM eclipse/zenoh:${ZENOH_VERSION}
