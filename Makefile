@@ -74,4 +74,5 @@ image: $(WHEELS)
 		$(DOCKER_COMPOSE) -p dcuav build
 
 compose-clean:
-	-docker rmi dcuav:0.1.0 $(DCUAV_BASE_IMAGE)
+	-docker rmi dcuav:0.1.0 dcuav-flight:0.1.0 $(DCUAV_BASE_IMAGE)
+	-docker image prune --force --filter label=org.dcuav.stage >/dev/null

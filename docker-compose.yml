@@ -1,7 +1,9 @@
 # One scenario with docker compose: a Zenoh router, the GCU, the logger and the UAVs, each in its
-# own container of the project's image (dcuav:0.1.0, built from the Dockerfile by the router
-# service), every dcuav service a Zenoh *client* of the router (multicast scouting does not
-# cross Docker's bridge network, so every endpoint is explicit).
+# own container of the project's images, built from the Dockerfile: dcuav-flight:0.1.0 (target
+# flight, built by the router service) for the router, the GCU and the UAVs, and dcuav:0.1.0
+# (the full image: the flight image plus Rerun, built by the logger service) for the logger.
+# Every dcuav service is a Zenoh *client* of the router (multicast scouting does not cross
+# Docker's bridge network, so every endpoint is explicit).
 #
 #   mkdir -p runs secrets                                    # owned by you
 #   cp .env.example .env                                     # optional: scenario, UAV ids, uid
@@ -41,10 +43,11 @@ services:
   router:
     build:
       context: .
+      target: flight
       args:
         BASE_IMAGE: "${DCUAV_BASE_IMAGE:-python:3.11-slim}"
         PIP_INSTALL_ARGS: "${DCUAV_PIP_INSTALL_ARGS:-}"
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     init: true
     user: "${DCUAV_UID:-1000}:${DCUAV_GID:-1000}"
     cap_drop: ["ALL"]
@@ -55,7 +58,7 @@ services:
     command: ["router", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   gcu:
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     depends_on: ["router"]
     init: true
     user: "${DCUAV_UID:-1000}:${DCUAV_GID:-1000}"
@@ -68,6 +71,11 @@ services:
     command: ["gcu", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--auth", "/run/secrets/dcuav", "--expect-recorder", "--out", "/runs/${DCUAV_SCENARIO:-case2}"]
 
   logger:
+    build:
+      context: .
+      args:
+        BASE_IMAGE: "${DCUAV_BASE_IMAGE:-python:3.11-slim}"
+        PIP_INSTALL_ARGS: "${DCUAV_PIP_INSTALL_ARGS:-}"
     image: dcuav:0.1.0
     depends_on: ["router"]
     init: true
@@ -81,7 +89,7 @@ services:
     command: ["record", "${DCUAV_SCENARIO:-case2}", "--allow-remote", "--auth", "/run/secrets/dcuav", "--out", "/runs/${DCUAV_SCENARIO:-case2}/recording.rrd"]
 
   uav1:
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     depends_on: ["router"]
     init: true
     user: "${DCUAV_UID:-1000}:${DCUAV_GID:-1000}"
@@ -94,7 +102,7 @@ services:
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV1_ID:-uav1}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav2:
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     profiles: ["multi"]
     depends_on: ["router"]
     init: true
@@ -108,7 +116,7 @@ services:
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV2_ID:-uav2}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav3:
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     profiles: ["multi"]
     depends_on: ["router"]
     init: true
@@ -122,7 +130,7 @@ services:
     command: ["uav", "${DCUAV_SCENARIO:-case2}", "--id", "${DCUAV_UAV3_ID:-uav3}", "--allow-remote", "--auth", "/run/secrets/dcuav"]
 
   uav4:
-    image: dcuav:0.1.0
+    image: dcuav-flight:0.1.0
     profiles: ["multi"]
     depends_on: ["router"]
     init: true

@@ -65,7 +65,8 @@ DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 ENV_EXAMPLE = ROOT / ".env.example"
 ROUTER_IMAGE = "eclipse/zenoh"  # the official router image: docker/compose.zenohd.yml
-IMAGE = "dcuav:0.1.0"  # the project image, every service's
+IMAGE = "dcuav:0.1.0"  # the project's full image (the logger's)
+FLIGHT_IMAGE = "dcuav-flight:0.1.0"  # the project's flight image (router, GCU, UAVs)
 ZENOHD_OVERRIDE = ROOT / "docker" / "compose.zenohd.yml"
 STACK_TIMEOUT_S = 240.0  # a whole scenario on 2 busy cores; case2 takes ~2 s, crossing ~4 s
 GRACE_S = 10.0  # compose's default stop_grace_period
@@ -349,8 +350,8 @@ def router_of(services: dict[str, dict]) -> tuple[str, int]:
 
 
 def dcuav_services(services: dict[str, dict]) -> dict[str, dict]:
-    """Every service of the project's image (the router included)."""
-    return {n: s for n, s in services.items() if s.get("image") == IMAGE}
+    """Every service of the project's images (the router included)."""
+    return {n: s for n, s in services.items() if s.get("image") in (IMAGE, FLIGHT_IMAGE)}
 
 
 def service_argv(svc: dict, dockerfile: Dockerfile) -> list[str]:
@@ -431,7 +432,14 @@ def test_dockerfile_copies_only_what_exists():
     # The base image is a build argument (a local one where no registry answers:
     # docs/compose.md), python:3.11-slim by default, for the build stage and the image alike.
     assert df.instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim"), df.instructions[0]
-    assert df.all("FROM") == ["${BASE_IMAGE} AS build", "${BASE_IMAGE}"]
+    # Every stage starts from it or from an earlier stage; the images are the stages flight
+    # and full (the last: what a plain `docker build` makes).
+    stages: list[str] = []
+    for line in df.all("FROM"):
+        parent, _, name = line.partition(" AS ")
+        assert parent == "${BASE_IMAGE}" or parent in stages, f"FROM {line}"
+        stages.append(name)
+    assert stages[-1] == "full" and "flight" in stages, stages
     copies = df.copies()
     sources = [s for srcs, _ in copies for s in srcs]
     for src in sources:
@@ -452,8 +460,10 @@ def test_dockerfile_copies_only_what_exists():
 
 def test_dockerfile_installs_the_project_and_runs_as_a_user():
     df = Dockerfile.read()
-    installs = [r for r in df.all("RUN") if re.search(r"\bpip install (\$\w+ )?\.(\s|$)", r)]
-    assert installs, "no `pip install .` (the project from its own pyproject.toml)"
+    installs = [r for r in df.all("RUN") if re.search(r"\bpip wheel [^&]* \.(\s|$)", r)]
+    assert installs, "no `pip wheel ... .` (the project from its own pyproject.toml)"
+    deps = [r for r in df.all("RUN") if "deps.py flight /build/pyproject.toml" in r]
+    assert deps, "the dependencies from pyproject.toml (docker/deps.py)"
     assert not any("[test]" in r or "-e " in r for r in df.all("RUN")), "test extra or editable"
     users = [(i, rest) for i, (k, rest) in enumerate(df.instructions) if k == "USER"]
     assert users and users[-1][1].split(":")[0] not in ("root", "0"), users
@@ -523,8 +533,42 @@ def test_dockerfile_sources_build_the_package(tmp_path):
     assert wanted <= names, f"missing from the package: {sorted(wanted - names)}"
 
 
+def test_the_flight_image_has_what_the_flight_imports():
+    """The flight image (router, GCU, UAVs) lacks rerun-sdk and matplotlib
+    (docker/deps.py): the modules of those services, and their commands' start, import
+    neither (nor pyarrow or PIL, which come with them)."""
+    sys.path.insert(0, str(ROOT / "docker"))
+    try:
+        import deps
+    finally:
+        sys.path.pop(0)
+    split = deps.split(str(ROOT / "pyproject.toml"))
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())
+    assert sorted(split["flight"] + split["recording"]) == sorted(
+        project["project"]["dependencies"]
+    )
+    code = (
+        "import sys\n"
+        "import dcuav.gcu.node, dcuav.uav.node, dcuav.common.runtime.services\n"
+        "import dcuav.common.runtime.router, dcuav.uav.planner_kernel\n"
+        "from dcuav.common.cli import build_parser\n"
+        "for c in ('gcu', 'uav', 'router', 'health', 'auth'):\n"
+        "    build_parser([__import__('dcuav.common.cli', fromlist=['COMMANDS']).COMMANDS[c]])\n"
+        "bad = {'rerun', 'matplotlib', 'pyarrow', 'PIL'} & {m.split('.')[0] for m in sys.modules}\n"
+        "print(sorted(bad))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", f"the flight services import {out.stdout}"
+
+
 def _first_copy(df: Dockerfile) -> int:
-    return next(i for i, (k, _) in enumerate(df.instructions) if k == "COPY")
+    """The first COPY of the sources (into the WORKDIR: a relative destination)."""
+    return next(
+        i
+        for i, (k, rest) in enumerate(df.instructions)
+        if k == "COPY" and not shlex.split(rest)[-1].startswith("/")
+    )
 
 
 def _console_script(name: str) -> str:
@@ -537,16 +581,23 @@ def _console_script(name: str) -> str:
 # ---------------------------------------------------------------------------------------------
 # Consistency of the compose file.
 def test_compose_routes_through_dcuav_router_and_pins_the_official_image():
-    """The router is `dcuav router` from the project image (the image every service runs,
-    built by this service), enforcing the credentials; the official image, the documented
-    alternative (docker/compose.zenohd.yml), is pinned at the Python library's version."""
+    """The router is `dcuav router` from the project's flight image (built by this service;
+    the logger's service builds the full image), enforcing the credentials; the official
+    image, the documented alternative (docker/compose.zenohd.yml), is pinned at the Python
+    library's version."""
     services = compose_file()["services"]
     name, port = router_of(services)
     router = services[name]
-    assert router["image"] == IMAGE and router["build"]["context"] == "."
-    assert set(router["build"]["args"]) == {"BASE_IMAGE", "PIP_INSTALL_ARGS"}
-    assert [n for n, s in services.items() if "build" in s] == [name], "one build, one image"
-    assert {s["image"] for s in services.values()} == {IMAGE}
+    assert router["image"] == FLIGHT_IMAGE and router["build"]["context"] == "."
+    assert router["build"]["target"] == "flight"
+    builds = {n: s["build"] for n, s in services.items() if "build" in s}
+    assert sorted(builds) == sorted([name, "logger"]), builds
+    assert "target" not in builds["logger"] and services["logger"]["image"] == IMAGE
+    for build in builds.values():
+        assert build["args"] == {"BASE_IMAGE": "${DCUAV_BASE_IMAGE:-python:3.11-slim}",
+                                 "PIP_INSTALL_ARGS": "${DCUAV_PIP_INSTALL_ARGS:-}"}  # fmt: skip
+    others = {s["image"] for n, s in services.items() if n != "logger"}
+    assert others == {FLIGHT_IMAGE}, "the router, the GCU and the UAVs in the flight image"
     assert "--auth" in router["command"] and "--insecure" not in router["command"]
     assert router.get("init") is True and port == 7447
     version = importlib.metadata.version("eclipse-zenoh")

@@ -44,7 +44,7 @@ import pytest
 import test_compose as tc
 
 ROOT = Path(__file__).resolve().parents[1]
-IMAGE = "dcuav:0.1.0"
+IMAGE = "dcuav-flight:0.1.0"  # the intruder's (zenoh, no credentials)
 BASE_IMAGE = "dcuav-base:bookworm"
 PROJECT_PREFIX = "dcuav-test-"
 STACK_TIMEOUT_S = 300.0  # one stack from `up` to the GCU's exit, 2 busy cores
