@@ -38,6 +38,9 @@ RUN python3 -m venv /opt/dcuav \
     && python3 /build/deps.py flight /build/pyproject.toml > /build/flight.txt \
     && /opt/dcuav/bin/python -m pip install $PIP_INSTALL_ARGS -r /build/flight.txt \
     && /bin/sh /build/slim-venv.sh /opt/dcuav/lib/python3.11/site-packages
+# The build stages' images (untagged, kept by the classic builder as its cache) carry this label:
+# `docker image prune --filter label=org.dcuav.stage` removes them (`make compose-clean`).
+LABEL org.dcuav.stage=build
 
 # The recording dependencies, into /opt/dcuav-recording (on the venv's path in the full image),
 # without what the venv has already.

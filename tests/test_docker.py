@@ -292,6 +292,26 @@ def test_make_compose_flies_case2(image, tmp_path):
                 _run([*rm, *left], 120, check=False)
 
 
+def test_make_compose_with_tls_flies_case2(image, tmp_path):
+    """`DCUAV_TLS=1 make compose`: mutual TLS between the containers (docker/compose.tls.yml)."""
+    project = PROJECT_PREFIX + secrets.token_hex(4)
+    runs, creds = tmp_path / "runs", tmp_path / "secrets"
+    env = {**os.environ, "COMPOSE_PROJECT_NAME": project, "DCUAV_RUNS": str(runs),
+           "DCUAV_SECRETS": str(creds), "PYTHON": sys.executable, "DCUAV_TLS": "1"}  # fmt: skip
+    try:
+        proc = _run(["docker/compose.sh", "case2"], STACK_TIMEOUT_S, env=env, check=False)
+        assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-2000:]
+        assert "listening on tls/[::]:7447" in proc.stdout, proc.stdout[-3000:]
+        summary = json.loads((runs / "case2" / "summary.json").read_text())
+        assert summary["ok"] is True, summary
+        assert (creds / "case2" / "tls" / "router.pem").is_file()
+    finally:
+        for kind, rm in (("ps", ["docker", "rm", "-f"]), ("network", ["docker", "network", "rm"])):
+            left = _labelled(kind, project)
+            if left:
+                _run([*rm, *left], 120, check=False)
+
+
 def test_crossing_in_containers(stacks, tmp_path):
     stack = stacks(CROSSING)
     t0 = time.monotonic()
@@ -384,6 +404,17 @@ def test_compose_stop_stops_every_container_within_the_grace_period(stacks):
         follower.wait_step(1, STACK_TIMEOUT_S)
     finally:
         follower.close()
+    # Every service reports healthy (`dcuav health`, the image's HEALTHCHECK, every 10 s).
+    ids = _labelled("ps", stack.project)
+    health: dict[str, str] = {}
+    for _ in range(60):
+        fmt = '{{index .Config.Labels "com.docker.compose.service"}} {{.State.Health.Status}}'
+        health = dict(_run(["docker", "inspect", "--format", fmt, *ids], 60).stdout.split("\n")
+                      [i].split() for i in range(len(ids)))  # fmt: skip
+        if set(health.values()) == {"healthy"}:
+            break
+        time.sleep(1)
+    assert set(health.values()) == {"healthy"} and len(health) == 7, health
     t0 = time.monotonic()
     stack.compose("stop", "--timeout", str(int(STOP_S)), timeout=60)
     took = time.monotonic() - t0
