@@ -906,3 +906,71 @@ def test_compose_stack_as_local_processes(env_name, tmp_path):
     for uav, u in summary["uavs"].items():
         np.testing.assert_allclose(flown[uav], u["flown"], atol=POS_ATOL_M, err_msg=uav)
     assert any(t.startswith("run ended") for t in texts), "the logger recorded the end of the run"
+
+
+# ---------------------------------------------------------------------------------------------
+# The image's health check (`dcuav health`), on a made-up /proc.
+_TCP_HEADER = "  sl  local_address rem_address   st tx_queue rx_queue tr tm->when retrnsmt   uid\n"
+
+
+def _fake_proc(tmp_path: Path, argv: list[str], env: dict[str, str], tcp: list[str]) -> Path:
+    proc = tmp_path / "proc"
+    (proc / "7").mkdir(parents=True)
+    (proc / "7" / "cmdline").write_bytes(b"\0".join(a.encode() for a in argv) + b"\0")
+    (proc / "7" / "environ").write_bytes(b"\0".join(f"{k}={v}".encode() for k, v in env.items()))
+    (proc / "1").mkdir()
+    (proc / "1" / "cmdline").write_bytes(b"/sbin/docker-init\0--\0")
+    (proc / "net").mkdir()
+    lines = [f"   {i}: {line} 00000000:00000000 00:00000000 00000000  1000\n" for i, line in
+             enumerate(tcp)]  # fmt: skip
+    (proc / "net" / "tcp").write_text(_TCP_HEADER + "".join(lines))
+    (proc / "net" / "tcp6").write_text(_TCP_HEADER)
+    return proc
+
+
+@pytest.mark.parametrize(
+    "argv, env, tcp, healthy",
+    [
+        # The router: listening on 7447 (0x1D17), from DCUAV_ZENOH_LISTEN or --listen.
+        (["/opt/dcuav/bin/dcuav", "router"], {"DCUAV_ZENOH_LISTEN": "tcp/[::]:7447"},
+         ["00000000:1D17 00000000:0000 0A"], True),
+        (["/opt/dcuav/bin/dcuav", "router", "--listen", "tcp/[::]:7448"], {},
+         ["00000000:1D17 00000000:0000 0A"], False),
+        # A client: an established connection to the router's port, or not.
+        (["/usr/bin/python3", "/opt/dcuav/bin/dcuav", "uav", "case2", "--id", "uav1"],
+         {"DCUAV_ZENOH_CONNECT": "tcp/router:7447"}, ["020012AC:A0B4 030012AC:1D17 01"], True),
+        (["/opt/dcuav/bin/dcuav", "gcu", "case2"], {"DCUAV_ZENOH_CONNECT": "tls/router:7447"},
+         ["020012AC:A0B4 030012AC:1D17 02"], False),  # SYN_SENT: still connecting
+        (["/opt/dcuav/bin/dcuav", "auth", "case2"], {}, [], False),  # not a service
+    ],
+)  # fmt: skip
+def test_health_check_reads_proc(tmp_path, argv, env, tcp, healthy):
+    from dcuav.common.runtime.router import health
+
+    ok, why = health(_fake_proc(tmp_path, argv, env, tcp))
+    assert ok is healthy, why
+
+
+def test_dcuav_router_refuses_to_listen_on_tcp_without_credentials(tmp_path, monkeypatch):
+    from dcuav.common.cli import build_parser
+    from dcuav.common.net import auth
+    from dcuav.common.runtime.process import CliError
+    from dcuav.common.runtime.router import router_config
+
+    for key in [k for k in os.environ if k.startswith("DCUAV_")]:
+        monkeypatch.delenv(key)
+    parse = build_parser().parse_args
+    with pytest.raises(CliError, match="--auth DIR"):
+        router_config(parse(["router", "--allow-remote", "--listen", "tcp/[::]:7447"]))
+    with pytest.raises(CliError, match="not a loopback address"):
+        router_config(parse(["router", "--insecure", "--listen", "tcp/[::]:7447"]))
+    assert "access_control" not in router_config(parse(["router", "--insecure"]))
+    with pytest.raises(CliError, match="users.txt: missing"):
+        router_config(parse(["router", "--auth", str(tmp_path)]))
+    auth.write(tmp_path / "a", ["uav1"])
+    cfg = router_config(parse(["router", "--auth", str(tmp_path / "a")]))
+    assert cfg["transport"]["auth"]["usrpwd"] == {
+        "dictionary_file": str((tmp_path / "a" / "users.txt").resolve())
+    }
+    assert cfg["access_control"]["default_permission"] == "deny"
+    assert cfg["listen"]["endpoints"] == ["tcp/127.0.0.1:7447"]
