@@ -348,14 +348,20 @@ def test_a_killed_uav_container_is_lost_and_the_others_finish(stacks):
     print(f"\nkilled east at step {at['step']}: {east['lost']}", file=sys.stderr)
 
 
+# Lockstep crossing is over in ~3 s, less than a `docker network disconnect` can take on a
+# loaded machine: the GCU's clock ticks are delayed by 0.4 s each (`--faults`, delay only: the
+# order and the outcome of a lockstep run are unchanged), so the cut lands mid-run.
+SLOW_TICKS = ("--faults", "delay_ms=400,keys=clock")
+
+
 def test_a_uav_cut_off_the_network_holds_and_the_run_says_so(stacks, tmp_path):
-    stack = stacks(CROSSING, _with_gcu_flags(CROSSING, "--status"))
+    stack = stacks(CROSSING, _with_gcu_flags(CROSSING, "--status", *SLOW_TICKS))
     stack.compose("up", "--detach", "--no-build", timeout=STACK_TIMEOUT_S)
     gcu, uav = stack.container("gcu"), stack.container("uav2")  # north
     net = stack.network()
     follower = StatusFollower(gcu)
     try:
-        follower.wait_step(1, STACK_TIMEOUT_S)
+        follower.wait_step(2, STACK_TIMEOUT_S)
         _run(["docker", "network", "disconnect", net, uav], 60)
         cut_at = follower.progress[-1]
         assert cut_at["reached"] == 0, cut_at  # cut off before the end
