@@ -25,6 +25,17 @@ GCU with envelopes (`SENSING`: 10 Hz, 5 cm noise, 0.1 s latency), and by a naive
 (the same estimates, predicted at constant velocity without envelope). Clearance and
 collisions are measured against the true motion in all three. Targets: sensed, no flight below
 the safety radius and >= 99 % goals reached.
+
+``--plant rigid_body`` (issue 16): the default (non-maneuvering) scenes with `[plant]` and
+`[wind]` tables added (`random_scene(..., plant=...)`): the UAV flies the rigid-body plant
+(dcuav.uav.plant) at 100 Hz under its tracking controller, by default in issue 16's wind
+(`ISSUE16_PLANT`: mean [1, -0.5, 0] m/s, gusts 0.6 m/s over 2 s, +10 % mass and inertia, drag
+0.1 N/(m/s), the GCU's tube 0.5 m), the gusts seeded per scene (`wind_seed`); `--wind-mean`,
+`--gust-std`, `--gust-time`, `--mass-error`, `--drag`, `--tube` change it. Flown once, GCU on.
+Clearance and collisions are measured along the flown 10 Hz path (the summary's); reported
+as above plus the tracking error (each flight's max and median over its 10 Hz samples: their
+median and p95 over the flights). Targets: no flight below the safety radius, >= 99 % goals
+reached (at rest within 0.3 m).
 """
 
 from __future__ import annotations
@@ -56,6 +67,22 @@ SENSING = {  # the sensors of --sensing's scenes (max_accel_mps2: ASSUMED x the 
     "range_m": 50.0,
     "horizon_s": 3.0,
 }
+ISSUE16_PLANT = {  # --plant rigid_body's default tables (issue 16's wind and model error)
+    "plant": {
+        "model": "rigid_body",
+        "rate_hz": 100.0,
+        "mass_error": 0.1,
+        "inertia_error": 0.1,
+        "drag_n_per_mps": 0.1,
+        "tube_m": 0.5,
+    },
+    "wind": {"mean_mps": [1.0, -0.5, 0.0], "gust_std_mps": 0.6, "gust_time_s": 2.0},
+}
+
+
+def wind_seed(seed: int, index: int) -> int:
+    """The gusts' seed of scene `index` of `seed` (independent of the scene's own draws)."""
+    return int(np.random.default_rng([seed, index, 16]).integers(2**31))
 
 
 def random_scene(
@@ -65,10 +92,13 @@ def random_scene(
     maneuvering: bool = False,
     sensing: bool | None = None,
     accel_mps2: float = MANEUVER_ACCEL_MPS2,
+    plant: dict | None = None,
 ) -> Scenario:
     """Scene `index` of the benchmark with `seed` (independent of every other scene);
     maneuvering: the obstacles of --sensing, |a| <= accel_mps2; sensing: with `SENSING` as
-    its [sensing] table, assuming ASSUMED x accel_mps2 (default: when maneuvering)."""
+    its [sensing] table, assuming ASSUMED x accel_mps2 (default: when maneuvering); plant:
+    {"plant": {...}, "wind": {...}} added as the scene's [plant] and [wind] tables (the wind's
+    seed, unless given, `wind_seed(seed, index)`); the obstacles, start and goal are the same."""
     rng = np.random.default_rng([seed, index] + ([1] if maneuvering else []))
     room = np.array(ROOM_M)
     inset = 3.0
@@ -115,6 +145,10 @@ def random_scene(
     }
     if maneuvering if sensing is None else sensing:
         data["sensing"] = dict(SENSING, max_accel_mps2=ASSUMED * accel_mps2)
+    if plant is not None:
+        data["plant"] = dict(plant["plant"])
+        if plant.get("wind") is not None:
+            data["wind"] = {"seed": wind_seed(seed, index), **plant["wind"]}
     return Scenario.from_dict(
         data, source=f"dcuav.common.bench.avoidance.random_scene({seed}, {index})"
     )
@@ -209,6 +243,7 @@ MODES = {  # mode: (maneuvering, sensing, GCU enabled, envelopes)
     "oracle": (True, False, True, True),
     "sensed": (True, True, True, True),
     "naive": (True, True, True, False),
+    "rigid_body": (False, False, True, True),  # --plant rigid_body: the default scenes
 }
 
 
@@ -219,12 +254,19 @@ def run_avoidance(
     progress=None,
     sensing: bool = False,
     accel_mps2: float = MANEUVER_ACCEL_MPS2,
+    plant: dict | None = None,
 ) -> dict:
     """Fly `count` random scenes with the GCU on and off (sensing: the maneuvering scenes,
-    |a| <= accel_mps2, with the oracle, sensed and naive GCUs); the figures as a dict."""
+    |a| <= accel_mps2, with the oracle, sensed and naive GCUs; plant: the default scenes with
+    these [plant]/[wind] tables, GCU on); the figures as a dict."""
     out = {"count": count, "seed": seed, "safety_radius_m": SAFETY_M, "params": "paper"}
-    modes = ("oracle", "sensed", "naive") if sensing else ("gcu_on", "gcu_off")
+    if plant is not None:
+        modes = ("rigid_body",)
+    else:
+        modes = ("oracle", "sensed", "naive") if sensing else ("gcu_on", "gcu_off")
     out["modes"] = list(modes)
+    if plant is not None:
+        out["plant"] = plant
     if sensing:
         out["sensing"] = dict(
             SENSING, max_accel_mps2=ASSUMED * accel_mps2, maneuver_accel_mps2=accel_mps2
@@ -235,10 +277,18 @@ def run_avoidance(
         wall0 = time.perf_counter()
         for i in range(count):
             scene = random_scene(
-                seed, i, maneuvering=maneuvering, sensing=sensed, accel_mps2=accel_mps2
-            )
+                seed, i, maneuvering=maneuvering, sensing=sensed, accel_mps2=accel_mps2,
+                plant=plant if mode == "rigid_body" else None,
+            )  # fmt: skip
             res = run_scenario(scene, gcu_enabled=enabled, envelopes=envelopes)
             u = res.summary["uavs"]["uav1"]
+            tracking = {}
+            if mode == "rigid_body":
+                tracking = {
+                    "max_tracking_error_m": u["max_tracking_error_m"],
+                    "median_tracking_error_m": u["median_tracking_error_m"],
+                    "final_error_m": u["final_error_m"],
+                }
             flights.append(
                 {
                     "index": i,
@@ -250,6 +300,7 @@ def run_avoidance(
                     "sim_time_s": res.summary["sim_time_s"],
                     "plan_times_s": res.solve_times_s["uav1"],
                     "obstacles": len(scene.obstacles),
+                    **tracking,
                 }
             )
             if progress is not None and (i + 1) % 20 == 0:
@@ -281,6 +332,22 @@ def run_avoidance(
                 if f["collided"] or not f["reached"]
             ],
         }
+        if mode == "rigid_body":
+            out[mode]["tracking_error_m"] = tracking_distribution(flights)
+            out[mode]["flights"] = [
+                {k: f[k] for k in ("index", "reached", "min_clearance_m", *tracking)}
+                for f in flights
+            ]
+    return out
+
+
+def tracking_distribution(flights: list[dict]) -> dict:
+    """The tracking error over flights: of each flight's max and of its median, the median,
+    p95 and max over the flights."""
+    out = {}
+    for key in ("max", "median"):
+        values = [f[f"{key}_tracking_error_m"] for f in flights]
+        out[key] = {"median": _pct(values, 50), "p95": _pct(values, 95), "max": max(values)}
     return out
 
 
@@ -295,6 +362,7 @@ def report(fig: dict) -> list[str]:
         "oracle": "oracle GCU",
         "sensed": "sensed GCU (envelopes)",
         "naive": "naive sensed GCU (no envelope)",
+        "rigid_body": "GCU on, rigid body",
     }
     if "sensing" in fig:
         sn = fig["sensing"]
@@ -302,6 +370,17 @@ def report(fig: dict) -> list[str]:
             f"maneuvering obstacles (|a| <= {sn['maneuver_accel_mps2']:g} m/s^2); sensors "
             f"{sn['rate_hz']:g} Hz, noise {sn['position_noise_m']:g} m, latency "
             f"{sn['latency_s']:g} s, assumed bound {sn['max_accel_mps2']:g} m/s^2"
+        )
+    if "plant" in fig:
+        pl, wd = fig["plant"]["plant"], fig["plant"].get("wind") or {}
+        lines.append(
+            f"rigid-body plant {pl.get('rate_hz', 100.0):g} Hz, mass +"
+            f"{100 * pl.get('mass_error', 0.0):g} %, inertia +"
+            f"{100 * pl.get('inertia_error', 0.0):g} %, drag {pl.get('drag_n_per_mps', 0.0):g} "
+            f"N/(m/s), tube {pl.get('tube_m', 0.5):g} m; wind mean "
+            f"{list(wd.get('mean_mps', [0.0, 0.0, 0.0]))} m/s, gusts "
+            f"{wd.get('gust_std_mps', 0.0):g} m/s over {wd.get('gust_time_s', 2.0):g} s "
+            "(seeded per scene); clearance along the flown 10 Hz path"
         )
     for mode in fig.get("modes", ("gcu_on", "gcu_off")):
         m = fig[mode]
@@ -321,7 +400,14 @@ def report(fig: dict) -> list[str]:
             f"{m['planning_s_per_flight_median']:.2f} s per flight (median); "
             f"wall {m['wall_time_s']:.1f} s",
         ]
-        if m["failures"] and mode in ("gcu_on", "sensed", "oracle"):
+        if "tracking_error_m" in m:
+            te = m["tracking_error_m"]
+            lines.append(
+                f"  tracking error per flight: max {te['max']['median']:.3f} m median, "
+                f"{te['max']['p95']:.3f} p95, {te['max']['max']:.3f} worst; median "
+                f"{te['median']['median']:.3f} m median, {te['median']['p95']:.3f} p95"
+            )
+        if m["failures"] and mode in ("gcu_on", "sensed", "oracle", "rigid_body"):
             lines.append(f"  failed scenes (index): {[f['index'] for f in m['failures']]}")
     return lines
 
@@ -335,17 +421,65 @@ def _cmd_avoidance(args) -> int:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
     if not 0 < args.accel <= 10:
         raise CliError(f"--accel must be in (0, 10] m/s^2, got {args.accel}")
+    plant = plant_tables(args)
     fig = run_avoidance(
-        args.count, args.seed, progress=print, sensing=args.sensing, accel_mps2=args.accel
-    )
+        args.count, args.seed, progress=print, sensing=args.sensing, accel_mps2=args.accel,
+        plant=plant,
+    )  # fmt: skip
     print("\n".join(report(fig)))
     if args.out:
         path = Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(fig, indent=1) + "\n")
         print(f"figures written to {path}")
-    on = fig["sensed" if args.sensing else "gcu_on"]
+    on = fig["rigid_body" if plant is not None else "sensed" if args.sensing else "gcu_on"]
     return 0 if on["collision_rate"] == 0 and on["reached_rate"] >= 0.99 else 1
+
+
+_PLANT_OPTIONS = (  # option dest: (table, key)
+    ("wind_mean", "wind", "mean_mps"),
+    ("gust_std", "wind", "gust_std_mps"),
+    ("gust_time", "wind", "gust_time_s"),
+    ("mass_error", "plant", "mass_error"),
+    ("inertia_error", "plant", "inertia_error"),
+    ("drag", "plant", "drag_n_per_mps"),
+    ("tube", "plant", "tube_m"),
+    ("plant_rate", "plant", "rate_hz"),
+)
+
+
+def plant_tables(args) -> dict | None:
+    """--plant and its options as `random_scene`'s plant tables (None: today's replay);
+    `ISSUE16_PLANT` where an option is not given. Values are validated by the scenario."""
+    from dcuav.common.runtime.process import CliError
+
+    plant = getattr(args, "plant", None)
+    given = [o for o, _, _ in _PLANT_OPTIONS if getattr(args, o, None) is not None]
+    if plant in (None, "kinematic"):
+        if given:
+            raise CliError(f"--{given[0].replace('_', '-')} needs --plant rigid_body")
+        return None
+    if plant != "rigid_body":
+        raise CliError(f"--plant must be kinematic or rigid_body, got {plant!r}")
+    if args.sensing:
+        raise CliError("--plant rigid_body flies the default scenes: not with --sensing")
+    tables = {k: dict(v) for k, v in ISSUE16_PLANT.items()}
+    for dest, table, key in _PLANT_OPTIONS:
+        value = getattr(args, dest, None)
+        if value is not None:
+            tables[table][key] = value
+    try:  # a bad value is refused before the first scene, with the scenario's message
+        random_scene(0, 0, plant=tables)
+    except ValueError as e:
+        raise CliError(str(e)) from None
+    return tables
+
+
+def _wind_mean(text: str) -> list[float]:
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise ValueError(text)
+    return [float(v) for v in parts]
 
 
 def register_bench(sub) -> None:
@@ -369,4 +503,29 @@ def register_bench(sub) -> None:
         help=f"with --sensing: the obstacles' maneuvers at most this in m/s^2 (default "
         f"{MANEUVER_ACCEL_MPS2:g}; the GCU assumes {ASSUMED:g} x it)",
     )
+    p.add_argument(
+        "--plant",
+        choices=("kinematic", "rigid_body"),
+        help="rigid_body: the default scenes flown by the rigid-body plant in the wind, GCU on "
+        "(default: kinematic, today's replay)",
+    )
+    w, pl = ISSUE16_PLANT["wind"], ISSUE16_PLANT["plant"]
+    p.add_argument(
+        "--wind-mean", type=_wind_mean, metavar="X,Y,Z",
+        help="with --plant rigid_body: mean wind in m/s (default "
+        f"{','.join(map(str, w['mean_mps']))})",
+    )  # fmt: skip
+    for flag, dest, default, what in (
+        ("--gust-std", "gust_std", w["gust_std_mps"], "gusts' std in m/s"),
+        ("--gust-time", "gust_time", w["gust_time_s"], "gusts' correlation time in s"),
+        ("--mass-error", "mass_error", pl["mass_error"], "true mass = (1 + this) x planned"),
+        ("--inertia-error", "inertia_error", pl["inertia_error"], "the same for the inertia"),
+        ("--drag", "drag", pl["drag_n_per_mps"], "linear drag in N/(m/s)"),
+        ("--tube", "tube", pl["tube_m"], "the GCU's tracking tube in m"),
+        ("--plant-rate", "plant_rate", pl["rate_hz"], "plant rate in Hz"),
+    ):
+        p.add_argument(
+            flag, dest=dest, type=float,
+            help=f"with --plant rigid_body: {what} (default {default:g})",
+        )  # fmt: skip
     p.set_defaults(func=_cmd_avoidance)
