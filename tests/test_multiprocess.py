@@ -184,9 +184,13 @@ def test_a_stopped_run_leaves_no_process_behind(sig, tmp_path):
     # Real time at 1 step/s: the run would last ~36 s after its first progress line, and the
     # signal follows that line within milliseconds, so it always lands mid-run (at --rate 4,
     # ~9 s, a loaded machine once let the run finish first: exit 0).
+    # As from a terminal: SIGINT at its default, whatever this process inherited (a shell
+    # starting a job in the background without job control makes it ignore SIGINT, and a
+    # Python started so keeps ignoring it: the run would then rightly fly on to the end).
     proc = subprocess.Popen(
         [*DCUAV, "run", "case2", "--out", str(tmp_path), "--rate", "1"],
         cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )  # fmt: skip
     lines: queue.Queue = queue.Queue()
     reader = threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr], daemon=True)
