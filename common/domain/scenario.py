@@ -589,7 +589,7 @@ class _Reader:
             self.sensed_motions(obstacles, sensing)
         plant = self.plant(top.get("plant"), top.get("wind"), seed, dt_s, frame)
         if plant.tube_m > 0:
-            self.tube_placements(uavs, obstacles, safety, plant.tube_m)
+            self.placements(uavs, obstacles, safety, plant.tube_m)
         return Scenario(
             name=name,
             description=description,
@@ -962,36 +962,12 @@ class _Reader:
                 f"and the world's largest edge per dt_s)",
             )
 
-    def placements(self, uavs, obstacles, safety: float) -> None:
-        """Starts and goals clear of the obstacles and of each other (module docstring)."""
-        at_start = [(o, _position_at_zero(o)) for o in obstacles]
-        for i, u in enumerate(uavs):
-            for j, (o, centre) in enumerate(at_start):
-                clearance = _clearance(u.start_m, o, centre)
-                if clearance < safety:
-                    self.fail(
-                        f'uav[{i}] ("{u.id}").start_m',
-                        f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
-                        f'obstacle[{j}] ("{o.id}") at t = 0, less than safety_radius_m = '
-                        f"{safety!r}",
-                    )
-        for what in ("start_m", "goal_m"):
-            for i, a in enumerate(uavs):
-                for k, b in enumerate(uavs[:i]):
-                    gap = math.dist(getattr(a, what), getattr(b, what))
-                    if gap < 2 * safety:
-                        self.fail(
-                            f'uav[{i}] ("{a.id}").{what}',
-                            f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
-                            f"{what}, less than 2 x safety_radius_m = {2 * safety!r} (the "
-                            f"separation the GCU keeps)",
-                        )
-
-    def tube_placements(self, uavs, obstacles, safety: float, tube: float) -> None:
-        """With a tracking tube the GCU keeps every UAV safety_radius_m + tube_m from the
-        obstacles and 2 x that from the others: starts (and goals) closer are refused, as
-        `placements` refuses them without the tube."""
+    def placements(self, uavs, obstacles, safety: float, tube: float = 0.0) -> None:
+        """Starts and goals clear of the obstacles and of each other (module docstring). With
+        a tracking tube the GCU keeps every UAV safety_radius_m + tube_m from the obstacles
+        and 2 x that from the others, so the same holds with that distance."""
         need = safety + tube
+        what_m = "safety_radius_m" if tube == 0 else "safety_radius_m + plant.tube_m"
         for i, u in enumerate(uavs):
             for j, o in enumerate(obstacles):
                 clearance = _clearance(u.start_m, o, _position_at_zero(o))
@@ -999,19 +975,19 @@ class _Reader:
                     self.fail(
                         f'uav[{i}] ("{u.id}").start_m',
                         f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
-                        f'obstacle[{j}] ("{o.id}") at t = 0, less than safety_radius_m + '
-                        f"plant.tube_m = {need!r}",
+                        f'obstacle[{j}] ("{o.id}") at t = 0, less than {what_m} = {need!r}',
                     )
         for what in ("start_m", "goal_m"):
             for i, a in enumerate(uavs):
                 for k, b in enumerate(uavs[:i]):
                     gap = math.dist(getattr(a, what), getattr(b, what))
                     if gap < 2 * need:
+                        twice = f"2 x {what_m}" if tube == 0 else f"2 x ({what_m})"
                         self.fail(
                             f'uav[{i}] ("{a.id}").{what}',
                             f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
-                            f"{what}, less than 2 x (safety_radius_m + plant.tube_m) = "
-                            f"{2 * need!r} (the separation the GCU keeps)",
+                            f"{what}, less than {twice} = {2 * need!r} (the separation the GCU "
+                            f"keeps)",
                         )
 
 
