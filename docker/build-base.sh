@@ -24,7 +24,11 @@ SUDO=
 if [ "$(id -u)" != 0 ]; then SUDO=sudo; fi
 if ! command -v debootstrap >/dev/null 2>&1; then
     echo "build-base: installing debootstrap (apt-get)"
-    $SUDO apt-get install -y --no-install-recommends debootstrap >/dev/null
+    # A fresh machine may have no package lists yet: read them, then install.
+    $SUDO apt-get install -y --no-install-recommends debootstrap >/dev/null 2>&1 || {
+        $SUDO apt-get update -qq >/dev/null
+        $SUDO apt-get install -y --no-install-recommends debootstrap >/dev/null
+    }
 fi
 ROOTFS=$(mktemp -d "${TMPDIR:-/tmp}/dcuav-rootfs.XXXXXX")
 trap '$SUDO rm -rf "$ROOTFS"' EXIT INT TERM
