@@ -165,7 +165,11 @@ class GcuNode(bus.Node):
             flight0 = time.perf_counter()
             try:
                 flight = fly(
-                    self.scenario, self.supervisor, self, world=self.world, observer=self._sensed
+                    self.scenario,
+                    self.supervisor,
+                    self,
+                    world=self.world,
+                    observer=self._sensed if self.scenario.sensing is not None else None,
                 )
             except NegotiationError as exc:
                 raise NodeError(str(exc)) from None

@@ -85,14 +85,9 @@ class WorldSim:
             s = self.sensing
             self._rng = np.random.default_rng([s.seed, 0x5E5])
             self._next = -math.floor(PRE_RUN_S * s.rate_hz)  # index of the next observation
-            obs = self.truth.obstacles
-            self._shapes = tuple(o.shape for o in obs)
-            self._half = np.array(
-                [(o.radius_m,) * 3 if o.shape == "sphere" else o.half_size_m for o in obs],
-                dtype=float,
-            ).reshape(-1, 3)
-            self._extent = np.linalg.norm(self._half, axis=1) if obs else np.zeros(0)
-            self._yaw = np.array([o.yaw_rad for o in obs], dtype=float)
+            fixed = self.truth.snapshot(0.0)  # shapes and sizes (every obstacle known at 0)
+            self._shapes, self._half, self._yaw = fixed.shapes, fixed.half_sizes_m, fixed.yaw_rad
+            self._extent = np.linalg.norm(self._half, axis=1)
 
     def snapshot(self, t_s: float) -> ObstacleStates:
         """The true obstacles at t_s, for loggers (with [sensing] every obstacle is known from
@@ -310,20 +305,17 @@ class Tracker:
 
 def envelopes_message(world: World, t_s: float) -> Envelopes:
     """The supervisor's belief at t_s as a message: every obstacle of `world` (its sensed
-    obstacles) predicted to t_s, with its inflation there."""
+    obstacles, all known from the start) predicted to t_s, with its inflation there."""
+    snap = world.snapshot(t_s)
     obs = world.obstacles
-    m = len(obs)
-    half = np.array(
-        [(o.radius_m,) * 3 if o.shape == "sphere" else o.half_size_m for o in obs], dtype=float
-    ).reshape(m, 3)
     return Envelopes(
-        sim_time_s=float(t_s),
-        ids=tuple(o.id for o in obs),
-        shapes=tuple(o.shape for o in obs),
-        positions_m=world.positions(float(t_s)).reshape(m, 3),
-        velocities_mps=world.velocities(float(t_s)).reshape(m, 3),
-        half_sizes_m=half,
-        yaw_rad=np.array([o.yaw_rad for o in obs], dtype=float),
+        sim_time_s=snap.sim_time_s,
+        ids=snap.ids,
+        shapes=snap.shapes,
+        positions_m=snap.positions_m,
+        velocities_mps=snap.velocities_mps,
+        half_sizes_m=snap.half_sizes_m,
+        yaw_rad=snap.yaw_rad,
         inflation_m=np.array(
             [0.0 if o.inflation is None else float(o.inflation.at(t_s)) for o in obs]
         ),

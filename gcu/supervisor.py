@@ -531,11 +531,13 @@ class Supervisor:
         self.tracker.add(msg)
         t = max(self.t_s, float(msg.sim_time_s))
         lo, hi = self.world.bounds_min_m, self.world.bounds_max_m
-        h, on, track = self.tracker.spec.horizon_s, self.envelopes_on, self.tracker
+        h = self.tracker.spec.horizon_s
         # Approvals look one step further than monitoring (module doc of gcu/sensing.py).
-        ahead = track.obstacles(t, envelopes=on, horizon_s=h + self.settings.dt_s)
+        ahead = self.tracker.obstacles(
+            t, envelopes=self.envelopes_on, horizon_s=h + self.settings.dt_s
+        )
         self.world = World(ahead, lo, hi)
-        self._monitor_world = World(track.obstacles(t, envelopes=on, horizon_s=h), lo, hi)
+        self._monitor_world = World(tuple(_with_horizon(o, h) for o in ahead), lo, hi)
 
     def envelopes(self, t_s: float) -> Envelopes | None:
         """What the supervisor believes of the obstacles at t_s (None without [sensing])."""
@@ -663,11 +665,10 @@ class Supervisor:
             conflict = check.conflict
             self._event(u, "conflict", f"monitoring: {self._describe(conflict)}")
             k_abs = conflict.step + offset
-            goals, insert_at = self._remaining_goals(u, k_abs)
-            if self.tracker is not None:
-                # Sensed: the goals left were chosen for predictions since replaced; search
-                # from the direct route instead of keeping them.
-                goals, insert_at = np.zeros((0, 3)), 0
+            if self.tracker is None:
+                goals, insert_at = self._remaining_goals(u, k_abs)
+            else:  # sensed: the goals left were chosen for predictions since replaced, so
+                goals, insert_at = np.zeros((0, 3)), 0  # search from the direct route
             neg = _Negotiation(t_s, "goal", goals, conflict.sim_time_s, from_monitor=True)
             u.negotiation = neg
             neg.queue = self._search_routes(u, goals, insert_at, conflict)
@@ -1290,6 +1291,13 @@ class Supervisor:
             ),
         )
         return [cands[i] for i in order]
+
+
+def _with_horizon(o: Obstacle, horizon_s: float) -> Obstacle:
+    """A sensed obstacle whose envelope grows for `horizon_s` instead (the same estimate)."""
+    if o.inflation is None:
+        return o
+    return dataclasses.replace(o, inflation=dataclasses.replace(o.inflation, horizon_s=horizon_s))
 
 
 def _segment_point(plan: PlanProposal, times_s):

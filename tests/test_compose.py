@@ -782,9 +782,26 @@ class StackRun:
         return "\n".join(parts)
 
 
+ROUTER_TRIES = 3  # the free port may be taken between _free_port() and the router's bind
+
+
 def run_stack(env: dict[str, str], tmp_path: Path) -> StackRun:
     """`docker compose up --exit-code-from gcu` with `env`, as local processes (the router
-    first, as compose starts it first)."""
+    first, as compose starts it first). A router that could not open its endpoint (exit 3, a
+    port taken since `_free_port` chose it) is given a new port, at most ROUTER_TRIES times."""
+    from dcuav.common.runtime.process import EXIT_FAILED
+
+    for attempt in range(ROUTER_TRIES):  # bounded
+        base = tmp_path / f"try{attempt}" if attempt else tmp_path
+        base.mkdir(exist_ok=True)
+        run = _run_stack_once(env, base)
+        router = router_of(active_services(env))[0]
+        if not (run.first == router and run.codes[router] == EXIT_FAILED):
+            return run
+    return run
+
+
+def _run_stack_once(env: dict[str, str], tmp_path: Path) -> StackRun:
     from dcuav.common.domain.scenario import Scenario
     from dcuav.common.net import auth
 

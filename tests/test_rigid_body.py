@@ -261,10 +261,16 @@ def test_reached_uses_the_plants_goal_tolerance():
     x[3:6] = [0.05, 0, 0]  # gusts keep it moving a little: at rest below 0.1 m/s
     sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=x, plan_id=plan.plan_id))
     assert sup.summary()["uavs"]["a"]["reached"] is True
-    # The kinematic replay keeps 0.1 m (and 1e-6 m/s).
+    # The kinematic replay keeps 0.1 m (and 1e-6 m/s): moving at 0.05 m/s is not at rest,
     plan, sup = _approved(scene())
     sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=x, plan_id=plan.plan_id))
     assert sup.summary()["uavs"]["a"]["reached"] is False
+    # ... and at rest 0.09 m off the goal is within it.
+    plan, sup = _approved(scene())
+    still = np.zeros(12)
+    still[0:3] = plan.states[-1, 0:3] + [0.09, 0, 0]
+    sup.on_state(UavState(uav_id="a", sim_time_s=float(end), state=still, plan_id=plan.plan_id))
+    assert sup.summary()["uavs"]["a"]["reached"] is True
 
 
 def test_starts_and_goals_keep_the_tube_too():

@@ -373,7 +373,6 @@ def _reachable(root, limit: int = 200_000):
 
 def test_a_sensed_supervisor_has_no_access_to_the_true_motion():
     sc = Scenario.load("sensed_patrol")
-    truth = World.from_scenario(sc)
     sup = Supervisor(sc)
     assert sup.scenario.obstacles == () and sup.world.obstacles == ()
     with pytest.raises(ValueError, match="truth"):
@@ -382,7 +381,12 @@ def test_a_sensed_supervisor_has_no_access_to_the_true_motion():
     for t in (0.0, 1.0, 2.0):
         sup.on_observations(sim.observe(t, sup.uav_positions()))
     assert {o.id for o in sup.world.obstacles} <= {o.id for o in sc.obstacles}
-    spec_ids = {id(o) for o in sc.obstacles} | {id(o) for o in truth.obstacles}
+    # The truth that feeds it: the scenario's specs, the world simulation's obstacles and
+    # their true motions, none of them held by the supervisor.
+    truth = sim.truth.obstacles
+    spec_ids = (
+        {id(o) for o in sc.obstacles} | {id(o) for o in truth} | {id(o.motion) for o in truth}
+    )
     held = _reachable(sup)
     # The walk sees what a supervisor holds: its predictions here, the truth in an oracle one.
     assert sum(isinstance(obj, Motion) for obj in held) >= len(sup.world.obstacles) > 0

@@ -71,7 +71,6 @@ class UavAgent:
         self._next_id = 0
         self.solve_times_s: list[float] = []  # wall time of every planner call (informative)
         self.failed_plans = 0
-        self.plant_spec = scenario.plant
         self.rigid = scenario.plant.model == "rigid_body"
         self._rest_speed = rest_speed_mps(scenario.plant)
         self._goal_tolerance = goal_tolerance_m(scenario.plant)
@@ -94,8 +93,6 @@ class UavAgent:
         self._steps_per_tick = round(spec.rate_hz * self.dt_s)
         self._sample_every = self._steps_per_tick // samples_per_tick(self.dt_s)
         self._rest_plan: tuple[np.ndarray, np.ndarray, float] | None = None
-        self.saturated_steps = 0
-        self.control_steps = 0
 
     # -- state -------------------------------------------------------------------------------
     @property
@@ -221,9 +218,7 @@ class UavAgent:
         for i in range(n):
             if i and i % self._sample_every == 0:
                 self._unreported.append(np.concatenate([[times[i]], self.plant.x]))
-            u, saturated = self.controller.command(i, self.plant.x, h)
-            self.saturated_steps += bool(saturated)
-            self.control_steps += 1
+            u, _ = self.controller.command(i, self.plant.x, h)
             self.plant.step(u)
             if not np.all(np.isfinite(self.plant.x)):
                 raise FloatingPointError(f"{self.uav_id}: plant state not finite at {times[i]} s")

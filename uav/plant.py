@@ -104,6 +104,7 @@ from dcuav.common.domain.plant_spec import (  # noqa: F401  (re-exported: the pl
     PlantSpec,
     WindSpec,
     _finite,
+    rounding_bound_m,
 )
 
 REFERENCES = ("smoothed", "polygon")
@@ -160,10 +161,6 @@ class Plant:
         self.wind = Wind(spec.wind)
         self.last_wind_mps = np.asarray(spec.wind.mean_mps, dtype=float)
         self._drag = spec.drag_n_per_mps / self.params.m
-
-    def derivative(self, x: np.ndarray, u: np.ndarray, wind_mps: np.ndarray) -> np.ndarray:
-        """x_dot (12,): the model's f(x, u) with the true parameters, plus the drag."""
-        return _f(x, u, self._consts, self._drag, wind_mps)
 
     def step(self, u: np.ndarray) -> np.ndarray:
         w = self.wind.step(self.h)
@@ -259,8 +256,8 @@ def allocate(u, p: Params, max_thrust_to_weight: float) -> tuple[np.ndarray, boo
 @dataclass(frozen=True)
 class Reference:
     """The reference at the plant's steps: times_s (n,); the position, velocity and acceleration
-    (n, 3) the controller tracks; the yaw psi_rad (n,); the attitude of the feed-forward thrust
-    angles_rad (n, 3) and its derivative rates_radps (n, 3); polygon_m (n, 3), the plan's point on
+    (n, 3) the controller tracks; the yaw psi_rad (n,); the rates of the feed-forward thrust's
+    attitude rates_radps (n, 3); polygon_m (n, 3), the plan's point on
     its straight segments at the same time (what the GCU approved: tracking errors are measured
     against it); and rounding_bound_m, the largest distance between the tracked reference and
     the segments (a closed form, see `build_reference`)."""
@@ -270,7 +267,6 @@ class Reference:
     vel_mps: np.ndarray
     acc_mps2: np.ndarray
     psi_rad: np.ndarray
-    angles_rad: np.ndarray
     rates_radps: np.ndarray
     polygon_m: np.ndarray
     rounding_bound_m: float
@@ -341,7 +337,7 @@ def build_reference(
         vel = v_pre + K1 @ jumps
         acc = K @ jumps
         jerk = dK @ jumps
-        bound = float(np.max(np.linalg.norm(jumps, axis=1))) * tau / 6.0
+        bound = rounding_bound_m(X, dt, tau)
     else:
         pos, vel = poly, chords[k]
         acc = U[k, :1] / p.m * thrust_direction(X[k, ANG]) - p.g * _E3
@@ -349,11 +345,10 @@ def build_reference(
         jerk = np.zeros_like(acc)
         bound = 0.0
     psi = X[k, PSI] + frac * (X[k + 1, PSI] - X[k, PSI])
-    ang = thrust_attitude(acc, psi, p.g)
     rates = _attitude_rates(acc, jerk, psi, t, p.g)
     if kind == "polygon":
         rates[:, 2] = X[k, 11]  # the plan's yaw rate; roll and pitch jump at the knots
-    return Reference(t, pos, vel, acc, psi, ang, rates, poly, bound)
+    return Reference(t, pos, vel, acc, psi, rates, poly, bound)
 
 
 def _attitude_rates(acc, jerk, psi, times_s, g: float) -> np.ndarray:
@@ -434,7 +429,6 @@ class TrackingController:
         wa = self.gains.attitude_bandwidth_radps
         self.ka, self.kr = wa * wa, 2.0 * wa
         self.integral = [0.0, 0.0, 0.0]
-        self.reference: Reference | None = None
         self._rows: list | None = None
         self._saturated = False
         lo, hi = rotor_bounds(p, self.max_thrust_to_weight)
@@ -445,7 +439,6 @@ class TrackingController:
 
     def follow(self, reference: Reference) -> None:
         """Track a new reference (the integral is kept: it holds what the model gets wrong)."""
-        self.reference = reference
         r = reference
         self._rows = np.hstack(
             [r.pos_m, r.vel_mps, r.acc_mps2, r.psi_rad[:, None], r.rates_radps]

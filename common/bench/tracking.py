@@ -147,7 +147,7 @@ def run(
             X, U, solve_s, legs, converged = _route(start, goals, n, plan_dt, params)
             for cond in [c for d, c in plans if d == plan_dt]:
                 spec = condition_spec(cond, rate_hz, wind_seed)
-                rec = _fly(X, U, plan_dt, spec, settle_s, reference, gains, params)
+                rec = _fly(X, U, plan_dt, spec, settle_s, reference, gains)
                 records.append({
                     "set": set_name, "problem": label, "condition": cond, "dt": plan_dt,
                     "steps": n, "goals": [list(map(float, g)) for g in goals],
@@ -191,18 +191,14 @@ def run(
     }
 
 
-def _fly(X, U, dt, spec, settle_s, reference, gains, params) -> dict:
+def _fly(X, U, dt, spec, settle_s, reference, gains) -> dict:
     """One flight's record (the plan's states X and controls U at step dt, with `spec`)."""
-    from dcuav.common.domain.model import get_params
-    from dcuav.uav.plant import RIGID_GOAL_TOLERANCE_M, build_reference, fly_plan
+    from dcuav.uav.plant import RIGID_GOAL_TOLERANCE_M, fly_plan, rounding_bound_m
 
     t0 = time.perf_counter()
     f = fly_plan(X, U, dt, spec, settle_s=settle_s, reference=reference, gains=gains)
     wall = time.perf_counter() - t0
-    bound = build_reference(
-        X, U, dt, 0.0, f.times_s[:1], get_params(params), kind=reference,
-        smoothing_s=min(gains.smoothing_s, dt / 2),
-    ).rounding_bound_m  # fmt: skip
+    bound = rounding_bound_m(X, dt, gains.smoothing_s) if reference == "smoothed" else 0.0
     return {
         "max_error_m": f.max_tracking_error_m, "median_error_m": f.median_tracking_error_m,
         "rounding_bound_m": bound, "goal_error_m": f.goal_error_m,

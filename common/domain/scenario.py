@@ -369,11 +369,7 @@ class Scenario:
             out["sensing"] = {k: v for k, v in sensing.items() if v is not None}
         if self.plant != PlantSpec():  # left out at the default: run.json as before [plant]
             pl = self.plant
-            out["plant"] = {
-                "model": pl.model, "rate_hz": pl.rate_hz, "mass_error": pl.mass_error,
-                "inertia_error": pl.inertia_error, "drag_n_per_mps": pl.drag_n_per_mps,
-                "max_thrust_to_weight": pl.max_thrust_to_weight, "tube_m": pl.tube_m,
-            }  # fmt: skip
+            out["plant"] = {k: getattr(pl, k) for k in sorted(_PLANT_KEYS)}
             if pl.wind != WindSpec():
                 w = pl.wind
                 out["wind"] = {
@@ -434,10 +430,7 @@ def _obstacle_dict(o: ObstacleSpec) -> dict[str, Any]:
 # ---------------------------------------------------------------------------------------------
 # Validation: one reader, every error names source, key and problem.
 _SECTIONS = {"scenario", "world", "gcu", "uav", "obstacle", "sensing", "plant", "wind"}
-_PLANT_KEYS = {
-    "model", "rate_hz", "mass_error", "inertia_error", "drag_n_per_mps", "max_thrust_to_weight",
-    "tube_m",
-}  # fmt: skip
+_PLANT_KEYS = {f.name for f in fields(PlantSpec)} - {"wind"}  # [wind] is its own table
 _WIND_KEYS = {"mean_mps", "gust_std_mps", "gust_time_s", "seed"}
 _SENSING_KEYS = {f.name for f in fields(SensingSpec)}
 _SCENARIO_KEYS = {
@@ -582,14 +575,12 @@ class _Reader:
         gcu = self.gcu(top.get("gcu", {}), steps, dt_s, frame)
         uavs = self.uavs(top["uav"], lo, hi, safety)
         obstacles = self.obstacles(top.get("obstacle", []), {u.id for u in uavs}, frame)
-        self.placements(uavs, obstacles, safety)
+        plant = self.plant(top.get("plant"), top.get("wind"), seed, dt_s, frame)
+        self.placements(uavs, obstacles, safety, plant.tube_m)
         sensing = None
         if "sensing" in top:
             sensing = self.sensing(top["sensing"], seed, dt_s, frame)
             self.sensed_motions(obstacles, sensing)
-        plant = self.plant(top.get("plant"), top.get("wind"), seed, dt_s, frame)
-        if plant.tube_m > 0:
-            self.placements(uavs, obstacles, safety, plant.tube_m)
         return Scenario(
             name=name,
             description=description,
@@ -968,9 +959,10 @@ class _Reader:
         and 2 x that from the others, so the same holds with that distance."""
         need = safety + tube
         what_m = "safety_radius_m" if tube == 0 else "safety_radius_m + plant.tube_m"
+        at_start = [(o, _position_at_zero(o)) for o in obstacles]
         for i, u in enumerate(uavs):
-            for j, o in enumerate(obstacles):
-                clearance = _clearance(u.start_m, o, _position_at_zero(o))
+            for j, (o, centre) in enumerate(at_start):
+                clearance = _clearance(u.start_m, o, centre)
                 if clearance < need:
                     self.fail(
                         f'uav[{i}] ("{u.id}").start_m',
