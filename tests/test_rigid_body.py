@@ -148,6 +148,7 @@ def test_the_rigid_body_agent_flies_its_plan_and_reports_its_true_path_at_10_hz(
     assert len(track.times_s) == 1 + 5 * 10 and np.allclose(np.diff(track.times_s), 0.1)
 
 
+@pytest.mark.slow
 def test_a_rigid_body_run_is_reproducible_and_inside_its_tube():
     sc = scene(plant=ISSUE_PLANT, wind=ISSUE_WIND)
     first, second = run_scenario(sc).summary, run_scenario(sc).summary
@@ -163,6 +164,7 @@ def test_a_rigid_body_run_is_reproducible_and_inside_its_tube():
     assert run_scenario(Scenario.from_dict(other)).summary["uavs"]["a"]["flown"] != u["flown"]
 
 
+@pytest.mark.slow
 def test_the_kinematic_summary_has_zero_tracking_errors():
     u = run_scenario(scene()).summary["uavs"]["a"]
     assert u["max_tracking_error_m"] == 0.0 and u["median_tracking_error_m"] == 0.0
@@ -292,6 +294,7 @@ def test_starts_and_goals_keep_the_tube_too():
     assert len(Scenario.from_dict(data).uavs) == 2  # 1.5 m apart: fine for the replay
 
 
+@pytest.mark.slow
 def test_in_a_storm_the_flight_leaves_the_tube_and_the_gcu_replans_from_there():
     """windy_case2 in gusts of 2 m/s with +40 % mass and drag 0.5 N s/m, tube 0.4 m: the
     vehicle is blown out of the tube; each deviation is answered at once by a replan from the
@@ -322,6 +325,7 @@ def _recorded(name: str, out):
     return read_rows(out / "recording.rrd"), json.loads((out / "summary.json").read_text())
 
 
+@pytest.mark.slow
 def test_the_recording_shows_the_tube_the_wind_and_the_10_hz_flown_path(tmp_path):
     pytest.importorskip("rerun")
     from test_recording import with_component

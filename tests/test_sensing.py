@@ -11,6 +11,7 @@ References, each independent of the code under test:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import types
 
@@ -18,13 +19,20 @@ import numpy as np
 import pytest
 import safety_oracle as oracle
 
-from dcuav.common.domain.messages import Envelopes, MessageError, Observations, ObstacleStates
+from dcuav.common.domain.messages import (
+    Envelopes,
+    MessageError,
+    Observations,
+    ObstacleStates,
+    UavState,
+)
 from dcuav.common.domain.scenario import Scenario, ScenarioError
 from dcuav.common.net import wire
 from dcuav.gcu.sensing import NOISE_SIGMAS, PRE_RUN_S, Tracker, WorldSim, fit
 from dcuav.gcu.sim import run_scenario
 from dcuav.gcu.supervisor import Supervisor
 from dcuav.gcu.world import INFLATION_TOL_M, Inflation, Motion, Obstacle, World
+from dcuav.uav.agent import UavAgent
 
 
 def _scene(sensing=None, obstacles=None, **head) -> dict:
@@ -516,3 +524,178 @@ def test_the_recording_shows_the_observations_and_the_envelopes(tmp_path):
             half = next(v for k, v in r.items() if k.endswith("half_sizes"))[0]
             assert np.allclose(half, env.half_sizes_m[i] + env.inflation_m[i], atol=1e-5)
             assert env.inflation_m[i] > 0
+
+
+# -- the sensed supervisor's inputs, one call at a time (fast: in `make mutation`) -----------
+def _fed(envelopes=True, obstacles=None, times=(0.0, 1.0)):
+    """A sensed supervisor after the sensors' batches at `times` (the first also carries the
+    PRE_RUN_S warm-up), and the scenario."""
+    sc = Scenario.from_dict(_scene(obstacles=obstacles))
+    sup, sim = Supervisor(sc, envelopes=envelopes), WorldSim(sc)
+    for t in times:
+        sup.on_observations(sim.observe(t, sup.uav_positions()))
+    return sc, sup
+
+
+_BALL_AND_CRATE = [
+    {"id": "ball", "shape": "sphere", "radius_m": 1.0, "position_m": [25, 35, 10],
+     "velocity_mps": [0, -0.5, 0]},
+    {"id": "crate", "shape": "box", "size_m": [2, 4, 6], "yaw_rad": 0.3,
+     "position_m": [30, 10, 10]},
+]  # fmt: skip
+
+
+def test_approvals_see_one_planner_step_more_of_the_envelopes_than_monitoring():
+    """Both worlds hold the same estimates (motion, shape, size, yaw) from the newest
+    observation (t = 1 - latency 0.1 s); only the envelopes' horizons differ: approvals look
+    horizon_s + dt_s ahead, monitoring horizon_s (module doc of gcu/sensing.py)."""
+    sc, sup = _fed(obstacles=_BALL_AND_CRATE)
+    h, dt = sc.sensing.horizon_s, sc.dt_s
+    approve, watch = sup._world_for("uav1"), sup._world_for("uav1", monitor=True)
+    assert [o.id for o in approve.obstacles] == [o.id for o in watch.obstacles] == ["ball", "crate"]
+    for a, m in zip(approve.obstacles, watch.obstacles, strict=True):
+        assert a.inflation.horizon_s == pytest.approx(h + dt)
+        assert m.inflation.horizon_s == pytest.approx(h)
+        assert dataclasses.replace(a.inflation, horizon_s=h) == m.inflation
+        assert a.inflation.t_s == pytest.approx(0.9) and a.inflation.position_m > 0
+        assert a.motion == m.motion and a.shape == m.shape
+    crate = approve.obstacle("crate")
+    assert crate.half_size_m == pytest.approx((1, 2, 3)) and crate.yaw_rad == pytest.approx(0.3)
+    assert approve.obstacle("ball").radius_m == pytest.approx(1.0)
+    # The estimate of the moving ball: its velocity within the fit's own error bound.
+    est = sup.tracker.estimate("ball")
+    assert np.abs(est.velocity_mps - [0, -0.5, 0]).max() <= est.velocity_error_mps
+    # The naive GCU: the same estimates without any envelope, in both worlds.
+    _, naive = _fed(envelopes=False, obstacles=_BALL_AND_CRATE)
+    for w in (naive._world_for("uav1"), naive._world_for("uav1", monitor=True)):
+        assert [o.inflation for o in w.obstacles] == [None, None]
+        got, want = w.obstacle("ball").motion, approve.obstacle("ball").motion
+        assert np.array_equal(got.positions_m, want.positions_m)
+        assert np.array_equal(got.velocity_after_mps, want.velocity_after_mps)
+    # The envelopes it publishes are the approval world's, at the time asked.
+    env = sup.envelopes(2.0)
+    assert env.ids == ("ball", "crate")
+    want = [o.inflation.at(2.0) for o in approve.obstacles]
+    assert env.inflation_m == pytest.approx(want)
+    assert Supervisor(Scenario.load("swerve")).envelopes(2.0) is None
+
+
+def test_a_late_batch_is_judged_at_the_supervisors_own_time():
+    """Observations that reach a supervisor already at t = 10 s, taken before t = 1 s: older
+    than horizon_s then, so nothing of them enters its world (a batch's own time would let a
+    stale estimate in)."""
+    sc = Scenario.from_dict(_scene())
+    sup, sim = Supervisor(sc), WorldSim(sc)
+    start = np.zeros(12)
+    start[0:3] = sc.uavs[0].start_m
+    sup.on_state(UavState(uav_id="uav1", sim_time_s=10.0, state=start, plan_id=-1,
+                          reached=False))  # fmt: skip
+    sup.on_observations(sim.observe(1.0, sup.uav_positions()))
+    assert sup.world.obstacles == () and sup._world_for("uav1", monitor=True).obstacles == ()
+    on_time = Supervisor(sc)
+    on_time.on_observations(WorldSim(sc).observe(1.0, on_time.uav_positions()))
+    assert [o.id for o in on_time.world.obstacles] == ["ball"]
+
+
+def test_a_sensed_conflicts_obstacle_is_as_large_as_its_envelope_then():
+    """What the rule of intermediate goals goes round: a sensed obstacle grown by its
+    envelope at the conflict's time (sphere: radius; box: every half size; yaw kept), another
+    UAV as a sphere of the traffic radius, the bounds as nothing."""
+    sc, sup = _fed(obstacles=_BALL_AND_CRATE)
+    u = sup._uav("uav1")
+    for t in (0.0, 2.5, 9.0):
+        ball, crate = sup.world.obstacle("ball"), sup.world.obstacle("crate")
+        b = sup._obstacle_of(u, "ball", t)
+        assert b.shape == "sphere" and b.motion == ball.motion
+        assert b.radius_m == pytest.approx(1.0 + float(ball.inflation.at(t)))
+        c = sup._obstacle_of(u, "crate", t)
+        grow = float(crate.inflation.at(t))
+        assert c.shape == "box" and c.half_size_m == pytest.approx((1 + grow, 2 + grow, 3 + grow))
+        assert c.yaw_rad == pytest.approx(0.3) and c.motion == crate.motion
+    assert sup._obstacle_of(u, "ball", 9.0).radius_m > sup._obstacle_of(u, "ball", 0.0).radius_m
+    other = sup._obstacle_of(u, "uav:uav2", 3.0)
+    assert other.shape == "sphere" and other.radius_m == sup.settings.traffic_radius_m
+    assert sup._obstacle_of(u, "bounds:z_min", 3.0) is None
+    assert sup._obstacle_of(u, "nowhere", 3.0) is None
+    _, naive = _fed(envelopes=False, obstacles=_BALL_AND_CRATE)  # no envelope: as estimated
+    assert naive._obstacle_of(naive._uav("uav1"), "ball", 9.0) == naive.world.obstacle("ball")
+
+
+def _watched(gap_m: float):
+    """A sensed supervisor that approved the direct flight (5, 25, 10) -> (45, 25, 10) before
+    any observation, then sees a ball at rest gap_m beyond the envelopes' sizes from the goal
+    (where the flight, and its hover tail, come nearest; rho is largest there). Returns the
+    supervisor, the approval world's required gap minus the monitoring world's, and the
+    remaining flight."""
+    probe = _fed(obstacles=[{"id": "ball", "shape": "sphere", "radius_m": 1.0,
+                             "position_m": [25, 45, 10]}])[1].world.obstacle("ball")  # fmt: skip
+    h = Scenario.from_dict(_scene()).sensing.horizon_s
+    rho_watch = float(dataclasses.replace(probe.inflation, horizon_s=h).at(1e3))
+    rho_approve = float(probe.inflation.at(1e3))
+    y = 25 + 1.0 + 0.5 + rho_watch + gap_m
+    sc = Scenario.from_dict(_scene(obstacles=[{"id": "ball", "shape": "sphere", "radius_m": 1.0,
+                                               "position_m": [45, y, 10]}]))  # fmt: skip
+    sup, sim = Supervisor(sc), WorldSim(sc)
+    agent = UavAgent(sc, "uav1")
+    sup.on_state(agent.state_report(0.0))
+    v = sup.review(agent.propose())
+    assert v.decision == "approved"  # nothing observed yet
+    sup.on_observations(sim.observe(1.0, sup.uav_positions()))
+    times, pos, _ = sup._remaining(sup._uav("uav1"))
+    return sup, rho_approve - rho_watch, (times, pos)
+
+
+def test_monitoring_checks_approved_flights_against_the_monitoring_envelopes():
+    """Half-way between the two envelopes' sizes the approved flight stays approved (an
+    approval would have refused it); inside the monitoring envelope it is a conflict, and the
+    sensed search starts from the direct route."""
+    gap = 0.5 * _watched(0.0)[1]
+    assert gap > 0.5  # a planner step of growth: a + e_v at least
+    sup, _, (times, pos) = _watched(gap)
+    assert sup.monitor(1.0) == []
+    req = sup.settings.required_m
+    assert not sup._world_for("uav1").check(times, pos, req).safe
+    assert sup._world_for("uav1", monitor=True).check(times, pos, req).safe
+    sup, _, _ = _watched(-0.2)
+    (v,) = sup.monitor(1.0)
+    assert v.decision in ("intermediate_goals", "approved") and v.conflict.obstacle_id == "ball"
+    assert any(e["kind"] == "conflict" and "monitoring" in e["text"] for e in sup.events)
+
+
+def test_a_sensed_monitoring_conflict_is_searched_from_the_direct_route():
+    """The approved flight goes via one goal round ball A; ball B, seen now, sits on its
+    state 12. The goals left were chosen for predictions since replaced, so the sensed search
+    starts again from the direct route: each route it offers has the one goal round the
+    conflict, not the old goal plus another."""
+    from dcuav.uav.planner import plan
+
+    start, goal = [5, 5, 5], [25, 25, 10]
+    a_ball = {"id": "A", "shape": "sphere", "radius_m": 1.5,
+              "position_m": plan(start, goal).states[5, 0:3].tolist()}  # fmt: skip
+    data = _scene(obstacles=[a_ball], duration_s=60)
+    data["world"]["bounds_max_m"] = [40, 40, 25]
+    data["uav"] = [{"id": "uav1", "start_m": start, "goal_m": goal}]
+    oracle_data = {k: v for k, v in data.items() if k != "sensing"}
+    sup0 = Supervisor(Scenario.from_dict(oracle_data))
+    agent = UavAgent(Scenario.from_dict(oracle_data), "uav1")
+    sup0.on_state(agent.state_report(0.0))
+    msg = agent.propose()
+    for _ in range(20):  # bounded: a negotiation takes a few rounds
+        if msg is None:
+            break
+        msg = sup0.review(msg) if not hasattr(msg, "decision") else agent.on_verdict(msg)
+    via = agent.approved
+    assert via.intermediate_goals_m.shape == (1, 3)
+    data["obstacle"].append({"id": "B", "shape": "sphere", "radius_m": 1.0,
+                             "position_m": via.states[12, 0:3].tolist()})  # fmt: skip
+    sc = Scenario.from_dict(data)
+    sup = Supervisor(sc)
+    sup.on_state(UavAgent(sc, "uav1").state_report(0.0))
+    u = sup._uav("uav1")
+    u.approved, u.plans[via.plan_id] = via, via
+    sup.on_observations(WorldSim(sc).observe(0.0, sup.uav_positions()))
+    (v,) = sup.monitor(0.0)
+    assert v.decision == "intermediate_goals", v.reason
+    assert v.intermediate_goals_m.shape == (1, 3)
+    assert not np.allclose(v.intermediate_goals_m[0], via.intermediate_goals_m[0])
+    assert all(len(r.goals) == 1 for r in u.negotiation.queue)
