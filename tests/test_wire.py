@@ -69,6 +69,15 @@ def sample_message(cls, rng=None):
     return cls(**kwargs)
 
 
+def _rigid_state(rng, rows: int = 9, **changes):
+    """A rigid-body UAV's report at t = 4 s: its 10 Hz track since t = 3 s and the wind at each
+    sample of it."""
+    track = np.column_stack([3 + np.arange(1, rows + 1) / 10, rng.normal(size=(rows, 12))])
+    wind = [1.0, -0.5, 0.0] + 0.6 * rng.normal(size=(rows, 3))
+    fields = dict(uav_id="uav1", sim_time_s=4.0, state=rng.normal(size=12), plan_id=2)
+    return messages.UavState(**{**fields, "track": track, "wind_mps": wind, **changes})
+
+
 def examples():
     """Hand-written messages (realistic values); every other type gets a generated instance."""
     rng = np.random.default_rng(7)
@@ -83,6 +92,7 @@ def examples():
         conflict,
         messages.UavState(uav_id="uav1", sim_time_s=3.0, state=rng.normal(size=12), plan_id=2),
         messages.UavState(uav_id="uav2", sim_time_s=0.0, state=np.zeros(12), reached=True),
+        _rigid_state(rng),
         messages.PlanProposal(
             uav_id="uav1",
             plan_id=3,
@@ -834,11 +844,149 @@ def test_to_plain():
     assert plain == {
         "1": [{"type": "UavState", "uav_id": "u1", "sim_time_s": 1.0,
                "state": list(map(float, range(12))), "plan_id": -1, "reached": False,
-               "track": None}],
+               "track": None, "wind_mps": None}],
         "t": [2.5, 3],
         "x": None,
     }  # fmt: skip
     assert messages.to_plain([math.inf, -math.inf, math.nan, 1.5]) == ["inf", "-inf", None, 1.5]
+
+
+# ---------------------------------------------------------------------------------------------
+# UavState.wind_mps: a field added after the others (omissible on the wire).
+@dataclasses.dataclass(frozen=True)
+class _LegacyUavState:
+    """UavState as it was before wind_mps (what an older UAV sends, an older GCU decodes)."""
+
+    uav_id: str
+    sim_time_s: float
+    state: np.ndarray = dataclasses.field(metadata=messages._shape(12))
+    plan_id: int = -1
+    reached: bool = False
+    track: np.ndarray | None = dataclasses.field(
+        default=None, metadata=messages._shape(None, 13) | {"optional": True}
+    )
+
+
+_LegacyUavState.__name__ = "UavState"  # the codec names types by their class name
+LEGACY = wire.Codec(_LegacyUavState)
+
+
+def test_a_report_with_its_wind_round_trips():
+    msg = _rigid_state(np.random.default_rng(3))
+    back = wire.decode(wire.encode(msg), messages.UavState)
+    assert wire.fields_equal(msg, back) and back.wind_mps.shape == (9, 3)
+    assert back.wind_mps.dtype == np.float64 and not back.wind_mps.flags.writeable
+    empty = _rigid_state(np.random.default_rng(3), rows=0)  # a report right after another
+    assert wire.round_trip(empty).wind_mps.shape == (0, 3)
+
+
+def test_old_and_new_reports_decode_both_ways():
+    """An old sender's report (no wind_mps key) decodes with wind_mps None; a report without
+    wind is the very bytes it was before the field, so an old receiver still decodes it; one
+    with wind an old receiver refuses by name (it cannot know the field)."""
+    rng = np.random.default_rng(5)
+    old = _LegacyUavState("uav1", 2.0, rng.normal(size=12), 1, False, np.zeros((0, 13)))
+    payload = LEGACY.encode(old)
+    assert b"wind_mps" not in payload
+    new = wire.decode(payload, messages.UavState)
+    assert new.wind_mps is None and np.array_equal(new.state, old.state)
+    assert new.track.shape == (0, 13)
+    for kinematic in (messages.UavState("uav1", 1.0, rng.normal(size=12), plan_id=0),
+                      messages.UavState("uav2", 0.0, np.zeros(12), reached=True)):  # fmt: skip
+        plain = {f.name: getattr(kinematic, f.name) for f in dataclasses.fields(old)}
+        assert wire.encode(kinematic) == LEGACY.encode(_LegacyUavState(**plain))
+        assert wire.fields_equal(LEGACY.decode(wire.encode(kinematic)), _LegacyUavState(**plain))
+    with pytest.raises(wire.WireError, match=r"UavState: unknown fields \['wind_mps'\]"):
+        LEGACY.decode(wire.encode(_rigid_state(rng)))
+
+
+def _state_body(**overrides) -> bytes:
+    obj = msgpack.unpackb(wire.encode(_rigid_state(np.random.default_rng(1))), raw=False,
+                          ext_hook=_keep_ext)  # fmt: skip
+    obj["body"].update(overrides)
+    return msgpack.packb(obj, use_bin_type=True)
+
+
+def _f8(arr) -> msgpack.ExtType:
+    arr = np.asarray(arr, dtype="<f8")
+    return _array_ext("<f8", arr.shape, arr.tobytes())
+
+
+_WIND_OK = np.full((9, 3), 0.5)
+
+
+@pytest.mark.parametrize(
+    ("payload", "text"),
+    [
+        (_state_body(wind_mps=_f8(np.zeros((9, 2)))),
+         "UavState.wind_mps: matches none of numpy.ndarray | None (must have shape (N, 3))"),
+        (_state_body(wind_mps=_f8(np.zeros(27))), "UavState.wind_mps: matches none of"),
+        (_state_body(wind_mps=_array_ext("<i8", (9, 3), bytes(8 * 27))),
+         "UavState.wind_mps: matches none of numpy.ndarray | None (must be a float array)"),
+        (_state_body(wind_mps=[[0.0] * 3] * 9), "UavState.wind_mps: matches none of"),
+        (_state_body(wind_mps="calm"), "UavState.wind_mps: matches none of"),
+        (_state_body(wind_mps=_f8(np.zeros((8, 3)))),
+         "UavState: rejected by UavState: UavState.wind_mps: must have one row per row of track"
+         " (9) (got array shape=(8, 3) dtype=float64)"),
+        (_state_body(wind_mps=_f8(np.where(np.eye(9, 3), np.nan, _WIND_OK))),
+         "UavState: rejected by UavState: UavState.wind_mps: must be finite"),
+        (_state_body(wind_mps=_f8(np.where(np.eye(9, 3), -np.inf, _WIND_OK))),
+         "UavState: rejected by UavState: UavState.wind_mps: must be finite"),
+        (_state_body(wind_mps=_f8(np.where(np.eye(9, 3), 1e300, _WIND_OK))),
+         "UavState: rejected by UavState: UavState.wind_mps: must be within +-1000 m/s"),
+        (_state_body(track=None),
+         "UavState: rejected by UavState: UavState.wind_mps: needs a track (one row per sample)"),
+    ],
+)  # fmt: skip
+def test_a_malformed_wind_is_refused_at_the_edge_by_name(payload, text):
+    """What a receiver (the GCU, the logger) gets for a bad wind: a WireError naming
+    UavState.wind_mps, the ValueError its bus drops and counts (`bus.drop_reason`)."""
+    with pytest.raises(wire.WireError) as info:
+        wire.decode(payload, messages.UavState)
+    assert str(info.value).startswith(text), str(info.value)
+    assert len(str(info.value)) <= wire.MAX_ERROR_CHARS
+
+
+@given(st.binary(max_size=8 * 40), st.integers(0, 12), st.integers(0, 4))
+@settings(max_examples=200, deadline=None)
+def test_any_wind_array_decodes_or_is_a_wire_error(raw, rows, cols):
+    """Whatever the UAV sends as wind_mps: a valid report or a WireError, nothing else."""
+    raw = raw[: 8 * rows * cols].ljust(8 * rows * cols, b"\0")
+    try:
+        msg = wire.decode(_state_body(wind_mps=_array_ext("<f8", (rows, cols), raw)))
+    except wire.WireError:
+        return
+    assert msg.wind_mps.shape == (9, 3) and np.all(np.abs(msg.wind_mps) <= 1000)
+
+
+def test_messages_refuse_a_wind_that_does_not_fit_the_track():
+    rng = np.random.default_rng(2)
+    with pytest.raises(messages.MessageError) as info:
+        messages.UavState("u", 0.0, np.zeros(12), wind_mps=np.zeros((0, 3)))
+    assert info.value.field == "UavState.wind_mps" and "needs a track" in str(info.value)
+    with pytest.raises(messages.MessageError, match=r"UavState.wind_mps: must have shape \(N, 3\)"):
+        _rigid_state(rng, wind_mps=np.zeros(3))
+    with pytest.raises(messages.MessageError, match="UavState.wind_mps: must be a float array"):
+        _rigid_state(rng, wind_mps="gusty")
+    edge = _rigid_state(rng, wind_mps=np.full((9, 3), -messages.WIND_LIMIT_MPS))
+    assert np.all(edge.wind_mps == -1000.0)  # the limit itself is allowed
+
+
+def test_an_omissible_field_must_default_to_none():
+    @dataclasses.dataclass(frozen=True)
+    class _Bad:
+        x: np.ndarray | None = dataclasses.field(
+            default_factory=lambda: np.zeros(3), metadata=wire.spec(omissible=True)
+        )
+
+    @dataclasses.dataclass(frozen=True)
+    class _NotNullable:
+        x: float = dataclasses.field(default=0.0, metadata=wire.spec(omissible=True))
+
+    for cls in (_Bad, _NotNullable):
+        with pytest.raises(TypeError, match="an omissible field must default to None"):
+            wire.Codec(cls)
+    assert wire.spec(omissible=True) == {"wire": {"omissible": True}}
 
 
 def test_fields_equal():

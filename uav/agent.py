@@ -22,7 +22,9 @@ Flying, with the scenario's plant (`[plant] model`, `dcuav.common.domain.plant_s
   the tick it was approved at); past the plan's end the reference rests at its last position;
   with no plan ever approved, at the position where the UAV then was. `state_report` gives
   the TRUE state of the plant (no estimator) and, in `UavState.track`, the samples flown
-  since the previous report (10 Hz: `samples_per_tick`). New plans start from that true state.
+  since the previous report (10 Hz: `samples_per_tick`), with the TRUE wind at each of them in
+  `UavState.wind_mps` (the plant's own: mean plus its Gauss-Markov gust at that instant, held
+  over the plant's next step; no anemometer, no estimate). New plans start from that true state.
   At rest means at most `RIGID_REST_SPEED_MPS` (0.1 m/s: gusts keep the vehicle moving by a
   few cm/s), reached at rest within `RIGID_GOAL_TOLERANCE_M` (0.3 m) of the goal. A plan
   that is over while the vehicle still settles onto its end (the rounded last corner reaches
@@ -42,8 +44,22 @@ import numpy as np
 
 from dcuav.common.domain.messages import PlanProposal, UavState, Verdict
 from dcuav.common.domain.model import NX, PSI, euler_step, get_params
-from dcuav.common.domain.plant_spec import goal_tolerance_m, rest_speed_mps, samples_per_tick
+from dcuav.common.domain.plant_spec import (
+    PlantSpec,
+    goal_tolerance_m,
+    rest_speed_mps,
+    samples_per_tick,
+)
 from dcuav.common.domain.scenario import Scenario
+
+
+def plant_spec_of(scenario: Scenario, uav_id: str) -> PlantSpec:
+    """The plant one UAV of `scenario` flies: its [plant], with the wind seeded from [wind]
+    seed and the UAV's index in the scenario (each UAV meets gusts of its own)."""
+    spec = scenario.plant
+    index = list(scenario.uav_ids).index(uav_id)
+    seed = int(np.random.SeedSequence([spec.wind.seed, index]).generate_state(1)[0])
+    return dataclasses.replace(spec, wind=dataclasses.replace(spec.wind, seed=seed))
 
 
 class UavAgent:
@@ -75,6 +91,7 @@ class UavAgent:
         self._rest_speed = rest_speed_mps(scenario.plant)
         self._goal_tolerance = goal_tolerance_m(scenario.plant)
         self._unreported: list[np.ndarray] = []  # rigid body: [t, state] since the last report
+        self._unreported_wind: list[np.ndarray] = []  # ... and the wind (3,) at each of them
         self._reported_s = 0.0  # the time of the last report
         if self.rigid:
             self._start_plant(scenario, uav_id)
@@ -82,10 +99,7 @@ class UavAgent:
     def _start_plant(self, scenario: Scenario, uav_id: str) -> None:
         from dcuav.uav.plant import Plant, TrackingController
 
-        spec = scenario.plant
-        index = list(scenario.uav_ids).index(uav_id)
-        seed = int(np.random.SeedSequence([spec.wind.seed, index]).generate_state(1)[0])
-        spec = dataclasses.replace(spec, wind=dataclasses.replace(spec.wind, seed=seed))
+        spec = plant_spec_of(scenario, uav_id)
         self.plant = Plant(spec, self.state, params=self.params, t0_s=self.t_s)
         self.controller = TrackingController(
             get_params(self.params), max_thrust_to_weight=spec.max_thrust_to_weight
@@ -113,10 +127,11 @@ class UavAgent:
         the samples flown since the previous report (then forgotten: one report per tick)."""
         if t_s is not None and abs(t_s - self.t_s) > 1e-9:
             raise ValueError(f"{self.uav_id}: asked for t = {t_s} s, the UAV is at {self.t_s} s")
-        track = None
+        track = wind = None
         if self.rigid:
             track = np.array(self._unreported).reshape(-1, 1 + NX)
-            self._unreported = []
+            wind = np.array(self._unreported_wind).reshape(-1, 3)
+            self._unreported, self._unreported_wind = [], []
             self._reported_s = self.t_s
         return UavState(
             uav_id=self.uav_id,
@@ -125,6 +140,7 @@ class UavAgent:
             plan_id=-1 if self.approved is None else self.approved.plan_id,
             reached=self.reached,
             track=track,
+            wind_mps=wind,
         )
 
     def wants_plan(self) -> bool:
@@ -206,7 +222,7 @@ class UavAgent:
         n = self._steps_per_tick
         t = self.t_s
         if t > self._reported_s + 1e-9:  # a tick flown through without a report: its state too
-            self._unreported.append(np.concatenate([[t], self.plant.x]))
+            self._sample(t)
         times = t + (t_next_s - t) * np.arange(n) / n
         gains = self.controller.gains
         ref = build_reference(
@@ -217,12 +233,17 @@ class UavAgent:
         h = self.plant.h
         for i in range(n):
             if i and i % self._sample_every == 0:
-                self._unreported.append(np.concatenate([[times[i]], self.plant.x]))
+                self._sample(times[i])
             u, _ = self.controller.command(i, self.plant.x, h)
             self.plant.step(u)
             if not np.all(np.isfinite(self.plant.x)):
                 raise FloatingPointError(f"{self.uav_id}: plant state not finite at {times[i]} s")
         self.state = self.plant.x.copy()
+
+    def _sample(self, t_s: float) -> None:
+        """One sample for the next report: the plant's state and its wind at t_s."""
+        self._unreported.append(np.concatenate([[t_s], self.plant.x]))
+        self._unreported_wind.append(self.plant.wind.now_mps)
 
     # -- planning ----------------------------------------------------------------------------
     def _plan_route(self, goals: np.ndarray, target: np.ndarray, purpose: str) -> PlanProposal:

@@ -130,6 +130,12 @@ class Wind:
         self._mean = np.asarray(spec.mean_mps, dtype=float)
         self.gust = spec.gust_std_mps * self._rng.standard_normal(3)  # stationary start
 
+    @property
+    def now_mps(self) -> np.ndarray:
+        """w (3,) m/s now: the Gauss-Markov process at this instant, the wind the next `step`
+        holds over its step."""
+        return self._mean + self.gust
+
     def step(self, h: float) -> np.ndarray:
         """The wind over the next step, then the gust moves on by h (exact discretisation)."""
         w = self._mean + self.gust

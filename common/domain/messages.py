@@ -29,7 +29,11 @@ Schema (version `SCHEMA_VERSION`); times are simulated seconds, every array floa
   plant, the samples [t_s, state (12,)] of the path flown since the previous report (after it,
   before sim_time_s, in time order; `dcuav.common.domain.plant_spec.samples_per_tick` - 1 per
   tick, and the state at each tick flown through without a report), all true states; None
-  with the kinematic replay.
+  with the kinematic replay. wind_mps (M, 3) or None: with a rigid-body plant, the true
+  wind (earth frame, m/s; mean plus gusts, as the plant simulates it) at each sample of
+  track, the wind the plant holds over its step from that sample on; None with the
+  kinematic replay (which has no wind). Added after the others: omissible on the wire
+  (`dcuav.common.net.wire`, "Envelope"), each component within +-`WIND_LIMIT_MPS`.
 - `PlanProposal`: uav_id, plan_id (per-UAV counter), sim_time_s (time of states[0]), dt_s,
   purpose ("goal" | "hold"), target_m (3,) (the end of the last leg), intermediate_goals_m (K, 3),
   leg_ends (K+1 ints: index in `states` where each leg ends), states (S+1, 12), controls (S, 4),
@@ -68,6 +72,10 @@ SCHEMA_VERSION = 1
 # (`dcuav.gcu.supervisor`): at rest within GOAL_TOLERANCE_M of the goal.
 GOAL_TOLERANCE_M = 0.1  # a UAV within this of its goal (at rest) has reached it
 REST_SPEED_MPS = 1e-6  # a UAV at most this fast is at rest (the planner ends legs at 0 m/s)
+# The largest wind component a UavState may report: beyond any weather and beyond anything a
+# scenario can make (its [wind] allows a mean and a gust std of 50 m/s each: this is 19 std
+# out), so a receiver's statistics of it can neither overflow nor leave float32 (Rerun).
+WIND_LIMIT_MPS = 1000.0
 DECISIONS = ("approved", "intermediate_goals", "hold", "continue")
 PURPOSES = ("goal", "hold")
 
@@ -90,6 +98,12 @@ def _short(value: Any) -> str:
 
 def _shape(*dims: int | None) -> dict[str, Any]:
     return {"wire": {"shape": dims}}
+
+
+def _added(*dims: int | None) -> dict[str, Any]:
+    """An optional array field added after its message was first sent: None by default,
+    omissible on the wire (`dcuav.common.net.wire.spec(omissible=True)`)."""
+    return {"wire": {"shape": dims, "omissible": True}, "optional": True}
 
 
 @functools.cache
@@ -118,7 +132,8 @@ def _validate(msg: Any) -> None:
             want is None or want == got for want, got in zip(shape, arr.shape, strict=False)
         )
         if not ok:
-            shown = tuple("N" if s is None else s for s in shape)
+            dims = ", ".join("N" if s is None else str(s) for s in shape)
+            shown = f"({dims},)" if len(shape) == 1 else f"({dims})"  # (12,), (N, 3)
             raise MessageError(name, fname, f"must have shape {shown}", arr)
         if finite and not np.isfinite(arr).all():
             raise MessageError(name, fname, "must be finite", arr)
@@ -183,7 +198,9 @@ class Conflict:
 
 @dataclass(frozen=True)
 class UavState:
-    """UAV -> GCU every tick: its full state and the approved plan it flies (-1: none)."""
+    """UAV -> GCU every tick: its full state and the approved plan it flies (-1: none); with a
+    rigid-body plant its path since the last report (`track`) and the wind at each of its
+    samples (`wind_mps`, one row per row of track)."""
 
     uav_id: str
     sim_time_s: float
@@ -191,6 +208,7 @@ class UavState:
     plan_id: int = -1
     reached: bool = False
     track: np.ndarray | None = field(default=None, metadata=_shape(None, 13) | {"optional": True})
+    wind_mps: np.ndarray | None = field(default=None, metadata=_added(None, 3))
 
     def __post_init__(self) -> None:
         n = "UavState"
@@ -204,6 +222,20 @@ class UavState:
             if np.any(np.diff(t) <= 0) or t[-1] >= self.sim_time_s:
                 raise MessageError(
                     n, "track", "sample times must increase and precede sim_time_s", t
+                )
+        if self.wind_mps is not None:
+            if self.track is None:
+                raise MessageError(
+                    n, "wind_mps", "needs a track (one row per sample)", self.wind_mps
+                )
+            if len(self.track) != len(self.wind_mps):
+                rows = len(self.track)
+                raise MessageError(
+                    n, "wind_mps", f"must have one row per row of track ({rows})", self.wind_mps
+                )
+            if not np.all(np.abs(self.wind_mps) <= WIND_LIMIT_MPS):
+                raise MessageError(
+                    n, "wind_mps", f"must be within +-{WIND_LIMIT_MPS:g} m/s", self.wind_mps
                 )
 
     @property

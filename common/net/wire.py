@@ -41,10 +41,15 @@ Envelope
 ========
 
 Every payload is one msgpack map ``{"v": SCHEMA_VERSION, "type": <class name>, "body": {...}}``.
-`body` holds every field of the message dataclass by name (all required, none unknown); a
-nested message is again ``{"type": ..., "body": ...}``. Decoding is directed by the type hints
-of the dataclass, so each field is checked where it arrives: its Python type, the dtype, ndim
-and shape of arrays, the range of bounded numbers, then the dataclass's own ``__post_init__``
+`body` holds every field of the message dataclass by name (all required, none unknown), but
+for the fields declared omissible (``spec(omissible=True)``: fields added to a message after
+it was first sent, default None): the encoder leaves one out while it is None and the decoder
+takes None for one left out, so a message from a sender that predates the field still
+decodes, and one that does not use it is byte for byte what it was before the field (a
+receiver that predates it still decodes it; `UavState.wind_mps` is one). A nested message is
+again ``{"type": ..., "body": ...}``. Decoding is directed by the type hints of the
+dataclass, so each field is checked where it arrives: its Python type, the dtype, ndim and
+shape of arrays, the range of bounded numbers, then the dataclass's own ``__post_init__``
 checks run. Any failure raises `WireError` naming the field and the value.
 
 Arrays
@@ -189,13 +194,15 @@ def spec(
     le: float | None = None,
     finite: bool | None = None,
     max_len: int | None = None,
+    omissible: bool | None = None,
 ) -> dict[str, Any]:
     """Field metadata for extra checks at the edge.
 
     shape: required array shape (None = any length on that axis); dtype: required array
     dtype (default: any float, cast to float64); ge/le: bounds on a number; finite: reject NaN
     and inf for a number (default for numbers: NaN rejected, inf allowed); max_len: the longest
-    string accepted (default `MAX_STR_LEN`).
+    string accepted (default `MAX_STR_LEN`); omissible: the field may be left out of a body
+    (module docstring, "Envelope"; its default must be None).
     """
     out: dict[str, Any] = {}
     for name, value in (
@@ -203,8 +210,9 @@ def spec(
     ):  # fmt: skip
         if value is not None:
             out[name] = value
-    if finite is not None:
-        out["finite"] = finite
+    for name, flag in (("finite", finite), ("omissible", omissible)):
+        if flag is not None:
+            out[name] = flag
     return {"wire": out}
 
 
@@ -603,8 +611,13 @@ def _scan(data: bytes) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # The codec: a registry of message classes by name, type-directed encoding and decoding.
-# How a class is decoded: its field names, and per field (name, convert(value, path), init).
-_Plan = tuple[frozenset[str], tuple[tuple[str, Any, bool], ...]]
+# How a class is decoded: its field names, those that may be left out (`spec(omissible=True)`),
+# and per field (name, convert(value, path), init).
+_Plan = tuple[frozenset[str], frozenset[str], tuple[tuple[str, Any, bool], ...]]
+
+
+def _omissible(f: dataclasses.Field) -> bool:
+    return bool(f.metadata.get("wire", {}).get("omissible"))
 
 
 class Codec:
@@ -655,8 +668,9 @@ class Codec:
             raise WireError(path, f"{cls.__name__} is not a registered message type")
         hints = _hints(cls)
         body = {
-            f.name: self._to_wire(getattr(msg, f.name), hints[f.name], f"{path}.{f.name}")
+            f.name: self._to_wire(value, hints[f.name], f"{path}.{f.name}")
             for f in dataclasses.fields(cls)
+            if (value := getattr(msg, f.name)) is not None or not _omissible(f)
         }
         return {"type": cls.__name__, "body": body}
 
@@ -778,16 +792,19 @@ class Codec:
         path = path or name
         if not isinstance(body, dict):
             raise WireError(f"{path}.body", "must be a map", body)
-        names, plan = self._plans[found]  # every registered class has one
+        names, omissible, plan = self._plans[found]  # every registered class has one
         if body.keys() != names:
             unknown = set(body) - names
             if unknown:
                 shown = _short_repr(sorted(map(str, unknown)), _MAX_FIELD_CHARS)
                 raise WireError(path, f"unknown fields {shown}")
-            raise WireError(path, f"missing fields {sorted(names - set(body))}")
+            missing = names - set(body) - omissible
+            if missing:
+                raise WireError(path, f"missing fields {sorted(missing)}")
         kwargs = {}
         for fname, convert, init in plan:
-            value = convert(body[fname], f"{path}.{fname}")  # every field is checked
+            # every field is checked; an omissible one left out is None (its default)
+            value = convert(body.get(fname), f"{path}.{fname}")
             if init:
                 kwargs[fname] = value
         try:
@@ -799,13 +816,18 @@ class Codec:
         return msg
 
     def _build_plan(self, cls: type) -> _Plan:
-        """How to decode the fields of `cls`: their names, and per field a converter
-        ``convert(value, path)`` built from its type hint and wire metadata."""
+        """How to decode the fields of `cls`: their names, the omissible ones, and per field a
+        converter ``convert(value, path)`` built from its type hint and wire metadata."""
         hints = _hints(cls)
         fields = dataclasses.fields(cls)
+        for f in fields:
+            nullable = type(None) in typing.get_args(hints[f.name])
+            if _omissible(f) and not (nullable and f.default is None):
+                raise TypeError(f"{cls.__name__}.{f.name}: an omissible field must default to None")
         convert = [self._converter(hints[f.name], f.metadata.get("wire", {})) for f in fields]
         return (
             frozenset(f.name for f in fields),
+            frozenset(f.name for f in fields if _omissible(f)),
             tuple((f.name, c, f.init) for f, c in zip(fields, convert, strict=True)),
         )
 
