@@ -42,6 +42,10 @@ Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
     /world/wind                             Arrows3D (rigid-body plant with [wind]) static:
                                             the mean wind, 1 m per m/s, from the world's
                                             centre, labelled with its speed and gusts
+    /world/wind/{uav}                       Arrows3D (rigid-body plant), one row per 10 Hz
+                                            sample the UAV reports (`UavState.wind_mps`):
+                                            the true wind there, mean plus gusts, 1 m per m/s,
+                                            from the UAV's position then; the mean's colour
     /world/uavs/{uav}/flown                 Points3D + LineStrips3D: the point reached and
                                             the segment flown, one row per step (the view
                                             shows their history: the file grows linearly);
@@ -61,6 +65,8 @@ Entity paths (``{uav}`` and ``{obstacle}`` are the scenario ids, escaped)::
     /uavs/{uav}/rotors/w1_w4_radps          Scalars (4 series): rotor speed magnitudes |w_i|
                                             in rad/s (Fig. 7; NaN, a gap, where the command
                                             is infeasible)
+    /uavs/{uav}/wind/wind_mps               Scalars (3 series, rigid-body plant): the same
+                                            wind's x, y, z components over time
     /uavs/{uav}/convergence/log10_residual  Scalars on dc_iteration: max-abs KKT residual
     /uavs/{uav}/convergence/lambda          Scalars on dc_iteration: coordination step
     /uavs/{uav}/planner/iterations          Scalars on sim_time: iterations of each plan
@@ -73,7 +79,9 @@ make two legend entries): one name and one colour per series, the same colours f
 (`SERIES_COLORS`; the thrust in the UAV's own colour, that of its flown path). The entity
 paths carry the model's names with units (`dcuav.common.domain.model` names the controls
 once), the legends readable names with units (`SERIES_LABELS`). The default layout
-(`default_blueprint`) gives each UAV its plots, in a tab of their own when there are several.
+(`default_blueprint`) gives each UAV its plots, in a tab of their own when there are several
+(with the rigid-body plant, its wind among them). The wind's entities are styled when its
+first sample arrives: a recording of the kinematic replay (no wind) holds none of them.
 """
 
 from __future__ import annotations
@@ -134,6 +142,12 @@ SERIES_COLORS = {
     ITERATIONS: (_GREEN,),
     MAX_RESIDUAL: (_BLUE,),
 }
+# The wind a rigid-body UAV reports (`log_wind`): one plot of its three components, outside
+# SERIES_LABELS (styled at its first sample, not for every UAV: the kinematic replay has none).
+WIND = ("wind", "wind_mps")
+WIND_LABELS = ("wind x (m/s)", "wind y (m/s)", "wind z (m/s)")
+WIND_SERIES_COLORS = (_VERMILION, _GREEN, _BLUE)
+_WIND_COLOR = (90, 140, 200)  # the arrows of the wind, the mean's and each UAV's
 # Line widths (UI points). The four rotor speeds nearly coincide (the torques are ~1e-4 of
 # the thrust): drawn from widest (w1) to thinnest (w4), each stays visible inside the last.
 SERIES_WIDTHS = {ROTORS: [5.0, 3.5, 2.0, 0.75]}
@@ -257,6 +271,7 @@ class _UavTrack:
     rejected_shown_at: float | None = None  # time of the rejected plans on display
     body_drawn_on: set[str] = field(default_factory=set)  # timelines holding the drawing
     goals: dict[tuple[float, ...], int] = field(default_factory=dict)  # goal -> its number
+    wind_styled: bool = False  # the styles of its wind entities are logged (`log_wind`)
 
 
 class _Columns:
@@ -638,6 +653,31 @@ class Recorder:
             self.rec.log(world_path("uavs", uav_id, "rejected"), rr.LineStrips3D([]))
             track.rejected_shown_at = None
 
+    def log_wind(self, uav_id: str, t_s: float, position_m, wind_mps) -> None:
+        """The wind (3,) m/s a UAV met at `t_s` where it was then (`position_m`): an arrow of
+        1 m per m/s from there (as the mean wind's) and its components as three series."""
+        track = self._track(uav_id)
+        pos = _vec3(position_m, f"{uav_id} wind position_m")
+        w = _vec3(wind_mps, f"{uav_id} wind_mps")
+        if not track.wind_styled:
+            track.wind_styled = True
+            self.rec.log(
+                world_path("wind", uav_id),
+                rr.Arrows3D.from_fields(colors=_rgba(_WIND_COLOR)),
+                static=True,
+            )
+            self.rec.log(
+                uav_path(uav_id, *WIND),
+                rr.SeriesLines(
+                    colors=_rgba(*WIND_SERIES_COLORS),
+                    names=[f"{uav_id} {label}" for label in WIND_LABELS],
+                    widths=[1.5],
+                ),
+                static=True,
+            )
+        self._row(world_path("wind", uav_id), rr.Arrows3D, t_s, origins=pos, vectors=w)
+        self._row(uav_path(uav_id, *WIND), rr.Scalars, t_s, {"scalars": 3}, scalars=w)
+
     def _draw_body(self, uav_id: str, track: _UavTrack, index: rr.TimeColumn) -> None:
         """The geometry of the body (styled in `add_uav`) and of its safety sphere, in the
         body frame, at one time of one timeline: with the first pose there."""
@@ -858,7 +898,7 @@ class Recorder:
             rec.log(
                 "/world/wind",
                 rr.Arrows3D(
-                    vectors=[wind.mean_mps], origins=[centre], colors=_rgba((90, 140, 200)),
+                    vectors=[wind.mean_mps], origins=[centre], colors=_rgba(_WIND_COLOR),
                     labels=[f"wind {speed:.2g} m/s, gusts {wind.gust_std_mps:g} m/s"],
                 ),
                 static=True,
@@ -977,8 +1017,11 @@ class Recorder:
             return
         self._seen_states.add(key)
         if msg.track is not None:  # a rigid-body UAV's samples since its previous report
-            for row in msg.track:
+            wind = msg.wind_mps  # ... and the wind at each of them
+            for i, row in enumerate(msg.track):
                 self.log_uav_state(msg.uav_id, float(row[0]), row[1:])
+                if wind is not None:
+                    self.log_wind(msg.uav_id, float(row[0]), row[1:4], wind[i])
         self.log_uav_state(msg.uav_id, msg.sim_time_s, msg.state)
         plan = self._approved.get(msg.uav_id)
         if plan is None or plan.plan_id != msg.plan_id:
@@ -1204,11 +1247,12 @@ def _history(timeline: str = SIM_TIME, window_s: float | None = None) -> rrb.Vis
 
 
 def default_blueprint(
-    uav_ids: Sequence[str], *, bounds_m=None, params_name: str | None = None
+    uav_ids: Sequence[str], *, bounds_m=None, params_name: str | None = None, wind: bool = False
 ) -> rrb.Blueprint:
     """The layout a recording opens with: the 3D world with its history, per UAV its controls
     and rotor speeds (paper Figs. 6, 7) and its convergence (Fig. 15), and the event log.
-    With several UAVs, each UAV's plots are a tab of their own.
+    With several UAVs, each UAV's plots are a tab of their own. wind: each UAV's wind too
+    (the rigid-body plant: `log_wind`).
 
     bounds_m: (bounds_min_m, bounds_max_m) of the world, to place the 3D camera outside it.
     params_name: the parameter set of the model, named in the rotor plot (the set "paper"
@@ -1255,6 +1299,7 @@ def default_blueprint(
                 view(f"{uav} torques u2, u3, u4 (N m)", TORQUES),
             ),
             view(f"{uav} rotor speeds |w1|..|w4| (rad/s{params})", ROTORS),
+            *([view(f"{uav} wind it met, x y z (m/s)", WIND)] if wind else []),
             view(
                 f"{uav} planner: per plan on {SIM_TIME}, per iteration on {DC_ITERATION}",
                 ITERATIONS,
@@ -1295,4 +1340,5 @@ def blueprint_for_scenario(scenario) -> rrb.Blueprint:
         [u.id for u in scenario.uavs],
         bounds_m=(scenario.bounds_min_m, scenario.bounds_max_m),
         params_name=scenario.params if isinstance(scenario.params, str) else None,
+        wind=scenario.plant.model == "rigid_body",
     )
