@@ -20,9 +20,10 @@ Outputs (`write_outputs`): ``summary.json`` (exactly the summary contract of iss
 rigid-body plant, a 10 Hz sample: the full state, the controls being flown and the rotor
 speeds, `FLOWN_COLUMNS`) and ``run.json`` (the resolved
 scenario that ran, the GCU's event log, interventions, the convergence history of every
-approved plan, and the planner's wall times, which are not deterministic and so stay out of
-the summary). All of it comes from the supervisor, which both runtimes drive the same way, so
-both write the same summary.json and flown.csv.
+approved plan, the planner's wall times, which are not deterministic and so stay out of
+the summary, and with the rigid-body plant ``wind``: per UAV the statistics of the true wind
+it reported meeting, `Supervisor.wind_report`). All of it comes from the supervisor, which
+both runtimes drive the same way, so both write the same summary.json and flown.csv.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ class RunResult:
     the GCU's `events`, `interventions` per UAV, planner `solve_times_s` per UAV (wall
     times), `flown` per UAV (`FlownTrack`: states, controls and rotor speeds at the summary's
     samples), `plans` per UAV (every approved plan with its convergence history, plain, as
-    `plan_record` gives it), `ticks` simulated and the `wall_time_s` of the whole run."""
+    `plan_record` gives it), `ticks` simulated and the `wall_time_s` of the whole run;
+    `wind` per rigid-body UAV (`Supervisor.wind_report`; None: no UAV reported its wind)."""
 
     summary: dict
     scenario: dict
@@ -68,6 +70,7 @@ class RunResult:
     ticks: int
     wall_time_s: float
     sensing: dict | None = None
+    wind: dict | None = None
 
     @property
     def ok(self) -> bool:
@@ -103,6 +106,7 @@ class RunResult:
             },
             ticks=ticks,
             wall_time_s=wall_time_s,
+            wind=sup.wind_report() or None,
         )
 
 
@@ -395,6 +399,7 @@ def write_outputs(
         "plans": result.plans,
         "events": result.events,
         **({"sensing": result.sensing} if result.sensing is not None else {}),
+        **({"wind": result.wind} if result.wind is not None else {}),
         **(extra or {}),
     }
     (out / "run.json").write_text(json.dumps(run, indent=1, allow_nan=False) + "\n")

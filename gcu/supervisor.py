@@ -12,7 +12,8 @@ It talks only in the messages of `dcuav.common.domain.messages`:
 - `done(t_s)`, `summary()`: the end of the run and its summary (the contract of issue 3);
   `flown_tracks()` and `approved_plans()`: what each UAV flew (full states and the controls
   of the approved plans, at the summary's samples) and every plan approved (flown.csv and
-  run.json, `dcuav.gcu.sim.write_outputs`).
+  run.json, `dcuav.gcu.sim.write_outputs`); `wind_report()`: the statistics of the wind each
+  rigid-body UAV reported meeting (run.json only).
 
 The plant (`[plant]`, `dcuav.common.domain.plant_spec`). With the kinematic replay a UAV flies
 its plan's states exactly. With the rigid body it tracks the plan's segments with rounded
@@ -396,6 +397,7 @@ class _Uav:
     states: list = field(default_factory=list)  # the full state (12,) at each sample of flown
     flown_plans: list = field(default_factory=list)  # the plan id each sample reports flying
     errors: list = field(default_factory=list)  # rigid body: the tracking error of each sample
+    winds: list = field(default_factory=list)  # rigid body: the wind (3,) at each track sample
     plans: dict = field(default_factory=dict)  # every approved PlanProposal by plan_id, in order
     approved: PlanProposal | None = None
     approved_safe: bool = True
@@ -494,9 +496,11 @@ class Supervisor:
         u.t_s = float(msg.sim_time_s)
         self.t_s = max(self.t_s, u.t_s)
         if not u.flown or msg.sim_time_s > u.flown[-1][0]:
-            for row in track:  # the rigid body's samples since its previous report
+            for i, row in enumerate(track):  # the rigid body's samples since its previous report
                 if not u.flown or row[0] > u.flown[-1][0]:
                     self._record(u, float(row[0]), row[1:], int(msg.plan_id))
+                    if msg.wind_mps is not None:
+                        u.winds.append(msg.wind_mps[i])
             self._record(u, float(msg.sim_time_s), u.state, int(msg.plan_id))
         at_rest = np.linalg.norm(u.state[3:6]) <= self.settings.rest_speed_mps
         if at_rest:
@@ -862,6 +866,21 @@ class Supervisor:
                 rotor_speeds_radps=rotor_speeds(controls, p, strict=False),
                 plan_ids=np.array(flying, dtype=int),
             )
+        return out
+
+    def wind_report(self) -> dict[str, dict]:
+        """Per UAV that reported its wind (`UavState.wind_mps`, rigid body): how many samples,
+        their mean_mps and std_mps per axis (sample std) and max_speed_mps; {} for none."""
+        out = {}
+        for u in self._uavs.values():
+            if u.winds:
+                w = np.array(u.winds)
+                out[u.uav_id] = {
+                    "samples": len(w),
+                    "mean_mps": w.mean(axis=0).tolist(),
+                    "std_mps": (w.std(axis=0, ddof=1) if len(w) > 1 else np.zeros(3)).tolist(),
+                    "max_speed_mps": float(np.linalg.norm(w, axis=1).max()),
+                }
         return out
 
     def approved_plans(self) -> dict[str, list[PlanProposal]]:

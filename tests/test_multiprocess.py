@@ -73,6 +73,10 @@ def test_every_shipped_scenario_runs_multiprocess_like_in_process(name, tmp_path
     assert run["runtime"] == "zenoh-lockstep"
     assert run["dropped_messages"]["dropped"] == 0
     assert f"scenario {name}: " in res.stdout
+    # The wind the rigid-body UAVs reported came over the wire intact (float64 as sent).
+    alone = json.loads((tmp_path / "in-process" / "run.json").read_text())
+    assert run.get("wind") == alone.get("wind")
+    assert ("wind" in run) == (Scenario.load(name).plant.model == "rigid_body")
 
 
 def test_processes_started_fresh_give_the_same_summary(tmp_path):
