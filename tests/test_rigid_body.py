@@ -22,7 +22,8 @@ from dcuav.common.domain.plant_spec import (
 from dcuav.common.domain.scenario import Scenario, ScenarioError
 from dcuav.gcu.sim import run_scenario
 from dcuav.gcu.supervisor import DEVIATION_TOLERANCE_M, Supervisor
-from dcuav.uav.agent import UavAgent
+from dcuav.uav.agent import UavAgent, plant_spec_of
+from dcuav.uav.plant import Wind
 
 ISSUE_PLANT = {
     "model": "rigid_body", "rate_hz": 100, "mass_error": 0.1, "inertia_error": 0.1,
@@ -115,7 +116,40 @@ def test_a_bad_table_is_one_line_naming_the_key(plant, wind, key, problem):
 # The UAV
 def test_the_kinematic_agent_reports_no_track():
     agent = UavAgent(scene(), "a")
-    assert agent.state_report(0.0).track is None
+    report = agent.state_report(0.0)
+    assert report.track is None and report.wind_mps is None
+
+
+def _true_wind(sc: Scenario, uav_id: str, times_s) -> np.ndarray:
+    """The wind the plant of `uav_id` holds over its step from each of `times_s` on, from its
+    seed alone: the `Wind` of its plant spec stepped from t = 0, one step per plant step."""
+    spec = plant_spec_of(sc, uav_id)
+    steps = np.rint(np.asarray(times_s) * spec.rate_hz).astype(int)
+    return Wind(spec.wind).sample(steps.max() + 1, spec.step_s)[steps]
+
+
+def test_the_rigid_body_agent_reports_the_true_wind_at_each_sample_of_its_track():
+    """Issue 16: what the UAV says it flew through is the plant's own wind (the truth, not an
+    estimate), at every 10 Hz sample, a lost tick's included; mean plus gusts, so it varies."""
+    sc = scene(plant=ISSUE_PLANT, wind=ISSUE_WIND)
+    agent = UavAgent(sc, "a")
+    assert agent.state_report(0.0).wind_mps.shape == (0, 3)
+    reports = []
+    for k in range(1, 6):
+        agent.advance(float(k))
+        if k != 3:  # tick 3 flown through without a report (uav/node.py: a lost tick)
+            reports.append(agent.state_report(float(k)))
+    for r in reports:
+        assert r.wind_mps.shape == (len(r.track), 3)
+    times = np.concatenate([r.track[:, 0] for r in reports])
+    wind = np.concatenate([r.wind_mps for r in reports])
+    assert len(times) == 9 * 5 + 1  # 9 per tick, and the state at the unreported tick 3
+    np.testing.assert_array_equal(wind, _true_wind(sc, "a", times))  # bit for bit
+    assert len(np.unique(wind, axis=0)) == len(wind)  # gusts: never twice the same
+    calm = scene(plant=ISSUE_PLANT)  # no [wind]: the truth is calm
+    agent = UavAgent(calm, "a")
+    agent.advance(1.0)
+    assert np.all(agent.state_report(1.0).wind_mps == 0.0)
 
 
 def test_the_rigid_body_agent_flies_its_plan_and_reports_its_true_path_at_10_hz():
@@ -166,9 +200,11 @@ def test_a_rigid_body_run_is_reproducible_and_inside_its_tube():
 
 @pytest.mark.slow
 def test_the_kinematic_summary_has_zero_tracking_errors():
-    u = run_scenario(scene()).summary["uavs"]["a"]
+    res = run_scenario(scene())
+    u = res.summary["uavs"]["a"]
     assert u["max_tracking_error_m"] == 0.0 and u["median_tracking_error_m"] == 0.0
     assert np.allclose(np.diff(np.array(u["flown"])[:, 0]), 1.0)
+    assert res.wind is None  # no wind reported: none in run.json either
 
 
 # ---------------------------------------------------------------------------------------------
@@ -325,17 +361,95 @@ def _recorded(name: str, out):
     return read_rows(out / "recording.rrd"), json.loads((out / "summary.json").read_text())
 
 
-@pytest.mark.slow
-def test_the_recording_shows_the_tube_the_wind_and_the_10_hz_flown_path(tmp_path):
+@pytest.fixture(scope="module")
+def windy_recording(tmp_path_factory):
+    """windy_case2 flown in-process with its recording: (rows, summary, run.json, the
+    recording's blueprint as text)."""
     pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    out = tmp_path_factory.mktemp("windy")
+    rows, summary = _recorded("windy_case2", out)
+    reader = RrdReader(out / "recording.rrd")
+    (blueprint,) = reader.blueprints()
+    layout = "\n".join(
+        str(chunk.to_record_batch().to_pylist()) for chunk in reader.store(store=blueprint).stream()
+    )
+    return rows, summary, json.loads((out / "run.json").read_text()), layout
+
+
+@pytest.mark.slow
+def test_the_recording_shows_the_tube_the_wind_and_the_10_hz_flown_path(tmp_path, windy_recording):
     from test_recording import with_component
 
-    rows, summary = _recorded("windy_case2", tmp_path / "windy")
+    rows, summary, _, _ = windy_recording
     tube = with_component(rows["/world/uavs/uav1/body/tube"], "Ellipsoids3D:half_sizes")
     assert tube and tube[0]["Ellipsoids3D:half_sizes"] == [[1.0, 1.0, 1.0]]  # 0.5 + 0.5 m
     wind = with_component(rows["/world/wind"], "Arrows3D:vectors")
     assert wind[0]["static"] and wind[0]["Arrows3D:vectors"] == [[1.0, -0.5, 0.0]]
     flown = with_component(rows["/world/uavs/uav1/flown"], "Points3D:positions")
     assert len(flown) == len(summary["uavs"]["uav1"]["flown"])  # every 10 Hz sample
-    rows, _ = _recorded("case1", tmp_path / "case1")  # the replay: neither
+    rows, _ = _recorded("case1", tmp_path / "case1")  # the replay: none of them
     assert "/world/uavs/uav1/body/tube" not in rows and "/world/wind" not in rows
+    assert not [e for e in rows if "wind" in e]  # no gusts either: the replay has no wind
+
+
+@pytest.mark.slow
+def test_the_recording_shows_the_gusts_each_uav_met(windy_recording):
+    """The wind at the UAV over time (/world/wind/uav1: an arrow from where it was, as the mean
+    wind's, 1 m per m/s; /uavs/uav1/wind/wind_mps: its components) is the true wind of its
+    plant at each 10 Hz sample, changes over time, and has the statistics of [wind].
+
+    Tolerances. The arrows are float32 in Rerun (1e-6 m/s at these speeds), the series
+    float64. The gust g is a Gauss-Markov process of correlation time tau = gust_time_s: over a
+    flight of T s it gives about n = T / (2 tau) independent samples per axis (9 here, 27 over
+    the three axes). Its RMS about the scenario's mean (no sample mean subtracted: unbiased for
+    sigma^2) then has a relative standard error of about 1 / sqrt(2 n) = 0.14, and the sample
+    mean a standard error of sigma / sqrt(n) per axis: both are asked to hold to 3 standard
+    errors (300 seeded OU flights of 35 s gave an RMS within 0.34 sigma of sigma, at most:
+    the count is conservative, the variance's own effective count being T / tau)."""
+    from test_recording import POS_ATOL_M, with_component
+
+    from dcuav.common.recording.recorder import SIM_TIME
+
+    rows, summary, run, layout = windy_recording
+    assert "+ /uavs/uav1/wind/wind_mps" in layout  # a plot of its own in the UAV's tab
+    sc = Scenario.load("windy_case2")
+    spec = sc.plant.wind
+    arrows = with_component(rows["/world/wind/uav1"], "Arrows3D:vectors")
+    (style,) = [r for r in rows["/world/wind/uav1"] if r["static"]]
+    (mean_arrow,) = with_component(rows["/world/wind"], "Arrows3D:colors")
+    assert style["Arrows3D:colors"] == mean_arrow["Arrows3D:colors"]  # drawn as the mean's
+    arrows = [r for r in arrows if not r["static"]]
+    times = np.array([r[SIM_TIME] for r in arrows])
+    vectors = np.array([r["Arrows3D:vectors"][0] for r in arrows])
+    series = with_component(rows["/uavs/uav1/wind/wind_mps"], "Scalars:scalars")
+    assert [r[SIM_TIME] for r in series] == times.tolist()
+    wind = np.array([r["Scalars:scalars"] for r in series])
+    # The truth: the plant's own wind at every sample the UAV reported (all but the ticks,
+    # whose states go in the state field, not the track).
+    flown = np.array(summary["uavs"]["uav1"]["flown"])
+    samples = flown[np.abs(flown[:, 0] - np.rint(flown[:, 0])) > 1e-9]
+    np.testing.assert_allclose(times, samples[:, 0], atol=1e-9)
+    truth = _true_wind(sc, "uav1", times)
+    np.testing.assert_allclose(wind, truth, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(vectors, truth, rtol=0, atol=1e-6)
+    origins = np.array([r["Arrows3D:origins"][0] for r in arrows])
+    np.testing.assert_allclose(origins, samples[:, 1:4], atol=POS_ATOL_M)  # at the UAV
+    # It changes over time: no two samples alike, and every component moves.
+    assert len(np.unique(wind, axis=0)) == len(wind) and np.all(np.ptp(wind, axis=0) > 0.5)
+    # Its statistics against [wind] (tolerances in the docstring).
+    duration = times[-1] - times[0]
+    n = duration / (2 * spec.gust_time_s)
+    assert n > 8  # a 35 s flight
+    gust = wind - np.asarray(spec.mean_mps)
+    rms = float(np.sqrt(np.mean(gust**2)))
+    assert abs(rms / spec.gust_std_mps - 1) <= 3 / np.sqrt(2 * 3 * n), rms
+    assert np.all(np.abs(gust.mean(axis=0)) <= 3 * spec.gust_std_mps / np.sqrt(n))
+    # run.json's statistics are those of the same samples (summary.json has none: its contract).
+    stats = run["wind"]["uav1"]
+    assert stats["samples"] == len(wind)
+    np.testing.assert_allclose(stats["mean_mps"], wind.mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(stats["std_mps"], wind.std(axis=0, ddof=1), rtol=1e-12)
+    assert stats["max_speed_mps"] == pytest.approx(np.linalg.norm(wind, axis=1).max())
+    assert not any("wind" in key for key in summary["uavs"]["uav1"])
