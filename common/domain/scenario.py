@@ -90,6 +90,14 @@ With ``[sensing]``, every obstacle's true motion must keep within its bound (its
 waypoint paths of more than one waypoint (they turn at once: unbounded acceleration) and
 ``known_from_s`` (what the GCU knows comes from its sensors).
 
+Seeds. A scenario is one scene: its world, UAVs and obstacles are what the file says, whatever
+the seed. The seed drives only the run's random numbers: the sensors' noise (``[sensing]``)
+and the wind's gusts (``[wind]``), each from its own seed, which is the scenario's unless the
+table gives one. `Scenario.with_seed(s)` is the run of seed s (``dcuav batch --seeds``): the
+scenario's seed and both tables' seeds set to s (the two streams stay independent: the sensors
+draw from ``[s, 0x5E5]``, each UAV's gusts from ``[s, its index]``); `seeded_parts` says what a
+seed changes (nothing: every seed flies the same run).
+
 Every problem raises `ScenarioError` naming the file, the key and what is wrong, e.g.
 ``scenarios/case2.toml: obstacle[1] ("ball1").radius_m: must be > 0, got -1.0``, on one line
 (a value is shown in at most 80 characters).
@@ -400,6 +408,27 @@ class Scenario:
             section = "gcu" if key in gcu_keys else "scenario"
             data[section][key] = value
         return Scenario.from_dict(data, source=f"{self.source} (modified)")
+
+    def with_seed(self, seed: int) -> Scenario:
+        """The run of `seed` (module docstring, Seeds): [scenario].seed, [sensing].seed and
+        [wind].seed (where the scenario has them) all `seed`; the scene itself unchanged."""
+        data = self.to_dict()
+        data["scenario"]["seed"] = seed
+        for table in ("sensing", "wind"):
+            if table in data:
+                data[table]["seed"] = seed
+        return Scenario.from_dict(data, source=f"{self.source} (seed {seed})")
+
+    @property
+    def seeded_parts(self) -> tuple[str, ...]:
+        """What a seed changes in a run of this scenario: "sensing noise" (with [sensing] and a
+        position noise), "wind gusts" (the rigid-body plant with gusts); () when nothing."""
+        parts = []
+        if self.sensing is not None and self.sensing.position_noise_m > 0:
+            parts.append("sensing noise")
+        if self.plant.model == "rigid_body" and self.plant.wind.gust_std_mps > 0:
+            parts.append("wind gusts")
+        return tuple(parts)
 
 
 def shipped() -> list[str]:
