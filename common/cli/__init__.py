@@ -22,6 +22,7 @@ COMMANDS = {
     "run": "dcuav.common.cli.run",
     "plan": "dcuav.common.cli.plan",
     "report": "dcuav.common.cli.report",
+    "batch": "dcuav.common.cli.batch",  # many in-process runs in parallel, one results table
     "auth": "dcuav.common.cli.auth",  # credentials and the hub's access control for a run
     **SERVICE_COMMANDS,  # gcu, uav, record: the processes of a run
     "router": "dcuav.common.runtime.router",  # the zenoh router of a compose stack
