@@ -1,7 +1,8 @@
 """`dcuav batch` and its engine (`dcuav.common.runtime.batch`): the rows against each run's own
 summary.json and against `run_scenario` of the same scenario and seed; a broken file as a row;
 resume; worker deaths and failing runs as rows; Ctrl-C keeping the finished rows; a real Dask
-cluster (a LocalCluster on 127.0.0.1, started and closed here) giving the local rows.
+cluster (a LocalCluster on 127.0.0.1, started and closed here) giving the local rows; and
+`dcuav bench avoidance` on the engine giving the figures of the scenes flown one by one.
 Real processes and a real scheduler throughout, every wait bounded."""
 
 from __future__ import annotations
@@ -11,11 +12,13 @@ import json
 import os
 import selectors
 import signal
+import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dcuav.common.cli.batch import batch_runs, expand, parse_seeds
@@ -290,3 +293,41 @@ def test_a_dask_cluster_gives_the_rows_of_the_local_engine(tmp_path):
     for run in runs:
         mine, theirs = (tmp_path / d / "runs" / run.key / "summary.json" for d in ("local", "dask"))
         assert mine.read_text() == theirs.read_text()
+
+
+# ---------------------------------------------------------------------------------------------
+# dcuav bench avoidance on the engine
+@pytest.mark.slow
+def test_avoidance_on_the_engine_gives_the_figures_of_the_scenes_flown_one_by_one(tmp_path):
+    from dcuav.common.bench.avoidance import SAFETY_M, random_scene, run_avoidance
+
+    count, seed = 3, 3
+    fig = run_avoidance(count, seed, workers=2, runs_dir=tmp_path)
+    assert fig["modes"] == ["gcu_on", "gcu_off"]
+    for mode, enabled in (("gcu_on", True), ("gcu_off", False)):
+        flights = [run_scenario(random_scene(seed, i), gcu_enabled=enabled) for i in range(count)]
+        u = [f.summary["uavs"]["uav1"] for f in flights]
+        clear = [x["min_clearance_m"] for x in u]
+        m = fig[mode]
+        assert m["reached_rate"] == sum(x["reached"] for x in u) / count
+        assert m["collision_rate"] == sum(c < SAFETY_M for c in clear) / count
+        assert m["min_clearance_m"]["min"] == min(clear)
+        assert m["min_clearance_m"]["median"] == float(np.median(clear))
+        assert m["replans_per_flight"] == statistics.fmean(x["replans"] for x in u)
+        interventions = [f.interventions["uav1"] for f in flights]
+        assert m["interventions_per_flight"] == statistics.fmean(interventions)
+        assert m["plans"] == sum(len(f.solve_times_s["uav1"]) for f in flights)
+        assert m["sim_time_s_median"] == float(
+            np.median([f.summary["sim_time_s"] for f in flights])
+        )
+        assert m["errors"] == []
+    assert fig["gcu_off"]["collision_rate"] > 0  # the scenes do need the GCU
+    rows = read_table(tmp_path / "results.csv")
+    assert [r["key"] for r in rows][:2] == ["gcu_on/seed-3/scene-0", "gcu_on/seed-3/scene-1"]
+    assert len(rows) == 2 * count
+    # Again with the same runs: read back from the files, the same figures.
+    again = run_avoidance(count, seed, workers=2, runs_dir=tmp_path)
+    for mode in fig["modes"]:
+        assert {k: v for k, v in again[mode].items() if k != "wall_time_s"} == {
+            k: v for k, v in fig[mode].items() if k != "wall_time_s"
+        }

@@ -14,6 +14,13 @@ anywhere), the distribution of each flight's minimum clearance, interventions (c
 GCU found) and replans per flight, simulated flight time, and the planner's wall time per plan
 and per flight. Targets (issue 3): no flight below the safety radius; >= 99 % goals reached.
 
+The flights are one batch of `dcuav.common.runtime.batch` (the engine of `dcuav batch`,
+docs/batch.md): on one process per core by default, ``--workers N``, or the Dask cluster at
+``--cluster ADDRESS``; ``--runs DIR`` keeps each flight's summary and the results table there,
+and the same command flies only what is not there yet (10,000 scenes:
+``dcuav bench avoidance --count 10000 --runs DIR``). Each mode's ``wall_time_s`` is its
+flights' run times summed; the batch's own wall time is ``elapsed_s``.
+
 ``--sensing`` (issue 15): the same room with maneuvering obstacles instead (`random_scene` with
 maneuvering=True): every obstacle changes its acceleration every 2..4 s, to a random one of
 0.3..1 x `--accel` (default `MANEUVER_ACCEL_MPS2` = 0.25 m/s^2, a quarter of what the UAV's
@@ -40,16 +47,20 @@ reached (at rest within 0.3 m).
 
 from __future__ import annotations
 
+import functools
+import hashlib
 import json
+import os
 import statistics
-import time
+import sys
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from dcuav.common.domain.scenario import Scenario
+from dcuav.common.runtime.batch import BatchError, BatchRun, Outcome, run_batch
 from dcuav.gcu.response import ResponseModel
-from dcuav.gcu.sim import run_scenario
 from dcuav.gcu.world import Motion, Obstacle, World
 
 ROOM_M = (40.0, 40.0, 25.0)
@@ -59,6 +70,7 @@ DURATION_S = 120.0
 # --sensing: the maneuvering obstacles' |a| at most (a quarter of what the UAV's plans use,
 # ~1 m/s^2: it can outrun them), and the bound the GCU assumes (ASSUMED x that)
 MANEUVER_ACCEL_MPS2 = 0.25
+MAX_COUNT = 1_000_000  # --count at most
 ASSUMED = 1.2
 SENSING = {  # the sensors of --sensing's scenes (max_accel_mps2: ASSUMED x the maneuvers')
     "rate_hz": 10.0,
@@ -247,23 +259,70 @@ MODES = {  # mode: (maneuvering, sensing, GCU enabled, envelopes)
 }
 
 
-def run_avoidance(
+def avoidance_runs(
     count: int,
     seed: int,
     *,
-    progress=None,
     sensing: bool = False,
     accel_mps2: float = MANEUVER_ACCEL_MPS2,
     plant: dict | None = None,
-) -> dict:
-    """Fly `count` random scenes with the GCU on and off (sensing: the maneuvering scenes,
-    |a| <= accel_mps2, with the oracle, sensed and naive GCUs; plant: the default scenes with
-    these [plant]/[wind] tables, GCU on); the figures as a dict."""
-    out = {"count": count, "seed": seed, "safety_radius_m": SAFETY_M, "params": "paper"}
+) -> list[BatchRun]:
+    """The batch of `run_avoidance` (the same arguments): per mode, scene i of `seed` as the
+    `BatchRun` ``<mode>/seed-<seed>/scene-<i>``, built in the worker by `random_scene` and
+    flown with the mode's GCU."""
     if plant is not None:
         modes = ("rigid_body",)
     else:
         modes = ("oracle", "sensed", "naive") if sensing else ("gcu_on", "gcu_off")
+    runs = []
+    for mode in modes:
+        maneuvering, sensed, enabled, envelopes = MODES[mode]
+        kwargs = {
+            "maneuvering": maneuvering,
+            "sensing": sensed,
+            "accel_mps2": accel_mps2,
+            "plant": plant if mode == "rigid_body" else None,
+        }
+        for i in range(count):
+            what = {"random_scene": [seed, i, kwargs], "gcu": enabled, "envelopes": envelopes}
+            runs.append(
+                BatchRun(
+                    key=f"{mode}/seed-{seed}/scene-{i}",
+                    scenario=f"avoidance {mode} scene {i}",
+                    seed=seed,
+                    make=functools.partial(random_scene, seed, i, **kwargs),
+                    fingerprint=hashlib.sha256(
+                        json.dumps(what, sort_keys=True).encode()
+                    ).hexdigest(),
+                    gcu_enabled=enabled,
+                    envelopes=envelopes,
+                )
+            )
+    return runs
+
+
+def run_avoidance(
+    count: int,
+    seed: int,
+    *,
+    progress: TextIO | None = None,
+    sensing: bool = False,
+    accel_mps2: float = MANEUVER_ACCEL_MPS2,
+    plant: dict | None = None,
+    workers: int | None = None,
+    cluster: str | None = None,
+    runs_dir: str | Path | None = None,
+) -> dict:
+    """Fly `count` random scenes with the GCU on and off (sensing: the maneuvering scenes,
+    |a| <= accel_mps2, with the oracle, sensed and naive GCUs; plant: the default scenes with
+    these [plant]/[wind] tables, GCU on); the figures as a dict. The flights are one batch
+    (`dcuav.common.runtime.batch.run_batch`) on `workers` local processes (default: one per
+    core) or the Dask cluster at `cluster`, its progress bar on `progress`; with `runs_dir`,
+    each flight's summary and the results table go there, and flights already there are not
+    flown again. Raises KeyboardInterrupt when interrupted (what is in runs_dir stays)."""
+    runs = avoidance_runs(count, seed, sensing=sensing, accel_mps2=accel_mps2, plant=plant)
+    modes = tuple(dict.fromkeys(r.key.split("/")[0] for r in runs))
+    out = {"count": count, "seed": seed, "safety_radius_m": SAFETY_M, "params": "paper"}
     out["modes"] = list(modes)
     if plant is not None:
         out["plant"] = plant
@@ -271,74 +330,94 @@ def run_avoidance(
         out["sensing"] = dict(
             SENSING, max_accel_mps2=ASSUMED * accel_mps2, maneuver_accel_mps2=accel_mps2
         )
+    flights: dict[str, dict[int, dict]] = {mode: {} for mode in modes}
+
+    def collect(run: BatchRun, got: Outcome) -> None:
+        mode, i = run.key.split("/")[0], int(run.key.rsplit("-", 1)[1])
+        flights[mode][i] = flight_record(i, mode, got)
+
+    res = run_batch(
+        runs, workers=workers, cluster=cluster, out_dir=runs_dir, progress=progress,
+        on_outcome=collect,
+    )  # fmt: skip
+    if res.interrupted:
+        raise KeyboardInterrupt
+    out["elapsed_s"] = res.elapsed_s
+    out["engine"] = f"Dask cluster {cluster}" if cluster else f"{workers or os.cpu_count()} workers"
     for mode in modes:
-        maneuvering, sensed, enabled, envelopes = MODES[mode]
-        flights = []
-        wall0 = time.perf_counter()
-        for i in range(count):
-            scene = random_scene(
-                seed, i, maneuvering=maneuvering, sensing=sensed, accel_mps2=accel_mps2,
-                plant=plant if mode == "rigid_body" else None,
-            )  # fmt: skip
-            res = run_scenario(scene, gcu_enabled=enabled, envelopes=envelopes)
-            u = res.summary["uavs"]["uav1"]
-            tracking = {}
-            if mode == "rigid_body":
-                tracking = {
-                    "max_tracking_error_m": u["max_tracking_error_m"],
-                    "median_tracking_error_m": u["median_tracking_error_m"],
-                    "final_error_m": u["final_error_m"],
-                }
-            flights.append(
-                {
-                    "index": i,
-                    "reached": u["reached"],
-                    "min_clearance_m": u["min_clearance_m"],
-                    "collided": u["min_clearance_m"] < SAFETY_M,
-                    "interventions": res.interventions["uav1"],
-                    "replans": u["replans"],
-                    "sim_time_s": res.summary["sim_time_s"],
-                    "plan_times_s": res.solve_times_s["uav1"],
-                    "obstacles": len(scene.obstacles),
-                    **tracking,
-                }
-            )
-            if progress is not None and (i + 1) % 20 == 0:
-                progress(f"  {mode}: {i + 1}/{count} scenes")
-        wall = time.perf_counter() - wall0
-        plan_times = [t for f in flights for t in f["plan_times_s"]]
-        clear = [f["min_clearance_m"] for f in flights]
-        out[mode] = {
-            "reached_rate": sum(f["reached"] for f in flights) / count,
-            "collision_rate": sum(f["collided"] for f in flights) / count,
-            "min_clearance_m": {
-                "min": min(clear),
-                "p1": _pct(clear, 1),
-                "p5": _pct(clear, 5),
-                "median": _pct(clear, 50),
-            },
-            "interventions_per_flight": statistics.fmean(f["interventions"] for f in flights),
-            "flights_with_intervention": sum(f["interventions"] > 0 for f in flights),
-            "replans_per_flight": statistics.fmean(f["replans"] for f in flights),
-            "sim_time_s_median": _pct([f["sim_time_s"] for f in flights], 50),
-            "plans": len(plan_times),
-            "plan_time_s_median": _pct(plan_times, 50),
-            "plan_time_s_p95": _pct(plan_times, 95),
-            "planning_s_per_flight_median": _pct([sum(f["plan_times_s"]) for f in flights], 50),
-            "wall_time_s": wall,
-            "failures": [
-                {k: f[k] for k in ("index", "reached", "min_clearance_m")}
-                for f in flights
-                if f["collided"] or not f["reached"]
-            ],
-        }
-        if mode == "rigid_body":
-            out[mode]["tracking_error_m"] = tracking_distribution(flights)
-            out[mode]["flights"] = [
-                {k: f[k] for k in ("index", "reached", "min_clearance_m", *tracking)}
-                for f in flights
-            ]
+        out[mode] = mode_figures(mode, [flights[mode][i] for i in sorted(flights[mode])], count)
     return out
+
+
+def flight_record(i: int, mode: str, got: Outcome) -> dict:
+    """Scene i's flight in `mode` as the figures use it (`error`: a run that failed)."""
+    if got.summary is None:
+        return {"index": i, "error": got.error}
+    u = got.summary["uavs"]["uav1"]
+    tracking = {}
+    if mode == "rigid_body":
+        tracking = {
+            "max_tracking_error_m": u["max_tracking_error_m"],
+            "median_tracking_error_m": u["median_tracking_error_m"],
+            "final_error_m": u["final_error_m"],
+        }
+    return {
+        "index": i,
+        "reached": u["reached"],
+        "min_clearance_m": u["min_clearance_m"],
+        "collided": u["min_clearance_m"] < SAFETY_M,
+        "interventions": got.record["interventions"]["uav1"],
+        "replans": u["replans"],
+        "sim_time_s": got.summary["sim_time_s"],
+        "plan_times_s": got.record["solve_times_s"]["uav1"],
+        "obstacles": len(got.record["scenario"]["obstacle"]),
+        "wall_time_s": got.wall_time_s,
+        **tracking,
+    }
+
+
+def mode_figures(mode: str, records: list[dict], count: int) -> dict:
+    """One mode's figures over its flights (a failed run counts as a goal not reached and is
+    listed in `errors`; the other figures are over the flights that ran)."""
+    errors = [{"index": f["index"], "error": f["error"]} for f in records if "error" in f]
+    flights = [f for f in records if "error" not in f]
+    plan_times = [t for f in flights for t in f["plan_times_s"]]
+    clear = [f["min_clearance_m"] for f in flights]
+    fig = {
+        "reached_rate": sum(f["reached"] for f in flights) / count,
+        "collision_rate": sum(f["collided"] for f in flights) / count,
+        "min_clearance_m": {
+            "min": min(clear, default=float("nan")),
+            "p1": _pct(clear, 1),
+            "p5": _pct(clear, 5),
+            "median": _pct(clear, 50),
+        },
+        "interventions_per_flight": _mean([f["interventions"] for f in flights]),
+        "flights_with_intervention": sum(f["interventions"] > 0 for f in flights),
+        "replans_per_flight": _mean([f["replans"] for f in flights]),
+        "sim_time_s_median": _pct([f["sim_time_s"] for f in flights], 50),
+        "plans": len(plan_times),
+        "plan_time_s_median": _pct(plan_times, 50),
+        "plan_time_s_p95": _pct(plan_times, 95),
+        "planning_s_per_flight_median": _pct([sum(f["plan_times_s"]) for f in flights], 50),
+        "wall_time_s": sum(f["wall_time_s"] for f in flights),
+        "failures": [
+            {k: f[k] for k in ("index", "reached", "min_clearance_m")}
+            for f in flights
+            if f["collided"] or not f["reached"]
+        ],
+        "errors": errors,
+    }
+    if mode == "rigid_body" and flights:
+        keys = ("index", "reached", "min_clearance_m", "max_tracking_error_m",
+                "median_tracking_error_m", "final_error_m")  # fmt: skip
+        fig["tracking_error_m"] = tracking_distribution(flights)
+        fig["flights"] = [{k: f[k] for k in keys} for f in flights]
+    return fig
+
+
+def _mean(values: list) -> float:
+    return statistics.fmean(values) if values else float("nan")
 
 
 def tracking_distribution(flights: list[dict]) -> dict:
@@ -354,7 +433,8 @@ def tracking_distribution(flights: list[dict]) -> dict:
 def report(fig: dict) -> list[str]:
     lines = [
         f"avoidance benchmark: {fig['count']} random scenes, seed {fig['seed']}, "
-        f"safety radius {fig['safety_radius_m']} m, params {fig['params']!r}"
+        f"safety radius {fig['safety_radius_m']} m, params {fig['params']!r}; "
+        f"{fig['elapsed_s']:.1f} s on {fig['engine']}"
     ]
     names = {
         "gcu_on": "GCU on ",
@@ -398,7 +478,7 @@ def report(fig: dict) -> list[str]:
             f"  planning: {m['plans']} plans, {1e3 * m['plan_time_s_median']:.1f} ms median, "
             f"{1e3 * m['plan_time_s_p95']:.1f} ms p95, "
             f"{m['planning_s_per_flight_median']:.2f} s per flight (median); "
-            f"wall {m['wall_time_s']:.1f} s",
+            f"run time {m['wall_time_s']:.1f} s (summed over its flights)",
         ]
         if "tracking_error_m" in m:
             te = m["tracking_error_m"]
@@ -409,23 +489,41 @@ def report(fig: dict) -> list[str]:
             )
         if m["failures"] and mode in ("gcu_on", "sensed", "oracle", "rigid_body"):
             lines.append(f"  failed scenes (index): {[f['index'] for f in m['failures']]}")
+        for e in m["errors"][:5]:
+            lines.append(f"  scene {e['index']} did not run: {e['error']}")
+        if len(m["errors"]) > 5:
+            lines.append(f"  ... and {len(m['errors']) - 5} more scenes that did not run")
     return lines
 
 
 def _cmd_avoidance(args) -> int:
-    from dcuav.common.runtime.process import CliError
+    from dcuav.common.runtime.process import CliError, check_out_dir
 
-    if args.count < 1:
-        raise CliError(f"--count must be >= 1, got {args.count}")
+    if not 1 <= args.count <= MAX_COUNT:
+        raise CliError(f"--count must be in [1, {MAX_COUNT}], got {args.count}")
     if args.seed < 0:
         raise CliError(f"--seed must be >= 0, got {args.seed}")
     if not 0 < args.accel <= 10:
         raise CliError(f"--accel must be in (0, 10] m/s^2, got {args.accel}")
+    if args.workers is not None:
+        if args.cluster is not None:
+            raise CliError("--workers is for local runs: the cluster at --cluster has its own")
+        if not 1 <= args.workers <= 1024:
+            raise CliError(f"--workers must be in [1, 1024], got {args.workers}")
     plant = plant_tables(args)
-    fig = run_avoidance(
-        args.count, args.seed, progress=print, sensing=args.sensing, accel_mps2=args.accel,
-        plant=plant,
-    )  # fmt: skip
+    runs_dir = check_out_dir(args.runs, "--runs") if args.runs else None
+    try:
+        fig = run_avoidance(
+            args.count, args.seed, progress=sys.stderr, sensing=args.sensing,
+            accel_mps2=args.accel, plant=plant, workers=args.workers, cluster=args.cluster,
+            runs_dir=runs_dir,
+        )  # fmt: skip
+    except BatchError as exc:
+        raise CliError(str(exc)) from None
+    except KeyboardInterrupt:
+        if runs_dir is not None:
+            print(f"the flights done are in {runs_dir}: the same command flies the rest")
+        raise
     print("\n".join(report(fig)))
     if args.out:
         path = Path(args.out)
@@ -433,7 +531,8 @@ def _cmd_avoidance(args) -> int:
         path.write_text(json.dumps(fig, indent=1) + "\n")
         print(f"figures written to {path}")
     on = fig["rigid_body" if plant is not None else "sensed" if args.sensing else "gcu_on"]
-    return 0 if on["collision_rate"] == 0 and on["reached_rate"] >= 0.99 else 1
+    ran = not any(fig[m]["errors"] for m in fig["modes"])
+    return 0 if ran and on["collision_rate"] == 0 and on["reached_rate"] >= 0.99 else 1
 
 
 _PLANT_OPTIONS = (  # option dest: (table, key)
@@ -491,6 +590,20 @@ def register_bench(sub) -> None:
     p.add_argument("--count", type=int, default=200, help="number of scenes (default 200)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scenes (default 0)")
     p.add_argument("--out", help="also write the figures as JSON to this file")
+    p.add_argument(
+        "--workers", type=int, metavar="N", help="local worker processes (default: one per core)"
+    )
+    p.add_argument(
+        "--cluster",
+        metavar="ADDRESS",
+        help="fly the scenes on the Dask distributed scheduler at ADDRESS (tcp://host:8786)",
+    )
+    p.add_argument(
+        "--runs",
+        metavar="DIR",
+        help="keep each flight's summary and the results table in DIR (as dcuav batch "
+        "--out); run again with the same DIR, only the flights not there are flown",
+    )
     p.add_argument(
         "--sensing",
         action="store_true",
