@@ -238,6 +238,27 @@ def test_a_worker_that_dies_and_a_run_that_raises_are_rows_and_the_others_finish
 
 
 @pytest.mark.slow
+def test_workers_that_cannot_start_end_the_batch_with_one_error(tmp_path):
+    """Every spawned worker exits at its start (a sitecustomize that ends only them): no run
+    is blamed for it, and the batch stops after a few tries, saying why."""
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "sitecustomize.py").write_text(
+        "import os, sys\nif '--multiprocessing-fork' in sys.argv:\n    os._exit(7)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(site)}
+    out = tmp_path / "o"
+    res = subprocess.run(
+        [*DCUAV, "batch", "case1", "--seeds", "0:3", "--workers", "2", "--out", str(out)],
+        cwd=ROOT, env=env, capture_output=True, text=True, timeout=TIMEOUT_S,
+    )  # fmt: skip
+    assert res.returncode == 2, res.stdout + res.stderr
+    assert "dcuav batch: error: the local workers do not start (exit code 7;" in res.stderr
+    assert "Traceback" not in res.stderr
+    assert read_table(out / "results.csv") == []  # no run was blamed
+
+
+@pytest.mark.slow
 def test_ctrl_c_keeps_the_rows_finished_so_far(tmp_path):
     out = tmp_path / "out"
     proc = subprocess.Popen(

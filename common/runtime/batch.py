@@ -436,14 +436,20 @@ def _duration(s: float) -> str:
 
 
 # -- engines: each yields the outcomes as they arrive; closing it stops what still runs -------
+_READY = "ready"  # a local worker's first message: its kernels are loaded
+
+
 def _worker_main(conn) -> None:
-    """A local worker: load the kernels, then fly each run it is sent until it gets None."""
+    """A local worker: load the kernels, say so, then fly each run it is sent until None."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's to handle
     from dcuav.uav.planner_kernel import load_kernels
 
     load_kernels()
+    import dcuav.gcu.sim  # noqa: F401  (the run's modules, before the first run's clock)
+
+    conn.send(_READY)
     while True:
         try:
             run = conn.recv()
@@ -454,64 +460,75 @@ def _worker_main(conn) -> None:
         conn.send(run_one(run))
 
 
+class _Worker:
+    """A local worker process, its end of the pipe, whether it is ready, the run it flies."""
+
+    def __init__(self, ctx) -> None:
+        self.conn, child = ctx.Pipe()
+        self.proc = ctx.Process(target=_worker_main, args=(child,), name="dcuav-batch", daemon=True)
+        self.proc.start()
+        child.close()
+        self.ready = False
+        self.run: BatchRun | None = None
+
+
 def _local(runs: Sequence[BatchRun], workers: int, result: BatchResult) -> Iterator[Outcome]:
     import multiprocessing as mp
     from multiprocessing.connection import wait
 
     ctx = mp.get_context("spawn")  # no fork of a process that may hold threads (Dask, numba)
     queue = deque(runs)
-    busy: dict[Any, tuple[Any, BatchRun | None]] = {}  # conn -> (process, its run)
-
-    def start():
-        parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_worker_main, args=(child,), name="dcuav-batch", daemon=True)
-        proc.start()
-        child.close()
-        busy[parent] = (proc, None)
-
-    for _ in range(min(workers, len(runs))):
-        start()
+    pool = [_Worker(ctx) for _ in range(min(workers, len(runs)))]
+    failed_starts = 0
     try:
-        while queue or any(r is not None for _, r in busy.values()):
-            for conn, (proc, run) in list(busy.items()):
-                if run is None and queue:
-                    nxt = queue.popleft()
-                    conn.send(nxt)
-                    busy[conn] = (proc, nxt)
-            by_sentinel = {proc.sentinel: conn for conn, (proc, _) in busy.items()}
-            ready = wait([*busy, *by_sentinel], timeout=POLL_S)
-            for conn in list(busy):
-                proc, run = busy[conn]
-                if conn in ready or proc.sentinel in ready:
-                    got = None
-                    with contextlib.suppress(EOFError, OSError):
-                        if conn.poll():
-                            got = conn.recv()
-                    if got is not None:
-                        busy[conn] = (proc, None)
-                        yield got
-                    elif proc.sentinel in ready:  # died without an answer
-                        proc.join()
-                        del busy[conn]
-                        conn.close()
-                        if run is not None:
-                            result.died += 1
-                            yield Outcome(run.key, error=f"worker died ({_exit(proc.exitcode)})")
-                        if queue:
-                            start()
+        while queue or any(w.run is not None for w in pool):
+            for w in pool:
+                if w.ready and w.run is None and queue:
+                    w.run = queue.popleft()
+                    with contextlib.suppress(OSError):  # dead: its sentinel says so below
+                        w.conn.send(w.run)
+            ready = set(wait([x for w in pool for x in (w.conn, w.proc.sentinel)], POLL_S))
+            for w in list(pool):
+                if w.conn not in ready and w.proc.sentinel not in ready:
+                    continue
+                got = None
+                with contextlib.suppress(EOFError, OSError):
+                    if w.conn.poll():
+                        got = w.conn.recv()
+                if isinstance(got, Outcome):
+                    w.run = None
+                    yield got
+                elif got == _READY:
+                    w.ready = True
+                elif w.proc.sentinel in ready:  # died (an answer it sent first was read above)
+                    w.proc.join()
+                    w.conn.close()
+                    pool.remove(w)
+                    if w.run is not None:
+                        result.died += 1
+                        yield Outcome(w.run.key, error=f"worker died ({_exit(w.proc.exitcode)})")
+                    elif not w.ready:
+                        failed_starts += 1
+                        if failed_starts > workers + 2:
+                            raise BatchError(
+                                f"the local workers do not start ({_exit(w.proc.exitcode)}; "
+                                "their error is above)"
+                            )
+                    if queue:
+                        pool.append(_Worker(ctx))
     finally:
-        for conn in busy:
+        for w in pool:
             with contextlib.suppress(OSError):
-                conn.send(None)
+                w.conn.send(None)
         deadline = time.monotonic() + JOIN_TIMEOUT_S
-        for conn, (proc, run) in busy.items():
-            if run is not None:  # interrupted mid-run: no need to wait for its end
-                proc.terminate()
-            proc.join(max(0.0, deadline - time.monotonic()))
-            if proc.is_alive():
-                proc.kill()
-                proc.join()
-            conn.close()
+        for w in pool:
+            if w.run is not None:  # interrupted mid-run: no need to wait for its end
+                w.proc.terminate()
+            w.proc.join(max(0.0, deadline - time.monotonic()))
+            if w.proc.is_alive():
+                w.proc.kill()
+                w.proc.join()
+            w.conn.close()
 
 
 def _exit(code: int | None) -> str:
