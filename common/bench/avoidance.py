@@ -512,6 +512,10 @@ def _cmd_avoidance(args) -> int:
             raise CliError(f"--workers must be in [1, 1024], got {args.workers}")
     plant = plant_tables(args)
     runs_dir = check_out_dir(args.runs, "--runs") if args.runs else None
+    if args.out:  # before the flights, not after them
+        if Path(args.out).is_dir():
+            raise CliError(f"--out {args.out}: is a directory (give the figures' file)")
+        check_out_dir(Path(args.out).parent, "--out")
     try:
         fig = run_avoidance(
             args.count, args.seed, progress=sys.stderr, sensing=args.sensing,
@@ -524,11 +528,12 @@ def _cmd_avoidance(args) -> int:
         if runs_dir is not None:
             print(f"the flights done are in {runs_dir}: the same command flies the rest")
         raise
-    print("\n".join(report(fig)))
-    if args.out:
+    if args.out:  # first: a reader of the report that goes away (| head) loses nothing
         path = Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(fig, indent=1) + "\n")
+    print("\n".join(report(fig)))
+    if args.out:
         print(f"figures written to {path}")
     on = fig["rigid_body" if plant is not None else "sensed" if args.sensing else "gcu_on"]
     ran = not any(fig[m]["errors"] for m in fig["modes"])
