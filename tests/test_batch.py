@@ -97,6 +97,8 @@ def test_a_quoted_glob_is_expanded_and_a_name_that_is_not_there_refused(tmp_path
     ]  # fmt: skip
     with pytest.raises(ValueError, match="no file matches"):
         expand([str(tmp_path / "x*.toml")])
+    runs, _ = batch_runs(["case1", str(ROOT / "scenarios" / "case1.toml")], None)
+    assert [r.key for r in runs] == ["case1/own-seeds"]  # one file named twice: one run
     with pytest.raises(ValueError, match="no shipped scenario"):
         batch_runs(["casee2"], None)
     with pytest.raises(ValueError, match="no such file"):

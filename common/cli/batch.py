@@ -98,12 +98,17 @@ def batch_runs(patterns: list[str], seeds: list[int] | None):
     """The `BatchRun`s of the arguments and the notes to show before they fly. A scenario
     named but not there raises ValueError (nothing has run); one that does not load gives
     runs that carry its error."""
-    from dcuav.common.domain.scenario import Scenario, ScenarioError
+    from dcuav.common.domain.scenario import NAME_RE, SCENARIO_DIR, Scenario, ScenarioError
     from dcuav.common.runtime.batch import BatchRun
 
-    runs, notes, stems = [], [], {}
+    runs, notes, stems, seen = [], [], {}, set()
     for arg in expand(patterns):
-        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(arg).stem if arg.endswith(".toml") else arg)
+        is_name = not arg.endswith(".toml") and NAME_RE.fullmatch(arg)
+        where = (SCENARIO_DIR / f"{arg}.toml" if is_name else Path(arg)).resolve()
+        if where in seen:  # the same file named twice (a name and its path, two globs)
+            continue
+        seen.add(where)
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(arg).stem)
         stem = stem.lstrip(".") or "scenario"
         if stem in stems:
             raise ValueError(

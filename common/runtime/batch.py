@@ -248,15 +248,17 @@ def run_batch(
                 on_outcome(run, _read_outcome(out, run, rows[run.key]))
     if out is not None and result.skipped:
         result.notes.append(f"{result.skipped} runs already in {out} (skipped)")
-    bar = Progress(len(runs), progress, done=len(rows))
     by_key = {r.key: r for r in todo}
     table = _Table(out / "results.csv", rows.values()) if out is not None else None
+    bar = Progress(len(runs), progress, done=len(rows))
+    client = None
     try:
+        client = _connect(cluster, connect_timeout_s) if cluster is not None else None
         failed = [run_one(r) for r in todo if r.error is not None]  # nothing to fly
         todo = [r for r in todo if r.error is None]
         engine = (
-            _dask(todo, cluster, result, connect_timeout_s)
-            if cluster is not None
+            _dask(todo, client, result)
+            if client is not None
             else _local(todo, workers or os.cpu_count() or 1, result)
         )
         try:
@@ -282,6 +284,8 @@ def run_batch(
         result.not_run = len(runs) - len(result.rows)
         if table is not None:
             table.close(result.rows)
+        if client is not None:
+            client.close()
         result.elapsed_s = time.perf_counter() - t0
     return result
 
@@ -540,22 +544,26 @@ def _exit(code: int | None) -> str:
     return f"exit code {code}"
 
 
-def _dask(
-    runs: Sequence[BatchRun], address: str, result: BatchResult, timeout_s: float
-) -> Iterator[Outcome]:
-    import queue
-
+def _connect(address: str, timeout_s: float):
+    """A `distributed.Client` of the scheduler at `address`; BatchError (one line) if not."""
     try:
         from distributed import Client
-        from distributed.scheduler import KilledWorker
     except ImportError:
         raise BatchError(
             "--cluster needs Dask distributed: pip install 'dcuav[batch]' (here and on the workers)"
         ) from None
     try:
-        client = Client(address, timeout=timeout_s, set_as_default=False)
+        return Client(address, timeout=timeout_s, set_as_default=False)
     except (OSError, TimeoutError, ValueError) as exc:
         raise BatchError(f"--cluster {address}: cannot reach the scheduler ({exc})") from None
+
+
+def _dask(runs: Sequence[BatchRun], client, result: BatchResult) -> Iterator[Outcome]:
+    import queue
+
+    from distributed.scheduler import KilledWorker
+
+    address = client.scheduler.address
     token = uuid.uuid4().hex[:8]  # this batch's tasks, apart from another client's same runs
     futures: dict[str, tuple[Any, BatchRun]] = {}
     finished: queue.Queue = queue.Queue()  # futures, put there by Dask as each one ends
@@ -596,4 +604,3 @@ def _dask(
     finally:
         with contextlib.suppress(Exception):  # the cluster may be gone: nothing left to stop
             client.cancel([f for f, _ in futures.values()])
-        client.close()
