@@ -336,8 +336,6 @@ def read_metas() -> dict[str, dict]:
 
 
 def mutmut_phase(budget_s: float, seed: int, jobs: int) -> dict:
-    t_start = time.monotonic()
-    deadline = t_start + budget_s
     log("mutmut: listing the mutants, collecting which tests cover what")
     rc = run_mutmut([FIRST_RUN], "first", None, jobs)
     if rc != 0:  # a test process that imported the wrong dcuav stops here (mutation_plugin)
@@ -350,6 +348,8 @@ def mutmut_phase(budget_s: float, seed: int, jobs: int) -> dict:
     order = population[:]
     random.Random(seed).shuffle(order)
     log(f"{len(population)} mutants; sampling them in a random order (seed {seed})")
+    t_start = time.monotonic()  # the budget is for the sample (the listing takes what it takes)
+    deadline = t_start + budget_s
     done: list[str] = []
     cut: list[str] = []
     pos, chunk_no, size, rate = 0, 0, 150, None
