@@ -130,6 +130,7 @@ from dcuav.common.domain.plant_spec import (
     rounding_bound_m,
 )
 from dcuav.common.domain.scenario import Scenario
+from dcuav.gcu.broadphase import BroadPhase, View
 from dcuav.gcu.response import ResponseModel
 from dcuav.gcu.sensing import Tracker, envelopes_message
 from dcuav.gcu.world import BOUND_FACES, Motion, Obstacle, PathCheck, World
@@ -414,6 +415,9 @@ class _Uav:
     # possible as the approved plan.
     unconfirmed: bool = False
     former: PlanProposal | None = None
+    # The broad phase's record of a proof (`Supervisor._still_clear`): (plan, world, change
+    # sequence number, cells, clear until t_s), or None.
+    cleared: tuple | None = None
 
 
 @dataclass(frozen=True)
@@ -445,7 +449,17 @@ class Supervisor:
     UAVs are handled in sorted id order; `monitor` and `done`/`summary` follow that order too.
     """
 
-    def __init__(self, scenario: Scenario, *, enabled: bool | None = None, envelopes: bool = True):
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        enabled: bool | None = None,
+        envelopes: bool = True,
+        broad_phase: bool = True,
+    ):
+        """broad_phase: check against the obstacles and traffic a `BroadPhase` keeps (the
+        same verdicts, `dcuav.gcu.broadphase`); False: against the whole world built for each
+        check (`_world_for`, the reference the tests compare it with)."""
         self.settings = SupervisorSettings.from_scenario(scenario, enabled=enabled)
         self.tracker: Tracker | None = None
         self.envelopes_on = envelopes
@@ -467,6 +481,10 @@ class Supervisor:
         self.t_s = 0.0
         self.events: list[dict] = []
         self._uavs: dict[str, _Uav] = {}
+        self._broad = BroadPhase(lo, hi) if broad_phase else None
+        self._traffic_keys: dict[str, tuple] = {}  # what each UAV's entries were built from
+        self._dirty: set[str] = set()  # UAVs whose traffic may have changed since
+        self._known_cache: tuple | None = None
         for spec in sorted(scenario.uavs, key=lambda u: u.id):
             start = np.zeros(12)
             start[0:3] = spec.start_m
@@ -477,6 +495,8 @@ class Supervisor:
                 start,
                 last_rest_m=np.array(spec.start_m, float),
             )
+            self._dirty.add(spec.id)
+        self._rank = {uid: i for i, uid in enumerate(self._uavs)}  # the order of their columns
 
     # -- inputs ------------------------------------------------------------------------------
     def on_state(self, msg: UavState) -> None:
@@ -491,6 +511,7 @@ class Supervisor:
             problem = self._unphysical(u, msg)
         if problem is not None:
             raise ValueError(f"{msg.uav_id}: {problem}")
+        self._dirty.add(u.uav_id)  # its traffic may change (module doc, "Where the UAVs are")
         self._follow_plan(u, msg, track)
         u.state = np.array(msg.state, dtype=float)
         u.t_s = float(msg.sim_time_s)
@@ -621,6 +642,7 @@ class Supervisor:
         u = self._uav(uav_id)
         if u.approved is not None and u.approved.plan_id == plan_id:
             u.unconfirmed, u.former = False, None
+            self._dirty.add(uav_id)
 
     def retire(self, uav_id: str, why: str = "") -> None:
         """The UAV's process is lost (`why`): stop monitoring and negotiating with it. Its last
@@ -628,6 +650,7 @@ class Supervisor:
         with ``lost``: `why` (or "lost")."""
         u = self._uav(uav_id)
         if not u.retired:
+            self._dirty.add(uav_id)
             u.retired = True
             u.lost = why or "lost"
             u.negotiation = None
@@ -661,8 +684,15 @@ class Supervisor:
             if u.approved is None:
                 continue
             times, pos, offset = self._remaining(u)
-            world = self._world_for(u.uav_id, monitor=True)
-            check = world.check(times, pos, self.settings.required_m)
+            if self._still_clear(u, times[-1]):
+                continue  # proven clear before, nothing new near it since
+            checker = self._checker(u.uav_id, monitor=True)
+            if isinstance(checker, View):  # only safe and the conflict are needed here
+                if self.tracker is None and self._clear_for_life(u, checker, times, pos):
+                    continue
+                check = checker.check(times, pos, self.settings.required_m, exact_min=False)
+            else:
+                check = checker.check(times, pos, self.settings.required_m)
             if check.safe:
                 continue
             u.interventions += 1
@@ -681,6 +711,21 @@ class Supervisor:
             else:
                 out.append(self._fallback(u, neg, u.approved.plan_id, conflict, check))
         return out
+
+    def _clear_for_life(self, u: _Uav, view: View, times, pos) -> bool:
+        """Check u's flight from now to the end of the run (its plan, then hovering at its end
+        until every window monitoring can check has passed: duration_s + hold_horizon_s +
+        dt_s); remember how long it is clear, and say whether that covers the window
+        times[0] .. times[-1] checked now."""
+        st = self.settings
+        window_end = float(times[-1])
+        end = max(window_end, st.duration_s + st.hold_horizon_s + st.dt_s)
+        if end > window_end:
+            times, pos = np.append(times, end), np.vstack([pos, pos[-1:]])
+        view.cells = None
+        until = view.clear_until(times, pos, st.required_m)
+        u.cleared = (u.approved, view.world, view.seq, view.cells, until)
+        return until >= window_end
 
     def _replan_from_here(self, u: _Uav, t_s: float) -> Verdict:
         """A deviating UAV: plan again from the reported state, through the goals it has left."""
@@ -718,9 +763,13 @@ class Supervisor:
         check = None
         if problem is None:
             times, pos = self._path_with_tail(proposal.times_s, proposal.positions_m)
-            check = self._world_for(u.uav_id).check(times, pos, self.settings.required_m)
+            checker = self._checker(u.uav_id)
+            check = checker.check(times, pos, self.settings.required_m)
             if check.safe:
-                return self._approve(u, proposal, check, safe=True, reason="safe")
+                verdict = self._approve(u, proposal, check, safe=True, reason="safe")
+                if isinstance(checker, View) and self.tracker is None:  # monitoring's world
+                    u.cleared = (proposal, checker.world, checker.seq, checker.cells, times[-1])
+                return verdict
             problem = self._describe(check.conflict)
         if proposal.purpose == "hold":
             neg.hold_attempts += 1
@@ -763,7 +812,7 @@ class Supervisor:
         if u.approved is None:
             return False
         times, pos, _ = self._remaining(u)
-        cur = self._world_for(u.uav_id, monitor=True).check(times, pos, self.settings.required_m)
+        cur = self._checker(u.uav_id, monitor=True).check(times, pos, self.settings.required_m)
         return cur.safe or cur.conflict.sim_time_s > u.t_s + self.settings.reaction_s
 
     # -- summary -----------------------------------------------------------------------------
@@ -982,26 +1031,100 @@ class Supervisor:
         `monitor`: with the envelopes monitoring checks approved flights against."""
         t = self.t_s if t_s is None else t_s
         known = self._monitor_world if monitor and self.tracker is not None else self.world
-        s = self.settings.traffic_radius_m
         traffic = []
         for o in self._uavs.values():
-            if o.uav_id == uav_id:
-                continue
-            if o.approved is not None:
-                motion = Motion.path(o.approved.times_s, o.approved.positions_m)
-            else:
-                motion = Motion.path([o.t_s], [o.state[0:3]])
-            traffic.append(Obstacle.sphere(f"uav:{o.uav_id}", s, motion))
-            # Where else it may be (module doc, "Where the UAVs are").
-            if o.unconfirmed:
-                f = o.former
-                alt = (Motion.path(f.times_s, f.positions_m) if f is not None
-                       else Motion.path([o.t_s], [o.state[0:3]]))  # fmt: skip
-                traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:former", s, alt))
-            if (o.deviation or o.retired) and o.approved is not None:
-                held = Motion.path([o.t_s], [o.state[0:3]])
-                traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:held", s, held))
+            if o.uav_id != uav_id:
+                traffic.extend(self._traffic(o))
         return known.known_at(t).with_obstacles(traffic)
+
+    def _traffic(self, o: _Uav) -> list[Obstacle]:
+        """Where UAV `o` may be, for the others' checks: a sphere of traffic_radius_m along its
+        approved plan (or at its last report), and where else it may be (module doc, "Where the
+        UAVs are")."""
+        s = self.settings.traffic_radius_m
+        if o.approved is not None:
+            motion = Motion.path(o.approved.times_s, o.approved.positions_m)
+        else:
+            motion = Motion.path([o.t_s], [o.state[0:3]])
+        traffic = [Obstacle.sphere(f"uav:{o.uav_id}", s, motion)]
+        if o.unconfirmed:
+            f = o.former
+            alt = (Motion.path(f.times_s, f.positions_m) if f is not None
+                   else Motion.path([o.t_s], [o.state[0:3]]))  # fmt: skip
+            traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:former", s, alt))
+        if (o.deviation or o.retired) and o.approved is not None:
+            held = Motion.path([o.t_s], [o.state[0:3]])
+            traffic.append(Obstacle.sphere(f"uav:{o.uav_id}:held", s, held))
+        return traffic
+
+    @staticmethod
+    def _traffic_key(o: _Uav) -> tuple:
+        """What `_traffic(o)` is built from: equal keys, equal entries."""
+        here = (o.t_s, *map(float, o.state[0:3]))
+        main = id(o.approved) if o.approved is not None else here
+        former = (id(o.former) if o.former is not None else here) if o.unconfirmed else None
+        held = here if (o.deviation or o.retired) and o.approved is not None else None
+        return main, former, held
+
+    def _checker(self, uav_id: str, *, monitor=False):
+        """What checks UAV `uav_id`'s paths: with the broad phase a `View` of it (module doc of
+        `dcuav.gcu.broadphase`: the same results), else the world of `_world_for`."""
+        if self._broad is None:
+            return self._world_for(uav_id, monitor=monitor)
+        self._sync_traffic()
+        known = self._monitor_world if monitor and self.tracker is not None else self.world
+        self._broad.set_world(self._known_at(known, self.t_s))
+        return self._broad.view(uav_id)
+
+    def _sync_traffic(self) -> None:
+        """Give the broad phase the entries of every UAV whose traffic changed (an entry whose
+        motion is the same stays the same object: nothing new near the paths around it)."""
+        for uid in self._dirty:
+            o = self._uavs[uid]
+            key = self._traffic_key(o)
+            if self._traffic_keys.get(uid) == key:
+                continue
+            self._traffic_keys[uid] = key
+            old = {ob.id: ob for ob in self._broad.entries(uid)}
+            new = []
+            for ob in self._traffic(o):
+                was = old.get(ob.id)
+                same = (
+                    was is not None
+                    and np.array_equal(was.motion.times_s, ob.motion.times_s)
+                    and np.array_equal(was.motion.positions_m, ob.motion.positions_m)
+                )
+                new.append(was if same else ob)
+            self._broad.set_entries(uid, self._rank[uid], tuple(new))
+        self._dirty.clear()
+
+    def _still_clear(self, u: _Uav, until_s: float) -> bool:
+        """u's approved flight was proven clear up to at least until_s against the world it is
+        checked against now, and no other UAV's traffic came near it since (module doc of
+        `dcuav.gcu.broadphase`): checking it again would find it safe."""
+        c = u.cleared
+        if c is None or self._broad is None or self.tracker is not None:
+            return False
+        plan, world, seq, cells, until = c
+        if plan is not u.approved or until_s > until:
+            return False
+        self._sync_traffic()
+        if world is not self._known_at(self.world, self.t_s):
+            return False
+        return not self._broad.changed_near(seq, u.uav_id, cells)
+
+    def _known_at(self, known: World, t_s: float) -> World:
+        """known.known_at(t_s), the same object while the same obstacles are known (pop-ups)."""
+        c = self._known_cache
+        if c is not None and c[0] is known and c[1] <= t_s < c[2]:
+            return c[3]
+        since = np.array([o.known_from_s for o in known.obstacles], dtype=float)
+        later = since[since > t_s]
+        until = float(later.min()) if len(later) else math.inf
+        earlier = since[since <= t_s]
+        start = float(earlier.max()) if len(earlier) else -math.inf
+        self._known_cache = (known, start, until, known.known_at(t_s))
+        return self._known_cache[3]
 
     def _remaining(self, u: _Uav):
         """Times and positions of the approved flight from the UAV's current time, with the
@@ -1036,11 +1159,13 @@ class Supervisor:
     ) -> Verdict:
         neg = u.negotiation
         attempts = 0 if neg is None else neg.attempts + neg.hold_attempts
+        self._dirty.add(u.uav_id)
         if not u.unconfirmed:
             u.former = u.approved
         u.unconfirmed = u.approved is not p
         u.deviation = ""  # the new plan starts at the reported state
         u.approved = p
+        u.cleared = None  # not proven clear yet (review: it is, `_still_clear`)
         u.approved_safe = safe
         u.plans[p.plan_id] = p
         u.negotiation = None
@@ -1136,7 +1261,7 @@ class Supervisor:
     ) -> list[_Route]:
         """Candidate routes for a conflict, ranked by the predicted outcome (module doc, 4)."""
         st = self.settings
-        world = self._world_for(u.uav_id)
+        world = self._checker(u.uav_id)
         x0 = u.state
         frontier = [(np.asarray(goals, float).reshape(-1, 3), int(insert_at), conflict, (), ())]
         routes: list[_Route] = []
@@ -1216,7 +1341,7 @@ class Supervisor:
         # Keep flying (or hovering on) the approved flight while it is safe long enough.
         if neg.mode == "goal" and u.approved is not None:
             times, pos, _ = self._remaining(u)
-            cur = self._world_for(u.uav_id, monitor=True).check(times, pos, st.required_m)
+            cur = self._checker(u.uav_id, monitor=True).check(times, pos, st.required_m)
             if cur.safe or cur.conflict.sim_time_s > u.t_s + st.reaction_s:
                 u.negotiation = None
                 why = (
@@ -1271,7 +1396,7 @@ class Supervisor:
             )
         first, clear, best_id, best = max(neg.holds, key=lambda h: (h[0], h[1], -h[2]))
         times, pos = self._path_with_tail(best.times_s, best.positions_m)
-        chk = self._world_for(u.uav_id).check(times, pos, st.required_m)
+        chk = self._checker(u.uav_id).check(times, pos, st.required_m)
         verdict = self._approve(u, best, chk, safe=False, reason="best hold found (not safe)")
         return verdict
 
@@ -1298,7 +1423,7 @@ class Supervisor:
         states = self.response.leg(np.broadcast_to(u.state, (len(cands), 12)), targets)
         times = u.t_s + st.dt_s * np.arange(states.shape[1])
         times, pos = self._path_with_tail_batch(times, states[:, :, 0:3])
-        res = self._world_for(u.uav_id).check_batch(times, pos, st.required_m + 0.5 * st.margin_m)
+        res = self._checker(u.uav_id).check_batch(times, pos, st.required_m + 0.5 * st.margin_m)
         # Predicted safe ones in the order of `hold_targets` (hold here first), then the others
         # by how late their first conflict comes and by clearance.
         order = sorted(

@@ -447,10 +447,15 @@ class World:
         """Velocities (M, ..., 3) of every obstacle at times t_s (...)."""
         return _velocities(self._packed, np.asarray(t_s, dtype=float))
 
-    def breakpoints(self, t0_s: float, t1_s: float) -> np.ndarray:
-        """Knot times (waypoints, acceleration changes) of any obstacle inside (t0_s, t1_s)."""
+    def breakpoints(self, t0_s: float, t1_s: float, knots_s=None) -> np.ndarray:
+        """Knot times (waypoints, acceleration changes) of any obstacle inside (t0_s, t1_s),
+        and of `knots_s` (those of obstacles a broad phase left out: `dcuav.gcu.broadphase`)."""
         t = self._packed.times
-        return np.unique(t[(t > t0_s) & (t < t1_s)])
+        inside = t[(t > t0_s) & (t < t1_s)]
+        if knots_s is not None:
+            k = np.asarray(knots_s, dtype=float).reshape(-1)
+            inside = np.concatenate([inside, k[(k > t0_s) & (k < t1_s)]])
+        return np.unique(inside)
 
     def snapshot(self, t_s: float) -> ObstacleStates:
         """The known obstacles at t_s, as a message."""
@@ -468,13 +473,15 @@ class World:
         )
 
     # -- clearance ---------------------------------------------------------------------------
-    def interval_clearance(self, times_s, positions_m) -> IntervalClearance:
+    def interval_clearance(self, times_s, positions_m, knots_s=None) -> IntervalClearance:
         """Minimum clearance of UAV paths to every obstacle on every interval: exact, or for an
         accelerating obstacle a lower bound within ACCEL_TOL_M (module doc).
 
         times_s: (S+1,) strictly increasing; positions_m: (..., S+1, 3), straight constant-speed
         segments between consecutive samples. The intervals are the segments split at every
-        obstacle knot time inside them (and, where an obstacle accelerates, into equal parts).
+        obstacle knot time inside them (and, where an obstacle accelerates, into equal parts),
+        and at `knots_s` (the knots of obstacles a broad phase left out, so that the grid is
+        that of the whole world).
         """
         times = np.asarray(times_s, dtype=float)
         pos = np.asarray(positions_m, dtype=float)
@@ -482,7 +489,7 @@ class World:
             raise ValueError("times_s must be (S+1,) strictly increasing with S >= 1")
         if pos.shape[-2:] != (len(times), 3):
             raise ValueError(f"positions_m must be (..., {len(times)}, 3), got {pos.shape}")
-        grid = np.union1d(times, self.breakpoints(times[0], times[-1]))
+        grid = np.union1d(times, self.breakpoints(times[0], times[-1], knots_s))
         upos, seg = _path_at(times, pos, grid)  # (..., G, 3)
         step = seg[:-1]  # interval i lies in segment step[i]
         u0, u1 = upos[..., :-1, None, :], upos[..., 1:, None, :]  # (..., I, 1, 3)
@@ -585,12 +592,13 @@ class World:
         at = np.take_along_axis(t, np.minimum.reduceat(hit, first, axis=-2), axis=-2)
         return least, (at - grid[:-1, None]) / width[:, None]
 
-    def check(self, times_s, positions_m, required_m: float) -> PathCheck:
-        """Check one path (times_s (S+1,), positions_m (S+1, 3)) against `required_m`."""
+    def check(self, times_s, positions_m, required_m: float, knots_s=None) -> PathCheck:
+        """Check one path (times_s (S+1,), positions_m (S+1, 3)) against `required_m`
+        (knots_s: as `interval_clearance`)."""
         pos = np.asarray(positions_m, dtype=float)
         if pos.ndim != 2:
             raise ValueError(f"check takes one path (S+1, 3), got {pos.shape}; use check_batch")
-        ic = self.interval_clearance(times_s, pos)
+        ic = self.interval_clearance(times_s, pos, knots_s)
         times = np.asarray(times_s, dtype=float)
         per_step = ic.per_step(len(times) - 1)
         imin = np.unravel_index(np.argmin(ic.clearance_m), ic.clearance_m.shape)
@@ -611,9 +619,10 @@ class World:
             ids=ic.ids,
         )
 
-    def check_batch(self, times_s, positions_m, required_m: float) -> BatchCheck:
-        """Check a batch of paths (B, S+1, 3) at once: first conflict time and min clearance."""
-        ic = self.interval_clearance(times_s, positions_m)
+    def check_batch(self, times_s, positions_m, required_m: float, knots_s=None) -> BatchCheck:
+        """Check a batch of paths (B, S+1, 3) at once: first conflict time and min clearance
+        (knots_s: as `interval_clearance`)."""
+        ic = self.interval_clearance(times_s, positions_m, knots_s)
         c = ic.clearance_m  # (B, I, M)
         bad = c < required_m
         t = np.where(bad, ic.t_min_s, np.inf)

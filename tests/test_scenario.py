@@ -358,9 +358,10 @@ def _shift_x(data, dx):
 
 
 def _uavs(data, n):
+    """n UAVs 2.5 m apart, 10 x 19 a layer (up to 1140 in case2's world, clear of its obstacles)."""
     data["uav"] = [
-        {"id": f"u{i}", "start_m": [2 + i % 10 * 2.5, 2 + i // 10 * 2.5, 2.0],
-         "goal_m": [2 + i % 10 * 2.5, 2 + i // 10 * 2.5, 50.0]}
+        {"id": f"u{i}", "start_m": [2 + i % 10 * 2.5, 2 + i // 10 % 19 * 2.5, 2.0 + i // 190 * 2.5],
+         "goal_m": [2 + i % 10 * 2.5, 2 + i // 10 % 19 * 2.5, 45.0 + i // 190 * 2.5]}
         for i in range(n)
     ]  # fmt: skip
 
@@ -417,7 +418,7 @@ BOUNDS = [
      "world.bounds_min_m[0]", "must be within +-1e+06"),
     ("world edge", _with(y=_put("world", "bounds_max_m", 1)), 10000.0, 9999.0, _up(10000.0),
      "world.bounds_max_m", "y: the world must be at most 10000 m wide"),
-    ("uav count", _with(n=_uavs), 100, 99, 101, "uav", "at most 100 UAVs, got 101"),
+    ("uav count", _with(n=_uavs), 1000, 999, 1001, "uav", "at most 1000 UAVs, got 1001"),
     ("obstacle count", _with(n=_obstacles), 1000, 999, 1001, "obstacle",
      "at most 1000 obstacles, got 1001"),
     ("waypoint count", _with(w=_waypoints(lambda n: [[t, 1, 15.2, 23.5] for t in range(n)])),

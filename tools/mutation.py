@@ -102,7 +102,7 @@ AUDIT_MUTANTS = (
     AuditMutant(
         "path not split at obstacle waypoint times",
         "gcu/world.py",
-        "grid = np.union1d(times, self.breakpoints(times[0], times[-1]))",
+        "grid = np.union1d(times, self.breakpoints(times[0], times[-1], knots_s))",
         "grid = times",
     ),
     AuditMutant(
