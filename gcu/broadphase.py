@@ -97,7 +97,7 @@ def cells(lo: np.ndarray, hi: np.ndarray, cell_m: float) -> set[tuple[int, int, 
     span = i1 - i0 + 1
     out: set[tuple[int, int, int]] = set()
     small = np.all(span == 1, axis=1)
-    out.update(map(tuple, np.unique(i0[small], axis=0).tolist()))
+    out.update(map(tuple, i0[small].tolist()))
     for a, b in zip(i0[~small].tolist(), i1[~small].tolist(), strict=True):
         for x in range(a[0], b[0] + 1):  # bounded: the box's cells
             for y in range(a[1], b[1] + 1):
@@ -160,6 +160,7 @@ class _WorldPart:
     always: list[int]
     grid: dict
     knots: np.ndarray
+    boxes: np.ndarray  # (M, 2, 3) each obstacle's whole swept box (the always: infinite)
 
 
 @dataclass
@@ -170,6 +171,7 @@ class _Entry:
     obstacles: tuple[Obstacle, ...]
     cells: tuple[set, ...]
     knots: tuple[np.ndarray, ...]
+    boxes: np.ndarray  # (E, 2, 3) each entry's whole swept box
 
 
 class BroadPhase:
@@ -208,16 +210,19 @@ class BroadPhase:
         grid: dict[tuple, list[int]] = {}
         always = []
         knots = []
+        boxes = np.empty((len(world.obstacles), 2, 3))
+        boxes[:, 0], boxes[:, 1] = -np.inf, np.inf
         for j, o in enumerate(world.obstacles):
             knots.append(o.motion.times_s)
             if not hashable(o):
                 always.append(j)
                 continue
             lo, hi = swept_boxes(o.motion.positions_m, extent_m(o))
+            boxes[j] = lo.min(axis=0), hi.max(axis=0)
             for c in cells(lo, hi, self.cell_m):
                 grid.setdefault(c, []).append(j)
         flat = np.unique(np.concatenate(knots)) if knots else np.zeros(0)
-        self._part = _WorldPart(world, always, grid, flat)
+        self._part = _WorldPart(world, always, grid, flat, boxes)
         self._parts = [self._part, *self._parts[:3]]
 
     def set_entries(self, owner: str, rank: int, obstacles: tuple[Obstacle, ...]) -> None:
@@ -234,7 +239,9 @@ class BroadPhase:
         if not obstacles:
             return
         all_cells, all_knots = [], []
-        for o in obstacles:
+        boxes = np.empty((len(obstacles), 2, 3))
+        boxes[:, 0], boxes[:, 1] = -np.inf, np.inf
+        for i, o in enumerate(obstacles):
             t = np.asarray(o.motion.times_s, dtype=float)
             all_knots.append(t)
             self._knots.add(t)
@@ -243,6 +250,7 @@ class BroadPhase:
                 all_cells.append(set())
                 continue
             lo, hi = swept_boxes(o.motion.positions_m, extent_m(o))
+            boxes[i] = lo.min(axis=0), hi.max(axis=0)
             cs = cells(lo, hi, self.cell_m)
             all_cells.append(cs)
             for c in cs:
@@ -251,7 +259,9 @@ class BroadPhase:
                 self.seq += 1
                 self._log_seq.append(self.seq)
                 self._log.append((owner, cs))
-        self._entries[owner] = _Entry(rank, tuple(obstacles), tuple(all_cells), tuple(all_knots))
+        self._entries[owner] = _Entry(
+            rank, tuple(obstacles), tuple(all_cells), tuple(all_knots), boxes
+        )
 
     def changed_near(self, since: int, owner: str | None, near: set | None) -> bool:
         """Whether an obstacle of another owner than `owner` came in after change `since` in
@@ -266,11 +276,12 @@ class BroadPhase:
         e = self._entries.get(owner)
         return () if e is None else e.obstacles
 
-    def view(self, owner: str | None) -> View:
-        """Checks against the known world and every owner's entries but `owner`'s."""
+    def view(self, owner: str | None, *, exact_min: bool = True) -> View:
+        """Checks against the known world and every owner's entries but `owner`'s (exact_min:
+        the default of its checks, `View`)."""
         if self._part is None:
             raise ValueError("BroadPhase.view before set_world")
-        return View(self, self._part, owner)
+        return View(self, self._part, owner, exact_min=exact_min)
 
     # -- queries -----------------------------------------------------------------------------
     def _columns(self, part: _WorldPart, owner, lo, hi) -> tuple[list[Obstacle], set]:
@@ -287,17 +298,21 @@ class BroadPhase:
             if os_:
                 owners.update(os_)
         owners.discard(owner)
-        obs = [part.world.obstacles[j] for j in sorted(kept_world)]
-        ranked = sorted(owners, key=lambda k: self._entries[k].rank)
-        for k in ranked:
+        js = sorted(kept_world)
+        obs = [part.world.obstacles[j] for j in js]
+        boxes = [part.boxes[js]]
+        for k in sorted(owners, key=lambda k: self._entries[k].rank):
             e = self._entries[k]
-            if len(e.obstacles) == 1 or k in self._always:
-                obs.extend(e.obstacles)
-                continue
-            for o, cs in zip(e.obstacles, e.cells, strict=True):  # only the entries near
-                if cs & qc:
-                    obs.append(o)
-        return obs, qc
+            obs.extend(e.obstacles)
+            boxes.append(e.boxes)
+        if not obs:
+            return obs, qc
+        # Of those, the ones whose whole swept box meets a query box (a finer test of the same
+        # kind: a point within R of the path lies in both).
+        b = np.concatenate(boxes)  # (C, 2, 3)
+        overlap = (lo[:, None, :] <= b[None, :, 1, :]) & (hi[:, None, :] >= b[None, :, 0, :])
+        meet = overlap.all(axis=-1).any(axis=0)
+        return [o for o, m in zip(obs, meet, strict=True) if m], qc
 
     def _knots_for(self, part: _WorldPart, owner, t0: float, t1: float) -> np.ndarray:
         own = self._entries.get(owner)
@@ -309,12 +324,16 @@ class BroadPhase:
 
 class View:
     """Checks against one known world and the traffic of every owner but one (module doc).
-    Same results as `World.check` / `World.check_batch` against the whole world (exact_min:
-    also its minimum clearance and closest column; without, those only where the path is not
-    safe)."""
+    Same results as `World.check` / `World.check_batch` against the whole world; exact_min
+    False: min_clearance_m and closest_id (and PathCheck.step_clearance_m and ids, always: of
+    the kept columns only) are the whole world's only where the path is not safe, else the
+    least over the kept columns (at least required_m)."""
 
-    def __init__(self, bp: BroadPhase, part: _WorldPart, owner: str | None) -> None:
+    def __init__(
+        self, bp: BroadPhase, part: _WorldPart, owner: str | None, *, exact_min: bool = True
+    ) -> None:
         self.bp, self.part, self.owner = bp, part, owner
+        self.exact_min = exact_min
         self.world = part.world  # the known world it checks against (with the traffic)
         self.seq = bp.seq  # the change log's position when the view was made
         self.cells: set | None = None  # the cells of its first query (at the required radius)
@@ -327,6 +346,12 @@ class View:
         w = World(tuple(obs), self.bp.bounds_min_m, self.bp.bounds_max_m)
         return w, self.bp._knots_for(self.part, self.owner, float(times[0]), float(times[-1]))
 
+    def kept_ids(self, times_s, positions_m, radius_m: float) -> tuple[str, ...]:
+        """The ids of the columns a check at radius_m keeps (every other one is further than
+        radius_m from the path at every time: module doc)."""
+        world, _ = self._world(np.asarray(times_s, float), np.asarray(positions_m, float), radius_m)
+        return tuple(o.id for o in world.obstacles)
+
     def clear_until(self, times_s, positions_m, required_m: float) -> float:
         """When the path (S+1,) / (S+1, 3) first may come closer than required_m: the start
         of its first interval with a clearance below it (inf: never, on the whole path);
@@ -338,9 +363,9 @@ class View:
         bad = np.flatnonzero((ic.clearance_m < required_m).any(axis=-1))
         return float(ic.grid_s[bad[0]]) if len(bad) else math.inf
 
-    def check(
-        self, times_s, positions_m, required_m: float, *, exact_min: bool = True
-    ) -> PathCheck:
+    def check(self, times_s, positions_m, required_m: float, *, exact_min=None) -> PathCheck:
+        """`World.check` against the whole world (exact_min: None, the view's default)."""
+        exact_min = self.exact_min if exact_min is None else exact_min
         times = np.asarray(times_s, dtype=float)
         pos = np.asarray(positions_m, dtype=float)
         world, knots = self._world(times, pos, required_m)
@@ -351,9 +376,9 @@ class View:
                 chk = wider.check(times, pos, required_m, knots_s=knots)
         return chk
 
-    def check_batch(
-        self, times_s, positions_m, required_m: float, *, exact_min: bool = True
-    ) -> BatchCheck:
+    def check_batch(self, times_s, positions_m, required_m: float, *, exact_min=None) -> BatchCheck:
+        """`World.check_batch` against the whole world (exact_min: as `check`)."""
+        exact_min = self.exact_min if exact_min is None else exact_min
         times = np.asarray(times_s, dtype=float)
         pos = np.asarray(positions_m, dtype=float)
         world, knots = self._world(times, pos, required_m)

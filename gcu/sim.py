@@ -346,6 +346,7 @@ def run_scenario(
     progress: Callable[[str], None] | None = None,
     observer: Callable[[object], None] | None = None,
     envelopes: bool = True,
+    broad_phase: bool = True,
 ) -> RunResult:
     """Fly `scenario` in this process until every goal is reached or duration_s is spent.
 
@@ -354,11 +355,13 @@ def run_scenario(
     progress: called with one line per GCU event and one per 10 simulated steps;
     observer: called with every message the loop passes, in order (`fly`), e.g. a
     recorder's ``record``; envelopes: with [sensing], False gives the naive GCU (the
-    predictions without their envelopes: a baseline of `dcuav bench avoidance --sensing`).
+    predictions without their envelopes: a baseline of `dcuav bench avoidance --sensing`);
+    broad_phase: False checks against the whole world each time (`Supervisor`'s reference:
+    the same result, slower).
     """
     wall0 = time.perf_counter()
     world = WorldSim(scenario)
-    sup = Supervisor(scenario, enabled=gcu_enabled, envelopes=envelopes)
+    sup = Supervisor(scenario, enabled=gcu_enabled, envelopes=envelopes, broad_phase=broad_phase)
     link = _Agents(scenario, sup, planner, progress)
     flight = fly(scenario, sup, link, observer=observer, world=world)
     if progress is not None:

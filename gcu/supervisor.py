@@ -150,6 +150,7 @@ DEVIATION_TOLERANCE_M = 0.1
 # with |a| <= this: 3 g, above what the paper's quadrotor can do (its plans accelerate at
 # ~1 m/s^2; full thrust of its rotors is about 2 g): a report further off is not physical.
 MAX_ACCEL_MPS2 = 3 * 9.81
+_ATTITUDE = np.r_[ANG, RATE]  # the columns MAX_ATTITUDE bounds
 _FAN_DEG = (0.0, 45.0, -45.0, 90.0, -90.0, 135.0, -135.0, 180.0)
 _BEAM = 3  # routes carried to the next depth of the intermediate-goal search
 _UNSAFE_TRIES = 2  # routes predicted unsafe that are still tried (the furthest-reaching)
@@ -686,13 +687,15 @@ class Supervisor:
             times, pos, offset = self._remaining(u)
             if self._still_clear(u, times[-1]):
                 continue  # proven clear before, nothing new near it since
-            checker = self._checker(u.uav_id, monitor=True)
-            if isinstance(checker, View):  # only safe and the conflict are needed here
-                if self.tracker is None and self._clear_for_life(u, checker, times, pos):
-                    continue
-                check = checker.check(times, pos, self.settings.required_m, exact_min=False)
-            else:
-                check = checker.check(times, pos, self.settings.required_m)
+            # Only safe and the conflict are used here (a verdict only for a conflict).
+            checker = self._checker(u.uav_id, monitor=True, exact_min=False)
+            if (
+                isinstance(checker, View)
+                and self.tracker is None
+                and self._clear_for_life(u, checker, times, pos)
+            ):
+                continue
+            check = checker.check(times, pos, self.settings.required_m)
             if check.safe:
                 continue
             u.interventions += 1
@@ -844,15 +847,22 @@ class Supervisor:
             if len(flown) == 1:  # one sample: the point over one step
                 flown = np.vstack([flown, flown + [self.settings.dt_s, 0, 0, 0]])
             paths[u.uav_id] = flown
+        flown_as = {oid: Obstacle.sphere(f"uav:{oid}", s, Motion.path(f[:, 0], f[:, 1:4]))
+                    for oid, f in paths.items()}  # fmt: skip
+        broad = None
+        if self._broad is not None:  # the same checks, on what can come near (broadphase.py)
+            broad = BroadPhase(self.world.bounds_min_m, self.world.bounds_max_m)
+            broad.set_world(self._truth(truth))
+            for rank, (oid, o) in enumerate(flown_as.items()):
+                broad.set_entries(oid, rank, (o,))
         uavs = {}
         for u in self._uavs.values():
             flown = paths[u.uav_id]
-            others = [
-                Obstacle.sphere(f"uav:{oid}", s, Motion.path(f[:, 0], f[:, 1:4]))
-                for oid, f in paths.items()
-                if oid != u.uav_id
-            ]
-            world = self._truth(truth).with_obstacles(others)
+            if broad is not None:
+                world = broad.view(u.uav_id)
+            else:
+                others = [o for oid, o in flown_as.items() if oid != u.uav_id]
+                world = self._truth(truth).with_obstacles(others)
             check = world.check(flown[:, 0], flown[:, 1:4], s)
             below = check.step_clearance_m < s  # (S, M)
             episodes = int(np.sum(below[0]) + np.sum(below[1:] & ~below[:-1]))
@@ -962,6 +972,14 @@ class Supervisor:
     def _implausible(self, states: np.ndarray, name: str) -> str | None:
         """Why `states` ((S+1, 12) array) cannot be a real flight, or None (module doc)."""
         pos = states[:, POS]
+        # At once when plainly plausible (|v| <= sqrt(3) max |v_i|; NaN fails every test).
+        if (
+            (pos >= self._plausible_lo).all()
+            and (pos <= self._plausible_hi).all()
+            and np.abs(states[:, VEL]).max() * math.sqrt(3.0) <= self._max_speed_mps
+            and np.abs(states[:, _ATTITUDE]).max() <= MAX_ATTITUDE
+        ):
+            return None
         out = np.any((pos < self._plausible_lo) | (pos > self._plausible_hi), axis=1)
         if np.any(out):
             k = int(np.argmax(out))
@@ -980,7 +998,7 @@ class Supervisor:
                 f"{name}[{k}] speed {speed[k]:.3g} m/s exceeds {self._max_speed_mps:.3g} m/s "
                 "(the world's diagonal per step)"
             )
-        att = np.abs(states[:, np.r_[ANG, RATE]])
+        att = np.abs(states[:, _ATTITUDE])
         if np.any(att > MAX_ATTITUDE):
             k = int(np.argmax(np.max(att, axis=1)))
             return f"{name}[{k}] attitude or rate beyond {MAX_ATTITUDE:g} rad (rad/s)"
@@ -1066,15 +1084,16 @@ class Supervisor:
         held = here if (o.deviation or o.retired) and o.approved is not None else None
         return main, former, held
 
-    def _checker(self, uav_id: str, *, monitor=False):
+    def _checker(self, uav_id: str, *, monitor=False, exact_min=True):
         """What checks UAV `uav_id`'s paths: with the broad phase a `View` of it (module doc of
-        `dcuav.gcu.broadphase`: the same results), else the world of `_world_for`."""
+        `dcuav.gcu.broadphase`: the same results; exact_min False where the least clearance
+        of a safe path is not used), else the world of `_world_for`."""
         if self._broad is None:
             return self._world_for(uav_id, monitor=monitor)
         self._sync_traffic()
         known = self._monitor_world if monitor and self.tracker is not None else self.world
         self._broad.set_world(self._known_at(known, self.t_s))
-        return self._broad.view(uav_id)
+        return self._broad.view(uav_id, exact_min=exact_min)
 
     def _sync_traffic(self) -> None:
         """Give the broad phase the entries of every UAV whose traffic changed (an entry whose
@@ -1261,7 +1280,8 @@ class Supervisor:
     ) -> list[_Route]:
         """Candidate routes for a conflict, ranked by the predicted outcome (module doc, 4)."""
         st = self.settings
-        world = self._checker(u.uav_id)
+        # Ranking uses the least clearance of the routes in conflict only (exact_min off).
+        world = self._checker(u.uav_id, exact_min=False)
         x0 = u.state
         frontier = [(np.asarray(goals, float).reshape(-1, 3), int(insert_at), conflict, (), ())]
         routes: list[_Route] = []
@@ -1423,7 +1443,10 @@ class Supervisor:
         states = self.response.leg(np.broadcast_to(u.state, (len(cands), 12)), targets)
         times = u.t_s + st.dt_s * np.arange(states.shape[1])
         times, pos = self._path_with_tail_batch(times, states[:, :, 0:3])
-        res = self._checker(u.uav_id).check_batch(times, pos, st.required_m + 0.5 * st.margin_m)
+        # Ranked by the least clearance of the holds in conflict only (exact_min off).
+        res = self._checker(u.uav_id, exact_min=False).check_batch(
+            times, pos, st.required_m + 0.5 * st.margin_m
+        )
         # Predicted safe ones in the order of `hold_targets` (hold here first), then the others
         # by how late their first conflict comes and by clearance.
         order = sorted(

@@ -1,8 +1,9 @@
 """`dcuav bench fleet`: one GCU, many UAVs (issue 17, target 1).
 
 The scene (`fleet_scenario(uavs, seed)`, seeded, reproducible): a square world of side
-``150 sqrt(uavs / 100)`` m and 40 m high (so the fleet's density is that of 100 UAVs in
-150 x 150 m whatever its size), in which every UAV flies a straight 44 m crossing flight at
+``150 sqrt(uavs / 100)`` m (at least 50 m) and 40 m high (so the fleet's density is that of
+100 UAVs in 150 x 150 m whatever its size), in which every UAV flies a straight 44 m crossing
+flight at
 one of `LEVELS_M` flight levels in a random horizontal direction, between `PATROLS_PER_UAV`
 x uavs (at most `scenario.MAX_OBSTACLES`) patrolling spheres of 1..3 m radius: each goes back
 and forth between two points 15..40 m apart at 0.5..1.5 m/s, its waypoints at whole seconds
@@ -43,12 +44,14 @@ SAFETY_M = 0.5
 STEPS, DT_S = 10, 1.0
 DURATION_S = 120.0
 SEPARATION_M = 3.0  # starts (and goals) at least this far apart
+MIN_SIDE_M = 50.0  # a 44 m flight inside the 2 m inset in any direction (11 UAVs: 49.7 m)
 DEFAULT_SIZES = (10, 50, 100)
 
 
 def side_m(uavs: int) -> float:
-    """The world's side for `uavs` UAVs (constant density)."""
-    return SIDE_M_PER_100 * math.sqrt(uavs / 100.0)
+    """The world's side for `uavs` UAVs (constant density; at least MIN_SIDE_M, so that a
+    flight fits in any direction: fewer than 11 UAVs are a little sparser)."""
+    return max(SIDE_M_PER_100 * math.sqrt(uavs / 100.0), MIN_SIDE_M)
 
 
 def _point_segment_m(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
