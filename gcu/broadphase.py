@@ -49,6 +49,7 @@ clearance.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -371,10 +372,24 @@ class View:
         world, knots = self._world(times, pos, required_m)
         chk = world.check(times, pos, required_m, knots_s=knots)
         if exact_min and chk.safe and chk.min_clearance_m > required_m:
-            wider, _ = self._world(times, pos, chk.min_clearance_m)
-            if len(wider.obstacles) > len(world.obstacles):
-                chk = wider.check(times, pos, required_m, knots_s=knots)
+            wider, extra = self._extra(world, times, pos, chk.min_clearance_m)
+            if extra is not None:
+                more = extra.check(times, pos, required_m, knots_s=knots)
+                if more.min_clearance_m == chk.min_clearance_m:  # a tie: which comes first
+                    return wider.check(times, pos, required_m, knots_s=knots)
+                if more.min_clearance_m < chk.min_clearance_m:
+                    chk = dataclasses.replace(
+                        chk, min_clearance_m=more.min_clearance_m, closest_id=more.closest_id
+                    )
         return chk
+
+    def _extra(self, world: World, times, pos, radius_m: float):
+        """The world a query at radius_m keeps (in the whole world's order), and the world of
+        its columns that `world` has not (None: none)."""
+        wider, _ = self._world(times, pos, radius_m)
+        have = {id(o) for o in world.obstacles}
+        extra = tuple(o for o in wider.obstacles if id(o) not in have)
+        return wider, (World(extra, world.bounds_min_m, world.bounds_max_m) if extra else None)
 
     def check_batch(self, times_s, positions_m, required_m: float, *, exact_min=None) -> BatchCheck:
         """`World.check_batch` against the whole world (exact_min: as `check`)."""
@@ -387,9 +402,11 @@ class View:
             wide = (res.first_conflict_s == math.inf) & (res.min_clearance_m > required_m)
             if np.any(wide):
                 r = float(np.max(res.min_clearance_m[wide]))
-                wider, _ = self._world(times, pos, r)
-                if len(wider.obstacles) > len(world.obstacles):
-                    res = wider.check_batch(times, pos, required_m, knots_s=knots)
+                _, extra = self._extra(world, times, pos, r)
+                if extra is not None:
+                    more = extra.check_batch(times, pos, required_m, knots_s=knots)
+                    least = np.minimum(res.min_clearance_m, more.min_clearance_m)
+                    res = BatchCheck(res.first_conflict_s, least)
         return res
 
 

@@ -524,12 +524,12 @@ class Supervisor:
                     if msg.wind_mps is not None:
                         u.winds.append(msg.wind_mps[i])
             self._record(u, float(msg.sim_time_s), u.state, int(msg.plan_id))
-        at_rest = np.linalg.norm(u.state[3:6]) <= self.settings.rest_speed_mps
+        at_rest = _norm(u.state[3:6]) <= self.settings.rest_speed_mps
         if at_rest:
             u.last_rest_m = u.state[0:3].copy()
         if (
             at_rest
-            and np.linalg.norm(u.state[0:3] - u.goal_m) <= self.settings.goal_tolerance_m
+            and _norm(u.state[0:3] - u.goal_m) <= self.settings.goal_tolerance_m
             and not u.reached
             and not u.deviation
         ):
@@ -578,8 +578,8 @@ class Supervisor:
         dt = float(msg.sim_time_s) - t0
         if dt <= 0:
             return None  # a report of a time already seen: the recorded one stays
-        moved = float(np.linalg.norm(np.asarray(msg.state[0:3], float) - p0))
-        reach = float(np.linalg.norm(v0)) * dt + 0.5 * MAX_ACCEL_MPS2 * dt**2
+        moved = _norm(np.asarray(msg.state[0:3], float) - p0)
+        reach = _norm(v0) * dt + 0.5 * MAX_ACCEL_MPS2 * dt**2
         if moved > reach + DEVIATION_TOLERANCE_M:
             return (
                 f"moved {moved:.3g} m in {dt:g} s from its previous report: more than its speed "
@@ -618,7 +618,7 @@ class Supervisor:
         elif plan is not None:
             i = int(round((float(msg.sim_time_s) - plan.sim_time_s) / plan.dt_s))
             expected = plan.positions_m[min(max(i, 0), plan.steps)]
-            off = float(np.linalg.norm(np.asarray(msg.state[0:3], float) - expected))
+            off = _norm(np.asarray(msg.state[0:3], float) - expected)
             if i < 0 or off > self.settings.deviation_tolerance_m:
                 why = f"{off:.3g} m off plan {pid} at t = {float(msg.sim_time_s):g} s"
         if why and not u.deviation:
@@ -1465,6 +1465,12 @@ def _with_horizon(o: Obstacle, horizon_s: float) -> Obstacle:
     if o.inflation is None:
         return o
     return dataclasses.replace(o, inflation=dataclasses.replace(o.inflation, horizon_s=horizon_s))
+
+
+def _norm(v: np.ndarray) -> float:
+    """|v| of one vector, as np.linalg.norm computes it (sqrt of v.v), without its overhead
+    (the hot path of `on_state`, once per UAV and tick)."""
+    return math.sqrt(float(np.dot(v, v)))
 
 
 def _segment_point(plan: PlanProposal, times_s):

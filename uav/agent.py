@@ -38,6 +38,7 @@ as the paper's T1 = [T_d1, T_d2, T_d]), N steps each.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -111,11 +112,13 @@ class UavAgent:
     # -- state -------------------------------------------------------------------------------
     @property
     def at_rest(self) -> bool:
-        return bool(np.linalg.norm(self.state[3:6]) <= self._rest_speed)
+        v = self.state[3:6]
+        return bool(math.sqrt(float(np.dot(v, v))) <= self._rest_speed)  # np.linalg.norm's
 
     @property
     def reached(self) -> bool:
-        near = np.linalg.norm(self.state[0:3] - self.goal_m) <= self._goal_tolerance
+        d = self.state[0:3] - self.goal_m
+        near = math.sqrt(float(np.dot(d, d))) <= self._goal_tolerance  # np.linalg.norm's
         return bool(near and self.at_rest)
 
     @property

@@ -17,8 +17,12 @@ Reported per fleet size, medians over `--repeats` runs in this process
 time, x real time (simulated / wall), the share of the wall time in the UAVs' planner, and the
 outcome (every goal reached and every clearance above the safety radius: ``ok``; the least
 clearance of any UAV; replans). The exponent b of wall time per simulated second ~ UAVs^b is
-fitted by least squares on the logs over the sizes. ``--profile`` adds a cProfile of the
-largest size's first run: the functions with the most cumulative time.
+fitted by least squares on the logs over the sizes. The baseline, timed in the same
+invocation for sizes up to ``--reference-upto``: one run of the supervisor without the broad
+phase (every check against the whole world, `run_scenario(broad_phase=False)`), which must
+give the same summary. The planner's kernels are loaded before the clock starts (a process's
+start-up, not the flight's). ``--profile`` adds a cProfile of the largest size's first run:
+the functions with the most cumulative time.
 """
 
 from __future__ import annotations
@@ -166,10 +170,15 @@ def fit_exponent(uavs, seconds_per_s) -> float:
     return float(np.polyfit(x, y, 1)[0])
 
 
-def bench_size(uavs: int, repeats: int, seed: int = 0, profile: bool = False) -> dict:
-    """Medians of `repeats` in-process runs of the fleet scene of `uavs` UAVs."""
+def bench_size(
+    uavs: int, repeats: int, seed: int = 0, profile: bool = False, reference: bool = False
+) -> dict:
+    """Medians of `repeats` in-process runs of the fleet scene of `uavs` UAVs; reference: one
+    more run without the broad phase (the baseline; it must give the same summary)."""
     from dcuav.gcu.sim import run_scenario
+    from dcuav.uav.planner import compile_kernels
 
+    compile_kernels()  # loaded before the clock starts: a start-up cost, not the flight's
     sc = fleet_scenario(uavs, seed)
     walls, planner, summary, prof = [], [], None, None
     for i in range(repeats):
@@ -190,6 +199,13 @@ def bench_size(uavs: int, repeats: int, seed: int = 0, profile: bool = False) ->
             pstats.Stats(profiler, stream=text).sort_stats("cumulative").print_stats(25)
             prof = text.getvalue()
     wall = statistics.median(walls)
+    reference_wall = float("nan")
+    if reference:
+        t0 = time.perf_counter()
+        base = run_scenario(sc, broad_phase=False)
+        reference_wall = time.perf_counter() - t0
+        if base.summary != summary:
+            raise RuntimeError(f"{sc.name}: the broad phase changed the summary")
     sim = float(summary["sim_time_s"])
     per = summary["uavs"].values()
     row = {
@@ -203,6 +219,7 @@ def bench_size(uavs: int, repeats: int, seed: int = 0, profile: bool = False) ->
         "x_real_time": sim / wall if wall > 0 else float("inf"),
         "wall_per_sim_s": wall / sim if sim > 0 else float("nan"),
         "planner_share": statistics.median(planner) / wall if wall > 0 else float("nan"),
+        "reference_wall_s": reference_wall,
         "ok": bool(summary["ok"]),
         "reached": sum(bool(u["reached"]) for u in per),
         "min_clearance_m": min(u["min_clearance_m"] for u in per),
@@ -225,7 +242,12 @@ def run_bench(args) -> int:
     rows = []
     for n in sizes:
         reps = args.repeats if n <= args.repeat_below else 1
-        rows.append(bench_size(n, reps, args.seed, profile=args.profile and n == max(sizes)))
+        rows.append(
+            bench_size(
+                n, reps, args.seed, profile=args.profile and n == max(sizes),
+                reference=n <= args.reference_upto,
+            )
+        )  # fmt: skip
         if not args.json:
             r = rows[-1]
             print(f"  {n} UAVs: {r['x_real_time']:.2f} x real time ({r['repeats']} runs)",
@@ -238,16 +260,20 @@ def run_bench(args) -> int:
           f"(sizes above {args.repeat_below}: one run), seed {args.seed}")  # fmt: skip
     print(
         f"{'uavs':>5} {'obst':>5} {'side m':>6} {'sim s':>6} {'wall s':>7} {'x real':>7} "
-        f"{'planner':>7} {'ok':>3} {'reached':>7} {'min clr m':>9} {'coll':>4} {'replans':>7}"
+        f"{'planner':>7} {'ok':>3} {'reached':>7} {'min clr m':>9} {'coll':>4} {'replans':>7} "
+        f"{'ref s':>7} {'speed-up':>8}"
     )
     for r in rows:
         print(
             f"{r['uavs']:>5} {r['obstacles']:>5} {r['side_m']:>6.0f} {r['sim_time_s']:>6.0f} "
             f"{r['wall_s']:>7.2f} {r['x_real_time']:>7.2f} {100 * r['planner_share']:>6.0f}% "
             f"{'yes' if r['ok'] else 'no':>3} {r['reached']:>7} {r['min_clearance_m']:>9.3f} "
-            f"{r['collisions']:>4} {r['replans']:>7}"
+            f"{r['collisions']:>4} {r['replans']:>7} {r['reference_wall_s']:>7.2f} "
+            f"{r['reference_wall_s'] / r['wall_s']:>8.1f}"
         )
     print(f"wall time per simulated second ~ UAVs^{exponent:.2f} (least squares on the logs)")
+    print("planner: the UAVs' planner's share of the wall time; ref s: one run without the broad "
+          "phase (the whole world for each check), the same summary")  # fmt: skip
     for r in rows:
         if "profile" in r:
             print(f"profile of one run of {r['uavs']} UAVs (cumulative):\n{r['profile']}")
@@ -267,6 +293,10 @@ def register_bench(sub) -> None:
         help="sizes above N are run once (default 100)",
     )  # fmt: skip
     p.add_argument("--seed", type=int, default=0, help="the scenes' seed (default 0)")
+    p.add_argument(
+        "--reference-upto", type=int, default=50, metavar="N",
+        help="time the reference (no broad phase) once for sizes up to N (default 50)",
+    )  # fmt: skip
     p.add_argument("--profile", action="store_true", help="cProfile the largest size's first run")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=run_bench)
