@@ -36,6 +36,19 @@ safety_radius_m apart). Safe means clearance >= safety_radius_m (+ `CHECK_EPS_M`
 computed exactly in continuous time (`dcuav.gcu.world`; against an obstacle that accelerates,
 a lower bound within `ACCEL_TOL_M` = 1e-4 m of the exact value).
 
+How it stays fast with many UAVs (issue 17; `dcuav.gcu.broadphase`, docs/fleet.md). The other
+UAVs' entries are kept in a `BroadPhase` (a spatial hash of their swept boxes, and every
+knot time) and replaced only when a UAV's traffic changes (`_sync_traffic`), instead of a
+world built for each check (`_world_for`, kept as the reference: `broad_phase=False`). A
+check runs on the columns that can come within its radius, with the whole world's knots: the
+same numbers for every kept column, so the same verdicts (tests/test_fleet.py compares every
+message). Monitoring re-checks a flight only where something changed: a flight proven clear
+(by its approval, or by a check of it to the end of the run, `_clear_for_life`) is not checked
+again while its plan and the known world are the same objects and no new traffic came into
+its cells (`_still_clear`); a re-check would find it safe (the exact minimum over a window
+is that of any window containing it, up to round-off at the threshold, which
+`CHECK_EPS_M` is for).
+
 The intermediate-goal rule (the paper leaves it open: "chosen based on the orientation, speed
 and size of the obstacle"; picture: docs/intermediate-goals.svg). From the first conflict, at
 time t_c, with the UAV at p moving along d (unit velocity) and the obstacle's centre c moving
