@@ -177,6 +177,19 @@ AUDIT_MUTANTS = (
         "sim_time_s: float = field(metadata=spec(ge=0.0, finite=True))",
         "sim_time_s: float = field(metadata=spec(ge=0.0))",
     ),
+    AuditMutant(
+        "broad phase: obstacles hashed by their centres' paths, not their bodies",
+        "gcu/broadphase.py",
+        "lo, hi = swept_boxes(o.motion.positions_m, extent_m(o))",
+        "lo, hi = swept_boxes(o.motion.positions_m, 0.0)",
+        count=2,
+    ),
+    AuditMutant(
+        "broad phase: the query not grown by the required clearance",
+        "gcu/broadphase.py",
+        "lo, hi = swept_boxes_batch(pos, radius_m)",
+        "lo, hi = swept_boxes_batch(pos, 0.0)",
+    ),
 )
 
 

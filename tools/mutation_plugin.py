@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, Phase, settings
 CHECKED = (
     "dcuav",
     "dcuav.gcu.world",
+    "dcuav.gcu.broadphase",
     "dcuav.gcu.supervisor",
     "dcuav.common.net.wire",
     "dcuav.common.domain.messages",
@@ -65,7 +66,7 @@ def pytest_configure(config: pytest.Config) -> None:
 # Test files whose slow tests are whole runs (real processes, `dcuav run`, or whole scenes in
 # this process): their fast tests judge the supervisor's inputs (physics, deviations,
 # approvals, lost UAVs; observations, envelopes, the truth it must not hold) and run.
-PROCESS_TEST_FILES = ("test_faults.py", "test_sensing.py", "test_rigid_body.py")
+PROCESS_TEST_FILES = ("test_faults.py", "test_sensing.py", "test_rigid_body.py", "test_fleet.py")
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list) -> None:
