@@ -225,7 +225,13 @@ def _messages(scenario: Scenario, broad_phase: bool, **kw):
 
 @pytest.mark.parametrize(
     "name",
-    ["fleet", "grid10", "case2", pytest.param("sensed_patrol", marks=pytest.mark.slow), "unchecked"],
+    [
+        "fleet",
+        "grid10",
+        "case2",
+        pytest.param("sensed_patrol", marks=pytest.mark.slow),
+        "unchecked",
+    ],
 )
 def test_supervisor_with_the_broad_phase_says_and_approves_the_same(name):
     """Every message (verdicts, proposals, approvals), event, approved plan and the summary
