@@ -20,6 +20,7 @@ from dcuav.uav.reference import (
     CASE1_START,
     DEFAULT_TOL,
     box_side_m,
+    fatrop_solver,
     random_pair,
     reference_solver,
     solve_reference,
@@ -117,6 +118,25 @@ def test_reference_soft_variants_trade_effort_for_the_goal(case1_reference):
     assert abs(mm.objective - 0.5 * mm.J1) <= 1e-8 * mm.J1
 
 
+@pytest.mark.parametrize(("steps", "dt", "seed"), [(10, 1.0, None), (50, 1.0, 2), (200, 0.05, 2)])
+def test_fatrop_reference_lands_on_ipopts_optimum(steps, dt, seed):
+    """The second reference (FATROP, stage-wise transcription) against the first (IPOPT)."""
+    start, goal = (CASE1_START, CASE1_GOAL) if seed is None else random_pair(seed, steps * dt)
+    fatrop = fatrop_solver(steps, dt, "paper")
+    assert fatrop_solver(steps, float(dt), get_params("paper")) is fatrop  # built once
+    res = fatrop.solve(start, goal)
+    ref = solve_reference(start, goal, steps=steps, dt=dt)
+    # These three converge (status 0); others stop at status 1 (dcuav.uav.reference.FatropSolver).
+    assert res.success and ref.success, (res.status, ref.status)
+    # Both solved to 1e-10 on their scaled KKT errors: J1 agrees far below the planner's 1e-6.
+    assert abs(res.J1 - ref.J1) <= 1e-9 * ref.J1
+    assert res.states.shape == (steps + 1, 12) and res.controls.shape == (steps, 4)
+    np.testing.assert_array_equal(res.states[0, :3], start)  # x_0 = start, an equality
+    np.testing.assert_allclose(res.states[-1, :3], goal, rtol=0, atol=1e-10)
+    replay = rollout(res.states[0], res.controls, dt, get_params("paper"))
+    np.testing.assert_allclose(replay, res.states, rtol=0, atol=1e-8)  # as the IPOPT check
+
+
 def test_random_pairs_are_seeded_and_scaled_with_the_horizon():
     a, b = random_pair(3, 10.0)
     np.testing.assert_array_equal(random_pair(3, 10.0)[0], a)
@@ -210,11 +230,12 @@ def test_bench_planner_smoke(tmp_path, capsys):
     assert args.func(args) == 0
     table = capsys.readouterr().out
     rows = [line for line in table.splitlines() if line.startswith("| ")]
-    assert len(rows) == 1 + 2 * 3  # header, then {case 1, random} x {newton, gradient, ipopt}
-    assert "| case 1 | 10 | newton | 1/1 |" in table
+    # header, then {case 1, random} x {newton, gradient, ipopt, fatrop}
+    assert len(rows) == 1 + 2 * 4
+    assert "| case 1 | 10 | 1 | newton | 1/1 |" in table
     report = json.loads(out.read_text())
-    assert {r["method"] for r in report["records"]} == {"newton", "gradient", "ipopt"}
-    assert len(report["records"]) == 3 * 3 - 1  # the gradient skips the second random pair
+    assert {r["method"] for r in report["records"]} == {"newton", "gradient", "ipopt", "fatrop"}
+    assert len(report["records"]) == 3 * 4 - 1  # the gradient skips the second random pair
     newton = [r for r in report["records"] if r["method"] == "newton"]
     assert all(r["converged"] and len(r["times_s"]) == 2 for r in newton)
     gradient = [r for r in report["records"] if r["method"] == "gradient"]

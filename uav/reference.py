@@ -24,6 +24,15 @@ Variants of the objective, for cross-checking the planner's other modes:
 
 Cold start, always: states linearly interpolated between start and goal (all 12
 components), controls at hover (u1 = m g, torques 0).
+
+A second reference for the hard problem, `FatropSolver`: CasADi's FATROP, an interior-point
+method that exploits the stage structure of optimal control problems (a Riccati recursion,
+BLASFEO kernels), on the same problem, the same model expressions and the same guess. FATROP
+detects the stages itself (``structure_detection: "auto"``) when the decision variables are
+ordered stage by stage, ``[x_0 u_0 x_1 u_1 ... x_N]``, and the gaps are written
+``x_{k+1} - F(x_k, u_k)`` (the other sign defeats the detection); x_0 is then a decision
+variable held by the constraint ``x_0 = start``. It is the strongest reference here: built once
+per (N, dt, params) as the IPOPT solver is (`fatrop_solver` caches it).
 """
 
 from __future__ import annotations
@@ -292,6 +301,110 @@ class ReferenceSolver:
             dt=self.dt,
             params=self.params,
         )
+
+
+class FatropSolver:
+    """FATROP on the hard-terminal problem (minimise J1, p_0 = start, p_N = goal) for fixed
+    (steps, dt, params); reusable like `ReferenceSolver`, whose straight-line guess it starts
+    from and whose `ReferenceResult` it returns.
+
+    tol is FATROP's own tolerance on its scaled KKT error (like IPOPT's ``tol``); its other
+    options keep their defaults. With them FATROP sometimes stops short of ``tol`` (return
+    status 1, ``success`` False) at a point whose J1 is within ~1e-11 of IPOPT's: the callers
+    report such solves, they do not hide them (`dcuav bench planner`). Setting its acceptable
+    tolerance to ``tol`` as well (as `ReferenceSolver` does for IPOPT) turned those stops into
+    runs of 100-1000 iterations (measured: 7 of the 20 random pairs at N = 10, dt = 1 s).
+    """
+
+    def __init__(
+        self,
+        steps: int,
+        dt: float,
+        params: str | Params = "paper",
+        *,
+        tol: float = DEFAULT_TOL,
+        max_iter: int = 1000,
+    ) -> None:
+        if int(steps) != steps or steps < 1:
+            raise ValueError(f"steps must be a positive integer, got {steps!r}")
+        if not (np.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt must be finite and > 0, got {dt!r}")
+        if not (np.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol must be finite and > 0, got {tol!r}")
+        self.steps = N = int(steps)
+        self.dt = float(dt)
+        self.params = p = get_params(params)
+        self.terminal = "hard"
+        start = ca.SX.sym("start", _NX)
+        goal = ca.SX.sym("goal", _NX)
+        xs = [ca.SX.sym(f"x{kk}", _NX) for kk in range(N + 1)]
+        us = [ca.SX.sym(f"u{kk}", _NU) for kk in range(N)]
+        w, g = [], [xs[0] - start]
+        for kk in range(N):  # stage kk: its variables, then its gap
+            w += [xs[kk], us[kk]]
+            g.append(xs[kk + 1] - (xs[kk] + dt * dynamics_sx(xs[kk], us[kk], p)))
+        w.append(xs[N])
+        g.append(xs[N] - goal)
+        nlp = {"x": ca.vertcat(*w), "p": ca.vertcat(start, goal), "g": ca.vertcat(*g)}
+        nlp["f"] = 0.5 * sum(ca.sumsqr(u) for u in us)
+        ng = int(nlp["g"].shape[0])
+        opts = {
+            "print_time": False,
+            "show_eval_warnings": False,
+            "structure_detection": "auto",
+            "equality": [True] * ng,
+            "fatrop": {"print_level": 0, "tol": float(tol), "max_iter": int(max_iter)},
+        }
+        self._solver = ca.nlpsol("reference_fatrop", "fatrop", nlp, opts)
+        self._ng = ng
+        self._guess = ReferenceSolver.initial_guess
+
+    def initial_guess(self, start: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The straight-line guess of `ReferenceSolver.initial_guess`."""
+        return self._guess(self, start, goal)
+
+    def solve(self, start, goal) -> ReferenceResult:
+        """Solve from the straight-line cold start; start, goal: 3- or 12-vectors."""
+        start = _full_state(start, "start")
+        goal = _full_state(goal, "goal")
+        N = self.steps
+        states0, controls0 = self.initial_guess(start, goal)
+        x0 = np.concatenate([np.hstack([states0[:-1], controls0]).ravel(), states0[-1]])
+        zeros = np.zeros(self._ng)
+        t0 = time.perf_counter()
+        sol = self._solver(x0=x0, p=np.concatenate([start, goal]), lbg=zeros, ubg=zeros)
+        elapsed = time.perf_counter() - t0
+        stats = self._solver.stats()
+        w = np.asarray(sol["x"]).ravel()
+        stage = w[: (_NX + _NU) * N].reshape(N, _NX + _NU)
+        states = np.vstack([stage[:, :_NX], w[(_NX + _NU) * N :]])
+        controls = stage[:, _NX:]
+        return ReferenceResult(
+            states=states,
+            controls=controls,
+            J1=0.5 * float(np.sum(controls**2)),
+            J2=0.5 * float(np.sum((states[-1] - goal) ** 2)),
+            objective=float(sol["f"]),
+            iterations=int(stats["iter_count"]),
+            solve_time_s=elapsed,
+            success=bool(stats["success"]),
+            status=str(stats["return_status"]),
+            terminal="hard",
+            dt=self.dt,
+            params=self.params,
+        )
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_fatrop(steps: int, dt: float, params: Params, tol: float) -> FatropSolver:
+    return FatropSolver(steps, dt, params, tol=tol)
+
+
+def fatrop_solver(
+    steps: int, dt: float, params: str | Params = "paper", tol: float = DEFAULT_TOL
+) -> FatropSolver:
+    """The cached `FatropSolver` for these settings (built on first use, then reused)."""
+    return _cached_fatrop(int(steps), float(dt), get_params(params), float(tol))
 
 
 def reference_solver(

@@ -1,22 +1,28 @@
-"""`dcuav bench planner`: the DC planner against CasADi + IPOPT, timed in the same run.
+"""`dcuav bench planner`: the DC planner against CasADi's IPOPT and FATROP, timed in the same run.
 
-For each horizon N (default 10, 20, 50; dt = 1 s, the paper's) it plans Case 1 and a seeded
-random set of start/goal pairs (`dcuav.uav.reference.random_pair`, a 50 m box) with
+For each set (N, dt) (default N = 10, 20, 50 at dt = 1 s, the paper's, and N = 200 at dt = 0.05 s)
+it plans Case 1 and a seeded random set of start/goal pairs (`dcuav.uav.reference.random_pair`,
+a 50 m box for horizons N dt of 10 s and more) with
 
 - the DC planner's default coordinator ``newton``,
 - the paper's ``gradient`` coordinator, slow: a bounded iteration budget (``--gradient-iter``)
   and one timed run per problem; its KKT residual at stop is reported,
-- the reference: CasADi SX + IPOPT (`dcuav.uav.reference`), the solver built once per N (its build
-  time is reported apart and not counted), cold start from the straight-line guess.
+- two references on the same transcription (forward Euler, p_N = goal, minimise J1), each
+  solver built once per set (its build time is reported apart and not counted), cold start from
+  the same straight-line guess: CasADi SX + IPOPT (`dcuav.uav.reference.ReferenceSolver`) and
+  CasADi SX + FATROP, the structure-exploiting interior point (`FatropSolver`, structure
+  detection ``auto``). A FATROP solve that stops short of its tolerance (its return status 1,
+  seen on this problem at a J1 within ~1e-11 of IPOPT's) is counted as not converged and named
+  below the table; its time counts like any other.
 
 The DC planner's compiled kernels are likewise made ready (loaded from numba's cache, or
 compiled) before anything is timed, and that time is reported apart.
 
-Matched tolerances: IPOPT's ``tol`` (its scaled NLP error; also its constraint, dual and
-complementarity tolerances) is set to the Newton coordinator's own ``tol`` (max-abs KKT
-residual), whatever that is; both are printed. Methods are interleaved problem by
+Matched tolerances: IPOPT's and FATROP's ``tol`` (their scaled NLP error; IPOPT's constraint,
+dual and complementarity tolerances too) are set to the Newton coordinator's own ``tol``
+(max-abs KKT residual), whatever that is; they are printed. Methods are interleaved problem by
 problem so that load from other processes hits them alike. The output is a Markdown table
-(paste it in the README); per-problem records go to ``--json PATH``. Progress goes to stderr.
+(paste it in the docs); per-problem records go to ``--json PATH``. Progress goes to stderr.
 """
 
 from __future__ import annotations
@@ -32,25 +38,32 @@ import numpy as np
 
 from dcuav.common.bench import median_time_s
 
-METHODS = ("newton", "gradient", "ipopt")
-DEFAULT_STEPS = (10, 20, 50)
-TARGET_RATIO = 0.5  # issue 2: newton median <= 0.5 x IPOPT's, for N = 10 and N = 50
-TARGET_STEPS = (10, 50)
+METHODS = ("newton", "gradient", "ipopt", "fatrop")
+REFERENCES = ("ipopt", "fatrop")
+DEFAULT_STEPS = "10,20,50,200:0.05"  # N at --dt (1 s), N:dt: N = 200 at 0.05 s, a 10 s horizon
+DEFAULT_SETS = ((10, 1.0), (20, 1.0), (50, 1.0), (200, 0.05))  # (N, dt), parsed
+TARGET_RATIO = 0.5  # issue 17: newton median <= 0.5 x FATROP's at N = 10, 50 and 200 ...
+TARGET_STEPS = (10, 50, 200)  # ... on the same optimum, in at most FATROP's iterations
+SAME_OPTIMUM_RTOL = 1e-6  # J1 relative to IPOPT's (tests/test_planner_reference.py's J1_RTOL)
 
 
 def register_bench(sub) -> None:
     parser = sub.add_parser(
         "planner",
-        help="time the DC planner's coordinators against CasADi + IPOPT",
+        help="time the DC planner's coordinators against CasADi's IPOPT and FATROP",
         description=__doc__.split("\n\n")[0],
     )
     parser.add_argument("--repeats", type=int, default=20, help="timed runs per problem (20)")
     parser.add_argument("--count", type=int, default=20, help="random start/goal pairs (20)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the first random pair (0)")
     parser.add_argument(
-        "--steps", default=",".join(map(str, DEFAULT_STEPS)), help="horizons N (10,20,50)"
+        "--steps",
+        default=DEFAULT_STEPS,
+        help=f"sets N or N:dt, comma-separated ({DEFAULT_STEPS}); N alone takes --dt",
     )
-    parser.add_argument("--dt", type=float, default=1.0, help="step in s (1.0, the paper's)")
+    parser.add_argument(
+        "--dt", type=float, default=1.0, help="step in s of the sets without one (1.0, the paper's)"
+    )
     parser.add_argument("--params", default="paper", help="parameter set (paper)")
     parser.add_argument(
         "--gradient-iter",
@@ -72,10 +85,10 @@ def _main(args: argparse.Namespace) -> int:
     from dcuav.common.runtime.process import CliError
 
     try:
-        steps = tuple(int(s) for s in str(args.steps).split(","))
+        sets = parse_sets(args.steps, args.dt)
     except ValueError:
         raise CliError(
-            f"--steps must be integers separated by commas, got {args.steps!r}"
+            f"--steps must be N or N:dt items separated by commas, got {args.steps!r}"
         ) from None
     for name, value, low in (
         ("--repeats", args.repeats, 1),
@@ -85,17 +98,20 @@ def _main(args: argparse.Namespace) -> int:
     ):
         if value < low:
             raise CliError(f"{name} must be >= {low}, got {value}")
-    if any(n < 1 for n in steps):
+    if any(n < 1 for n, _ in sets):
         raise CliError(f"--steps must all be >= 1, got {args.steps!r}")
     if not (np.isfinite(args.dt) and args.dt > 0):
         raise CliError(f"--dt must be finite and > 0, got {args.dt}")
+    if not all(np.isfinite(dt) and dt > 0 for _, dt in sets):
+        raise CliError(f"--steps: every dt must be finite and > 0, got {args.steps!r}")
+    if len({n for n, _ in sets}) != len(sets):
+        raise CliError(f"--steps: each N once, got {args.steps!r}")
     from dcuav.common.domain.model import PARAM_SETS
 
     if args.params not in PARAM_SETS:
         raise CliError(f"--params: unknown parameter set {args.params!r}")
     report = run(
-        steps=steps,
-        dt=args.dt,
+        sets=sets,
         params=args.params,
         repeats=args.repeats,
         count=args.count,
@@ -109,6 +125,15 @@ def _main(args: argparse.Namespace) -> int:
             json.dump(report, fh, indent=1)
         print(f"records written to {args.json}", file=sys.stderr)
     return 0
+
+
+def parse_sets(text: str, dt: float) -> tuple[tuple[int, float], ...]:
+    """``"10,50,200:0.05"`` -> ((10, dt), (50, dt), (200, 0.05)); ValueError if malformed."""
+    out = []
+    for item in str(text).split(","):
+        n, sep, step = item.partition(":")
+        out.append((int(n), float(step) if sep else float(dt)))
+    return tuple(out)
 
 
 def problems(count: int, seed: int, horizon_s: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -136,8 +161,8 @@ def _measure(method, solver, coordinators, start, goal, N, dt, params, repeats) 
     """Time one method on one problem; its record (times, J1, convergence)."""
     from dcuav.uav.planner import plan
 
-    if method == "ipopt":
-        samples, r = _timed(lambda: solver.solve(start, goal), repeats)
+    if method in REFERENCES:
+        samples, r = _timed(lambda: solver[method].solve(start, goal), repeats)
         return {
             "converged": r.success,
             "stop_reason": r.status,
@@ -164,8 +189,7 @@ def _measure(method, solver, coordinators, start, goal, N, dt, params, repeats) 
 
 def run(
     *,
-    steps=DEFAULT_STEPS,
-    dt: float = 1.0,
+    sets=DEFAULT_SETS,
     params: str = "paper",
     repeats: int = 20,
     count: int = 20,
@@ -183,7 +207,7 @@ def run(
 
     from dcuav.common.domain.model import get_params
     from dcuav.uav.planner import GradientCoordinator, NewtonCoordinator, compile_kernels
-    from dcuav.uav.reference import box_side_m, reference_solver
+    from dcuav.uav.reference import box_side_m, fatrop_solver, reference_solver
 
     kernels_s = compile_kernels()  # the DC side of "solver built once": not timed below
 
@@ -192,11 +216,13 @@ def run(
         "gradient": GradientCoordinator(max_iter=gradient_iter),
     }
     newton_tol = coordinators["newton"].tol
-    records, builds = [], {}
-    for N in steps:
-        t0 = time.perf_counter()
-        solver = reference_solver(N, float(dt), get_params(params), tol=newton_tol)
-        builds[N] = time.perf_counter() - t0
+    records, builds = [], {name: {} for name in REFERENCES}
+    for N, dt in sets:
+        solver = {}
+        for name, build in (("ipopt", reference_solver), ("fatrop", fatrop_solver)):
+            t0 = time.perf_counter()
+            solver[name] = build(N, float(dt), get_params(params), tol=newton_tol)
+            builds[name][str(N)] = time.perf_counter() - t0
         probs = problems(count, seed, N * dt)
         for i, (label, start, goal) in enumerate(probs):
             if progress:
@@ -205,24 +231,25 @@ def run(
                 if method == "gradient" and i > gradient_count:  # problem 0 is Case 1
                     continue
                 rec = _measure(method, solver, coordinators, start, goal, N, dt, params, repeats)
-                rec |= {"steps": N, "problem": label, "method": method}
+                rec |= {"steps": N, "dt": dt, "problem": label, "method": method}
                 rec |= {"start": start.tolist(), "goal": goal.tolist()}
                 records.append(rec)
-    summary = _summarise(records, steps)
+    summary = _summarise(records, [N for N, _ in sets])
     return {
         "benchmark": "planner",
         "settings": {
-            "steps": list(steps),
-            "dt": dt,
+            "steps": [N for N, _ in sets],
+            "dt": {str(N): dt for N, dt in sets},
             "params": params,
             "repeats": repeats,
             "count": count,
             "seed": seed,
             "gradient_iter": gradient_iter,
             "gradient_count": gradient_count,
-            "box_m": {str(N): box_side_m(N * dt) for N in steps},
+            "box_m": {str(N): box_side_m(N * dt) for N, dt in sets},
             "newton_tol": newton_tol,
             "ipopt_tol": newton_tol,
+            "fatrop_tol": newton_tol,
         },
         "environment": {
             "python": platform.python_version(),
@@ -231,7 +258,8 @@ def run(
             "machine": platform.machine(),
             "processor": platform.processor(),
         },
-        "ipopt_build_s": {str(k): v for k, v in builds.items()},
+        "ipopt_build_s": builds["ipopt"],
+        "fatrop_build_s": builds["fatrop"],
         "dc_kernels_s": kernels_s,
         "summary": summary,
         "records": records,
@@ -241,16 +269,18 @@ def run(
 def _summarise(records: list[dict], steps) -> list[dict]:
     """One row per (set, N, method). Times: median and p95 of all timed runs of the set.
 
-    The ratio compares medians over the same problems (the gradient runs on a subset).
+    Each ratio compares medians over the same problems (the gradient runs on a subset); the J1
+    difference is relative to IPOPT's J1 on the same problem.
     """
     rows = []
     sets = (("case 1", lambda r: r["problem"] == "case1"),
             ("random", lambda r: r["problem"] != "case1"))  # fmt: skip
     for set_name, in_set in sets:
         for N in steps:
-            ref = {r["problem"]: r for r in records
-                   if r["steps"] == N and r["method"] == "ipopt" and in_set(r)}  # fmt: skip
-            if not ref:
+            ref = {name: {r["problem"]: r for r in records
+                          if r["steps"] == N and r["method"] == name and in_set(r)}
+                   for name in REFERENCES}  # fmt: skip
+            if not ref["ipopt"]:
                 continue
             for method in METHODS:
                 sel = [r for r in records
@@ -258,68 +288,96 @@ def _summarise(records: list[dict], steps) -> list[dict]:
                 if not sel:
                     continue
                 times = [t for r in sel for t in r["times_s"]]
-                ref_times = [t for r in sel for t in ref[r["problem"]]["times_s"]]
-                rel = [abs(r["J1"] - ref[r["problem"]]["J1"]) / abs(ref[r["problem"]]["J1"])
+                ratios = {}
+                for name in REFERENCES:
+                    if ref[name]:
+                        ref_times = [t for r in sel for t in ref[name][r["problem"]]["times_s"]]
+                        ratios[name] = statistics.median(times) / statistics.median(ref_times)
+                ipopt = ref["ipopt"]
+                rel = [abs(r["J1"] - ipopt[r["problem"]]["J1"]) / abs(ipopt[r["problem"]]["J1"])
                        for r in sel]  # fmt: skip
                 residuals = [r["residual"] for r in sel if r["residual"] is not None]
                 rows.append({
                     "set": set_name,
                     "steps": N,
+                    "dt": sel[0]["dt"],
                     "method": method,
                     "problems": len(sel),
                     "converged": sum(r["converged"] for r in sel),
                     "iterations_median": statistics.median(r["iterations"] for r in sel),
                     "median_s": statistics.median(times),
                     "p95_s": float(np.percentile(times, 95)),
-                    "ratio_to_ipopt": statistics.median(times) / statistics.median(ref_times),
+                    "ratio_to_ipopt": ratios["ipopt"],
+                    "ratio_to_fatrop": ratios.get("fatrop"),
                     "J1_rel_diff_max": max(rel),
                     "residual_max": max(residuals) if residuals else None,
-                    "failed": [r["problem"] for r in sel if not r["converged"]],
+                    "failed": [f"{r['problem']} ({r['stop_reason']})"
+                               for r in sel if not r["converged"]],
                 })  # fmt: skip
     return rows
+
+
+def _ratio(value) -> str:
+    return "-" if value is None else f"{value:.2f}"
 
 
 def format_report(report: dict) -> str:
     """The summary as a Markdown table, with the settings and the target check below it."""
     s = report["settings"]
     lines = [
-        "| set | N | method | converged | median iters | median (ms) | p95 (ms) "
-        "| ratio to IPOPT | max J1 rel. diff | max KKT residual at stop |",
-        "|---|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+        "| set | N | dt (s) | method | converged | median iters | median (ms) | p95 (ms) "
+        "| ratio to IPOPT | ratio to FATROP | max J1 rel. diff | max KKT residual at stop |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for row in report["summary"]:
         resid = "-" if row["residual_max"] is None else f"{row['residual_max']:.1e}"
         lines.append(
-            f"| {row['set']} | {row['steps']} | {row['method']} "
+            f"| {row['set']} | {row['steps']} | {row['dt']:g} | {row['method']} "
             f"| {row['converged']}/{row['problems']} | {row['iterations_median']:g} "
             f"| {1e3 * row['median_s']:.2f} | {1e3 * row['p95_s']:.2f} "
-            f"| {row['ratio_to_ipopt']:.2f} | {row['J1_rel_diff_max']:.1e} | {resid} |"
+            f"| {_ratio(row['ratio_to_ipopt'])} | {_ratio(row['ratio_to_fatrop'])} "
+            f"| {row['J1_rel_diff_max']:.1e} | {resid} |"
         )
     lines.append("")
-    builds = ", ".join(f"N={k}: {1e3 * v:.0f} ms" for k, v in report["ipopt_build_s"].items())
+
+    def builds(name):
+        return ", ".join(f"N={k}: {1e3 * v:.0f} ms" for k, v in report[f"{name}_build_s"].items())
+
     lines.append(
-        f"dt = {s['dt']} s, params = {s['params']!r}; {s['count']} random pairs (seeds "
-        f"{s['seed']}..{s['seed'] + s['count'] - 1}; box side "
-        + ", ".join(f"N={k}: {v:g} m" for k, v in s["box_m"].items())
-        + f"), {s['repeats']} "
-        f"timed runs each; gradient: Case 1 and the first {s['gradient_count']} pairs, one run "
-        f"each, budget {s['gradient_iter']} iterations. Median and p95 over all timed runs of "
-        "the set; ratio = median / IPOPT's median on the same problems. Tolerances: newton KKT "
-        "max-abs "
-        f"{s['newton_tol']:g}, IPOPT tol {s['ipopt_tol']:g}. IPOPT solver build (not timed "
-        "above): " + builds + f"; DC kernels ready (numba, not timed above): "
-        f"{1e3 * report['dc_kernels_s']:.0f} ms (~10 s when they must first be compiled)."
+        f"params = {s['params']!r}; sets (N, dt) "
+        + ", ".join(f"({k}, {v:g} s)" for k, v in s["dt"].items())
+        + f"; {s['count']} random pairs (seeds {s['seed']}..{s['seed'] + s['count'] - 1}; box "
+        "side " + ", ".join(f"N={k}: {v:g} m" for k, v in s["box_m"].items()) + f"), "
+        f"{s['repeats']} timed runs each; gradient: Case 1 and the first {s['gradient_count']} "
+        f"pairs, one run each, budget {s['gradient_iter']} iterations. Median and p95 over all "
+        "timed runs of the set; ratio = median / the reference's median on the same problems; "
+        "J1 difference relative to IPOPT's. Tolerances: newton KKT max-abs "
+        f"{s['newton_tol']:g}, IPOPT tol {s['ipopt_tol']:g}, FATROP tol {s['fatrop_tol']:g}. "
+        f"Solver builds (not timed above): IPOPT {builds('ipopt')}; FATROP {builds('fatrop')}; "
+        f"DC kernels ready (numba, not timed above): {1e3 * report['dc_kernels_s']:.0f} ms "
+        "(~20 s when they must first be compiled)."
     )
+    by_key = {(r["set"], r["steps"], r["method"]): r for r in report["summary"]}
     for row in report["summary"]:
-        if row["method"] == "newton" and row["steps"] in TARGET_STEPS:
-            ok = row["ratio_to_ipopt"] <= TARGET_RATIO
-            lines.append(
-                f"Target ({row['set']}, N={row['steps']}): newton/IPOPT median ratio "
-                f"{row['ratio_to_ipopt']:.2f} (<= {TARGET_RATIO}): {'met' if ok else 'NOT met'}."
-            )
+        if row["method"] != "newton" or row["steps"] not in TARGET_STEPS:
+            continue
+        fatrop = by_key.get((row["set"], row["steps"], "fatrop"))
+        if fatrop is None:
+            continue
+        time_ok = row["ratio_to_fatrop"] <= TARGET_RATIO
+        iter_ok = row["iterations_median"] <= fatrop["iterations_median"]
+        same = row["J1_rel_diff_max"] <= SAME_OPTIMUM_RTOL and row["converged"] == row["problems"]
+        ok = time_ok and iter_ok and same
+        lines.append(
+            f"Target ({row['set']}, N={row['steps']}): newton/FATROP median ratio "
+            f"{row['ratio_to_fatrop']:.2f} (<= {TARGET_RATIO}), median iterations "
+            f"{row['iterations_median']:g} vs FATROP's {fatrop['iterations_median']:g}, J1 within "
+            f"{row['J1_rel_diff_max']:.0e} of IPOPT's (<= {SAME_OPTIMUM_RTOL:g}): "
+            f"{'met' if ok else 'NOT met'}."
+        )
     for r in report["summary"]:
         # The gradient coordinator is expected to stop on its budget: its residual column says
-        # how far it got. A newton or IPOPT failure is news: name the problems.
+        # how far it got. A newton, IPOPT or FATROP failure is news: name the problems.
         if r["failed"] and r["method"] != "gradient":
             lines.append(
                 f"Not converged ({r['set']}, N={r['steps']}, {r['method']}): "
