@@ -498,3 +498,98 @@ def test_band_solve_reports_a_singular_matrix():
     ab[2, :] = 1.0
     ab[2, 2] = 0.0  # A = diag(1, 1, 0, 1, 1)
     assert not band_solve(ab, np.ones(5), 1, 1)
+
+
+def _riccati_system(rng, N, soft, qlo=6):
+    """A random system of `riccati_solve`'s form (its docstring), assembled densely here from
+    the equations, independently of the band storage of `condense`: (blocks, dense M, b, and
+    the index maps of dlam_j and dx_j in the dense unknown vector)."""
+    nx = 12
+    Ah = np.eye(nx) + 0.3 * rng.normal(size=(N, nx, nx)) * (rng.uniform(size=(N, nx, nx)) < 0.4)
+    Bm = rng.normal(size=(N, nx, 4)) * (rng.uniform(size=(N, nx, 1)) < 0.5)
+    P = Bm @ Bm.transpose(0, 2, 1)  # B R^-1 B^T: symmetric, positive semidefinite, rank 4
+    G = rng.normal(size=(N, nx - qlo, nx - qlo))
+    Qs = 0.5 * (G + G.transpose(0, 2, 1)) + 3 * np.eye(nx - qlo)  # symmetric, indefinite
+    rd, rc, rN = rng.normal(size=(N, nx)), rng.normal(size=(N, nx)), rng.normal(size=nx)
+    cT = 0.4
+    nxv = N if soft else N - 1
+
+    def lam(j):
+        return slice(nx * (j - 1), nx * j)
+
+    def dx(j):
+        return slice(nx * (N + j - 1), nx * (N + j))
+
+    n = nx * (N + nxv)
+    M, b, row = np.zeros((n, n)), np.zeros(n), 0
+    E = np.zeros((nx, nx - qlo))
+    E[qlo:] = np.eye(nx - qlo)
+    for k in range(N):
+        rows = slice(row, row + nx)  # defect_k
+        row += nx
+        if k > 0:
+            M[rows, dx(k)] += Ah[k]
+        M[rows, lam(k + 1)] -= P[k]
+        if k + 1 < N or soft:
+            M[rows, dx(k + 1)] -= np.eye(nx)
+        b[rows] = rd[k]
+        if k > 0:
+            rows = slice(row, row + nx)  # costate_k
+            row += nx
+            M[rows, lam(k)] -= np.eye(nx)
+            M[rows, dx(k)] += E @ Qs[k] @ E.T
+            M[rows, lam(k + 1)] += Ah[k].T
+            b[rows] = rc[k]
+    if soft:
+        rows = slice(row, row + nx)
+        M[rows, lam(N)] -= np.eye(nx)
+        M[rows, dx(N)] += cT * np.eye(nx)
+        b[rows] = -rN
+        row += nx
+    assert row == n
+    return (Ah, Qs, P, rd, rc, rN, cT, soft, qlo), M, b, lam, dx
+
+
+@pytest.mark.parametrize("soft", [False, True])
+@pytest.mark.parametrize("N", [3, 8, 40])  # N >= 3: P_k has rank 4, W_N full rank
+def test_riccati_solve_matches_a_dense_solve(N, soft):
+    # The block recursion of the upper level against numpy's dense LAPACK solve of the same
+    # block-tridiagonal system. Tolerance: LAPACK's partial pivoting is backward stable; the
+    # recursion pivots within blocks only, so its error is bounded by cond(M) eps times the
+    # growth of its W_k, not by cond(M) eps alone. On random systems like these (N up to 100,
+    # cond 1e2-1e7) the measured error was at most 30 cond(M) eps; 1e3 cond(M) eps leaves a
+    # margin of 30. On the planner's own systems it loses more (cond up to 1e10, digits lost
+    # to cancellation in W_k): `newton_step` checks every step's residual and falls back.
+    from dcuav.uav.planner_kernel import riccati_residual, riccati_solve
+
+    rng = np.random.default_rng(100 * N + soft)
+    for _ in range(3):
+        blocks, M, b, lam, dx = _riccati_system(rng, N, soft)
+        dLam, dX, ok = riccati_solve(*blocks)
+        assert ok
+        x = np.zeros_like(b)
+        for j in range(1, N + 1):
+            x[lam(j)] = dLam[j - 1]
+            if j < N or soft:
+                x[dx(j)] = dX[j]
+        if not soft:
+            assert np.all(dX[N] == 0.0)
+        assert np.all(dX[0] == 0.0)
+        expected = np.linalg.solve(M, b)
+        bound = 1e3 * np.linalg.cond(M) * np.finfo(float).eps
+        assert np.max(np.abs(x - expected)) <= bound * np.max(np.abs(expected))
+        # The a-posteriori check computes the same residual as the dense matrix.
+        worst, scale = riccati_residual(*blocks, dLam, dX)
+        assert scale == np.max(np.abs(b))
+        assert abs(worst - np.max(np.abs(M @ x - b))) <= 1e-12 * np.max(np.abs(M)) * np.max(
+            np.abs(x)
+        )
+
+
+def test_riccati_solve_reports_a_singular_terminal_block():
+    # P = 0 everywhere: nothing reaches x_N, W_N = 0, the hard terminal block is singular.
+    from dcuav.uav.planner_kernel import riccati_solve
+
+    blocks, *_ = _riccati_system(np.random.default_rng(5), 4, False)
+    Ah, Qs, P, rd, rc, rN, cT, soft, qlo = blocks
+    assert not riccati_solve(Ah, Qs, np.zeros_like(P), rd, rc, rN, cT, soft, qlo)[2]

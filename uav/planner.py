@@ -17,9 +17,11 @@ form, its own copies p_k, mu_k). The two coordinators differ in how the levels a
   numba: at N = 10 numpy's per-call overhead was most of the time). Upper level: one Newton
   step on the coordination conditions (state coupling p_{k+1} = f(p_k, u_k), costate
   coupling beta_k = -A_k^T mu_k and the terminal condition), whose Jacobian is
-  block-tridiagonal in (z, beta) and is solved in band storage by Gaussian elimination with
-  partial pivoting (LAPACK's banded algorithm, compiled with the stages); then each stage
-  back-substitutes its own control update.
+  block-tridiagonal in (z, beta): solved by a forward Riccati recursion over the stages
+  (`riccati_solve`), whose residual is checked (an inexact Newton step with forcing term
+  min(`FORCING_MAX`, ||r||)), and, when the check fails, in band storage by Gaussian
+  elimination with partial pivoting (LAPACK's banded algorithm, compiled with the stages);
+  then each stage back-substitutes its own control update.
   A backtracking line search on the squared KKT residual makes it converge from the
   straight-line guess; near the solution full steps give quadratic convergence. The fixed
   point is the KKT point of the whole problem, so it is the optimum an independent solver
@@ -47,7 +49,9 @@ import numpy as np
 
 from dcuav.common.domain.model import (
     ANG,
+    DPSI,
     NX,
+    PSI,
     VZ,
     Params,
     discrete_derivatives,
@@ -276,6 +280,29 @@ def _coupling_reach() -> int:
 _KL = NX + max(0, _coupling_reach())  # band half-width of the upper-level matrix (kl = ku)
 
 
+def _hessian_block_start() -> int:
+    """The first state index qlo such that Qhat = Q - S^T R^-1 S (and the yaw shift) is
+    structurally zero outside the states qlo..11: the Riccati recursion applies
+    (I + Qhat W)^-1 through a (12 - qlo)-square matrix (`riccati_solve`). 6 for this model
+    (the attitude and the rates); from the model's derivatives at generic arguments, like
+    `_coupling_reach`."""
+    from dcuav.common.domain.model import PARAM_SETS
+
+    rng = np.random.default_rng(7)
+    x, lam = rng.uniform(-1, 1, (2, 3, NX))
+    u = np.array([5.0, 1e-3, -1e-3, 1e-4]) + rng.uniform(-1e-4, 1e-4, (3, 4))
+    _, _, (Q, S, _) = discrete_derivatives(x, u, lam, 0.7, PARAM_SETS["paper"])
+    used = (Q != 0).any(0).any(0) | (Q != 0).any(0).any(1) | (S != 0).any(0).any(0)
+    used[[PSI, DPSI]] = True
+    return int(np.argmax(used))
+
+
+_QLO = _hessian_block_start()
+# The largest relative residual accepted from the Riccati recursion (`newton_step`'s forcing
+# term, min(FORCING_MAX, max-abs KKT residual)).
+FORCING_MAX = 1e-6
+
+
 class _NewtonSolver:
     """Newton coordination: the iteration and its line search, around the compiled stage and
     band kernels of `dcuav.uav.planner_kernel`."""
@@ -284,6 +311,7 @@ class _NewtonSolver:
         self.prob = prob
         self.consts = model_constants(prob.p)
         self.cT = float(prob.cT) if prob.soft else 0.0
+        self.banded = 0  # steps the band LU computed (the recursion's check failed)
 
     def residual(self, X, U, Lam):
         """The KKT residual of the whole problem and its derivatives at (X, U, Lam):
@@ -302,9 +330,12 @@ class _NewtonSolver:
         D, ru, rx, rN, A, B, Q, S, Huu = res[:9]
         if rN is None:
             rN = np.zeros(NX)
-        dX, dU, dLam, ok = newton_step(
-            D, ru, rx, rN, A, B, Q, S, Huu, prob.cu, self.cT, prob.soft, yaw_shift, _KL
-        )
+        forcing = min(FORCING_MAX, res[10])  # inexact Newton: eta_k ~ ||r_k||, quadratic
+        dX, dU, dLam, ok, banded = newton_step(
+            D, ru, rx, rN, A, B, Q, S, Huu, prob.cu, self.cT, prob.soft, yaw_shift, _KL, _QLO,
+            forcing,
+        )  # fmt: skip
+        self.banded += banded
         return (dX, dU, dLam) if ok else None
 
     def solve(self, X, U, Lam, settings: NewtonCoordinator):

@@ -11,12 +11,23 @@ and the line search in Python:
   (R_k du_k = -(ru_k + S_k dx_k + B_k^T dlam_k), R_k = Huu_k + cu I, a 4 x 4 LU with partial
   pivoting) and hands its sensitivities up as the blocks of the upper-level matrix, written
   straight into LAPACK's band storage with the right-hand side.
-* `band_solve`: the upper level, the block-tridiagonal system in band storage, by banded
-  Gaussian elimination with partial pivoting (LAPACK's dgbtf2 + dgbtrs algorithm).
+* `condense_stages`: the same stage solves, handing up the blocks themselves (Ahat_k, the
+  6 x 6 block of Qhat_k, P_k) for
+* `riccati_solve`: the upper level by a forward (dual) Riccati recursion over the stages, a
+  block elimination that uses the block-tridiagonal structure; `riccati_residual` checks its
+  solution. When the check fails (it pivots within blocks only), the step is computed again
+  by `condense` and
+* `band_solve`: the upper level in band storage, by banded Gaussian elimination with partial
+  pivoting (LAPACK's dgbtf2 + dgbtrs algorithm).
 * `back_substitute`: each stage recovers its control update from the coordination update.
 
 Python calls two of them per iteration: `kkt_residual` (also per line-search trial) and
-`newton_step`, which runs the other three in a row.
+`newton_step`, which runs the others.
+
+The recursion against the band LU (dcuav bench planner's sets, 2026-12-17, load 5-6 on the two
+cores): the Newton step at N = 200 in about half the time, the whole plan at N = 200 in
+0.73-0.75 x the band-only planner's time (two interleaved runs, 10 pairs); no change beyond the
+noise at N = 10 and 50, where 15-40 % of the steps fail the check and are computed twice.
 
 The stages are independent in `condense` and `back_substitute` (the decomposition of the
 method); they run one after another here because, compiled, a stage takes well under a
@@ -319,20 +330,384 @@ def band_solve(ab, b, kl, ku):
 
 
 @njit(**_JIT)
-def newton_step(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl):
-    """The whole Newton step: `condense`, `band_solve`, `back_substitute`. Returns
-    (dX (N+1, 12), dU (N, 4), dLam (N, 12), ok); ok is False when a stage's R_k or the
-    upper-level matrix is singular."""
+def _lu(M, piv):
+    """LU with partial pivoting of the square M in place (L unit lower, U upper, the row swaps
+    in piv); False if a pivot is exactly zero or not finite."""
+    n = M.shape[0]
+    for c in range(n):
+        p = c
+        for r in range(c + 1, n):
+            if abs(M[r, c]) > abs(M[p, c]):
+                p = r
+        piv[c] = p
+        if not (M[p, c] != 0.0 and np.isfinite(M[p, c])):
+            return False
+        if p != c:
+            for j in range(n):
+                M[c, j], M[p, j] = M[p, j], M[c, j]
+        inv = 1.0 / M[c, c]
+        for r in range(c + 1, n):
+            f = M[r, c] * inv
+            M[r, c] = f
+            if f != 0.0:
+                for j in range(c + 1, n):
+                    M[r, j] -= f * M[c, j]
+    return True
+
+
+@njit(**_JIT)
+def _lu_solve(LU, piv, b):
+    """Solve with the factors of `_lu` in place: b (n,) or (n, m) becomes the solution."""
+    n = LU.shape[0]
+    b2 = b.reshape((n, 1)) if b.ndim == 1 else b
+    m = b2.shape[1]
+    for c in range(n):  # the row swaps first: `_lu` swapped whole rows, multipliers included
+        p = piv[c]
+        if p != c:
+            for j in range(m):
+                b2[c, j], b2[p, j] = b2[p, j], b2[c, j]
+    for c in range(n):
+        for r in range(c + 1, n):
+            f = LU[r, c]
+            if f != 0.0:
+                for j in range(m):
+                    b2[r, j] -= f * b2[c, j]
+    for c in range(n - 1, -1, -1):
+        inv = 1.0 / LU[c, c]
+        for j in range(m):
+            s = b2[c, j]
+            for k in range(c + 1, n):
+                s -= LU[c, k] * b2[k, j]
+            b2[c, j] = s * inv
+
+
+@njit(**_JIT)
+def riccati_solve(Ah, Qs, P, rd, rc, rN, cT, soft, qlo):
+    """The upper-level system of `condense`, solved by a forward (dual) Riccati recursion: a
+    block elimination in stage order that uses the block-tridiagonal structure instead of a
+    band LU.
+
+    The system (k = stage; dx_0 = 0, and dx_N = 0 for the hard terminal)::
+
+        defect_k   (k = 0..N-1):  Ahat_k dx_k - P_k dlam_{k+1} - dx_{k+1} = rd_k
+        costate_k  (k = 1..N-1):  -dlam_k + Qhat_k dx_k + Ahat_k^T dlam_{k+1} = rc_k
+        soft terminal:            -dlam_N + cT dx_N = -rN
+
+    Ah (N, 12, 12): Ahat_k (row 0 unused); Qs (N, nq, nq): the block of Qhat_k on the states
+    qlo..11, outside which Qhat_k is structurally zero (row 0 unused); P (N, 12, 12):
+    B R^-1 B^T; rd (N, 12), rc (N, 12) (row 0 unused), rN (12,).
+
+    Forward: dx_k = -W_k dlam_k + c_k, with W_1 = P_0, c_1 = -rd_0 and, eliminating dlam_k
+    through costate_k (M_k = I + Qhat_k W_k),
+    W_{k+1} = P_k + Ahat_k W_k M_k^-1 Ahat_k^T and c_{k+1} = Ahat_k (c_k - W_k g_k) - rd_k,
+    g_k = M_k^-1 (Qhat_k c_k - rc_k). As Qhat_k lives on nq states, M_k^-1 is applied through
+    the nq x nq matrix Z_k = I + Qs_k W_k[qlo:, qlo:] (Woodbury):
+    M_k^-1 v = v - E Z_k^-1 Qs_k (W_k v)[qlo:]. Terminal: W_N dlam_N = c_N (hard) or
+    (I + cT W_N) dlam_N = cT c_N + rN (soft). Backward: dlam_k = M_k^-1 Ahat_k^T dlam_{k+1}
+    + g_k, dx_k = -W_k dlam_k + c_k. Pivoting happens inside each block (Z_k, the terminal
+    block), not across stages: `newton_step` falls back to the band LU when a block is
+    singular (ok False).
+
+    Returns (dLam (N, 12), dX (N+1, 12) with dx_0 = 0 and dx_N = 0 when hard, ok).
+    """
+    N = rd.shape[0]
+    nq = NX - qlo
+    W = np.empty((N + 1, NX, NX))
+    c = np.empty((N + 1, NX))
+    g = np.empty((N, NX))
+    Z = np.empty((N, nq, nq))
+    zpiv = np.empty((N, nq), np.int64)
+    T = np.empty((nq, NX))
+    Y = np.empty((NX, NX))
+    AY = np.empty((NX, NX))
+    v = np.empty(NX)
+    e = np.empty(NX)
+    wq = np.empty(nq)
+    dLam = np.zeros((N, NX))
+    dX = np.zeros((N + 1, NX))
+    for r in range(NX):
+        c[1, r] = -rd[0, r]
+        for j in range(NX):
+            W[1, r, j] = P[0, r, j]
+    for k in range(1, N):
+        Wk = W[k]
+        # Z_k = I + Qs W[qlo:, qlo:], factored; T = Z^-1 Qs W[qlo:, :]; Y = W - W[:, qlo:] T.
+        Zk = Z[k]
+        for r in range(nq):
+            for j in range(nq):
+                s = 1.0 if r == j else 0.0
+                for t in range(nq):
+                    s += Qs[k, r, t] * Wk[qlo + t, qlo + j]
+                Zk[r, j] = s
+        for r in range(nq):
+            for j in range(NX):
+                s = 0.0
+                for t in range(nq):
+                    s += Qs[k, r, t] * Wk[qlo + t, j]
+                T[r, j] = s
+        if not _lu(Zk, zpiv[k]):
+            return dLam, dX, False
+        _lu_solve(Zk, zpiv[k], T)
+        for r in range(NX):
+            for j in range(NX):
+                s = Wk[r, j]
+                for t in range(nq):
+                    s -= Wk[r, qlo + t] * T[t, j]
+                Y[r, j] = s
+        # h = Qhat c_k - rc_k, g = M^-1 h, e = c_k - W g, c_{k+1} = Ahat e - rd_k.
+        for r in range(NX):
+            v[r] = -rc[k, r]
+        for r in range(nq):
+            s = 0.0
+            for t in range(nq):
+                s += Qs[k, r, t] * c[k, qlo + t]
+            v[qlo + r] += s
+        _apply_minv(Wk, Zk, zpiv[k], Qs[k], qlo, v, wq)
+        for r in range(NX):
+            g[k, r] = v[r]
+        for r in range(NX):
+            s = c[k, r]
+            for j in range(NX):
+                s -= Wk[r, j] * v[j]
+            e[r] = s
+        for r in range(NX):
+            s = -rd[k, r]
+            for j in range(NX):
+                a = Ah[k, r, j]
+                if a != 0.0:
+                    s += a * e[j]
+            c[k + 1, r] = s
+        # W_{k+1} = P_k + Ahat Y Ahat^T (Ahat is sparse: zeros skipped), symmetrised.
+        for r in range(NX):
+            for j in range(NX):
+                AY[r, j] = 0.0
+            for t in range(NX):
+                a = Ah[k, r, t]
+                if a != 0.0:
+                    for j in range(NX):
+                        AY[r, j] += a * Y[t, j]
+        Wn = W[k + 1]
+        for r in range(NX):
+            for j in range(r + 1):
+                s = P[k, r, j]
+                for t in range(NX):
+                    a = Ah[k, j, t]
+                    if a != 0.0:
+                        s += AY[r, t] * a
+                Wn[r, j] = s
+        for r in range(NX):
+            for j in range(r + 1, NX):
+                Wn[r, j] = Wn[j, r]
+    # Terminal block.
+    Mt = np.empty((NX, NX))
+    tpiv = np.empty(NX, np.int64)
+    lam = np.empty(NX)
+    for r in range(NX):
+        for j in range(NX):
+            if soft:
+                Mt[r, j] = (1.0 if r == j else 0.0) + cT * W[N, r, j]
+            else:
+                Mt[r, j] = W[N, r, j]
+        lam[r] = cT * c[N, r] + rN[r] if soft else c[N, r]
+    if not _lu(Mt, tpiv):
+        return dLam, dX, False
+    _lu_solve(Mt, tpiv, lam)
+    for r in range(NX):
+        dLam[N - 1, r] = lam[r]
+    if soft:
+        for r in range(NX):
+            s = c[N, r]
+            for j in range(NX):
+                s -= W[N, r, j] * lam[j]
+            dX[N, r] = s
+    for k in range(N - 1, 0, -1):
+        for r in range(NX):  # v = Ahat_k^T dlam_{k+1}
+            s = 0.0
+            for j in range(NX):
+                a = Ah[k, j, r]
+                if a != 0.0:
+                    s += a * dLam[k, j]
+            v[r] = s
+        _apply_minv(W[k], Z[k], zpiv[k], Qs[k], qlo, v, wq)
+        for r in range(NX):
+            dLam[k - 1, r] = v[r] + g[k, r]
+        for r in range(NX):
+            s = c[k, r]
+            for j in range(NX):
+                s -= W[k, r, j] * dLam[k - 1, j]
+            dX[k, r] = s
+    ok = True
+    for k in range(N):
+        for r in range(NX):
+            if not (np.isfinite(dLam[k, r]) and np.isfinite(dX[k + 1, r])):
+                ok = False
+    return dLam, dX, ok
+
+
+@njit(**_JIT)
+def riccati_residual(Ah, Qs, P, rd, rc, rN, cT, soft, qlo, dLam, dX):
+    """(max-abs residual of the system of `riccati_solve` at (dLam, dX), max-abs of its
+    right-hand side): the a-posteriori check of a step."""
+    N = rd.shape[0]
+    nq = NX - qlo
+    worst, scale = 0.0, 0.0
+    for k in range(N):
+        for r in range(NX):  # defect_k
+            s = -rd[k, r] - dX[k + 1, r]
+            for j in range(NX):
+                s -= P[k, r, j] * dLam[k, j]
+                if k > 0:
+                    s += Ah[k, r, j] * dX[k, j]
+            worst = max(worst, abs(s))
+            scale = max(scale, abs(rd[k, r]))
+        if k == 0:
+            continue
+        for r in range(NX):  # costate_k
+            s = -rc[k, r] - dLam[k - 1, r]
+            for j in range(NX):
+                s += Ah[k, j, r] * dLam[k, j]
+            if r >= qlo:
+                for t in range(nq):
+                    s += Qs[k, r - qlo, t] * dX[k, qlo + t]
+            worst = max(worst, abs(s))
+            scale = max(scale, abs(rc[k, r]))
+    if soft:
+        for r in range(NX):
+            worst = max(worst, abs(rN[r] - dLam[N - 1, r] + cT * dX[N, r]))
+            scale = max(scale, abs(rN[r]))
+    if not np.isfinite(worst):
+        worst = np.inf
+    return worst, scale
+
+
+@njit(**_JIT)
+def _apply_minv(Wk, Zlu, zpiv, Qs, qlo, v, wq):
+    """v <- M^-1 v for M = I + E Qs E^T W (Woodbury): v - E Z^-1 Qs (W v)[qlo:]."""
+    nq = NX - qlo
+    y = np.empty(nq)
+    for r in range(nq):
+        s = 0.0
+        for j in range(NX):
+            s += Wk[qlo + r, j] * v[j]
+        y[r] = s
+    for r in range(nq):
+        s = 0.0
+        for t in range(nq):
+            s += Qs[r, t] * y[t]
+        wq[r] = s
+    _lu_solve(Zlu, zpiv, wq)
+    for r in range(nq):
+        v[qlo + r] -= wq[r]
+
+
+@njit(**_JIT)
+def condense_stages(D, ru, rx, A, B, Q, S, Huu, cu, yaw_shift, qlo):
+    """The lower level for `riccati_solve`: every stage's 4 x 4 solve (as in `condense`) and its
+    blocks Ahat_k, Qs_k (the qlo..11 block of Qhat_k, yaw shift included), P_k and the
+    right-hand sides rd_k, rc_k. Returns (Ah, Qs, P, rd, rc, RinvS, RinvBT, Rru, ok)."""
+    N = ru.shape[0]
+    nq = NX - qlo
+    Ah = np.zeros((N, NX, NX))
+    Qs = np.zeros((N, nq, nq))
+    P = np.empty((N, NX, NX))
+    rd = np.empty((N, NX))
+    rc = np.zeros((N, NX))
+    RinvS, RinvBT, Rru = np.empty((N, NU, NX)), np.empty((N, NU, NX)), np.empty((N, NU))
+    R = np.empty((NU, NU))
+    local = np.empty((NU, 2 * NX + 1))
+    for k in range(N):
+        for r in range(NU):
+            for cc in range(NU):
+                R[r, cc] = Huu[k, r, cc] + (cu if r == cc else 0.0)
+            for cc in range(NX):
+                local[r, cc] = S[k, r, cc]
+                local[r, NX + cc] = B[k, cc, r]
+            local[r, 2 * NX] = ru[k, r]
+        if not _solve4(R, local):
+            return Ah, Qs, P, rd, rc, RinvS, RinvBT, Rru, False
+        for r in range(NU):
+            for cc in range(NX):
+                RinvS[k, r, cc] = local[r, cc]
+                RinvBT[k, r, cc] = local[r, NX + cc]
+            Rru[k, r] = local[r, 2 * NX]
+        for r in range(NX):
+            s = -D[k, r]
+            for j in range(NU):
+                s += B[k, r, j] * Rru[k, j]
+            rd[k, r] = s
+            for cc in range(NX):
+                v = 0.0
+                for j in range(NU):
+                    v += B[k, r, j] * RinvBT[k, j, cc]
+                P[k, r, cc] = v
+        if k == 0:
+            continue
+        for r in range(NX):
+            for cc in range(NX):
+                v = A[k, r, cc]
+                for j in range(NU):
+                    v -= B[k, r, j] * RinvS[k, j, cc]
+                Ah[k, r, cc] = v
+            s = -rx[k - 1, r]
+            for j in range(NU):
+                s += S[k, j, r] * Rru[k, j]
+            rc[k, r] = s
+        for r in range(nq):
+            for cc in range(nq):
+                v = Q[k, qlo + r, qlo + cc]
+                for j in range(NU):
+                    v -= S[k, j, qlo + r] * RinvS[k, j, qlo + cc]
+                Qs[k, r, cc] = v
+        Qs[k, PSI - qlo, PSI - qlo] += yaw_shift
+        Qs[k, DPSI - qlo, DPSI - qlo] += yaw_shift
+    return Ah, Qs, P, rd, rc, RinvS, RinvBT, Rru, True
+
+
+@njit(**_JIT)
+def newton_step(D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl, qlo, forcing):
+    """The whole Newton step: `condense_stages`, `riccati_solve`, `back_substitute`, then a check
+    of the upper-level solution: it is kept if its residual is at most `forcing` times the
+    right-hand side's (max-abs; an inexact Newton step, quadratic convergence kept when the
+    caller's forcing term shrinks with the KKT residual). Otherwise (a singular block, or a
+    recursion that lost too many digits: it pivots within blocks only) the step is computed
+    again by `condense`, `band_solve` (partial pivoting across stages) and `back_substitute`.
+    Returns (dX (N+1, 12), dU (N, 4), dLam (N, 12), ok, banded); ok is False when a stage's
+    R_k or the upper-level matrix is singular, banded True when the band LU gave the step."""
+    N = ru.shape[0]
+    Ah, Qs, P, rd, rc, RinvS, RinvBT, Rru, ok = condense_stages(
+        D, ru, rx, A, B, Q, S, Huu, cu, yaw_shift, qlo
+    )
+    if not ok:
+        return np.zeros((N + 1, NX)), np.zeros((N, NU)), np.zeros((N, NX)), False, False
+    dLam, dX, ok = riccati_solve(Ah, Qs, P, rd, rc, rN, cT, soft, qlo)
+    if ok:
+        worst, scale = riccati_residual(Ah, Qs, P, rd, rc, rN, cT, soft, qlo, dLam, dX)
+        if worst <= forcing * scale:
+            dU = _controls(dX, dLam, RinvS, RinvBT, Rru)
+            return dX, dU, dLam, True, False
     ab, rhs, RinvS, RinvBT, Rru, ok = condense(
         D, ru, rx, rN, A, B, Q, S, Huu, cu, cT, soft, yaw_shift, kl
     )
     if ok:
         ok = band_solve(ab, rhs, kl, kl)
     if not ok:  # nothing to back-substitute from: zeros, flagged
-        N = ru.shape[0]
-        return np.zeros((N + 1, NX)), np.zeros((N, NU)), np.zeros((N, NX)), False
+        return np.zeros((N + 1, NX)), np.zeros((N, NU)), np.zeros((N, NX)), False, True
     dX, dU, dLam = back_substitute(rhs, RinvS, RinvBT, Rru)
-    return dX, dU, dLam, True
+    return dX, dU, dLam, True, True
+
+
+@njit(**_JIT)
+def _controls(dX, dLam, RinvS, RinvBT, Rru):
+    """du_k = -(R^-1 ru_k + R^-1 S_k dx_k + R^-1 B_k^T dlam_{k+1}), every stage."""
+    N = Rru.shape[0]
+    dU = np.empty((N, NU))
+    for k in range(N):
+        for r in range(NU):
+            s = Rru[k, r]
+            for cc in range(NX):
+                s += RinvS[k, r, cc] * dX[k, cc] + RinvBT[k, r, cc] * dLam[k, cc]
+            dU[k, r] = -s
+    return dU
 
 
 @njit(**_JIT)
@@ -365,12 +740,13 @@ def back_substitute(sol, RinvS, RinvBT, Rru):
 # Making the kernels ready: from numba's cache, or compiled (announced, in parallel).
 _F8 = types.float64
 _A1, _A2, _A3 = (types.Array(_F8, ndim, "C") for ndim in (1, 2, 3))
+_STEP_ARRAYS = (_A2, _A2, _A2, _A1, *(_A3,) * 5)  # newton_step's D, ru, rx, rN, A, B, Q, S, Huu
 # The one signature each kernel is called with: fresh, writable C arrays of float64 (the model's
 # constants read-only), Python floats, bools and ints (`dcuav.uav.planner._NewtonSolver`).
 SIGNATURES = {
     "batch_terms": BATCH_SIGNATURE,
     "kkt_blocks": (_A2, _A2, _A2, _A1, _A2, _A3, _A3, _F8, _F8, types.boolean),
-    "newton_step": (_A2, _A2, _A2, _A1, *(_A3,) * 5, _F8, _F8, types.boolean, _F8, types.int64),
+    "newton_step": (*_STEP_ARRAYS, _F8, _F8, types.boolean, _F8, types.int64, types.int64, _F8),
 }
 _KERNELS = {"batch_terms": batch_terms, "kkt_blocks": kkt_blocks, "newton_step": newton_step}
 _WHAT = {
