@@ -1,7 +1,8 @@
 # One scenario with docker compose: a Zenoh router, the GCU, the logger and the UAVs, each in its
 # own container of the project's images, built from the Dockerfile: dcuav-flight:0.1.0 (target
-# flight, built by the router service) for the router, the GCU and the UAVs, and dcuav:0.1.0
-# (the full image: the flight image plus Rerun, built by the logger service) for the logger.
+# flight, built by the router service: numba and the compiled kernels) for the router, the GCU
+# and the UAVs, and dcuav:0.1.0 (the recording image: Rerun and no numba, built by the logger
+# service) for the logger.
 # Every dcuav service is a Zenoh *client* of the router (multicast scouting does not cross
 # Docker's bridge network, so every endpoint is explicit).
 #

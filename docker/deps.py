@@ -1,12 +1,13 @@
-"""The runtime dependencies of dcuav (pyproject.toml), split by who needs them.
+"""The runtime dependencies of dcuav (pyproject.toml), split by the image that needs them.
 
     python3 docker/deps.py flight|recording [PYPROJECT]
 
-``flight``: what the router, the GCU and the UAVs import (numpy, numba, zenoh, msgpack, ...);
-``recording``: what only the logger, ``dcuav run`` and ``dcuav report`` add (rerun-sdk and
-matplotlib). One requirement a line, as pyproject.toml writes it. The Dockerfile installs the
-first into the flight image and the second on top of it for the full image. Standard library
-only (it runs on the bare base image).
+``flight``: what the router, the GCU and the UAVs import (numpy, numba, zenoh, msgpack, ...),
+everything but rerun-sdk and matplotlib; ``recording``: what the logger (``dcuav record``),
+``dcuav report`` and ``dcuav auth`` import, everything but numba (and so llvmlite: the logger
+never runs the compiled kernels). One requirement a line, as pyproject.toml writes it. The
+Dockerfile installs each into the virtual environment of its image (dcuav-flight, dcuav).
+Standard library only (it runs on the bare base image).
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import re
 import sys
 import tomllib
 
-RECORDING = {"rerun-sdk", "matplotlib"}
+RECORDING = {"rerun-sdk", "matplotlib"}  # only in the recording image
+FLIGHT = {"numba"}  # only in the flight image
 
 
 def name(requirement: str) -> str:
@@ -25,12 +27,14 @@ def name(requirement: str) -> str:
 def split(pyproject: str) -> dict[str, list[str]]:
     with open(pyproject, "rb") as f:
         deps = tomllib.load(f)["project"]["dependencies"]
-    unknown = RECORDING - {name(d) for d in deps}
+    unknown = (RECORDING | FLIGHT) - {name(d) for d in deps}
     if unknown:
-        raise SystemExit(f"deps.py: {sorted(unknown)} are no longer dependencies: update RECORDING")
+        raise SystemExit(
+            f"deps.py: {sorted(unknown)} are no longer dependencies: update RECORDING, FLIGHT"
+        )
     return {
         "flight": [d for d in deps if name(d) not in RECORDING],
-        "recording": [d for d in deps if name(d) in RECORDING],
+        "recording": [d for d in deps if name(d) not in FLIGHT],
     }
 
 

@@ -65,7 +65,7 @@ DOCKERFILE = ROOT / "Dockerfile"
 DOCKERIGNORE = ROOT / ".dockerignore"
 ENV_EXAMPLE = ROOT / ".env.example"
 ROUTER_IMAGE = "eclipse/zenoh"  # the official router image: docker/compose.zenohd.yml
-IMAGE = "dcuav:0.1.0"  # the project's full image (the logger's)
+IMAGE = "dcuav:0.1.0"  # the project's recording image (the logger's)
 FLIGHT_IMAGE = "dcuav-flight:0.1.0"  # the project's flight image (router, GCU, UAVs)
 ZENOHD_OVERRIDE = ROOT / "docker" / "compose.zenohd.yml"
 STACK_TIMEOUT_S = 240.0  # a whole scenario on 2 busy cores; case2 takes ~2 s, crossing ~4 s
@@ -433,13 +433,13 @@ def test_dockerfile_copies_only_what_exists():
     # docs/compose.md), python:3.11-slim by default, for the build stage and the image alike.
     assert df.instructions[0] == ("ARG", "BASE_IMAGE=python:3.11-slim"), df.instructions[0]
     # Every stage starts from it or from an earlier stage; the images are the stages flight
-    # and full (the last: what a plain `docker build` makes).
+    # and recording (the last: what a plain `docker build` makes).
     stages: list[str] = []
     for line in df.all("FROM"):
         parent, _, name = line.partition(" AS ")
         assert parent == "${BASE_IMAGE}" or parent in stages, f"FROM {line}"
         stages.append(name)
-    assert stages[-1] == "full" and "flight" in stages, stages
+    assert stages[-1] == "recording" and "flight" in stages, stages
     copies = df.copies()
     sources = [s for srcs, _ in copies for s in srcs]
     for src in sources:
@@ -544,9 +544,7 @@ def test_the_flight_image_has_what_the_flight_imports():
         sys.path.pop(0)
     split = deps.split(str(ROOT / "pyproject.toml"))
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())
-    assert sorted(split["flight"] + split["recording"]) == sorted(
-        project["project"]["dependencies"]
-    )
+    assert set(split["flight"]) | set(split["recording"]) == set(project["project"]["dependencies"])
     code = (
         "import sys\n"
         "import dcuav.gcu.node, dcuav.uav.node, dcuav.common.runtime.services\n"
@@ -560,6 +558,55 @@ def test_the_flight_image_has_what_the_flight_imports():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", f"the flight services import {out.stdout}"
+
+
+def test_the_recording_image_has_what_the_logger_imports(tmp_path):
+    """The recording image (the logger, `dcuav report`, `dcuav auth`) lacks numba and llvmlite
+    (docker/deps.py): with both made unimportable, the logger's modules import, those
+    commands' parsers build, and `dcuav report` draws a finished run's figures."""
+    sys.path.insert(0, str(ROOT / "docker"))
+    try:
+        import deps
+    finally:
+        sys.path.pop(0)
+    split = deps.split(str(ROOT / "pyproject.toml"))
+    assert not any(deps.name(d) in ("numba", "llvmlite") for d in split["recording"])
+    (tmp_path / "sitecustomize.py").write_text(
+        "import sys\n"
+        "class _NoKernels:\n"
+        "    def find_spec(self, name, path=None, target=None):\n"
+        "        if name.split('.')[0] in ('numba', 'llvmlite'):\n"
+        "            raise ImportError(f'not in the recording image: {name}')\n"
+        "sys.meta_path.insert(0, _NoKernels())\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(tmp_path)}
+    code = (
+        "import sys\n"
+        "import dcuav.common.runtime.logger, dcuav.common.recording.recorder\n"
+        "import dcuav.common.recording.report, dcuav.common.net.bus, dcuav.common.net.auth\n"
+        "from dcuav.common.cli import build_parser, COMMANDS\n"
+        "for c in ('record', 'report', 'auth', 'health'):\n"
+        "    build_parser([COMMANDS[c]])\n"
+        "print(sorted({'numba', 'llvmlite'} & {m.split('.')[0] for m in sys.modules}))\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]", f"the logger imports {out.stdout}"
+    # A run's folder (flown.csv, summary.json, run.json), from the in-process run (numba
+    # allowed), then its report drawn without numba.
+    run = tmp_path / "run"
+    subprocess.run(
+        [_console_script("dcuav"), "run", "case2", "--in-process", "--no-record", "--out",
+         str(run)], capture_output=True, text=True, timeout=300, check=True,
+    )  # fmt: skip
+    report = subprocess.run(
+        [_console_script("dcuav"), "report", str(run), "--quiet"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert report.returncode == 0, report.stdout + report.stderr
+    assert sorted((run / "report").glob("*.png")), "no figures"
 
 
 def _first_copy(df: Dockerfile) -> int:
@@ -582,7 +629,7 @@ def _console_script(name: str) -> str:
 # Consistency of the compose file.
 def test_compose_routes_through_dcuav_router_and_pins_the_official_image():
     """The router is `dcuav router` from the project's flight image (built by this service;
-    the logger's service builds the full image), enforcing the credentials; the official
+    the logger's service builds the recording image), enforcing the credentials; the official
     image, the documented alternative (docker/compose.zenohd.yml), is pinned at the Python
     library's version."""
     services = compose_file()["services"]
