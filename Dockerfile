@@ -38,6 +38,7 @@ ENV PYTHONDONTWRITEBYTECODE=1 \
     DEBIAN_FRONTEND=noninteractive
 RUN apt-get update \
     && apt-get install -y --no-install-recommends binutils \
+    && apt-get clean \
     && rm -rf /var/lib/apt/lists/*
 # Empty but for a README unless `make wheels` filled it (then PIP_INSTALL_ARGS points pip here).
 COPY docker/wheels/ /wheels/
