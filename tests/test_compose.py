@@ -18,6 +18,9 @@ this file needs no engine and checks what that one cannot cheaply:
 - The Dockerfile: it copies only paths that exist and that .dockerignore lets into the build
   context; those files alone build the project's wheel; it runs as a non-root user; its
   ENTRYPOINT and CMD run a ``dcuav`` subcommand that ``dcuav --help`` lists.
+- The images' contents: the flight services import no Rerun, the logger, ``dcuav report``
+  and ``dcuav auth`` no numba (the recording image has none); docker/strip.py strips a shared
+  object and leaves every library loadable (those that patchelf edited included).
 - Consistency: every service's command parses with dcuav's argparse and resolves to a valid
   bus configuration; the environment variables set are the ones the code reads; every
   ``${VARIABLE}`` is documented in .env.example with the same default; endpoints, image tag
@@ -558,6 +561,44 @@ def test_the_flight_image_has_what_the_flight_imports():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", f"the flight services import {out.stdout}"
+
+
+@pytest.mark.skipif(shutil.which("strip") is None, reason="no strip (binutils) on PATH")
+def test_strip_keeps_what_the_loader_maps(tmp_path):
+    """docker/strip.py (the images' build stages): a shared object loses its symbols and still
+    works; one that patchelf edited (auditwheel's grafted libraries, numpy.libs/) is either
+    stripped with its segments intact or left as it was: every file still loads."""
+    import msgpack
+    import numpy
+
+    site = tmp_path / "site"
+    (site / "msgpack").mkdir(parents=True)
+    (ext,) = Path(msgpack.__file__).parent.glob("_cmsgpack*.so")
+    shutil.copy2(ext, site / "msgpack" / ext.name)
+    libs = Path(numpy.__file__).parent.parent / "numpy.libs"
+    shutil.copytree(libs, site / "numpy.libs")
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "docker" / "strip.py"), str(site)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stdout + out.stderr
+    stripped = site / "msgpack" / ext.name
+    assert stripped.stat().st_size < ext.stat().st_size, out.stdout
+    code = (
+        "import ctypes, importlib.util, sys\n"
+        f"spec = importlib.util.spec_from_file_location('msgpack._cmsgpack', {str(stripped)!r})\n"
+        "mod = importlib.util.module_from_spec(spec)\n"
+        "spec.loader.exec_module(mod)\n"
+        "assert mod.unpackb(mod.Packer().pack({'a': [1, 2.5]})) == {'a': [1, 2.5]}\n"
+        "for path in sys.argv[1:]:\n"
+        "    ctypes.CDLL(path)\n"
+        "print('ok')\n"
+    )
+    loads = subprocess.run(
+        [sys.executable, "-c", code, *map(str, sorted((site / "numpy.libs").iterdir()))],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert loads.stdout.strip() == "ok", loads.stdout + loads.stderr + out.stdout
 
 
 def test_the_recording_image_has_what_the_logger_imports(tmp_path):
