@@ -748,9 +748,8 @@ class Supervisor:
         u.interventions += 1
         u.replans += 1
         plan_id = u.approved.plan_id if u.approved is not None else -1
-        if u.approved is not None:
-            i = int(round((u.t_s - u.approved.sim_time_s) / u.approved.dt_s))
-            goals, _ = self._remaining_goals(u, max(i, 0))
+        if u.approved is not None:  # (where a new goal would go is not needed here)
+            goals, _ = self._remaining_goals(u, 0)
         else:
             goals = np.zeros((0, 3))
         reason = f"deviation: {u.deviation}; plan again from the reported state"

@@ -288,3 +288,39 @@ def test_bench_fleet_runs(capsys):
     for r in out["rows"]:
         assert r["ok"] and r["min_clearance_m"] >= 0.5 and r["x_real_time"] > 0
     assert math.isfinite(out["exponent"])
+
+
+# ---------------------------------------------------------------------------------------------
+# The broad phase at its edges (constructed cases; the distances are exact in binary).
+def _one_world_bp(obstacle: Obstacle, cell_m: float = 1.0) -> BroadPhase:
+    bp = BroadPhase([-50, -50, -50], [50, 50, 50], cell_m)
+    bp.set_world(World((obstacle,), [-50, -50, -50], [50, 50, 50]))
+    return bp
+
+
+def test_a_turning_path_keeps_what_is_near_its_diagonal_piece():
+    """A path (0, 0) -> (10, 0) -> (0, 10) at z = 0 passes (5, 5) on its second piece, far
+    from both of its other corners' boxes; a ball 1.5 m beyond it must be kept at R = 1, and
+    a patrol on that path must be kept for a UAV hovering at (5, 5)."""
+    ball = Obstacle.sphere("ball", 1.0, Motion.path([0.0], [[6.5, 6.5, 0.0]]))
+    bp = _one_world_bp(ball)
+    times, pos = np.array([0.0, 1.0, 2.0]), np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0]], float)
+    assert bp.view(None).kept_ids(times, pos, 1.0) == ("ball",)
+    patrol = Obstacle.sphere("patrol", 1.0, Motion.path(times, pos))
+    bp = _one_world_bp(patrol)
+    here = np.array([[5.0, 5.0, 1.5]] * 2)
+    assert bp.view(None).kept_ids(np.array([0.0, 2.0]), here, 1.0) == ("patrol",)
+    lo, hi = swept_boxes(pos, 0.0)
+    np.testing.assert_array_equal(lo, [[0, 0, 0], [0, 0, 0]])
+    np.testing.assert_array_equal(hi, [[10, 0, 0], [10, 10, 0]])
+
+
+@pytest.mark.parametrize("side", [1.0, -1.0])
+def test_an_obstacle_exactly_at_the_check_radius_is_kept(side):
+    """A ball whose surface is exactly R from the path (its box touching the query box): the
+    claim is that a dropped one is further than R, so this one is kept, on either side."""
+    ball = Obstacle.sphere("ball", 1.0, Motion.path([0.0], [[10.0 + side * 2.0, 0.0, 0.0]]))
+    bp = _one_world_bp(ball, cell_m=16.0)
+    hover = np.array([[10.0, 0.0, 0.0]] * 2)
+    assert bp.view(None).kept_ids(np.array([0.0, 5.0]), hover, 1.0) == ("ball",)
+    assert bp.view(None).kept_ids(np.array([0.0, 5.0]), hover, 0.5) == ()

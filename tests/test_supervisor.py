@@ -1340,3 +1340,77 @@ def test_a_deviating_uav_replans_through_its_goals_and_that_negotiation_goes_on(
     assert v2.intermediate_goals_m.shape == (2, 3)
     np.testing.assert_array_equal(v2.intermediate_goals_m[0], g)
     assert sup.interventions()["uav1"] == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# What is refused names itself; what is recorded from a first report; the former plan.
+def test_a_bad_track_is_refused_naming_its_field_and_value():
+    x = np.zeros(12)
+    track = np.array([[0.5, *x], [0.2, *x]])
+    with pytest.raises(MessageError) as exc:
+        UavState(uav_id="uav1", sim_time_s=1.0, state=x, plan_id=-1, track=track)
+    assert exc.value.field == "UavState.track" and "precede sim_time_s" in str(exc.value)
+    assert "shape=(2,)" in str(exc.value)  # the sample times it refused
+    sup, _ = tick0(scene())
+    far = np.array([[0.5, 1e9, *x[1:]]])
+    with pytest.raises(ValueError, match=r"uav1: UavState\.track"):
+        sup.on_state(UavState(uav_id="uav1", sim_time_s=1.0, state=x, plan_id=-1, track=far))
+
+
+def test_envelopes_refused_name_the_message_and_the_value():
+    from dcuav.common.domain.messages import Envelopes
+
+    good = dict(sim_time_s=1.0, ids=("a",), shapes=("sphere",), positions_m=np.zeros((1, 3)),
+                velocities_mps=np.zeros((1, 3)), half_sizes_m=np.ones((1, 3)),
+                yaw_rad=np.zeros(1), inflation_m=np.zeros(1), observed_s=np.zeros(1))  # fmt: skip
+    with pytest.raises(MessageError) as exc:
+        Envelopes(**{**good, "inflation_m": np.array([-0.5])})
+    assert str(exc.value).startswith("Envelopes.inflation_m: must be >= 0 (got array")
+    with pytest.raises(MessageError) as exc:
+        Envelopes(**{**good, "yaw_rad": np.zeros(2)})
+    assert exc.value.field.startswith("Envelopes.")
+
+
+def test_a_first_report_with_a_track_records_its_samples():
+    """A supervisor whose first report of a UAV comes with samples (its t = 0 report lost):
+    every sample is recorded, then the report."""
+    sup, _ = tick0(scene())
+    sup2 = Supervisor(scene())
+    x = np.zeros(12)
+    x[0:3] = [5, 5, 5]
+    track = np.array([[t, *x] for t in (0.25, 0.5, 0.75)])
+    sup2.on_state(UavState(uav_id="uav1", sim_time_s=1.0, state=x, plan_id=-1, track=track))
+    assert sup2.flown_times("uav1") == [0.25, 0.5, 0.75, 1.0]
+    assert sup2.last_report_s("uav1") == 1.0
+    assert Supervisor(scene()).last_report_s("uav1") is None
+    assert sup.last_report_s("uav1") == 0.0
+
+
+def test_a_new_approval_keeps_the_confirmed_plan_as_the_former_until_confirmed():
+    """uav1 flies confirmed plan A; plan B is approved, not yet confirmed: for uav2 both are
+    traffic (B, and A as `former`); once confirmed, only B. Goal plans' intermediate goals
+    are listed in the summary."""
+    uavs = [{"id": "uav1", "start_m": [5, 5, 5], "goal_m": [25, 25, 10]},
+            {"id": "uav2", "start_m": [35, 5, 5], "goal_m": [35, 30, 5]}]  # fmt: skip
+    sup, agents = tick0(scene(uavs=uavs))
+    a = agents["uav1"]
+    va = sup.review(a.propose())
+    a.on_verdict(va)
+    sup.confirm("uav1", va.plan_id)
+    plan_a = a.approved
+    a.advance(1.0)
+    sup.on_state(a.state_report(1.0))
+    # A goal plan via one intermediate goal, from where it is now (as monitoring would ask).
+    b = a.on_verdict(Verdict(uav_id="uav1", plan_id=plan_a.plan_id, sim_time_s=1.0,
+                             decision="intermediate_goals", safe=False,
+                             intermediate_goals_m=np.array([[15.0, 10.0, 8.0]])))  # fmt: skip
+    vb = sup.review(b)
+    assert vb.decision == "approved", vb.reason
+    u = sup._uav("uav1")
+    assert u.approved is b and u.unconfirmed and u.former is plan_a
+    ids = [o.id for o in sup._world_for("uav2").obstacles]
+    assert "uav:uav1" in ids and "uav:uav1:former" in ids
+    sup.confirm("uav1", vb.plan_id)
+    assert "uav:uav1:former" not in [o.id for o in sup._world_for("uav2").obstacles]
+    listed = sup.summary()["uavs"]["uav1"]["intermediate_goals_m"]
+    assert listed == [[15.0, 10.0, 8.0]]

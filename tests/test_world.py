@@ -15,6 +15,7 @@ from dcuav.common.domain.scenario import ObstacleSpec
 from dcuav.gcu.world import (
     ACCEL_TOL_M,
     BOUND_FACES,
+    Inflation,
     Motion,
     Obstacle,
     World,
@@ -530,3 +531,26 @@ def test_a_path_parallel_to_a_bound_face_meets_it_at_the_start_of_each_interval(
     c = w.check(times, path, 0.5).conflict
     assert (c.obstacle_id, c.sim_time_s, c.step) == ("bounds:z_min", 0.0, 0)
     np.testing.assert_array_equal(c.uav_position_m, path[0])
+
+
+def test_an_envelope_does_not_grow_after_its_horizon():
+    """Inflation.max_rate: on an interval that starts where the growth ends (t_s + horizon_s)
+    the rate is 0; on one that ends there, the rate at that end."""
+    inf = Inflation(t_s=1.0, position_m=0.5, velocity_mps=0.25, accel_mps2=0.5, horizon_s=2.0)
+    assert inf.max_rate(3.0, 5.0) == 0.0
+    assert inf.max_rate(2.0, 3.0) == 0.25 + 0.5 * 2.0
+    assert inf.max_rate(0.0, 1.0) == 0.0  # before t_s it does not grow either
+    assert inf.at(3.0) == inf.at(9.0) == 0.5 + 2.0 * (0.25 + 0.25 * 2.0)
+
+
+def test_a_waypoint_path_is_held_at_its_ends_and_an_empty_world_has_no_positions():
+    m = Motion.path([2.0, 4.0, 6.0], [[0, 0, 0], [2, 0, 0], [2, 2, 0]])
+    w = World((Obstacle.sphere("o", 1.0, m),), [-10, -10, -10], [10, 10, 10])
+    got = w.positions(np.array([0.0, 1.0, 3.0, 5.0, 8.0]))[0]
+    np.testing.assert_allclose(got, [[0, 0, 0], [0, 0, 0], [1, 0, 0], [2, 1, 0], [2, 2, 0]])
+    np.testing.assert_allclose(w.velocities(np.array([1.0, 8.0]))[0], 0.0)
+    empty = World((), [-10, -10, -10], [10, 10, 10])
+    assert empty.positions(np.array([0.0, 1.0])).shape == (0, 2, 3)
+    # A path starting before the waypoints: its check sees the obstacle held at (0, 0, 0).
+    chk = w.check(np.array([0.0, 1.0]), np.array([[0.0, 0, 3], [0.0, 0, 3]]), 1.5)
+    assert chk.min_clearance_m == pytest.approx(2.0)
