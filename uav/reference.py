@@ -135,7 +135,7 @@ def dynamics_function(params: str | Params = "paper") -> ca.Function:
 # The solver
 @dataclass(frozen=True)
 class ReferenceResult:
-    """What one IPOPT solve gives.
+    """What one IPOPT (or FATROP) solve gives.
 
     states: (N+1, 12) array, p_0 .. p_N; controls: (N, 4) array. J1 and J2 are recomputed in
     numpy from them; `objective` is IPOPT's value of the objective it minimised. `iterations`
@@ -158,6 +158,24 @@ class ReferenceResult:
     @property
     def steps(self) -> int:
         return len(self.controls)
+
+    @classmethod
+    def of(cls, states, controls, goal, sol, stats, elapsed_s, terminal, dt, params):
+        """The result of a CasADi solve (`sol`, the solver's `stats()`) and its trajectory."""
+        return cls(
+            states=states,
+            controls=controls,
+            J1=0.5 * float(np.sum(controls**2)),
+            J2=0.5 * float(np.sum((states[-1] - goal) ** 2)),
+            objective=float(sol["f"]),
+            iterations=int(stats["iter_count"]),
+            solve_time_s=elapsed_s,
+            success=bool(stats["success"]),
+            status=str(stats["return_status"]),
+            terminal=terminal,
+            dt=dt,
+            params=params,
+        )
 
 
 def _full_state(v, what: str) -> np.ndarray:
@@ -287,20 +305,8 @@ class ReferenceSolver:
         w = np.asarray(sol["x"]).ravel()
         states = np.vstack([start, w[: _NX * N].reshape(N, _NX)])
         controls = w[_NX * N : _NX * N + _NU * N].reshape(N, _NU)
-        return ReferenceResult(
-            states=states,
-            controls=controls,
-            J1=0.5 * float(np.sum(controls**2)),
-            J2=0.5 * float(np.sum((states[-1] - goal) ** 2)),
-            objective=float(sol["f"]),
-            iterations=int(stats["iter_count"]),
-            solve_time_s=elapsed,
-            success=bool(stats["success"]),
-            status=str(stats["return_status"]),
-            terminal=self.terminal,
-            dt=self.dt,
-            params=self.params,
-        )
+        return ReferenceResult.of(states, controls, goal, sol, stats, elapsed, self.terminal,
+                                  self.dt, self.params)  # fmt: skip
 
 
 class FatropSolver:
@@ -379,20 +385,8 @@ class FatropSolver:
         stage = w[: (_NX + _NU) * N].reshape(N, _NX + _NU)
         states = np.vstack([stage[:, :_NX], w[(_NX + _NU) * N :]])
         controls = stage[:, _NX:]
-        return ReferenceResult(
-            states=states,
-            controls=controls,
-            J1=0.5 * float(np.sum(controls**2)),
-            J2=0.5 * float(np.sum((states[-1] - goal) ** 2)),
-            objective=float(sol["f"]),
-            iterations=int(stats["iter_count"]),
-            solve_time_s=elapsed,
-            success=bool(stats["success"]),
-            status=str(stats["return_status"]),
-            terminal="hard",
-            dt=self.dt,
-            params=self.params,
-        )
+        return ReferenceResult.of(states, controls, goal, sol, stats, elapsed, "hard", self.dt,
+                                  self.params)  # fmt: skip
 
 
 @functools.lru_cache(maxsize=16)
