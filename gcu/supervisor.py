@@ -93,6 +93,29 @@ checked, at most `max_hold_attempts`; the first safe one is approved, and if non
 whose first conflict is latest (then with the largest clearance) is approved with safe=false
 (only among the holds that passed the checks above; none: "continue").
 
+Traffic that flows (issue 17). Every check treats another UAV as hovering at the end of its
+approved plan for ever, so a UAV resting short of its goal (it has not left its start yet, or
+holds) where another UAV's goal is blocks that goal for good: in a swap (two UAVs, a ring, a
+crossing whose goals are the starts of the opposite side) every UAV waits for ever. The rule,
+by priority (the sorted id order: the first id goes first):
+
+1. When a goal proposal of u is refused and a UAV o rests (at rest, the rest of its plan
+   within `DEVIATION_TOLERANCE_M` of its end; not reached, lost, deviating or unconfirmed)
+   within two traffic spheres of u's goal, no route of u to its goal can be safe: u is not
+   sent round it (no intermediate goals), it falls back at once (continue, or hold).
+2. Every UAV o of lower priority resting within two traffic spheres and `margin_m` of u's
+   goal is asked, at the next `monitor` (unless its own flight is then in conflict, which
+   goes first), to make way: a "hold" verdict to a parking point (`parking_targets`: 2 (s +
+   margin_m) from u's goal, across u's approach, above, below or beyond, then twice as far,
+   ranked like holds), each proposal checked like any hold, at most `max_hold_attempts`.
+   Parking is never approved unsafe: if none is safe, o keeps resting ("continue").
+3. Nothing else changes: the parked UAV asks for its goal again at the next tick, as any UAV
+   holding does, and u's next proposal is checked against o's parking plan.
+
+A UAV of higher priority is never asked to make way for one of lower, so requests cannot go
+round in a circle; every approval is still one of the checks above (a swap that cannot be done
+safely, e.g. in a dead end, waits: not ok, never unsafe).
+
 Where the UAVs are. The others' checks put a UAV on the plan it was approved (a sphere of
 safety_radius_m along it). Where that may be wrong, the traffic it makes for the others grows
 to cover every place it may be, and the GCU acts on the difference:
@@ -372,6 +395,43 @@ def hold_targets(
     return out
 
 
+def parking_targets(
+    rest_m: np.ndarray,
+    goal_m: np.ndarray,
+    approach_from_m: np.ndarray,
+    *,
+    safety_radius_m: float,
+    margin_m: float,
+    bounds_min_m: np.ndarray,
+    bounds_max_m: np.ndarray,
+    label: str = "make way",
+) -> list[Candidate]:
+    """Where a UAV resting at `rest_m`, near another UAV's goal `goal_m` (approached from
+    `approach_from_m`), parks to make way: points 2 (safety_radius_m + margin_m) from that
+    goal (its hover then clears the other's by `2 margin_m`), across the approach (left,
+    right, up, down) or beyond the goal, then twice as far; each side nearest the resting
+    UAV first. Kept inside the bounds (less safety_radius_m + margin_m)."""
+    rest, goal = np.asarray(rest_m, float), np.asarray(goal_m, float)
+    inset = safety_radius_m + margin_m
+    lo, hi = np.asarray(bounds_min_m, float) + inset, np.asarray(bounds_max_m, float) - inset
+    d, n = _unit(goal - np.asarray(approach_from_m, float))
+    if n < 1e-6:
+        d = np.array([1.0, 0.0, 0.0])
+    side, n = _unit(np.cross(np.array([0.0, 0.0, 1.0]), d))
+    if n < 1e-6:  # a vertical approach: any horizontal direction is across it
+        side = np.array([1.0, 0.0, 0.0])
+    up = np.cross(d, side)
+    dirs = [(side, "left"), (-side, "right"), (up, "up"), (-up, "down"), (d, "beyond")]
+    # The side the resting UAV is already on first (the shortest move), then the rule's order.
+    dirs.sort(key=lambda e: -float((rest - goal) @ e[0]))
+    out: list[Candidate] = []
+    for k in (1.0, 2.0):
+        for e, name in dirs:
+            point = np.clip(goal + 2.0 * k * inset * e, lo, hi)
+            out.append(Candidate(point, f"{label}: park {name} x{k:.0f}", len(out)))
+    return out
+
+
 # ---------------------------------------------------------------------------------------------
 @dataclass
 class _Route:
@@ -399,6 +459,7 @@ class _Negotiation:
     hold_attempts: int = 0
     holds: list = field(default_factory=list)  # (first_conflict_s, min_clearance_m, plan_id)
     from_monitor: bool = False
+    make_way: str = ""  # parking for this UAV (module doc, "Traffic that flows"); "" otherwise
 
 
 @dataclass
@@ -499,6 +560,7 @@ class Supervisor:
         self._traffic_keys: dict[str, tuple] = {}  # what each UAV's entries were built from
         self._dirty: set[str] = set()  # UAVs whose traffic may have changed since
         self._known_cache: tuple | None = None
+        self._make_way: dict[str, str] = {}  # UAV asked to make way -> for whom (by priority)
         for spec in sorted(scenario.uavs, key=lambda u: u.id):
             start = np.zeros(12)
             start[0:3] = spec.start_m
@@ -684,49 +746,59 @@ class Supervisor:
 
     # -- monitoring --------------------------------------------------------------------------
     def monitor(self, t_s: float) -> list[Verdict]:
-        """Re-check the rest of every approved flight; a verdict for each UAV in conflict."""
+        """Re-check the rest of every approved flight; a verdict for each UAV in conflict, and
+        for each UAV asked to make way (module doc, "Traffic that flows") that is not."""
         self.t_s = max(self.t_s, float(t_s))
         out: list[Verdict] = []
         if not self.settings.enabled:
             return out
         for u in self._uavs.values():
             if u.retired:
+                self._make_way.pop(u.uav_id, None)
                 continue
-            if u.deviation and u.negotiation is None:
-                out.append(self._replan_from_here(u, t_s))
-                continue
-            if u.approved is None:
-                continue
-            times, pos, offset = self._remaining(u)
-            if self._still_clear(u, times[-1]):
-                continue  # proven clear before, nothing new near it since
-            # Only safe and the conflict are used here (a verdict only for a conflict).
-            checker = self._checker(u.uav_id, monitor=True, exact_min=False)
-            if (
-                isinstance(checker, View)
-                and self.tracker is None
-                and self._clear_for_life(u, checker, times, pos)
-            ):
-                continue
-            check = checker.check(times, pos, self.settings.required_m)
-            if check.safe:
-                continue
-            u.interventions += 1
-            conflict = check.conflict
-            self._event(u, "conflict", f"monitoring: {self._describe(conflict)}")
-            k_abs = conflict.step + offset
-            if self.tracker is None:
-                goals, insert_at = self._remaining_goals(u, k_abs)
-            else:  # sensed: the goals left were chosen for predictions since replaced, so
-                goals, insert_at = np.zeros((0, 3)), 0  # search from the direct route
-            neg = _Negotiation(t_s, "goal", goals, conflict.sim_time_s, from_monitor=True)
-            u.negotiation = neg
-            neg.queue = self._search_routes(u, goals, insert_at, conflict)
-            if neg.queue:
-                out.append(self._next_goal_verdict(u, neg, u.approved.plan_id, conflict, check))
-            else:
-                out.append(self._fallback(u, neg, u.approved.plan_id, conflict, check))
+            verdict = self._monitor_one(u, t_s)
+            if u.uav_id in self._make_way:
+                if verdict is None:
+                    verdict = self._make_way_verdict(u, t_s)
+                else:  # its own conflict first; asked again if it still rests in the way
+                    del self._make_way[u.uav_id]
+            if verdict is not None:
+                out.append(verdict)
         return out
+
+    def _monitor_one(self, u: _Uav, t_s: float) -> Verdict | None:
+        if u.deviation and u.negotiation is None:
+            return self._replan_from_here(u, t_s)
+        if u.approved is None:
+            return None
+        times, pos, offset = self._remaining(u)
+        if self._still_clear(u, times[-1]):
+            return None  # proven clear before, nothing new near it since
+        # Only safe and the conflict are used here (a verdict only for a conflict).
+        checker = self._checker(u.uav_id, monitor=True, exact_min=False)
+        if (
+            isinstance(checker, View)
+            and self.tracker is None
+            and self._clear_for_life(u, checker, times, pos)
+        ):
+            return None
+        check = checker.check(times, pos, self.settings.required_m)
+        if check.safe:
+            return None
+        u.interventions += 1
+        conflict = check.conflict
+        self._event(u, "conflict", f"monitoring: {self._describe(conflict)}")
+        k_abs = conflict.step + offset
+        if self.tracker is None:
+            goals, insert_at = self._remaining_goals(u, k_abs)
+        else:  # sensed: the goals left were chosen for predictions since replaced, so
+            goals, insert_at = np.zeros((0, 3)), 0  # search from the direct route
+        neg = _Negotiation(t_s, "goal", goals, conflict.sim_time_s, from_monitor=True)
+        u.negotiation = neg
+        neg.queue = self._search_routes(u, goals, insert_at, conflict)
+        if neg.queue:
+            return self._next_goal_verdict(u, neg, u.approved.plan_id, conflict, check)
+        return self._fallback(u, neg, u.approved.plan_id, conflict, check)
 
     def _clear_for_life(self, u: _Uav, view: View, times, pos) -> bool:
         """Check u's flight from now to the end of the run (its plan, then hovering at its end
@@ -795,7 +867,10 @@ class Supervisor:
             neg.attempts += 1
             if neg.attempts == 1 and not neg.from_monitor:
                 u.interventions += 1  # a new conflict (monitoring counts its own)
-            self._learn(u, neg, proposal, check)
+            if self._goal_blocked(u):  # no route to the goal can be safe: wait (module doc)
+                neg.queue = []
+            else:
+                self._learn(u, neg, proposal, check)
         self._event(u, "rejected", f"plan {proposal.plan_id} ({proposal.purpose}): {problem}")
         conflict = check.conflict if check is not None else None
         # Routes predicted unsafe are only worth a plan when the UAV cannot just go on.
@@ -1410,27 +1485,117 @@ class Supervisor:
                 min_clearance_m=check.min_clearance_m if check is not None else math.inf,
                 conflict=conflict,
                 attempt=neg.attempts + neg.hold_attempts,
-                reason=f"no safe route: {target.label}",
+                reason=target.label if neg.make_way else f"no safe route: {target.label}",
             )
+        if neg.make_way:  # parking is a courtesy: never an unsafe one, else keep resting
+            return self._continue(u, neg, conflict, f"no safe place to make way for {neg.make_way}")
         if not neg.holds:  # nothing flyable was proposed (e.g. the planner kept failing)
-            u.negotiation = None
-            keep = u.approved.plan_id if u.approved is not None else -1
-            self._event(u, "continue", "no flyable hold was proposed")
-            return Verdict(
-                uav_id=u.uav_id,
-                plan_id=keep,
-                sim_time_s=u.t_s,
-                decision="continue",
-                safe=False,
-                conflict=conflict,
-                attempt=neg.attempts + neg.hold_attempts,
-                reason="no flyable hold was proposed; keep the current plan",
-            )
+            return self._continue(u, neg, conflict, "no flyable hold was proposed")
         first, clear, best_id, best = max(neg.holds, key=lambda h: (h[0], h[1], -h[2]))
         times, pos = self._path_with_tail(best.times_s, best.positions_m)
         chk = self._checker(u.uav_id).check(times, pos, st.required_m)
         verdict = self._approve(u, best, chk, safe=False, reason="best hold found (not safe)")
         return verdict
+
+    def _continue(self, u: _Uav, neg: _Negotiation, conflict, why: str) -> Verdict:
+        """End the negotiation and keep the current plan (not a safe verdict: nothing new)."""
+        u.negotiation = None
+        self._event(u, "continue", why)
+        return Verdict(
+            uav_id=u.uav_id,
+            plan_id=u.approved.plan_id if u.approved is not None else -1,
+            sim_time_s=u.t_s,
+            decision="continue",
+            safe=False,
+            conflict=conflict,
+            attempt=neg.attempts + neg.hold_attempts,
+            reason=f"{why}; keep the current plan",
+        )
+
+    # -- traffic that flows (module doc) -----------------------------------------------------
+    def _resting_point(self, o: _Uav) -> np.ndarray | None:
+        """Where UAV o rests for good as far as the others' checks go (its traffic hovers
+        there forever), if it rests short of its goal: at rest, and the rest of its plan
+        within `DEVIATION_TOLERANCE_M` of its end (a hold where it is, or the plan is over).
+        None while it flies, has reached its goal, is lost, deviates or has an approval it
+        has not confirmed."""
+        if o.reached or o.retired or o.deviation or o.unconfirmed:
+            return None
+        p = o.approved
+        if p is None:
+            return o.state[0:3]
+        v = o.state[3:6]
+        if float(v @ v) > self.settings.rest_speed_mps**2:
+            return None
+        i = min(max(int(round((o.t_s - p.sim_time_s) / p.dt_s)), 0), p.steps)
+        end = p.positions_m[-1]
+        if float(np.max(np.sum((p.positions_m[i:] - end) ** 2, axis=1))) > DEVIATION_TOLERANCE_M**2:
+            return None
+        return end
+
+    def _goal_blocked(self, u: _Uav) -> bool:
+        """Whether a UAV resting short of its goal rests so near u's goal that no route of u
+        to its goal can be safe (the two hovers closer than two traffic spheres); asks every
+        one of lower priority resting within that and `margin_m` to make way (at the next
+        `monitor`)."""
+        st = self.settings
+        touch = 2.0 * st.traffic_radius_m + CHECK_EPS_M
+        ask = touch + st.margin_m
+        blocked = False
+        for o in self._uavs.values():
+            if o is u:
+                continue
+            rest = self._resting_point(o)
+            if rest is None:
+                continue
+            d = rest - u.goal_m
+            dist = math.sqrt(float(d @ d))
+            if dist >= ask:
+                continue
+            blocked = blocked or dist < touch
+            if self._rank[o.uav_id] > self._rank[u.uav_id] and o.uav_id not in self._make_way:
+                self._make_way[o.uav_id] = u.uav_id
+        return blocked
+
+    def _make_way_verdict(self, u: _Uav, t_s: float) -> Verdict | None:
+        """Ask u, resting near the goal of a UAV of higher priority, to park clear of it: a
+        "hold" verdict to the first of `parking_targets` (ranked as holds are); None if u
+        no longer rests there."""
+        st = self.settings
+        other = self._uavs[self._make_way.pop(u.uav_id)]
+        rest = self._resting_point(u)
+        if rest is None or other.reached or u.negotiation is not None:
+            return None
+        d = rest - other.goal_m
+        if math.sqrt(float(d @ d)) >= 2.0 * st.traffic_radius_m + CHECK_EPS_M + st.margin_m:
+            return None
+        cands = parking_targets(
+            rest,
+            other.goal_m,
+            other.state[0:3],
+            safety_radius_m=st.traffic_radius_m,
+            margin_m=st.margin_m,
+            bounds_min_m=self.world.bounds_min_m,
+            bounds_max_m=self.world.bounds_max_m,
+            label=f"make way for {other.uav_id}",
+        )
+        queue = self._rank_targets(u, cands)
+        neg = _Negotiation(t_s, "hold", np.zeros((0, 3)), t_s, from_monitor=True)
+        neg.make_way, neg.queue = other.uav_id, queue[1:]
+        u.negotiation = neg
+        u.interventions += 1
+        u.replans += 1
+        target = queue[0]
+        self._event(u, "hold", f"{target.label} at {target.point_m.round(2).tolist()}")
+        return Verdict(
+            uav_id=u.uav_id,
+            plan_id=u.approved.plan_id if u.approved is not None else -1,
+            sim_time_s=u.t_s,
+            decision="hold",
+            hold_target_m=target.point_m,
+            safe=False,
+            reason=target.label,
+        )
 
     def _rank_holds(self, u: _Uav, conflict: Conflict | None) -> list:
         st = self.settings
@@ -1451,6 +1616,11 @@ class Supervisor:
             bounds_min_m=self.world.bounds_min_m,
             bounds_max_m=self.world.bounds_max_m,
         )
+        return self._rank_targets(u, cands)
+
+    def _rank_targets(self, u: _Uav, cands: list[Candidate]) -> list[Candidate]:
+        """Rest points for u ranked by the predicted flight to each (`ResponseModel.leg`)."""
+        st = self.settings
         targets = np.stack([c.point_m for c in cands])
         states = self.response.leg(np.broadcast_to(u.state, (len(cands), 12)), targets)
         times = u.t_s + st.dt_s * np.arange(states.shape[1])

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import safety_oracle as oracle
 
+from dcuav.common.bench.runtime import crossroads_scenario_dict, ring_scenario_dict
 from dcuav.common.cli import main
 from dcuav.common.domain.plant_spec import goal_tolerance_m, samples_per_tick
 from dcuav.common.domain.scenario import Scenario, shipped
@@ -182,3 +183,23 @@ def test_help_lists_every_command(argv, capsys):
     assert exc.value.code == 0
     out = capsys.readouterr().out
     assert re.findall(r"^    (\w+)  ", out, re.M) == list(cli.COMMANDS)
+
+
+@pytest.mark.parametrize(
+    ("name", "build"),
+    [
+        ("ring10", lambda: ring_scenario_dict(10)),
+        ("ring20", lambda: ring_scenario_dict(20)),
+        ("crossroads50", lambda: crossroads_scenario_dict(50)),
+    ],
+)
+def test_dense_traffic_scenes_are_their_generators_and_flow(name, build):
+    """The shipped dense-traffic scenes (issue 17) are what their generators give, every goal
+    is another UAV's start, and every UAV reaches its goal well before the duration ends."""
+    sc = Scenario.load(name)
+    assert sc == Scenario.from_dict(build())
+    starts = {tuple(u.start_m) for u in sc.uavs}
+    assert all(tuple(u.goal_m) in starts for u in sc.uavs)  # a swap: every goal is taken
+    res = run_scenario(sc)
+    assert res.summary["ok"]
+    assert res.summary["sim_time_s"] <= sc.duration_s / 2

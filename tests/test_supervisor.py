@@ -24,7 +24,7 @@ from dcuav.common.domain.model import get_params
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.response import ResponseModel
 from dcuav.gcu.sim import NegotiationError, _Agents, fly, max_rounds, run_scenario
-from dcuav.gcu.supervisor import Supervisor, candidate_goals
+from dcuav.gcu.supervisor import Supervisor, candidate_goals, parking_targets
 from dcuav.gcu.world import Motion, Obstacle, World
 from dcuav.uav.agent import UavAgent
 from dcuav.uav.planner import plan
@@ -1414,3 +1414,78 @@ def test_a_new_approval_keeps_the_confirmed_plan_as_the_former_until_confirmed()
     assert "uav:uav1:former" not in [o.id for o in sup._world_for("uav2").obstacles]
     listed = sup.summary()["uavs"]["uav1"]["intermediate_goals_m"]
     assert listed == [[15.0, 10.0, 8.0]]
+
+
+# ---------------------------------------------------------------------------------------------
+# Traffic that flows (module doc): a UAV resting near the goal of one of higher priority parks.
+def swap_pair(obstacles=(), duration_s=40.0) -> Scenario:
+    """a and b swap places on one line: each one's goal is where the other rests."""
+    uavs = [
+        {"id": "a", "start_m": [10, 20, 10], "goal_m": [30, 20, 10]},
+        {"id": "b", "start_m": [30, 20, 10], "goal_m": [10, 20, 10]},
+    ]
+    return scene(obstacles, uavs=uavs, duration_s=duration_s)
+
+
+def test_parking_targets_clear_the_goal_by_two_margins_on_the_resting_side_first():
+    rest, goal, came_from = np.array([30.2, 20.3, 10.0]), np.array([30.0, 20.0, 10.0]), [10, 20, 10]
+    cands = parking_targets(
+        rest, goal, came_from, safety_radius_m=0.5, margin_m=0.5,
+        bounds_min_m=[0, 0, 0], bounds_max_m=[40, 40, 25], label="make way for a",
+    )  # fmt: skip
+    assert len(cands) == 10 and [c.rank for c in cands] == list(range(10))
+    dist = [float(np.linalg.norm(c.point_m - goal)) for c in cands]
+    assert np.allclose(dist, [2.0] * 5 + [4.0] * 5)  # 2 (s + m): the hovers clear by 2 m
+    first = cands[0].point_m - goal
+    assert first[1] > 1.99 and "park left x1" in cands[0].label  # b is on the +y side of x
+    assert cands[0].label.startswith("make way for a: ")
+    names = [c.label.split("park ")[1] for c in cands[:5]]
+    assert sorted(names) == sorted(["left x1", "right x1", "up x1", "down x1", "beyond x1"])
+    # Clipped inside the bounds (less s + m): next to the ceiling "up" stays below it.
+    top = parking_targets(
+        np.array([30, 20, 24.0]), np.array([30, 20, 24.0]), came_from, safety_radius_m=0.5,
+        margin_m=0.5, bounds_min_m=[0, 0, 0], bounds_max_m=[40, 40, 25],
+    )  # fmt: skip
+    assert max(c.point_m[2] for c in top) == pytest.approx(24.0)
+
+
+def test_a_swap_flows_the_lower_priority_uav_making_way():
+    """Without the rule each one's goal is held by the other's hover for ever and neither
+    moves; with it b (after a in id order) parks clear of a's goal, a flies, then b: both
+    reach their goals, and what they flew keeps the safety radius (the oracle)."""
+    sc = swap_pair()
+    res = run_scenario(sc)
+    assert res.summary["ok"], res.summary
+    assert_flown_safe(res.summary, sc)
+    texts = {u: [e["text"] for e in res.events if e["uav"] == u] for u in "ab"}
+    assert any(t.startswith("make way for a: park") for t in texts["b"])
+    assert not any("make way" in t for t in texts["a"])  # priority: a never yields to b
+    # a's first goal proposal is refused for b's hover at its goal and not searched on (no
+    # route to a held goal can be safe): a holds and waits, no intermediate goal tried.
+    at_start = [e["kind"] for e in res.events if e["uav"] == "a" and e["sim_time_s"] == 0.0]
+    assert at_start == ["rejected", "hold", "approved"], at_start
+
+
+def test_a_uav_that_cannot_park_safely_keeps_resting_and_nothing_unsafe_is_approved():
+    """Every parking point of b (and the way to it) is taken by a ball: b is asked to make
+    way, every parking plan is refused, b keeps resting ("continue"); a waits at its start
+    for the whole run. Not ok, but safe: no plan is ever approved unsafe."""
+    s_m = 2 * (0.5 + 0.5)
+    goal = np.array([30.0, 20.0, 10.0])
+    balls = []
+    for k in (1, 2):
+        for e in ([0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [1, 0, 0]):
+            pos = goal + k * s_m * np.array(e, float)
+            balls.append(sphere(f"ball{len(balls)}", pos.tolist(), r=0.45))
+    sc = swap_pair(balls, duration_s=15.0)
+    res = run_scenario(sc)
+    assert not res.summary["ok"]
+    assert_flown_safe(res.summary, sc)
+    b = [e for e in res.events if e["uav"] == "b"]
+    assert any(e["text"].startswith("make way for a") for e in b)
+    assert any(e["kind"] == "continue" and "no safe place to make way for a" in e["text"]
+               for e in b)  # fmt: skip
+    approved = [e for e in res.events if e["kind"] == "approved"]
+    assert approved and all(e["text"].endswith(": safe") for e in approved)
+    for u in res.summary["uavs"].values():  # neither moved off its start
+        assert np.allclose(u["flown"][-1][1:], u["flown"][0][1:], atol=1e-9)

@@ -25,6 +25,7 @@ Every run must give the in-process summary (checked: a benchmark of a wrong run 
 from __future__ import annotations
 
 import json
+import math
 import statistics
 import tempfile
 import time
@@ -74,6 +75,67 @@ def grid_scenario_toml(per_side: int = 5) -> str:
     from dcuav.common.domain.scenario import to_toml
 
     return to_toml(grid_scenario_dict(per_side))
+
+
+def ring_scenario_dict(uavs: int = 10, radius_m: float = 15.0) -> dict:
+    """`uavs` UAVs evenly on a horizontal ring of `radius_m`, each flying to the point of the
+    ring opposite its start, which is where the UAV opposite starts: an antipodal swap, every
+    route through the centre (the dense-traffic scene of issue 17)."""
+    if uavs < 2 or uavs % 2:
+        raise ValueError(f"uavs must be even and >= 2, got {uavs}")
+    c = radius_m + 5.0
+    out = []
+    for i in range(uavs):
+        a = 2.0 * math.pi * i / uavs
+        x, y = radius_m * math.cos(a), radius_m * math.sin(a)
+        start = [round(c + x, 3), round(c + y, 3), 10.0]
+        goal = [round(c - x, 3), round(c - y, 3), 10.0]
+        out.append({"id": f"r{i:02d}", "start_m": start, "goal_m": goal})
+    return {
+        "scenario": {
+            "name": f"ring{uavs}",
+            "description": f"{uavs} UAVs on a ring swap places with the UAV opposite",
+            "steps": 10,
+            "dt_s": 1.0,
+            "params": "paper",
+            "duration_s": 120,
+            "safety_radius_m": 0.5,
+        },
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [2 * c, 2 * c, 20]},
+        "uav": out,
+    }
+
+
+def crossroads_scenario_dict(uavs: int = 50) -> dict:
+    """`uavs` UAVs on the four arms of a crossing (west, east, south, north of the centre of a
+    100 x 100 m world, at one altitude), three lanes 3 m apart and rows 5 m apart from 15 m
+    out, each flying through the crossing to the mirror point of its start, where a UAV of the
+    opposite arm starts (the 4-way crossing of issue 17)."""
+    if not 4 <= uavs <= 60:
+        raise ValueError(f"uavs must be within 4 .. 60, got {uavs}")
+    c = 50.0
+    arms = (("w", (-1, 0)), ("e", (1, 0)), ("s", (0, -1)), ("n", (0, 1)))
+    out = []
+    for k, (name, (dx, dy)) in enumerate(arms):
+        for j in range(uavs // 4 + (1 if k < uavs % 4 else 0)):
+            row, lane = divmod(j, 3)
+            along, across = 15.0 + 5.0 * row, 3.0 * (lane - 1)
+            x, y = c + dx * along + dy * across, c + dy * along + dx * across
+            out.append({"id": f"{name}{j:02d}", "start_m": [x, y, 10.0],
+                        "goal_m": [2 * c - x, 2 * c - y, 10.0]})  # fmt: skip
+    return {
+        "scenario": {
+            "name": f"crossroads{uavs}",
+            "description": f"{uavs} UAVs from four arms through one 4-way crossing",
+            "steps": 10,
+            "dt_s": 1.0,
+            "params": "paper",
+            "duration_s": 120,
+            "safety_radius_m": 0.5,
+        },
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [100, 100, 20]},
+        "uav": sorted(out, key=lambda u: u["id"]),
+    }
 
 
 def descendants(pid: int) -> list[int]:
