@@ -1564,7 +1564,8 @@ class Supervisor:
         st = self.settings
         other = self._uavs[self._make_way.pop(u.uav_id)]
         rest = self._resting_point(u)
-        if rest is None or other.reached or u.negotiation is not None:
+        busy = u.negotiation is not None and u.negotiation.t_s == t_s  # one of this tick
+        if rest is None or other.reached or busy:
             return None
         d = rest - other.goal_m
         if math.sqrt(float(d @ d)) >= 2.0 * st.traffic_radius_m + CHECK_EPS_M + st.margin_m:
