@@ -396,3 +396,29 @@ def test_report_of_broken_files(case2_dir, tmp_path, capsys):
     (d / "run.json").write_text(json.dumps(run))
     err = _report_error(capsys, d)
     assert str(d / "run.json") in err and "plans" in err
+
+
+def test_a_fleet_report_names_no_uav_on_its_path_figures(tmp_path):
+    """ring10 (10 UAVs, more than CROWD_UAVS): every path is drawn, but one legend entry
+    stands for them all, with no time marks or p_d labels; two UAVs (below) are named."""
+    d = _run_in_process(Scenario.load("ring10"), tmp_path / "ring10")
+    data = report.load_run(d)
+    assert len(data.uav_ids) > report.CROWD_UAVS
+    at = report.closest_approaches(data, report.clearances(data))
+    with report.rc_context(report._STYLE):
+        top, full = report.path_top(data, at), report.path_3d(data, at)
+    for fig in (top, full):
+        labels = [t.get_text() for t in fig.legends[0].get_texts()]
+        assert [t for t in labels if "flown" in t] == ["10 UAVs flown (one colour each)"]
+        assert not any("intermediate goals" in t for t in labels)
+        for uid in data.uav_ids:
+            assert _by_gid(fig, f"path:{uid}") is not None
+    assert not top.axes[0].texts  # no p_d labels either
+
+
+def test_a_small_run_names_every_uav(two_dir):
+    data = report.load_run(two_dir)
+    at = report.closest_approaches(data, report.clearances(data))
+    with report.rc_context(report._STYLE):
+        labels = [t.get_text() for t in report.path_top(data, at).legends[0].get_texts()]
+    assert {"a flown", "b flown"} <= set(labels)

@@ -64,6 +64,7 @@ from dcuav.gcu.world import World
 
 SUBSTEPS = 50  # clearance samples per step of dt_s (the UAV moves on straight segments)
 DPI = 110
+CROWD_UAVS = 8  # beyond this many UAVs the path figures name none (`_crowded`)
 _STYLE = {
     "font.size": 9.5,
     "axes.titlesize": 10.5,
@@ -348,8 +349,21 @@ def _goals(data: RunData, uid: str) -> np.ndarray:
     return np.asarray(goals, float).reshape(-1, 3)
 
 
+def _crowded(data: RunData) -> bool:
+    """More UAVs than `CROWD_UAVS`: the path figures name no UAV (one legend entry for all
+    the paths, no time marks or p_d labels), else they would be unreadable (a fleet)."""
+    return len(data.uav_ids) > CROWD_UAVS
+
+
+def _path_label(data: RunData, uid: str) -> str:
+    if not _crowded(data):
+        return f"{uid} flown"
+    n = len(data.uav_ids)
+    return f"{n} UAVs flown (one colour each)" if uid == data.uav_ids[0] else "_nolegend_"
+
+
 def _path_markers(ax, data: RunData, uid: str, colour, dims: int) -> None:
-    """A UAV's start, goal and intermediate goals (labelled p_d1, p_d2, ...)."""
+    """A UAV's start, goal and intermediate goals (labelled p_d1, p_d2, ... unless crowded)."""
     spec = data.scenario.uav(uid)
     start, goal = np.array(spec.start_m)[:dims], np.array(spec.goal_m)[:dims]
     ax.plot(*start[:, None], "o", color=colour, ms=7, mec="k", gid=f"start:{uid}")
@@ -364,9 +378,11 @@ def _path_markers(ax, data: RunData, uid: str, colour, dims: int) -> None:
         ms=7,
         mec="k",
         ls="none",
-        label=f"{uid} intermediate goals",
+        label="_nolegend_" if _crowded(data) else f"{uid} intermediate goals",
         gid=f"goals:{uid}",
     )
+    if _crowded(data):
+        return
     for j, q in enumerate(g, start=1):
         if dims == 3:
             ax.text(*q, f"   $p_{{d{j}}}$", fontsize=10)
@@ -399,7 +415,7 @@ def path_3d(data: RunData, at: dict[str, Approach]) -> Figure:
             lw=2.0,
             marker=".",
             ms=4,
-            label=f"{uid} flown",
+            label=_path_label(data, uid),
             gid=f"path:{uid}",
         )
         _path_markers(ax, data, uid, cu[uid], 3)
@@ -512,12 +528,12 @@ def path_top(data: RunData, at: dict[str, Approach]) -> Figure:
             lw=2.0,
             marker=".",
             ms=4,
-            label=f"{uid} flown",
+            label=_path_label(data, uid),
             gid=f"path:{uid}",
         )
         _path_markers(ax, data, uid, cu[uid], 2)
         every = max(1, int(round(10.0 / data.scenario.dt_s)))  # a time mark every ~10 s
-        for j in range(every, len(f["t_s"]) - 1, every):
+        for j in range(every, len(f["t_s"]) - 1, every) if not _crowded(data) else ():
             ax.annotate(
                 f"{f['t_s'][j]:g} s",
                 (f["x_m"][j], f["y_m"][j]),
@@ -530,7 +546,8 @@ def path_top(data: RunData, at: dict[str, Approach]) -> Figure:
             )
     if moving:
         ax.plot([], [], ls=(0, (4, 3)), color="0.4", label=f"obstacle tracks, t = 0 to {end:g} s")
-    ax.plot([], [], ":", color="0.4", label="UAV at an obstacle's closest approach")
+    if sc.obstacles:
+        ax.plot([], [], ":", color="0.4", label="UAV at an obstacle's closest approach")
     _legend_proxies(ax)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x (m)")
