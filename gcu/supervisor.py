@@ -886,17 +886,7 @@ class Supervisor:
     def refuse(self, uav_id: str, reason: str) -> Verdict:
         """The answer to a proposal that could not be reviewed (`review` raised): end the
         negotiation and keep the current plan ("continue", not safe)."""
-        u = self._uav(uav_id)
-        u.negotiation = None
-        self._event(u, "rejected", reason)
-        return Verdict(
-            uav_id=u.uav_id,
-            plan_id=u.approved.plan_id if u.approved is not None else -1,
-            sim_time_s=u.t_s,
-            decision="continue",
-            safe=False,
-            reason=reason[:1000],
-        )
+        return self._continue(self._uav(uav_id), reason, kind="rejected", reason=reason[:1000])
 
     def _can_continue(self, u: _Uav) -> bool:
         if u.approved is None:
@@ -1488,19 +1478,24 @@ class Supervisor:
                 reason=target.label if neg.make_way else f"no safe route: {target.label}",
             )
         if neg.make_way:  # parking is a courtesy: never an unsafe one, else keep resting
-            return self._continue(u, neg, conflict, f"no safe place to make way for {neg.make_way}")
+            why = f"no safe place to make way for {neg.make_way}"
+            return self._continue(u, why, conflict=conflict, attempt=neg.hold_attempts)
         if not neg.holds:  # nothing flyable was proposed (e.g. the planner kept failing)
-            return self._continue(u, neg, conflict, "no flyable hold was proposed")
+            return self._continue(u, "no flyable hold was proposed", conflict=conflict,
+                                  attempt=neg.attempts + neg.hold_attempts)  # fmt: skip
         first, clear, best_id, best = max(neg.holds, key=lambda h: (h[0], h[1], -h[2]))
         times, pos = self._path_with_tail(best.times_s, best.positions_m)
         chk = self._checker(u.uav_id).check(times, pos, st.required_m)
         verdict = self._approve(u, best, chk, safe=False, reason="best hold found (not safe)")
         return verdict
 
-    def _continue(self, u: _Uav, neg: _Negotiation, conflict, why: str) -> Verdict:
-        """End the negotiation and keep the current plan (not a safe verdict: nothing new)."""
+    def _continue(
+        self, u: _Uav, why: str, *, kind="continue", conflict=None, attempt=0, reason=None
+    ) -> Verdict:
+        """End the negotiation and keep the current plan (not a safe verdict: nothing new);
+        the event `kind` says `why`."""
         u.negotiation = None
-        self._event(u, "continue", why)
+        self._event(u, kind, why)
         return Verdict(
             uav_id=u.uav_id,
             plan_id=u.approved.plan_id if u.approved is not None else -1,
@@ -1508,8 +1503,8 @@ class Supervisor:
             decision="continue",
             safe=False,
             conflict=conflict,
-            attempt=neg.attempts + neg.hold_attempts,
-            reason=f"{why}; keep the current plan",
+            attempt=attempt,
+            reason=f"{why}; keep the current plan" if reason is None else reason,
         )
 
     # -- traffic that flows (module doc) -----------------------------------------------------
