@@ -57,7 +57,8 @@ class RunResult:
     times), `flown` per UAV (`FlownTrack`: states, controls and rotor speeds at the summary's
     samples), `plans` per UAV (every approved plan with its convergence history, plain, as
     `plan_record` gives it), `ticks` simulated and the `wall_time_s` of the whole run;
-    `wind` per rigid-body UAV (`Supervisor.wind_report`; None: no UAV reported its wind)."""
+    `wind` per rigid-body UAV (`Supervisor.wind_report`; None: no UAV reported its wind);
+    `phases_s`: where the wall time went (`PHASES`; None: not timed)."""
 
     summary: dict
     scenario: dict
@@ -71,6 +72,7 @@ class RunResult:
     wall_time_s: float
     sensing: dict | None = None
     wind: dict | None = None
+    phases_s: dict[str, float] | None = None
 
     @property
     def ok(self) -> bool:
@@ -87,6 +89,7 @@ class RunResult:
         wall_time_s: float,
         world: WorldSim | None = None,
         scenario: Scenario | None = None,
+        phases_s: dict[str, float] | None = None,
     ) -> RunResult:
         """The result of a run the supervisor `sup` watched in `world` (the world simulation
         of `scenario`: with [sensing], the supervisor holds no obstacles); `uavs`: per UAV id,
@@ -107,6 +110,7 @@ class RunResult:
             ticks=ticks,
             wall_time_s=wall_time_s,
             wind=sup.wind_report() or None,
+            phases_s=phases_s,
         )
 
 
@@ -137,17 +141,25 @@ class NegotiationError(RuntimeError):
     """A UAV and the GCU did not settle within the rounds `max_rounds` allows."""
 
 
+# Where a run's wall time goes (`Flight.phases_s`, `RunResult.phases_s`): the UAVs' reports
+# (`UavLink.states`), the supervisor taking them in (`on_state`), monitoring, the UAVs' turns
+# (in this process: their agents and planner; over Zenoh: waiting for their answers), the
+# reviews, the end of each tick (the UAVs fly a step), and after the ticks the summary.
+PHASES = ("states", "on_state", "monitor", "turns", "review", "end_tick", "summary")
+
+
 @dataclass
 class Flight:
     """What `fly` returns: why the run ended ("every goal reached", "duration spent"; None
     when the link stopped it), the last tick, and the replanning latencies: wall time from
     the GCU asking a UAV for another plan (a verdict with intermediate goals or hold) to the
     UAV's answer to the approval of its new plan, one entry per negotiation settled in its
-    tick."""
+    tick; `phases_s`: the wall time spent in each part of the ticks (`PHASES`)."""
 
     reason: str | None
     ticks: int
     replan_latencies_s: list[float] = field(default_factory=list)
+    phases_s: dict[str, float] = field(default_factory=lambda: dict.fromkeys(PHASES, 0.0))
 
 
 class UavLink(Protocol):
@@ -207,6 +219,8 @@ def fly(
     last_step = math.ceil(scenario.duration_s / dt - 1e-9)
     bound = max_rounds(scenario)
     flight = Flight(reason=None, ticks=0)
+    phase = flight.phases_s
+    clock = time.perf_counter
     for k in range(last_step + 1):
         t = k * dt
         flight.ticks = k
@@ -214,7 +228,10 @@ def fly(
             return flight
         if observer is not None:
             see(world.snapshot(t))
+        c0 = clock()
         states = link.states(k, t)
+        c1 = clock()
+        phase["states"] += c1 - c0
         if states is None:
             return flight
         for uid in ids:
@@ -224,6 +241,7 @@ def fly(
                     sup.on_state(states[uid])
                 except ValueError as exc:  # implausible: set aside, the run goes on
                     link.refused(uid, "state", exc)
+        phase["on_state"] += clock() - c1
         observed = world.observe(t, sup.uav_positions())
         if observed is not None:  # [sensing]: what reaches the supervisor by now
             see(observed)
@@ -241,11 +259,15 @@ def fly(
             flight.reason = done
             return flight
         pending = {}
+        c0 = clock()
         for verdict in sup.monitor(t):
             see(verdict)
             pending[verdict.uav_id] = verdict
+        c1 = clock()
+        phase["monitor"] += c1 - c0
         detected = {u: time.perf_counter() for u, v in pending.items() if _asks_replan(v)}
         answers = link.turns(k, 0, {u: pending.get(u) for u in ids if u in states})
+        phase["turns"] += clock() - c1
         if answers is None:
             return flight
         for uid in ids:
@@ -257,15 +279,19 @@ def fly(
                     break
                 see(msg)
                 link.note_proposal(uid, msg)
+                c0 = clock()
                 try:
                     verdict = sup.review(msg)
                 except ValueError as exc:  # never die of what a UAV sent: refuse it
                     link.refused(uid, "proposal", exc)
                     verdict = sup.refuse(uid, f"plan {msg.plan_id} refused: {exc}")
+                c1 = clock()
+                phase["review"] += c1 - c0
                 see(verdict)
                 if _asks_replan(verdict):
                     detected.setdefault(uid, time.perf_counter())
                 reply = link.turns(k, r, {uid: verdict})
+                phase["turns"] += clock() - c1
                 if reply is None:
                     return flight
                 if uid not in reply:  # lost, or late in real time: an approval unconfirmed
@@ -279,7 +305,10 @@ def fly(
                 msg = reply[uid]
             if msg is not None:
                 raise NegotiationError(f"{uid}: negotiation at t = {t:g} s exceeded {bound} rounds")
-        if not link.end_tick(k, t):
+        c0 = clock()
+        ended = link.end_tick(k, t)
+        phase["end_tick"] += clock() - c0
+        if not ended:
             return flight
     flight.reason = "duration spent"
     return flight
@@ -366,14 +395,18 @@ def run_scenario(
     flight = fly(scenario, sup, link, observer=observer, world=world)
     if progress is not None:
         link.show_events()
+    c0 = time.perf_counter()
+    summary = sup.summary(world.truth)
+    phases = {**flight.phases_s, "summary": time.perf_counter() - c0}
     return RunResult.of(
         sup,
-        sup.summary(world.truth),
+        summary,
         link.agents,
         ticks=flight.ticks,
         wall_time_s=time.perf_counter() - wall0,
         world=world,
         scenario=scenario,
+        phases_s=phases,
     )
 
 

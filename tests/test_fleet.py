@@ -12,10 +12,16 @@ import math
 import numpy as np
 import pytest
 
-from dcuav.common.bench.fleet import fit_exponent, fleet_scenario, fleet_scenario_dict, side_m
+from dcuav.common.bench.fleet import (
+    fit_exponent,
+    fit_line,
+    fleet_scenario,
+    fleet_scenario_dict,
+    side_m,
+)
 from dcuav.common.domain.scenario import Scenario
 from dcuav.gcu.broadphase import BroadPhase, KnotSet, cells, swept_boxes
-from dcuav.gcu.sim import run_scenario
+from dcuav.gcu.sim import PHASES, run_scenario
 from dcuav.gcu.world import Inflation, Motion, Obstacle, World
 
 LO, HI = np.array([0.0, 0.0, 0.0]), np.array([40.0, 40.0, 20.0])
@@ -279,15 +285,54 @@ def test_fit_exponent():
     assert math.isnan(fit_exponent([10], [1.0]))
 
 
-def test_bench_fleet_runs(capsys):
+def test_fit_line():
+    a, b = fit_line([10, 50, 100], [100 + 10.0 * n for n in (10, 50, 100)])
+    assert a == pytest.approx(100.0) and b == pytest.approx(10.0)
+    assert all(math.isnan(v) for v in fit_line([10], [1.0]))
+
+
+def test_bench_fleet_runs_in_process(capsys):
     from dcuav.common.cli import main
 
-    assert main(["bench", "fleet", "--sizes", "3,5", "--repeats", "1", "--json"]) == 0
+    argv = ["bench", "fleet", "--sizes", "3,5", "--repeats", "1", "--runtimes", "inprocess"]
+    assert main([*argv, "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [r["uavs"] for r in out["rows"]] == [3, 5]
     for r in out["rows"]:
         assert r["ok"] and r["min_clearance_m"] >= 0.5 and r["x_real_time"] > 0
+        assert "mp_wall_s" not in r  # no multiprocess run asked for
+        assert set(r["phases_s"]) == set(PHASES)
+        assert 0 < sum(r["phases_s"].values()) <= r["wall_s"]
     assert math.isfinite(out["exponent"])
+    assert math.isnan(out["pss_per_uav_mb"])
+
+
+def test_bench_fleet_runs_both_runtimes_and_measures_memory(capsys):
+    """A multiprocess lockstep run per size (its summary checked equal to the in-process
+    one inside the bench), its wall and flight times, and the memory of the run's processes
+    (a GCU and one process per UAV, forked), fitted over the sizes."""
+    from dcuav.common.cli import main
+
+    argv = ["bench", "fleet", "--sizes", "2,4", "--repeats", "1", "--memory-period", "0.02"]
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for r in out["rows"]:
+        assert r["mp_error"] == ""
+        assert 0 < r["mp_flight_s"] < r["mp_wall_s"]
+        assert r["mp_flight_x_real_time"] > r["mp_x_real_time"] > 0
+        assert r["processes"] >= r["uavs"] + 1  # the GCU, the UAVs (and the fork server)
+        assert 0 < r["uav_pss_mb"] < r["peak_pss_mb"] <= r["peak_rss_mb"]
+    assert math.isfinite(out["pss_per_uav_mb"]) and math.isfinite(out["pss_fixed_mb"])
+    assert main(argv) == 0  # the table
+    text = capsys.readouterr().out
+    assert "multiprocess lockstep" in text and "MB per UAV" in text
+
+
+def test_bench_fleet_refuses_a_bad_runtime():
+    from dcuav.common.cli import main
+
+    assert main(["bench", "fleet", "--sizes", "2", "--runtimes", "inprocess,zenoh"]) == 2
+    assert main(["bench", "fleet", "--sizes", "2", "--runtimes", "multiprocess"]) == 2
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,8 +21,22 @@ fitted by least squares on the logs over the sizes. The baseline, timed in the s
 invocation for sizes up to ``--reference-upto``: one run of the supervisor without the broad
 phase (every check against the whole world, `run_scenario(broad_phase=False)`), which must
 give the same summary. The planner's kernels are loaded before the clock starts (a process's
-start-up, not the flight's). ``--profile`` adds a cProfile of the largest size's first run:
-the functions with the most cumulative time.
+start-up, not the flight's). Where the in-process wall time goes: the medians of each part of
+the ticks (`dcuav.gcu.sim.PHASES`: the supervisor's `on_state`, monitoring and reviews, the
+UAVs' turns with their planner, the summary). ``--profile`` adds a cProfile of the largest
+size's first run: the functions with the most cumulative time.
+
+Multiprocess lockstep (``--runtimes``, for sizes up to ``--multiprocess-upto``): the same scene
+written as a TOML file and flown `--repeats` times by `dcuav.common.runtime.launch.run_multiprocess`
+(what ``dcuav run`` does: a GCU process and one process per UAV, forked from the fork server,
+no logger), each run's summary checked equal to the in-process one. Reported: the whole run's
+wall time from this process (start-up, joining, the flight, the summary, the exit) and the
+flight's (the GCU's ticks, run.json's ``flight_time_s``), each as x real time; and the memory,
+in one more run sampled every ``--memory-period`` s (`dcuav.common.bench.runtime.PeakMemory`):
+the peak of the summed PSS (and RSS) of the run's processes, the GCU's and the median UAV
+process's PSS at that peak, and over the sizes the fit peak PSS = fixed + per UAV x UAVs.
+A run that cannot be made (processes that do not start, a bound exceeded) is a row with its
+error.
 """
 
 from __future__ import annotations
@@ -33,7 +47,9 @@ import json
 import math
 import pstats
 import statistics
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -50,6 +66,9 @@ DURATION_S = 120.0
 SEPARATION_M = 3.0  # starts (and goals) at least this far apart
 MIN_SIDE_M = 50.0  # a 44 m flight inside the 2 m inset in any direction (11 UAVs: 49.7 m)
 DEFAULT_SIZES = (10, 50, 100)
+RUNTIMES = ("inprocess", "multiprocess")
+MULTIPROCESS_UPTO = 100  # a process per UAV: 1000 of them on 2 cores is another question
+MEMORY_PERIOD_S = 0.1
 
 
 def side_m(uavs: int) -> float:
@@ -162,6 +181,15 @@ def fleet_scenario(uavs: int, seed: int = 0, obstacles: int | None = None) -> Sc
     )
 
 
+def fit_line(x, y) -> tuple[float, float]:
+    """(intercept, slope) of y ~ a + b x, least squares (NaN, NaN with < 2 distinct x)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) < 2 or np.ptp(x) == 0:
+        return float("nan"), float("nan")
+    b, a = np.polyfit(x, y, 1)
+    return float(a), float(b)
+
+
 def fit_exponent(uavs, seconds_per_s) -> float:
     """b of seconds_per_s ~ c uavs^b, least squares on the logs (NaN with < 2 sizes)."""
     x, y = np.log(np.asarray(uavs, float)), np.log(np.asarray(seconds_per_s, float))
@@ -180,7 +208,7 @@ def bench_size(
 
     compile_kernels()  # loaded before the clock starts: a start-up cost, not the flight's
     sc = fleet_scenario(uavs, seed)
-    walls, planner, summary, prof = [], [], None, None
+    walls, planner, phases, summary, prof = [], [], [], None, None
     for i in range(repeats):
         profiler = cProfile.Profile() if profile and i == 0 else None
         t0 = time.perf_counter()
@@ -191,6 +219,7 @@ def bench_size(
             profiler.disable()
         walls.append(time.perf_counter() - t0)
         planner.append(sum(sum(v) for v in result.solve_times_s.values()))
+        phases.append(result.phases_s)
         if summary is not None and result.summary != summary:
             raise RuntimeError(f"{sc.name}: two runs of one scene differ")
         summary = result.summary
@@ -225,10 +254,101 @@ def bench_size(
         "min_clearance_m": min(u["min_clearance_m"] for u in per),
         "collisions": sum(u["collisions"] for u in per),
         "replans": sum(u["replans"] for u in per),
+        "phases_s": {k: statistics.median(p[k] for p in phases) for k in phases[0]},
+        "summary": summary,
     }
     if prof is not None:
         row["profile"] = prof
     return row
+
+
+MULTIPROCESS_KEYS = (
+    "mp_wall_s", "mp_flight_s", "mp_x_real_time", "mp_flight_x_real_time", "peak_pss_mb",
+    "peak_rss_mb", "gcu_pss_mb", "uav_pss_mb", "processes",
+)  # fmt: skip
+
+
+def bench_multiprocess(
+    uavs: int,
+    repeats: int,
+    seed: int,
+    reference: dict,
+    *,
+    memory_period_s: float | None = MEMORY_PERIOD_S,
+) -> dict:
+    """Medians of `repeats` multiprocess lockstep runs of the fleet scene of `uavs` UAVs
+    (module doc), each of which must give the summary `reference` (the in-process run's),
+    and the memory of one more run sampled every memory_period_s (None: not measured). A run
+    that fails leaves the row's figures NaN and says why in ``mp_error``."""
+    from dcuav.common.bench.runtime import PeakMemory
+    from dcuav.common.domain.scenario import to_toml
+    from dcuav.common.runtime.launch import run_multiprocess
+    from dcuav.common.runtime.process import CliError
+
+    row: dict = dict.fromkeys(MULTIPROCESS_KEYS, float("nan"))
+    row.update(mp_walls_s=[], mp_flights_s=[], mp_error="")
+    sim = float(reference["sim_time_s"])
+    bound_s = 300.0 + 3.0 * uavs  # start-up of every process, then the flight
+    scene = fleet_scenario_dict(uavs, seed)
+    names = {f"dcuav-{u['id']}"[:15] for u in scene["uav"]}  # a forked UAV's /proc comm
+    with tempfile.TemporaryDirectory(prefix="dcuav-bench-fleet-") as tmp:
+        path = Path(tmp) / f"fleet{uavs}.toml"
+        path.write_text(to_toml(scene))
+
+        def once(i: int) -> tuple[float, float]:
+            out = Path(tmp) / f"run{i}"
+            t0 = time.perf_counter()
+            summary = run_multiprocess(
+                str(path), out, record=False, progress=False, timeout_s=bound_s
+            )
+            wall = time.perf_counter() - t0
+            if summary != reference:
+                raise RuntimeError(
+                    f"fleet{uavs}: a multiprocess run differs from the in-process one"
+                )
+            flight = float(json.loads((out / "run.json").read_text())["flight_time_s"])
+            return wall, flight
+
+        try:
+            for i in range(repeats):
+                wall, flight = once(i)
+                row["mp_walls_s"].append(wall)
+                row["mp_flights_s"].append(flight)
+            if memory_period_s is not None:
+                with PeakMemory(memory_period_s) as mem:
+                    once(repeats)
+                per_uav = [mb for comm, mb in mem.at_peak if comm in names]
+                gcu = [mb for comm, mb in mem.at_peak if comm == "dcuav-gcu"]
+                row.update(
+                    peak_pss_mb=mem.pss_mb, peak_rss_mb=mem.rss_mb, processes=mem.processes,
+                    gcu_pss_mb=gcu[0] if gcu else float("nan"),
+                    uav_pss_mb=statistics.median(per_uav) if per_uav else float("nan"),
+                )  # fmt: skip
+        except CliError as exc:  # processes that did not start, or a bound exceeded
+            row["mp_error"] = f"{type(exc).__name__}: {exc}"
+    if row["mp_walls_s"]:
+        row["mp_wall_s"] = statistics.median(row["mp_walls_s"])
+        row["mp_flight_s"] = statistics.median(row["mp_flights_s"])
+        row["mp_x_real_time"] = sim / row["mp_wall_s"]
+        row["mp_flight_x_real_time"] = sim / row["mp_flight_s"]
+    return row
+
+
+def _parse_runtimes(text: str) -> tuple[str, ...]:
+    from dcuav.common.runtime.process import CliError
+
+    got = tuple(r.strip() for r in text.split(",") if r.strip())
+    bad = [r for r in got if r not in RUNTIMES]
+    if bad or not got:
+        raise CliError(f"--runtimes takes {','.join(RUNTIMES)} (comma-separated), got {text!r}")
+    return got
+
+
+def _fmt_phases(row: dict) -> str:
+    ph, wall = row["phases_s"], row["wall_s"]
+    return " ".join(f"{100 * ph[k] / wall:>7.0f}%" for k in ph) + (
+        f" {100 * (wall - sum(ph.values())) / wall:>7.0f}%"
+    )
 
 
 def run_bench(args) -> int:
@@ -236,6 +356,11 @@ def run_bench(args) -> int:
 
     if args.repeats < 1:
         raise CliError(f"--repeats must be >= 1, got {args.repeats}")
+    if not args.memory_period > 0:
+        raise CliError(f"--memory-period must be > 0, got {args.memory_period}")
+    runtimes = _parse_runtimes(args.runtimes)
+    if "inprocess" not in runtimes:
+        raise CliError("--runtimes: the in-process run is the reference of every other: keep it")
     sizes = [int(s) for s in args.sizes.split(",")] if args.sizes else list(DEFAULT_SIZES)
     if any(s < 1 for s in sizes):
         raise CliError(f"--sizes must be positive UAV counts, got {args.sizes}")
@@ -248,13 +373,39 @@ def run_bench(args) -> int:
                 reference=n <= args.reference_upto,
             )
         )  # fmt: skip
+        r = rows[-1]
+        if "multiprocess" in runtimes and n <= args.multiprocess_upto:
+            r.update(
+                bench_multiprocess(
+                    n, reps, args.seed, r["summary"],
+                    memory_period_s=None if args.no_memory else args.memory_period,
+                )
+            )  # fmt: skip
         if not args.json:
-            r = rows[-1]
-            print(f"  {n} UAVs: {r['x_real_time']:.2f} x real time ({r['repeats']} runs)",
+            mp = ""
+            if "mp_wall_s" in r:
+                mp = f", multiprocess {r['mp_x_real_time']:.2f} (flight "
+                mp += f"{r['mp_flight_x_real_time']:.2f}) {r['mp_error']}"
+            print(f"  {n} UAVs: {r['x_real_time']:.2f} x real time ({r['repeats']} runs){mp}",
                   flush=True)  # fmt: skip
+    for r in rows:
+        del r["summary"]
     exponent = fit_exponent([r["uavs"] for r in rows], [r["wall_per_sim_s"] for r in rows])
+    mp_rows = [r for r in rows if "mp_wall_s" in r and math.isfinite(r["mp_flight_s"])]
+    mp_exponent = fit_exponent(
+        [r["uavs"] for r in mp_rows], [r["mp_flight_s"] / r["sim_time_s"] for r in mp_rows]
+    )
+    mem_rows = [r for r in mp_rows if math.isfinite(r["peak_pss_mb"])]
+    fixed_mb, per_uav_mb = fit_line([r["uavs"] for r in mem_rows],
+                                    [r["peak_pss_mb"] for r in mem_rows])  # fmt: skip
+    fits = {
+        "exponent": exponent,
+        "multiprocess_flight_exponent": mp_exponent,
+        "pss_fixed_mb": fixed_mb,
+        "pss_per_uav_mb": per_uav_mb,
+    }
     if args.json:
-        print(json.dumps({"rows": rows, "exponent": exponent}, indent=1))
+        print(json.dumps({"rows": rows, **fits}, indent=1))
         return 0
     print(f"dcuav bench fleet: in-process, medians of --repeats {args.repeats} runs "
           f"(sizes above {args.repeat_below}: one run), seed {args.seed}")  # fmt: skip
@@ -274,6 +425,41 @@ def run_bench(args) -> int:
     print(f"wall time per simulated second ~ UAVs^{exponent:.2f} (least squares on the logs)")
     print("planner: the UAVs' planner's share of the wall time; ref s: one run without the broad "
           "phase (the whole world for each check), the same summary")  # fmt: skip
+    print("where the in-process wall time goes (medians, share of the wall time; turns: the "
+          "UAVs' agents and planner):")  # fmt: skip
+    print(f"{'uavs':>5} " + " ".join(f"{k:>8}" for k in rows[0]["phases_s"]) + f" {'other':>8}")
+    for r in rows:
+        print(f"{r['uavs']:>5} {_fmt_phases(r)}")
+    if mp_rows or any(r.get("mp_error") for r in rows):
+        print(
+            f"multiprocess lockstep (a process per UAV, forked; no logger), medians of the same "
+            f"runs per size; memory: one more run sampled every {args.memory_period:g} s"
+        )
+        print(
+            f"{'uavs':>5} {'obst':>5} {'sim s':>6} {'run s':>7} {'x real':>7} {'flight s':>8} "
+            f"{'x real':>7} {'procs':>5} {'PSS MB':>7} {'RSS MB':>7} {'GCU MB':>7} {'UAV MB':>7}"
+        )
+        for r in rows:
+            if "mp_wall_s" not in r:
+                continue
+            if r["mp_error"] and not r["mp_walls_s"]:
+                print(f"{r['uavs']:>5} {r['obstacles']:>5} {r['sim_time_s']:>6.0f}  not run: "
+                      f"{r['mp_error']}")  # fmt: skip
+                continue
+            print(
+                f"{r['uavs']:>5} {r['obstacles']:>5} {r['sim_time_s']:>6.0f} "
+                f"{r['mp_wall_s']:>7.2f} {r['mp_x_real_time']:>7.2f} {r['mp_flight_s']:>8.2f} "
+                f"{r['mp_flight_x_real_time']:>7.2f} {r['processes']:>5} "
+                f"{r['peak_pss_mb']:>7.0f} {r['peak_rss_mb']:>7.0f} {r['gcu_pss_mb']:>7.1f} "
+                f"{r['uav_pss_mb']:>7.1f}" + (f"  ({r['mp_error']})" if r["mp_error"] else "")
+            )
+        print(
+            "run s: run_multiprocess from this process (start-up, joining, flight, summary, "
+            "exit); flight s: the GCU's ticks; every run's summary is the in-process one"
+        )
+        print(f"flight time per simulated second ~ UAVs^{mp_exponent:.2f}; peak PSS ~ "
+              f"{fixed_mb:.0f} MB + {per_uav_mb:.1f} MB per UAV (least squares over the sizes); "
+              "UAV MB: the median UAV process's PSS at the peak")  # fmt: skip
     for r in rows:
         if "profile" in r:
             print(f"profile of one run of {r['uavs']} UAVs (cumulative):\n{r['profile']}")
@@ -297,6 +483,20 @@ def register_bench(sub) -> None:
         "--reference-upto", type=int, default=50, metavar="N",
         help="time the reference (no broad phase) once for sizes up to N (default 50)",
     )  # fmt: skip
+    p.add_argument(
+        "--runtimes", default=",".join(RUNTIMES),
+        help="comma-separated: inprocess,multiprocess (default both; multiprocess for sizes "
+        "up to --multiprocess-upto)",
+    )  # fmt: skip
+    p.add_argument(
+        "--multiprocess-upto", type=int, default=MULTIPROCESS_UPTO, metavar="N",
+        help=f"multiprocess runs for sizes up to N (default {MULTIPROCESS_UPTO})",
+    )  # fmt: skip
+    p.add_argument(
+        "--memory-period", type=float, default=MEMORY_PERIOD_S, metavar="S",
+        help=f"sample the processes' memory every S s (default {MEMORY_PERIOD_S:g})",
+    )  # fmt: skip
+    p.add_argument("--no-memory", action="store_true", help="no memory-sampled multiprocess run")
     p.add_argument("--profile", action="store_true", help="cProfile the largest size's first run")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.set_defaults(func=run_bench)

@@ -155,44 +155,84 @@ def descendants(pid: int) -> list[int]:
     return found
 
 
-def _pss_kb(pid: int) -> int:
+def _rollup_kb(pid: int) -> tuple[int, int]:
+    """(PSS, RSS) in kB of a process, from /proc/PID/smaps_rollup ((0, 0): gone, unreadable)."""
+    pss = rss = 0
     try:
         for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
             if line.startswith("Pss:"):
-                return int(line.split()[1])
+                pss = int(line.split()[1])
+            elif line.startswith("Rss:"):
+                rss = int(line.split()[1])
     except (OSError, ValueError):
         pass
-    return 0
+    return pss, rss
+
+
+def _comm(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return ""
+
+
+class PeakMemory:
+    """While entered, a thread samples every `period_s` the summed PSS and RSS of every live
+    descendant of this process (a run's processes; this process left out): `pss_mb` and
+    `rss_mb` are the peaks of those sums (NaN without /proc), `processes` the most seen at
+    once, `at_peak` each process's name (/proc/PID/comm, ``dcuav-NAME`` for a forked child)
+    and PSS in MB at the sample of the peak PSS, `samples` how many were taken. PSS divides
+    each shared page among the processes that share it, so its sum is what the run costs."""
+
+    def __init__(self, period_s: float = 0.05) -> None:
+        self.period_s = float(period_s)
+        self.pss_mb = self.rss_mb = float("nan")
+        self.processes = self.samples = 0
+        self.at_peak: list[tuple[str, float]] = []
+        self._done = None
+        self._thread = None
+
+    def _sample(self) -> None:
+        import os
+
+        me, peak_pss, peak_rss = os.getpid(), 0, 0
+        while not self._done.wait(self.period_s):
+            pids = descendants(me)
+            rows = [(p, *_rollup_kb(p)) for p in pids]
+            pss, rss = sum(r[1] for r in rows), sum(r[2] for r in rows)
+            self.samples += 1
+            self.processes = max(self.processes, sum(1 for r in rows if r[1] > 0))
+            if pss > peak_pss:
+                peak_pss = pss
+                self.at_peak = [(_comm(p), kb / 1024) for p, kb, _ in rows if kb > 0]
+            peak_rss = max(peak_rss, rss)
+            self.pss_mb, self.rss_mb = peak_pss / 1024, peak_rss / 1024
+
+    def __enter__(self) -> PeakMemory:
+        import threading
+
+        if Path("/proc/self/smaps_rollup").exists():
+            self._done = threading.Event()
+            self._thread = threading.Thread(target=self._sample, daemon=True)
+            self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self._done.set()
+            self._thread.join(timeout=30.0)
 
 
 def peak_pss_mb(scenario: str, *, fork: bool, reference: dict | None = None) -> float:
     """The peak summed PSS (MB) of one multiprocess run's processes (NaN without /proc); with
     `reference`, the run must give that summary."""
-    import os
-    import threading
-
     from dcuav.common.runtime.launch import run_multiprocess
 
-    if not Path("/proc/self/smaps_rollup").exists():
-        return float("nan")
-    peak, done = [0], threading.Event()
-
-    def sample() -> None:
-        me = os.getpid()
-        while not done.wait(0.05):
-            peak[0] = max(peak[0], sum(_pss_kb(p) for p in descendants(me)))
-
-    sampler = threading.Thread(target=sample, daemon=True)
-    sampler.start()
-    try:
-        with tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
-            summary = run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
-    finally:
-        done.set()
-        sampler.join(timeout=5.0)
+    with PeakMemory(0.05) as mem, tempfile.TemporaryDirectory(prefix="dcuav-bench-") as tmp:
+        summary = run_multiprocess(scenario, tmp, record=False, progress=False, fork=fork)
     if reference is not None and summary != reference:
         raise RuntimeError(f"{scenario}: a sampled run differs from the in-process one")
-    return peak[0] / 1024
+    return mem.pss_mb
 
 
 def _percentile(samples: list[float], q: float) -> float:
