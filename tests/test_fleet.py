@@ -187,6 +187,19 @@ def test_cells_cover_every_point_of_a_box():
         pts = lo[:, None, :] + rng.random((4, 200, 3)) * (hi - lo)[:, None, :]
         for p in pts.reshape(-1, 3):
             assert tuple(np.floor(p / 7.0).astype(int).tolist()) in got
+    for _ in range(300):  # exactly the cells of the boxes, by their indices (one cell or many)
+        lo = rng.uniform(-100, 100, size=(int(rng.integers(1, 6)), 3))
+        hi = lo + rng.uniform(0, 40, size=lo.shape) * (rng.random() < 0.5)
+        i0, i1 = np.floor(lo / 16.0).astype(int), np.floor(hi / 16.0).astype(int)
+        want = {
+            (x, y, z)
+            for a, b in zip(i0, i1, strict=True)
+            for x in range(a[0], b[0] + 1)
+            for y in range(a[1], b[1] + 1)
+            for z in range(a[2], b[2] + 1)
+        }
+        assert cells(lo, hi, 16.0) == want
+    assert cells(np.zeros((0, 3)), np.zeros((0, 3)), 16.0) == set()
     lo, hi = swept_boxes(np.array([[0.0, 0, 0], [3, -1, 2]]), 0.5)
     assert lo.tolist() == [[-0.5, -1.5, -0.5]] and hi.tolist() == [[3.5, 0.5, 2.5]]
 
@@ -369,3 +382,53 @@ def test_an_obstacle_exactly_at_the_check_radius_is_kept(side):
     hover = np.array([[10.0, 0.0, 0.0]] * 2)
     assert bp.view(None).kept_ids(np.array([0.0, 5.0]), hover, 1.0) == ("ball",)
     assert bp.view(None).kept_ids(np.array([0.0, 5.0]), hover, 0.5) == ()
+
+
+def test_a_tie_with_a_bound_found_only_by_the_wide_query_names_the_first_column():
+    """A UAV hovering 10 m above the floor (the least clearance of the first query, at 1 m:
+    the floor) with two balls whose surfaces are exactly 10 m away too: the whole world's
+    least clearance is a tie, and it names the first column in the whole world's order (a
+    ball; the wide query must keep both, though each is at its limit)."""
+    lo, hi = [-50, -50, -10], [50, 50, 50]
+    balls = tuple(
+        Obstacle.sphere(f"b{i}", 2.0, Motion.path([0.0], [[x, 0.0, 0.0]]))
+        for i, x in enumerate((12.0, -12.0))
+    )
+    world = World(balls, lo, hi)
+    bp = BroadPhase(lo, hi)
+    bp.set_world(world)
+    times, hover = np.array([0.0, 5.0]), np.zeros((2, 3))
+    ref = world.check(times, hover, 1.0)
+    assert ref.min_clearance_m == 10.0 and ref.closest_id == "b0"
+    _same_check(bp.view(None).check(times, hover, 1.0), ref, exact_min=True)
+    far = World((Obstacle.sphere("b0", 2.0, Motion.path([0.0], [[12.5, 0, 0]])),), lo, hi)
+    bp.set_world(far)  # a ball 10.5 m away: the floor is the least
+    got = bp.view(None).check(times, hover, 1.0)
+    assert (got.min_clearance_m, got.closest_id) == (10.0, "bounds:z_min")
+
+
+def test_traffic_replaced_many_times_stays_the_whole_worlds():
+    """Entries replaced again and again (some emptied, longer plans than any before): every
+    view still checks as the whole world of the entries now held (the hash, the knots and
+    the change log follow every replacement)."""
+    rng = np.random.default_rng(29)
+    known = World(tuple(_random_obstacle(rng, f"o{j}") for j in range(10)), LO, HI)
+    owners = [f"u{i}" for i in range(6)]
+    bp = BroadPhase(LO, HI)
+    bp.set_world(known)
+    traffic = {}
+    for step in range(60):
+        k = owners[int(rng.integers(len(owners)))]
+        traffic[k] = () if rng.random() < 0.15 else _random_traffic(rng, k)
+        if step > 40:  # a longer plan than any before
+            t0 = float(rng.integers(0, 5))
+            n = 20 + step
+            pts = rng.uniform(LO, HI) + np.cumsum(rng.normal(scale=0.5, size=(n, 3)), axis=0)
+            traffic[k] = (Obstacle.sphere(f"uav:{k}", 0.5, Motion.path(t0 + np.arange(n), pts)),)
+        bp.set_entries(k, owners.index(k), traffic[k])
+        owner = owners[int(rng.integers(len(owners)))]
+        whole = known.with_obstacles([o for q in owners if q != owner for o in traffic.get(q, ())])
+        times, pos = _random_path(rng)
+        required = float(rng.uniform(0.3, 3.0))
+        _same_check(bp.view(owner).check(times, pos, required), whole.check(times, pos, required),
+                    exact_min=True)  # fmt: skip
