@@ -314,6 +314,7 @@ def test_bench_fleet_runs_in_process(capsys):
     for r in out["rows"]:
         assert r["ok"] and r["min_clearance_m"] >= 0.5 and r["x_real_time"] > 0
         assert "mp_wall_s" not in r  # no multiprocess run asked for
+        assert r["load_avg"] >= 0
         assert set(r["phases_s"]) == set(PHASES)
         assert 0 < sum(r["phases_s"].values()) <= r["wall_s"]
     assert math.isfinite(out["exponent"])

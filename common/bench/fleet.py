@@ -45,6 +45,7 @@ import cProfile
 import io
 import json
 import math
+import os
 import pstats
 import statistics
 import tempfile
@@ -207,6 +208,7 @@ def bench_size(
     from dcuav.uav.planner import compile_kernels
 
     compile_kernels()  # loaded before the clock starts: a start-up cost, not the flight's
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     sc = fleet_scenario(uavs, seed)
     walls, planner, phases, summary, prof = [], [], [], None, None
     for i in range(repeats):
@@ -239,6 +241,7 @@ def bench_size(
     per = summary["uavs"].values()
     row = {
         "uavs": uavs,
+        "load_avg": load,  # the machine's 1-minute load average when this size started
         "obstacles": len(sc.obstacles),
         "side_m": side_m(uavs),
         "sim_time_s": sim,
@@ -423,6 +426,8 @@ def run_bench(args) -> int:
             f"{r['reference_wall_s'] / r['wall_s']:>8.1f}"
         )
     print(f"wall time per simulated second ~ UAVs^{exponent:.2f} (least squares on the logs)")
+    print("load average (1 min) when each size started: "
+          + ", ".join(f"{r['uavs']}: {r['load_avg']:.1f}" for r in rows))  # fmt: skip
     print("planner: the UAVs' planner's share of the wall time; ref s: one run without the broad "
           "phase (the whole world for each check), the same summary")  # fmt: skip
     print("where the in-process wall time goes (medians, share of the wall time; turns: the "
@@ -469,7 +474,8 @@ def run_bench(args) -> int:
 def register_bench(sub) -> None:
     p = sub.add_parser(
         "fleet",
-        help="one GCU, many UAVs: x real time per fleet size, and the scaling exponent",
+        help="one GCU, many UAVs: x real time per fleet size in-process and as processes, "
+        "memory per UAV, where the time goes, the scaling exponents",
         description=__doc__.split("\n\n")[0],
     )
     p.add_argument("--sizes", default="", help="comma-separated UAV counts (default 10,50,100)")
