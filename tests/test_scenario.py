@@ -577,3 +577,71 @@ def test_errors_are_one_line_and_short_whatever_the_file_holds():
         assert err.value.key == key
         text = str(err.value)
         assert "\n" not in text and len(text) < 400, text[:500]
+
+
+def test_placements_name_the_first_pair_the_nested_loops_would():
+    """`placements` checks only the pairs a vectorised distance finds near (with a round-off
+    allowance), each exactly: on random crowded scenes it refuses with the very message of
+    checking every pair in order (every UAV against every obstacle, then every pair of UAVs),
+    or accepts exactly when that does."""
+    import math as _m
+    import random
+
+    from dcuav.common.domain import scenario as sc_mod
+
+    rng = random.Random(5)
+    refused = 0
+    for _case in range(60):
+        uavs = [
+            {"id": f"u{i}", "start_m": [rng.uniform(1, 6) for _ in range(3)],
+             "goal_m": [rng.uniform(1, 6) for _ in range(3)]}
+            for i in range(rng.randint(1, 6))
+        ]  # fmt: skip
+        obstacles = []
+        for j in range(rng.randint(0, 5)):
+            p = [rng.uniform(2, 7) for _ in range(3)]
+            if rng.random() < 0.5:
+                obstacles.append({"id": f"o{j}", "shape": "sphere", "position_m": p,
+                                  "radius_m": rng.uniform(0.2, 1.0)})  # fmt: skip
+            else:
+                obstacles.append({"id": f"o{j}", "shape": "box", "position_m": p,
+                                  "size_m": [rng.uniform(0.2, 1.5) for _ in range(3)],
+                                  "yaw_rad": rng.uniform(-3, 3)})  # fmt: skip
+        data = {
+            "scenario": {"name": "crowd", "steps": 10, "dt_s": 1.0, "duration_s": 30,
+                         "params": "paper", "safety_radius_m": 0.5},
+            "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [20, 20, 20]},
+            "uav": uavs,
+            "obstacle": obstacles,
+        }  # fmt: skip
+        try:
+            Scenario.from_dict(data)
+            got = None
+        except sc_mod.ScenarioError as exc:
+            got = str(exc)
+        want = None
+        # The nested loops, written out (the message of the first failing pair).
+        for i, u in enumerate(uavs):
+            for j, o in enumerate(obstacles):
+                d = [a - b for a, b in zip(u["start_m"], o["position_m"], strict=True)]
+                if o["shape"] == "sphere":
+                    c = _m.hypot(*d) - o["radius_m"]
+                else:
+                    cs, sn = _m.cos(o["yaw_rad"]), _m.sin(o["yaw_rad"])
+                    q = (cs * d[0] + sn * d[1], -sn * d[0] + cs * d[1], d[2])
+                    e = [abs(qi) - 0.5 * si for qi, si in zip(q, o["size_m"], strict=True)]
+                    c = _m.hypot(*(max(x, 0.0) for x in e)) + min(max(e), 0.0)
+                if c < 0.5 and want is None:
+                    want = f'uav[{i}] ("{u["id"]}").start_m: ', f'obstacle[{j}] ("{o["id"]}")'
+        if want is None:
+            for what in ("start_m", "goal_m"):
+                for i, a in enumerate(uavs):
+                    for k, b in enumerate(uavs[:i]):
+                        if _m.dist(a[what], b[what]) < 1.0 and want is None:
+                            want = f'uav[{i}] ("{a["id"]}").{what}: ', f'uav[{k}] ("{b["id"]}")'
+        if want is None:
+            assert got is None, got
+        else:
+            assert got is not None and all(w in got for w in want), (got, want)
+        refused += want is not None
+    assert 10 < refused < 50  # both outcomes were met

@@ -989,27 +989,30 @@ class _Reader:
         need = safety + tube
         what_m = "safety_radius_m" if tube == 0 else "safety_radius_m + plant.tube_m"
         at_start = [(o, _position_at_zero(o)) for o in obstacles]
-        for i, u in enumerate(uavs):
-            for j, (o, centre) in enumerate(at_start):
-                clearance = _clearance(u.start_m, o, centre)
-                if clearance < need:
-                    self.fail(
-                        f'uav[{i}] ("{u.id}").start_m',
-                        f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
-                        f'obstacle[{j}] ("{o.id}") at t = 0, less than {what_m} = {need!r}',
-                    )
+        starts = [u.start_m for u in uavs]
+        for i, j in _near_pairs(starts, [c for _, c in at_start], [_reach(o) for o in obstacles],
+                                need):  # fmt: skip
+            u, (o, centre) = uavs[i], at_start[j]
+            clearance = _clearance(u.start_m, o, centre)
+            if clearance < need:
+                self.fail(
+                    f'uav[{i}] ("{u.id}").start_m',
+                    f"{list(u.start_m)} is {clearance:.6g} m from the surface of "
+                    f'obstacle[{j}] ("{o.id}") at t = 0, less than {what_m} = {need!r}',
+                )
         for what in ("start_m", "goal_m"):
-            for i, a in enumerate(uavs):
-                for k, b in enumerate(uavs[:i]):
-                    gap = math.dist(getattr(a, what), getattr(b, what))
-                    if gap < 2 * need:
-                        twice = f"2 x {what_m}" if tube == 0 else f"2 x ({what_m})"
-                        self.fail(
-                            f'uav[{i}] ("{a.id}").{what}',
-                            f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
-                            f"{what}, less than {twice} = {2 * need!r} (the separation the GCU "
-                            f"keeps)",
-                        )
+            points = [getattr(u, what) for u in uavs]
+            for i, k in _near_pairs(points, points, [0.0] * len(points), 2 * need, below=True):
+                a, b = uavs[i], uavs[k]
+                gap = math.dist(getattr(a, what), getattr(b, what))
+                if gap < 2 * need:
+                    twice = f"2 x {what_m}" if tube == 0 else f"2 x ({what_m})"
+                    self.fail(
+                        f'uav[{i}] ("{a.id}").{what}',
+                        f'{list(getattr(a, what))} is {gap:.6g} m from uav[{k}] ("{b.id}")\'s '
+                        f"{what}, less than {twice} = {2 * need!r} (the separation the GCU "
+                        f"keeps)",
+                    )
 
 
 @dataclass(frozen=True)
@@ -1044,6 +1047,33 @@ def _position_at_zero(o: ObstacleSpec) -> Vec3:
             f = -a[0] / (b[0] - a[0])
             return tuple(pa + f * (pb - pa) for pa, pb in zip(a[1:], b[1:], strict=True))
     return rows[-1][1:]
+
+
+def _reach(o: ObstacleSpec) -> float:
+    """How far obstacle `o`'s body reaches from its centre (a box: its half diagonal)."""
+    if o.shape == "sphere":
+        return float(o.radius_m)
+    return 0.5 * math.hypot(*o.size_m)
+
+
+def _near_pairs(points, centres, reach, need: float, *, below: bool = False):
+    """The pairs (i, j), in the order of two nested loops over i then j (below: j < i only),
+    of points[i] and centres[j] closer than need + reach[j] (+ a round-off allowance): the
+    only pairs where a clearance (distance to a body within reach[j] of its centre) below
+    `need` is possible; the exact check of each is left to the caller (`placements`)."""
+    import numpy as np
+
+    if not len(points) or not len(centres):
+        return []
+    p = np.asarray(points, dtype=float).reshape(-1, 3)
+    c = np.asarray(centres, dtype=float).reshape(-1, 3)
+    r = np.asarray(reach, dtype=float)
+    d = np.sqrt(((p[:, None, :] - c[None, :, :]) ** 2).sum(axis=-1))
+    slack = 1e-9 * (1.0 + float(np.max(np.abs(p))) + float(np.max(np.abs(c))))
+    near = d < need + r[None, :] + slack
+    if below:
+        near &= np.tri(len(p), len(c), -1, dtype=bool)
+    return [tuple(ij) for ij in np.argwhere(near).tolist()]
 
 
 def _clearance(p, o: ObstacleSpec, centre) -> float:
