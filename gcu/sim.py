@@ -376,6 +376,7 @@ def run_scenario(
     observer: Callable[[object], None] | None = None,
     envelopes: bool = True,
     broad_phase: bool = True,
+    make_way: bool = True,
 ) -> RunResult:
     """Fly `scenario` in this process until every goal is reached or duration_s is spent.
 
@@ -386,11 +387,13 @@ def run_scenario(
     recorder's ``record``; envelopes: with [sensing], False gives the naive GCU (the
     predictions without their envelopes: a baseline of `dcuav bench avoidance --sensing`);
     broad_phase: False checks against the whole world each time (`Supervisor`'s reference:
-    the same result, slower).
+    the same result, slower); make_way: False flies without the GCU's make-way rule (the
+    baseline of `dcuav bench traffic`).
     """
     wall0 = time.perf_counter()
     world = WorldSim(scenario)
-    sup = Supervisor(scenario, enabled=gcu_enabled, envelopes=envelopes, broad_phase=broad_phase)
+    sup = Supervisor(scenario, enabled=gcu_enabled, envelopes=envelopes, broad_phase=broad_phase,
+                     make_way=make_way)  # fmt: skip
     link = _Agents(scenario, sup, planner, progress)
     flight = fly(scenario, sup, link, observer=observer, world=world)
     if progress is not None:

@@ -531,10 +531,13 @@ class Supervisor:
         enabled: bool | None = None,
         envelopes: bool = True,
         broad_phase: bool = True,
+        make_way: bool = True,
     ):
         """broad_phase: check against the obstacles and traffic a `BroadPhase` keeps (the
         same verdicts, `dcuav.gcu.broadphase`); False: against the whole world built for each
-        check (`_world_for`, the reference the tests compare it with)."""
+        check (`_world_for`, the reference the tests compare it with). make_way: the rule of
+        "Traffic that flows" (module doc); False: without it (the baseline of `dcuav bench
+        traffic`)."""
         self.settings = SupervisorSettings.from_scenario(scenario, enabled=enabled)
         self.tracker: Tracker | None = None
         self.envelopes_on = envelopes
@@ -561,6 +564,7 @@ class Supervisor:
         self._dirty: set[str] = set()  # UAVs whose traffic may have changed since
         self._known_cache: tuple | None = None
         self._make_way: dict[str, str] = {}  # UAV asked to make way -> for whom (by priority)
+        self.make_way_on = make_way
         for spec in sorted(scenario.uavs, key=lambda u: u.id):
             start = np.zeros(12)
             start[0:3] = spec.start_m
@@ -867,7 +871,7 @@ class Supervisor:
             neg.attempts += 1
             if neg.attempts == 1 and not neg.from_monitor:
                 u.interventions += 1  # a new conflict (monitoring counts its own)
-            if self._goal_blocked(u):  # no route to the goal can be safe: wait (module doc)
+            if self.make_way_on and self._goal_blocked(u):  # no safe route: wait (module doc)
                 neg.queue = []
             else:
                 self._learn(u, neg, proposal, check)

@@ -203,3 +203,27 @@ def test_dense_traffic_scenes_are_their_generators_and_flow(name, build):
     res = run_scenario(sc)
     assert res.summary["ok"]
     assert res.summary["sim_time_s"] <= sc.duration_s / 2
+
+
+def test_bench_traffic_quick_flows_and_says_so(capsys):
+    """`dcuav bench traffic --quick`: a ring, a crossing and a shuffle (a derangement of a
+    grid), each ok with the make-way rule; the rows as JSON; exit 0."""
+    assert main(["bench", "traffic", "--quick", "--json"]) == 0
+    out = capsys.readouterr().out
+    rows = json.loads(out[out.index("[\n") :])
+    assert [r["group"] for r in rows] == ["ring", "crossroads", "shuffle"]
+    for r in rows:
+        assert r["ok"] and r["reached"] == r["uavs"] and r["collisions"] == 0, r
+        assert r["min_clearance_m"] >= 0.5 and r["make_way"] > 0 and r["end_s"] < 300
+
+
+def test_a_shuffle_is_a_derangement_of_the_grid():
+    from dcuav.common.bench.runtime import shuffle_scenario_dict
+
+    for seed in range(5):
+        sc = Scenario.from_dict(shuffle_scenario_dict(seed))
+        starts = sorted(tuple(u.start_m) for u in sc.uavs)
+        assert sorted(tuple(u.goal_m) for u in sc.uavs) == starts  # a permutation
+        assert all(u.start_m != u.goal_m for u in sc.uavs)  # nobody stays
+    assert shuffle_scenario_dict(1) == shuffle_scenario_dict(1)  # seeded
+    assert shuffle_scenario_dict(1) != shuffle_scenario_dict(2)

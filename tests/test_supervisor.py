@@ -1454,6 +1454,8 @@ def test_a_swap_flows_the_lower_priority_uav_making_way():
     moves; with it b (after a in id order) parks clear of a's goal, a flies, then b: both
     reach their goals, and what they flew keeps the safety radius (the oracle)."""
     sc = swap_pair()
+    stuck = run_scenario(dataclasses.replace(sc, duration_s=15.0), make_way=False).summary
+    assert not any(u["reached"] for u in stuck["uavs"].values())  # the baseline: nobody goes
     res = run_scenario(sc)
     assert res.summary["ok"], res.summary
     assert_flown_safe(res.summary, sc)

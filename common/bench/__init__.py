@@ -20,6 +20,7 @@ _BENCH_MODULES = (
     "dcuav.common.bench.faults",  # faults (kills, stalls, a lossy bus: the runtime's verdicts)
     "dcuav.common.bench.tracking",  # tracking (the rigid-body plant in the wind: plan vs flight)
     "dcuav.common.bench.fleet",  # fleet (one GCU, many UAVs: x real time and its scaling)
+    "dcuav.common.bench.traffic",  # traffic (dense swaps and crossings: does it flow)
 )
 
 

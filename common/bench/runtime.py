@@ -93,7 +93,7 @@ def ring_scenario_dict(uavs: int = 10, radius_m: float = 15.0) -> dict:
         out.append({"id": f"r{i:02d}", "start_m": start, "goal_m": goal})
     return {
         "scenario": {
-            "name": f"ring{uavs}",
+            "name": f"ring{uavs}" if radius_m == 15.0 else f"ring{uavs}-r{radius_m:g}",
             "description": f"{uavs} UAVs on a ring swap places with the UAV opposite",
             "steps": 10,
             "dt_s": 1.0,
@@ -135,6 +135,37 @@ def crossroads_scenario_dict(uavs: int = 50) -> dict:
         },
         "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [100, 100, 20]},
         "uav": sorted(out, key=lambda u: u["id"]),
+    }
+
+
+def shuffle_scenario_dict(seed: int = 0, per_side: int = 5, spacing_m: float = 4.0) -> dict:
+    """per_side x per_side UAVs on a square grid `spacing_m` apart at one altitude, each flying
+    to the start of another: a random derangement of the starts (seeded), so the moves form
+    cycles of every length, not only swaps."""
+    if per_side < 2:
+        raise ValueError(f"per_side must be >= 2, got {per_side}")
+    rng = np.random.default_rng(seed)
+    pts = [[10.0 + spacing_m * i, 10.0 + spacing_m * j, 10.0]
+           for i in range(per_side) for j in range(per_side)]  # fmt: skip
+    n = len(pts)
+    perm = rng.permutation(n)
+    while np.any(perm == np.arange(n)):  # a derangement: nobody stays (expected e tries)
+        perm = rng.permutation(n)
+    side = 20.0 + spacing_m * (per_side - 1)
+    return {
+        "scenario": {
+            "name": f"shuffle{n}-{seed}",
+            "description": f"{n} UAVs on a grid, each to another's start (seed {seed})",
+            "steps": 10,
+            "dt_s": 1.0,
+            "params": "paper",
+            "duration_s": 120,
+            "safety_radius_m": 0.5,
+        },
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [side, side, 20]},
+        "uav": [
+            {"id": f"u{i:02d}", "start_m": pts[i], "goal_m": pts[int(perm[i])]} for i in range(n)
+        ],  # fmt: skip
     }
 
 

@@ -27,7 +27,7 @@ COMMANDS = {
     **SERVICE_COMMANDS,  # gcu, uav, record: the processes of a run
     "router": "dcuav.common.runtime.router",  # the zenoh router of a compose stack
     "health": "dcuav.common.runtime.router",  # a container's health check
-    "bench": "dcuav.common.bench",  # bench planner | avoidance | runtime | recording
+    "bench": "dcuav.common.bench",  # bench planner | avoidance | fleet | traffic | ...
 }
 COMMAND_MODULES = tuple(dict.fromkeys(COMMANDS.values()))
 
