@@ -586,6 +586,37 @@ def test_riccati_solve_matches_a_dense_solve(N, soft):
         )
 
 
+def test_iterative_refinement_reuses_the_factors_for_a_second_right_hand_side():
+    # `newton_step` corrects a Riccati step that fails its check by solving for its residual
+    # with the same factors (`riccati_factor`, `riccati_apply`): the corrections must solve the
+    # same system, and `riccati_defects` must be the dense residual, block by block.
+    from dcuav.uav.planner_kernel import riccati_apply, riccati_defects, riccati_factor
+
+    rng = np.random.default_rng(11)
+    for soft in (False, True):
+        N = 8
+        blocks, M, b, lam, dx = _riccati_system(rng, N, soft)
+        Ah, Qs, P, rd, rc, rN, cT, soft, qlo = blocks
+        W, Z, zpiv, Mt, tpiv, ok = riccati_factor(Ah, Qs, P, cT, soft, qlo)
+        assert ok
+        # A second right-hand side of the same system, through the same factors.
+        rd2, rc2, rN2 = rng.normal(size=rd.shape), rng.normal(size=rc.shape), rng.normal(size=12)
+        rc2[0] = 0.0  # row 0 unused
+        dLam, dX, ok = riccati_apply(Ah, Qs, W, Z, zpiv, Mt, tpiv, rd2, rc2, rN2, cT, soft, qlo)
+        blocks2 = (Ah, Qs, P, rd2, rc2, rN2, cT, soft, qlo)
+        Rd, Rc, RN, worst, scale = riccati_defects(*blocks2, dLam, dX)
+        assert ok and worst <= 1e3 * np.linalg.cond(M) * np.finfo(float).eps * scale
+        # The defects are left minus right-hand side: one refinement step from a perturbed
+        # solution recovers it to the same accuracy.
+        bad_lam, bad_x = dLam + 1e-3, dX.copy()
+        bad_x[1 : N if not soft else N + 1] += 1e-3
+        Rd, Rc, RN, worst_bad, _ = riccati_defects(*blocks2, bad_lam, bad_x)
+        assert worst_bad > 1e-6 * scale
+        eLam, eX, ok = riccati_apply(Ah, Qs, W, Z, zpiv, Mt, tpiv, -Rd, -Rc, RN, cT, soft, qlo)
+        fixed_lam, fixed_x = bad_lam + eLam, bad_x + eX
+        assert riccati_defects(*blocks2, fixed_lam, fixed_x)[3] <= 10 * max(worst, 1e-15 * scale)
+
+
 def test_riccati_solve_reports_a_singular_terminal_block():
     # P = 0 everywhere: nothing reaches x_N, W_N = 0, the hard terminal block is singular.
     from dcuav.uav.planner_kernel import riccati_solve
