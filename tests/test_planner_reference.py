@@ -226,9 +226,11 @@ def test_bench_planner_smoke(tmp_path, capsys):
     register_bench(parser.add_subparsers(dest="benchmark"))
     out = tmp_path / "bench.json"
     argv = ["planner", "--repeats", "2", "--count", "2", "--steps", "10", "--gradient-iter", "3"]
+    argv += ["--replan-scenes", "0"]  # the replans of the shipped scenarios only
     args = parser.parse_args([*argv, "--gradient-count", "1", "--json", str(out)])
     assert args.func(args) == 0
-    table = capsys.readouterr().out
+    output = capsys.readouterr().out
+    table, _, replans = output.partition("Replanning")
     rows = [line for line in table.splitlines() if line.startswith("| ")]
     # header, then {case 1, random} x {newton, gradient, ipopt, fatrop}
     assert len(rows) == 1 + 2 * 4
@@ -243,3 +245,17 @@ def test_bench_planner_smoke(tmp_path, capsys):
     assert (
         max(row["J1_rel_diff_max"] for row in report["summary"] if row["method"] == "newton") < 1e-6
     )
+    # The replanning table: {scenarios, new goal, retry} x the methods, on the same optimum.
+    from dcuav.common.bench.planner import REPLAN_METHODS
+
+    rows = [line for line in replans.splitlines() if line.startswith("| ")]
+    assert len(rows) == 1 + 3 * len(REPLAN_METHODS)
+    assert "| retry | 10 | 1 | newton warm | 3 | 3/3 |" in replans  # Case 1 and two pairs
+    summary = report["replan_summary"]
+    assert {r["set"] for r in summary} == {"scenarios", "new goal", "retry"}
+    for row in summary:
+        assert row["converged"] == row["problems"] or row["method"] == "fatrop cold", row
+        if row["method"].startswith("newton"):
+            assert row["J1_rel_diff_max"] < 1e-6, row
+    warm = [r for r in report["replan_records"] if r["method"] == "newton warm"]
+    assert all(len(r["times_s"]) == 2 for r in warm)

@@ -33,6 +33,29 @@ Flying, with the scenario's plant (`[plant] model`, `dcuav.common.domain.plant_s
 Routes. Planning "through intermediate goals g_1..g_K then to the goal" is K+1 calls of
 `dcuav.uav.planner.plan`, each leg from the full state where the last one ended (at rest at g_i,
 as the paper's T1 = [T_d1, T_d2, T_d]), N steps each.
+
+Warm starts (`warm_starts=True`, the default). The agent keeps its last `WARM_MEMORY` legs
+(start, end, the planner's result) and starts a new leg from one of them instead of the
+straight line (`dcuav.uav.planner.WarmStart`), the most recent that applies:
+
+- the same start and end (a hold or a route retried at a later tick from where the UAV still
+  is, or a leg shared by two candidate routes): that plan itself, which the planner accepts at
+  once (it already passes the KKT test);
+- the same start state, another end (the GCU's next candidate route, or another intermediate
+  goal from the same point): that plan with its end points moved (`WarmStart.moved`);
+- a start that is one of that plan's states j >= 1 (a replan in flight, kinematic plant: the
+  UAV is exactly on its approved plan): the plan's rest from state j, then at rest at its end
+  (`WarmStart.shifted`), with its end moved to the new one.
+
+States are compared exactly (a rigid-body UAV's true state is never on its plan: its replans
+in flight start cold). The planner starts from the guess only when its KKT residual is below
+the straight line's (on the replans of 10 avoidance scenes, each plain and maneuvering: 27 %
+of the moved guesses, 15 % of the shifted ones, which saved 7 % and 25 % of those calls'
+Newton iterations), and solves again from the straight line if a warm solve does not
+converge. The guess changes where the iteration starts, not the test it stops on; so the
+plans flown are the cold plans' optimum to the planner's tolerance (J1 within 1e-8 relative on
+the replans of real runs, `tests/test_planner_warm.py`), and the run's events and summaries
+are those of cold starts up to that round-off.
 """
 
 from __future__ import annotations
@@ -53,6 +76,8 @@ from dcuav.common.domain.plant_spec import (
 )
 from dcuav.common.domain.scenario import Scenario
 
+WARM_MEMORY = 8  # legs remembered for warm starts (a route has a few; candidates a few more)
+
 
 def plant_spec_of(scenario: Scenario, uav_id: str) -> PlantSpec:
     """The plant one UAV of `scenario` flies: its [plant], with the wind seeded from [wind]
@@ -66,7 +91,14 @@ def plant_spec_of(scenario: Scenario, uav_id: str) -> PlantSpec:
 class UavAgent:
     """One UAV of a scenario. `planner` defaults to `dcuav.uav.planner.plan` (same signature)."""
 
-    def __init__(self, scenario: Scenario, uav_id: str, *, planner: Callable | None = None):
+    def __init__(
+        self,
+        scenario: Scenario,
+        uav_id: str,
+        *,
+        planner: Callable | None = None,
+        warm_starts: bool = True,
+    ):
         spec = scenario.uav(uav_id)
         if planner is None:
             from dcuav.uav.planner import compile_kernels
@@ -88,6 +120,9 @@ class UavAgent:
         self._next_id = 0
         self.solve_times_s: list[float] = []  # wall time of every planner call (informative)
         self.failed_plans = 0
+        self.warm_starts = bool(warm_starts)
+        self._legs: list[tuple[np.ndarray, np.ndarray, object]] = []  # (start, end, result)
+        self.guesses: list[str] = []  # per planner call: "cold", "same", "moved", "shifted"
         self.rigid = scenario.plant.model == "rigid_body"
         self._rest_speed = rest_speed_mps(scenario.plant)
         self._goal_tolerance = goal_tolerance_m(scenario.plant)
@@ -257,7 +292,13 @@ class UavAgent:
         converged, feasible, residual, solve = True, True, 0.0, 0.0
         res_hist, lam_hist = [], []
         for end in ends:
-            r = self._planner(x, end, steps=self.steps, dt=self.dt_s, params=self.params)
+            kw = {}
+            warm = self._warm_start(x, end)
+            if warm is not None:
+                kw["warm_start"] = warm
+            r = self._planner(x, end, steps=self.steps, dt=self.dt_s, params=self.params, **kw)
+            self.guesses.append("cold" if warm is None else warm.source)
+            self._remember(x, end, r)
             states.append(r.states[1:])
             controls.append(r.controls)
             leg_ends.append(sum(len(c) for c in controls))
@@ -294,3 +335,30 @@ class UavAgent:
         self._next_id += 1
         self._pending[proposal.plan_id] = proposal
         return proposal
+
+    def _warm_start(self, x: np.ndarray, end: np.ndarray):
+        """The guess for the leg x -> end from the remembered legs (module docstring), or None."""
+        if not self.warm_starts:
+            return None
+        from dcuav.uav.planner import WarmStart
+
+        end = np.asarray(end, dtype=float)
+        for start, prev_end, r in reversed(self._legs):
+            if np.array_equal(start, x):
+                if np.array_equal(prev_end, end):
+                    return WarmStart.of(r, "same")
+                return WarmStart.of(r).moved(x, end, "moved")
+        for _, _, r in reversed(self._legs):
+            hits = np.flatnonzero(np.all(r.states[1:] == x, axis=1))
+            if hits.size:
+                return WarmStart.shifted(r, int(hits[0]) + 1).moved(x, end, "shifted")
+        return None
+
+    def _remember(self, x: np.ndarray, end: np.ndarray, result) -> None:
+        """Keep a converged leg for later warm starts (the last `WARM_MEMORY`)."""
+        if not (self.warm_starts and getattr(result, "converged", False)):
+            return
+        if getattr(result, "multipliers", None) is None or len(result.controls) != self.steps:
+            return
+        self._legs.append((x.copy(), np.array(end, dtype=float), result))
+        del self._legs[:-WARM_MEMORY]

@@ -98,6 +98,11 @@ class PlanResult:
     goal: np.ndarray = field(repr=False)
     weights: tuple[float, float] = (0.5, 0.5)
     multipliers: np.ndarray | None = field(default=None, repr=False)  # (N, 12) mu_k
+    # Where the iteration started: "straight_line" (cold), "warm" (a `WarmStart`),
+    # "straight_line_by_residual" (a warm start was given, but the straight line had the
+    # smaller KKT residual), or "warm_then_straight_line" (the warm solve did not converge;
+    # iterations, histories and time count both solves, the result is the cold one's).
+    initial_guess: str = "straight_line"
 
     @property
     def steps(self) -> int:
@@ -110,6 +115,92 @@ class PlanResult:
     def times_s(self, t0_s: float = 0.0) -> np.ndarray:
         """(N+1,) simulated times of the states."""
         return t0_s + self.dt * np.arange(self.steps + 1)
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """An initial guess for `plan` instead of the straight line: replanning starts from the
+    previous plan (`WarmStart.shifted`) rather than from scratch.
+
+    states: (N+1, 12), controls: (N, 4), multipliers: (N, 12) mu_k or None (then the hover
+    multipliers of the straight-line start). `plan` overwrites states[0] with its start and,
+    for the hard terminal, states[N] with its goal, so a guess for a neighbouring problem is
+    accepted as it is. `plan` starts from it when its KKT residual is smaller than the
+    straight line's (a guess moved to far-away end points can be worse than the straight
+    line), and solves again from the straight line if the warm solve does not converge. The
+    guess changes where the Newton iteration starts, not what it solves: it stops on the same
+    KKT test (`NewtonCoordinator.tol`). source: a label for reports.
+    """
+
+    states: np.ndarray
+    controls: np.ndarray
+    multipliers: np.ndarray | None = None
+    source: str = "given"
+
+    def __post_init__(self) -> None:
+        X = np.asarray(self.states, dtype=float)
+        U = np.asarray(self.controls, dtype=float)
+        n = U.shape[0] if U.ndim == 2 else -1
+        if U.ndim != 2 or U.shape[1] != 4 or n < 1:
+            raise ValueError(f"WarmStart.controls must be (N, 4), got shape {U.shape}")
+        if X.shape != (n + 1, NX):
+            raise ValueError(f"WarmStart.states must be ({n + 1}, {NX}), got shape {X.shape}")
+        arrays = [X, U]
+        if self.multipliers is not None:
+            L = np.asarray(self.multipliers, dtype=float)
+            if L.shape != (n, NX):
+                raise ValueError(
+                    f"WarmStart.multipliers must be ({n}, {NX}) or None, got shape {L.shape}"
+                )
+            arrays.append(L)
+        if not all(np.all(np.isfinite(a)) for a in arrays):
+            raise ValueError("WarmStart: states, controls and multipliers must be finite")
+
+    @property
+    def steps(self) -> int:
+        return len(self.controls)
+
+    @classmethod
+    def of(cls, result: PlanResult, source: str = "plan") -> WarmStart:
+        """The plan itself (its states, controls and multipliers) as a guess."""
+        return cls(result.states, result.controls, result.multipliers, source)
+
+    @classmethod
+    def shifted(cls, result: PlanResult, index: int, source: str = "shifted") -> WarmStart:
+        """A replan from state `index` of `result` (its time index_k dt later) to the same goal
+        with the same N: the rest of the plan, states index..N, then `index` steps at rest at
+        its end (hover thrust, which the Euler dynamics keep exactly, and the hover
+        multipliers). The rest of a converged plan is feasible and optimal for its own shorter
+        horizon (`tests/test_planner.py`: the tail of an optimal plan is optimal), so the
+        guess satisfies the dynamics and starts near the new optimum."""
+        N = result.steps
+        if not (isinstance(index, int | np.integer) and 0 <= index <= N):
+            raise ValueError(f"index must be an integer in 0..{N}, got {index!r}")
+        index = int(index)
+        p = result.params
+        end = np.asarray(result.states[-1], dtype=float)
+        X = np.vstack([result.states[index:], np.repeat(end[None], index, axis=0)])
+        hover = np.zeros((index, 4))
+        hover[:, 0] = p.hover_thrust_N
+        U = np.vstack([result.controls[index:], hover])
+        L = None
+        if result.multipliers is not None:
+            tail = np.zeros((index, NX))
+            tail[:, VZ] = -(p.m**2) * p.g / result.dt  # `_Problem.hover_multipliers` (cu = 1)
+            L = np.vstack([result.multipliers[index:], tail])
+        return cls(X, U, L, source)
+
+    def moved(self, start, goal, source: str | None = None) -> WarmStart:
+        """This guess for a problem with other end points: every state moved by the ramp
+        (1 - s_k) (start - states[0]) + s_k (goal - states[N]), s_k = k / N (the difference of
+        the two problems' straight-line guesses), controls and multipliers kept. A route the GCU
+        changes (another intermediate goal from the same state, the next candidate route) is
+        planned from the previous plan's shape instead of from the straight line."""
+        x0 = as_state(start, "start")
+        xg = as_state(goal, "goal")
+        s = np.linspace(0.0, 1.0, self.steps + 1)[:, None]
+        X = self.states + (1.0 - s) * (x0 - self.states[0]) + s * (xg - self.states[-1])
+        return WarmStart(X, self.controls, self.multipliers, source or self.source)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -134,7 +225,10 @@ class NewtonCoordinator:
     max_iter: int = 80
     max_angle_step_rad: float = 0.5
     yaw_regularisation: float = 0.1
-    nonmonotone: int = 4
+    # 8, not 4: on 40 random pairs at N = 200, dt = 0.05 s, 464 Newton iterations in all
+    # instead of 624 (median 11 instead of 12, the longest 30 instead of 55); at N = 10, dt = 1 s
+    # 329 instead of 367 (2 of 40 pairs changed); at N = 20, 50 and N = 10, dt = 0.2 s the same.
+    nonmonotone: int = 8
     min_step: float = 1e-6
     name: str = "newton"
 
@@ -338,8 +432,10 @@ class _NewtonSolver:
         self.banded += banded
         return (dX, dU, dLam) if ok else None
 
-    def solve(self, X, U, Lam, settings: NewtonCoordinator):
-        res = self.residual(X, U, Lam)
+    def solve(self, X, U, Lam, settings: NewtonCoordinator, res=None):
+        """Iterate from (X, U, Lam); res: their `residual` if the caller has it already."""
+        if res is None:
+            res = self.residual(X, U, Lam)
         phi, rmax = res[9], res[10]
         residuals, lambdas, merits = [rmax], [], [phi]
         reason = "converged" if rmax <= settings.tol else "max_iterations"
@@ -462,6 +558,7 @@ def plan(
     coordinator=None,
     terminal: str = "hard",
     weights: tuple[float, float] = (0.5, 0.5),
+    warm_start: WarmStart | None = None,
 ) -> PlanResult:
     """Plan an optimal trajectory from `start` to `goal` with the DC method.
 
@@ -470,7 +567,12 @@ def plan(
     `Params`; coordinator: None (the default Newton coordination), "newton", "gradient" or a
     settings object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2
     J2);
-    weights: (w1, w2), w_i >= 0, summing to 1.
+    weights: (w1, w2), w_i >= 0, summing to 1; warm_start: a `WarmStart` with N = steps to start
+    the Newton coordination from instead of the straight line (replanning), when its KKT
+    residual is the smaller of the two (the soft terminal starts its first inner solve from
+    it). If the warm solve does not converge, the problem is solved again from the straight
+    line (`PlanResult.initial_guess` says which start gave the result).
+    The gradient coordinator ignores it (the paper's starts from zero multipliers).
     """
     t_start = time.perf_counter()
     x0 = as_state(start, "start")
@@ -487,11 +589,40 @@ def plan(
     if w.shape != (2,) or np.any(w < 0) or not np.isclose(w.sum(), 1.0):
         raise ValueError(f"weights must be two numbers >= 0 summing to 1, got {weights!r}")
 
+    if warm_start is not None:
+        if not isinstance(warm_start, WarmStart):
+            raise ValueError(f"warm_start must be a WarmStart or None, got {warm_start!r}")
+        if warm_start.steps != steps:
+            raise ValueError(f"warm_start has N = {warm_start.steps}, the problem {steps}")
+        if isinstance(settings, GradientCoordinator):
+            warm_start = None
+    guess = "straight_line" if warm_start is None else "warm"
     if terminal == "hard":
         prob = _Problem(x0, xg, int(steps), float(dt), p)
-        out = _solve(prob, settings, *prob.straight_line(), prob.hover_multipliers())
+        out = None
+        cold = (*prob.straight_line(), prob.hover_multipliers())
+        if warm_start is not None:
+            # Start from whichever guess has the smaller KKT residual (squared 2-norm): a guess
+            # moved to other end points can start further from the optimum than the straight
+            # line (`WarmStart` docstring); the residuals are computed once either way.
+            solver = _NewtonSolver(prob)
+            warm = _warm_guess(prob, warm_start)
+            res_w, res_c = solver.residual(*warm), solver.residual(*cold)
+            if res_w[9] <= res_c[9]:
+                out = solver.solve(*warm, settings, res=res_w)
+                if out[3] != "converged":
+                    first, out, guess = out, None, "warm_then_straight_line"
+            else:
+                out, guess = solver.solve(*cold, settings, res=res_c), "straight_line_by_residual"
+        if out is None:
+            out = _solve(prob, settings, *cold)
+            if guess == "warm_then_straight_line":  # the warm attempt's work counts too
+                out = (*out[:4], np.concatenate([first[4], out[4]]),
+                       np.concatenate([first[5], out[5]]), out[6])  # fmt: skip
     else:
-        prob, out = _solve_minimax(x0, xg, int(steps), float(dt), p, w, settings)
+        soft = _Problem(x0, xg, int(steps), float(dt), p, cT=1.0)  # X[N] left free
+        warm = None if warm_start is None else _warm_guess(soft, warm_start)
+        prob, out = _solve_minimax(x0, xg, int(steps), float(dt), p, w, settings, warm=warm)
     X, U, Lam, reason, hist, lams, (D, ru, rx) = out
 
     J1 = 0.5 * float(np.sum(U**2))
@@ -525,7 +656,22 @@ def plan(
         goal=xg,
         weights=(float(w[0]), float(w[1])),
         multipliers=Lam,
+        initial_guess=guess,
     )
+
+
+def _warm_guess(prob: _Problem, warm: WarmStart):
+    """(X, U, Lam) of a warm start for `prob`: copies, X[0] = start, X[N] = goal when hard."""
+    X = np.array(warm.states, dtype=float)
+    U = np.array(warm.controls, dtype=float)
+    X[0] = prob.x0
+    if not prob.soft:
+        X[-1] = prob.goal
+    if warm.multipliers is None:
+        Lam = prob.hover_multipliers()
+    else:
+        Lam = np.array(warm.multipliers, dtype=float)
+    return X, U, Lam
 
 
 def _solve(prob: _Problem, settings, X, U, Lam=None):
@@ -540,7 +686,7 @@ def _solve(prob: _Problem, settings, X, U, Lam=None):
     return _NewtonSolver(prob).solve(X, U, Lam, settings)
 
 
-def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
+def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80, warm=None):
     """Soft terminal: min max(w1 J1, w2 J2) via the scalarisation a w1 J1 + (1 - a) w2 J2.
 
     h(a) = w1 J1(a) - w2 J2(a) decreases with a (more weight on effort, less on the goal):
@@ -555,7 +701,7 @@ def _solve_minimax(x0, xg, steps, dt, p, w, settings, max_outer: int = 80):
     if w[0] == 0 or w[1] == 0:
         raise ValueError(f"the soft-terminal minimax needs both weights > 0, got {w.tolist()}")
     straight = _Problem(x0, xg, steps, dt, p).straight_line()
-    warm = (*straight, None)
+    warm = (*straight, None) if warm is None else warm
     hist, lams = [], []
     lo, hi = -15.0, 15.0
     prob = out = None

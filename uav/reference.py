@@ -369,12 +369,18 @@ class FatropSolver:
         """The straight-line guess of `ReferenceSolver.initial_guess`."""
         return self._guess(self, start, goal)
 
-    def solve(self, start, goal) -> ReferenceResult:
-        """Solve from the straight-line cold start; start, goal: 3- or 12-vectors."""
+    def solve(self, start, goal, guess=None) -> ReferenceResult:
+        """Solve from the straight-line cold start, or from `guess` = (states (N+1, 12),
+        controls (N, 4)) (a primal warm start, as `dcuav bench planner` gives the DC planner's
+        replans: FATROP starts its multipliers as usual); start, goal: 3- or 12-vectors."""
         start = _full_state(start, "start")
         goal = _full_state(goal, "goal")
         N = self.steps
-        states0, controls0 = self.initial_guess(start, goal)
+        if guess is None:
+            states0, controls0 = self.initial_guess(start, goal)
+        else:
+            states0 = np.array(guess[0], dtype=float).reshape(N + 1, _NX)
+            controls0 = np.array(guess[1], dtype=float).reshape(N, _NU)
         x0 = np.concatenate([np.hstack([states0[:-1], controls0]).ravel(), states0[-1]])
         zeros = np.zeros(self._ng)
         t0 = time.perf_counter()

@@ -15,6 +15,25 @@ a 50 m box for horizons N dt of 10 s and more) with
   seen on this problem at a J1 within ~1e-11 of IPOPT's) is counted as not converged and named
   below the table; its time counts like any other.
 
+Replanning, apart from the cold starts above (`--replan-scenes`, `--no-replans`): the same
+problems planned again as a UAV replans, each from its warm start
+(`dcuav.uav.planner.WarmStart`) and, in the same run and interleaved, from the straight line:
+
+- ``retry`` (every set): from state 1 of the converged cold plan (the next tick) to the same
+  goal, the guess the rest of that plan then at rest at the goal (`WarmStart.shifted`);
+- ``new goal`` (every set): from the same start to the goal moved by 10 % of the distance in a
+  seeded random direction (another intermediate goal), the guess the cold plan with its end
+  moved (`WarmStart.moved`);
+- ``scenarios`` (N = 10, dt = 1 s, the shipped scenes' setting): every planner call the UAV
+  agents warm-started in runs of the shipped kinematic-plant scenarios and of
+  `--replan-scenes` avoidance scenes (`dcuav bench avoidance`'s, plain and maneuvering), with
+  the guess the agent chose (`dcuav.uav.agent`: ``same``, ``moved``, ``shifted``).
+
+Methods there: newton cold and warm, FATROP cold, IPOPT cold (the J1 reference). FATROP from
+the same primal guess (`FatropSolver.solve(..., guess=)`) is not timed: on the retry of seed 0
+at N = 10 it did not return. The warm rows' ratio is to the
+cold newton and to the cold FATROP median on the same problems.
+
 The DC planner's compiled kernels are likewise made ready (loaded from numba's cache, or
 compiled) before anything is timed, and that time is reported apart.
 
@@ -28,6 +47,7 @@ problem so that load from other processes hits them alike. The output is a Markd
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import platform
 import statistics
@@ -77,6 +97,15 @@ def register_bench(sub) -> None:
         default=5,
         help="random pairs the gradient coordinator also runs, after Case 1 (5)",
     )
+    parser.add_argument(
+        "--replan-scenes",
+        type=int,
+        default=5,
+        help="avoidance scenes (each plain and maneuvering) whose replans are timed (5)",
+    )
+    parser.add_argument(
+        "--no-replans", action="store_true", help="time the cold starts only (no replan table)"
+    )
     parser.add_argument("--json", metavar="PATH", help="write every record and the summary")
     parser.set_defaults(func=_main)
 
@@ -95,6 +124,7 @@ def _main(args: argparse.Namespace) -> int:
         ("--count", args.count, 0),
         ("--gradient-iter", args.gradient_iter, 1),
         ("--gradient-count", args.gradient_count, 0),
+        ("--replan-scenes", args.replan_scenes, 0),
     ):
         if value < low:
             raise CliError(f"{name} must be >= {low}, got {value}")
@@ -118,6 +148,8 @@ def _main(args: argparse.Namespace) -> int:
         seed=args.seed,
         gradient_iter=args.gradient_iter,
         gradient_count=args.gradient_count,
+        replans=not args.no_replans,
+        replan_scenes=args.replan_scenes,
     )
     print(format_report(report))
     if args.json:
@@ -197,6 +229,8 @@ def run(
     gradient_iter: int = 1000,
     gradient_count: int = 5,
     progress=True,
+    replans: bool = True,
+    replan_scenes: int = 5,
 ) -> dict:
     """Run the benchmark; returns a JSON-ready dict with `records` and `summary`.
 
@@ -235,6 +269,14 @@ def run(
                 rec |= {"start": start.tolist(), "goal": goal.tolist()}
                 records.append(rec)
     summary = _summarise(records, [N for N, _ in sets])
+    replan_records = []
+    if replans:
+        items = []
+        for N, dt in sets:
+            items += synthetic_replans(N, float(dt), params, problems(count, seed, N * dt), seed)
+        items += scenario_replans(replan_scenes, seed)
+        replan_records = time_replans(items, repeats, newton_tol, progress)
+    replan_summary = summarise_replans(replan_records)
     return {
         "benchmark": "planner",
         "settings": {
@@ -263,7 +305,176 @@ def run(
         "dc_kernels_s": kernels_s,
         "summary": summary,
         "records": records,
+        "replans": {"scenes": replan_scenes if replans else 0, "enabled": bool(replans)},
+        "replan_summary": replan_summary,
+        "replan_records": replan_records,
     }
+
+
+# FATROP from the same primal guess is not timed: on the retry replan of seed 0 (N = 10) it did
+# not return (killed after minutes; its cold solve of the same problem takes 6 ms).
+REPLAN_METHODS = ("newton cold", "newton warm", "fatrop cold", "ipopt cold")
+NEW_GOAL_FRACTION = 0.1  # "new goal": the goal moved by this fraction of the start-goal distance
+
+
+def synthetic_replans(N: int, dt: float, params: str, probs, seed: int) -> list[dict]:
+    """The ``retry`` and ``new goal`` replans of each problem's converged cold plan (module
+    docstring): dicts with set, kind, problem, start, goal (12,), N, dt, params, warm."""
+    from dcuav.uav.planner import WarmStart, plan
+
+    rng = np.random.default_rng([seed, N, 17])
+    out = []
+    for label, start, goal in probs:
+        r = plan(start, goal, steps=N, dt=dt, params=params)
+        direction = rng.normal(size=3)
+        if not r.converged:
+            continue
+        base = {"set": "retry", "N": N, "dt": dt, "params": params, "problem": label}
+        out.append(base | {"kind": "retry", "start": r.states[1], "goal": r.states[-1],
+                           "warm": WarmStart.shifted(r, 1)})  # fmt: skip
+        moved = np.array(goal, float) + NEW_GOAL_FRACTION * np.linalg.norm(
+            np.subtract(goal, start)
+        ) * direction / np.linalg.norm(direction)
+        warm = WarmStart.of(r).moved(r.states[0], moved)
+        out.append(base | {"set": "new goal", "kind": "moved", "start": r.states[0],
+                           "goal": warm.states[-1], "warm": warm})  # fmt: skip
+    return out
+
+
+def scenario_replans(scenes: int, seed: int) -> list[dict]:
+    """Every warm-started planner call of the UAV agents in in-process runs of the shipped
+    kinematic scenarios and of `scenes` avoidance scenes (plain and maneuvering, `seed`)."""
+    from dcuav.common.bench.avoidance import random_scene
+    from dcuav.common.domain.scenario import Scenario, shipped
+    from dcuav.gcu.sim import run_scenario
+    from dcuav.uav.planner import plan
+
+    out = []
+    runs = [(name, Scenario.load(name)) for name in shipped()]
+    runs = [(name, sc) for name, sc in runs if sc.plant.model == "kinematic"]
+    for i in range(scenes):
+        for maneuvering in (False, True):
+            tag = "m" if maneuvering else ""
+            runs.append((f"scene{i}{tag}", random_scene(seed, i, maneuvering=maneuvering)))
+    for name, sc in runs:
+
+        def recording(x, g, *, warm_start=None, name=name, **kw):
+            r = plan(x, g, warm_start=warm_start, **kw)
+            if warm_start is not None:
+                out.append({"set": "scenarios", "kind": warm_start.source, "problem": name,
+                            "N": kw["steps"], "dt": kw["dt"], "params": kw["params"],
+                            "start": np.array(x, float), "goal": np.array(r.goal, float),
+                            "warm": warm_start})  # fmt: skip
+            return r
+
+        run_scenario(sc, planner=recording)
+    return out
+
+
+def time_replans(items: list[dict], repeats: int, tol: float, progress) -> list[dict]:
+    """Each replan by every method of `REPLAN_METHODS`, interleaved; one record each."""
+    records = []
+    for i, it in enumerate(items):
+        if progress and (i % 20 == 0 or i == len(items) - 1):
+            print(f"bench planner: replan {i + 1}/{len(items)} ({it['set']}, N={it['N']})",
+                  file=progress)  # fmt: skip
+        N, dt = it["N"], it["dt"]
+        calls = _replan_calls(it, tol)
+        for method, fn in calls.items():
+            samples, r = _timed(fn, repeats)
+            converged = bool(r.converged if method.startswith("newton") else r.success)
+            records.append({
+                "set": it["set"], "kind": it["kind"], "problem": it["problem"], "steps": N,
+                "dt": dt, "method": method, "converged": converged,
+                "iterations": int(r.iterations), "J1": float(r.J1), "times_s": samples,
+                "initial_guess": getattr(r, "initial_guess", None), "index": i,
+            })  # fmt: skip
+    return records
+
+
+def _replan_calls(it: dict, tol: float) -> dict:
+    """The calls `time_replans` times for one replan, by method."""
+    from dcuav.uav.planner import plan
+    from dcuav.uav.reference import fatrop_solver, reference_solver
+
+    N, dt, params, x, g, warm = (it[k] for k in ("N", "dt", "params", "start", "goal", "warm"))
+    fatrop = fatrop_solver(N, dt, params, tol=tol)
+    ipopt = reference_solver(N, dt, params, tol=tol)
+    return {
+        "newton cold": lambda: plan(x, g, steps=N, dt=dt, params=params),
+        "newton warm": lambda: plan(x, g, steps=N, dt=dt, params=params, warm_start=warm),
+        "fatrop cold": lambda: fatrop.solve(x, g),
+        "ipopt cold": lambda: ipopt.solve(x, g),
+    }
+
+
+def summarise_replans(records: list[dict]) -> list[dict]:
+    """One row per (set, N, method): medians over the set's replans; ratios of medians over the
+    same replans to the cold newton and cold FATROP ones; J1 relative to IPOPT's."""
+    rows = []
+    keys = sorted({(r["set"], r["steps"], r["dt"]) for r in records},
+                  key=lambda k: (k[0] != "scenarios", k[0], k[1]))  # fmt: skip
+    for set_name, N, dt in keys:
+        sel = [r for r in records if (r["set"], r["steps"]) == (set_name, N)]
+        by = {m: {r["index"]: r for r in sel if r["method"] == m} for m in REPLAN_METHODS}
+        base = {m: statistics.median(t for r in by[m].values() for t in r["times_s"])
+                for m in ("newton cold", "fatrop cold")}  # fmt: skip
+        for method in REPLAN_METHODS:
+            rs = list(by[method].values())
+            times = [t for r in rs for t in r["times_s"]]
+            rel = [abs(r["J1"] - by["ipopt cold"][r["index"]]["J1"])
+                   / abs(by["ipopt cold"][r["index"]]["J1"]) for r in rs]  # fmt: skip
+            rows.append({
+                "set": set_name, "steps": N, "dt": dt, "method": method, "problems": len(rs),
+                "converged": sum(r["converged"] for r in rs),
+                "iterations_median": statistics.median(r["iterations"] for r in rs),
+                "median_s": statistics.median(times),
+                "ratio_to_newton_cold": statistics.median(times) / base["newton cold"],
+                "ratio_to_fatrop_cold": statistics.median(times) / base["fatrop cold"],
+                "J1_rel_diff_max": max(rel),
+                "fell_back": sum(r["initial_guess"] == "warm_then_straight_line" for r in rs),
+                "kinds": dict(sorted(collections.Counter(r["kind"] for r in rs).items())),
+            })  # fmt: skip
+    return rows
+
+
+def format_replans(report: dict) -> list[str]:
+    """The replanning table and its legend (none when the replans were not timed)."""
+    rows = report.get("replan_summary") or []
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Replanning (warm starts; cold rows on the same problems, the same run):",
+        "",
+        "| set | N | dt (s) | method | problems | converged | median iters | median (ms) "
+        "| ratio to newton cold | ratio to FATROP cold | max J1 rel. diff |",
+        "|---|---:|---:|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for row in rows:
+        lines.append(
+            f"| {row['set']} | {row['steps']} | {row['dt']:g} | {row['method']} "
+            f"| {row['problems']} | {row['converged']}/{row['problems']} "
+            f"| {row['iterations_median']:g} | {1e3 * row['median_s']:.3f} "
+            f"| {row['ratio_to_newton_cold']:.2f} | {row['ratio_to_fatrop_cold']:.2f} "
+            f"| {row['J1_rel_diff_max']:.1e} |"
+        )
+    kinds = {}
+    for row in rows:
+        if row["set"] == "scenarios" and row["method"] == "newton warm":
+            kinds = row["kinds"]
+    fell = sum(r["fell_back"] for r in rows if r["method"] == "newton warm")
+    lines += [
+        "",
+        "retry: from the cold plan's state 1 to its goal (guess: its rest, then at rest); new "
+        f"goal: the goal moved by {NEW_GOAL_FRACTION:g} x the distance (guess: the plan, its end "
+        "moved); scenarios: the agents' warm-started calls in the shipped kinematic scenarios "
+        f"and {report['replans']['scenes']} avoidance scenes x 2 ("
+        + ", ".join(f"{k}: {v}" for k, v in kinds.items())
+        + f"). J1 difference relative to IPOPT's (cold). Warm solves that fell back to the "
+        f"straight line: {fell}.",
+    ]
+    return lines
 
 
 def _summarise(records: list[dict], steps) -> list[dict]:
@@ -383,4 +594,5 @@ def format_report(report: dict) -> str:
                 f"Not converged ({r['set']}, N={r['steps']}, {r['method']}): "
                 f"{', '.join(r['failed'])}."
             )
+    lines += format_replans(report)
     return "\n".join(lines)
