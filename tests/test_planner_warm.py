@@ -57,9 +57,13 @@ def test_a_guess_further_from_the_optimum_than_the_straight_line_is_not_used():
     cold = plan(*CASE1)
     X = cold.states.copy()
     X[1:-1, 6] = 3.0  # rolled upside down all the way: a larger KKT residual
-    got = plan(*CASE1, warm_start=WarmStart(X, cold.controls))
+    got = plan(*CASE1, warm_start=WarmStart(X, cold.controls, compare=True))
     assert got.converged and got.initial_guess == "straight_line_by_residual"
     np.testing.assert_array_equal(got.states, cold.states)  # the very cold solve
+    # Without `compare` the guess is used, wherever it starts.
+    assert plan(*CASE1, warm_start=WarmStart(X, cold.controls)).initial_guess != (
+        "straight_line_by_residual"
+    )
 
 
 def test_a_warm_start_that_fails_falls_back_to_the_straight_line():

@@ -47,15 +47,17 @@ straight line (`dcuav.uav.planner.WarmStart`), the most recent that applies:
   UAV is exactly on its approved plan): the plan's rest from state j, then at rest at its end
   (`WarmStart.shifted`), with its end moved to the new one.
 
-States are compared exactly (a rigid-body UAV's true state is never on its plan: its replans
-in flight start cold). The planner starts from the guess only when its KKT residual is below
-the straight line's (on the replans of 10 avoidance scenes, each plain and maneuvering: 27 %
-of the moved guesses, 15 % of the shifted ones, which saved 7 % and 25 % of those calls'
-Newton iterations), and solves again from the straight line if a warm solve does not
-converge. The guess changes where the iteration starts, not the test it stops on; so the
-plans flown are the cold plans' optimum to the planner's tolerance (J1 within 1e-8 relative on
-the replans of real runs, `tests/test_planner_warm.py`), and the run's events and summaries
-are those of cold starts up to that round-off.
+States are compared exactly (a rigid-body UAV's true state is never on its plan: its replans in
+flight start cold). A moved guess is used only when its KKT residual is below the straight
+line's (`WarmStart.compare`): on the replans of 10 avoidance scenes, each plain and
+maneuvering, 27 % of the 94 moved guesses were, and those calls took 7 % fewer Newton
+iterations in all than from the straight line (used always, a moved guess took more on 46 % of
+them); a shifted guess is used always (110 calls: 13 % fewer iterations, none took more). The
+planner solves again from the straight line if a warm solve does not converge. The guess
+changes where the iteration starts, not the test it stops on; so the plans flown are the cold
+plans' optimum to the planner's tolerance (J1 within 1e-8 relative on the replans of real runs,
+`tests/test_planner_warm.py`), and the run's events and summaries are those of cold starts up
+to that round-off.
 """
 
 from __future__ import annotations
@@ -351,7 +353,8 @@ class UavAgent:
         for _, _, r in reversed(self._legs):
             hits = np.flatnonzero(np.all(r.states[1:] == x, axis=1))
             if hits.size:
-                return WarmStart.shifted(r, int(hits[0]) + 1).moved(x, end, "shifted")
+                guess = WarmStart.shifted(r, int(hits[0]) + 1)
+                return guess.moved(x, end, "shifted", compare=False)
         return None
 
     def _remember(self, x: np.ndarray, end: np.ndarray, result) -> None:

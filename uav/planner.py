@@ -125,9 +125,13 @@ class WarmStart:
     states: (N+1, 12), controls: (N, 4), multipliers: (N, 12) mu_k or None (then the hover
     multipliers of the straight-line start). `plan` overwrites states[0] with its start and,
     for the hard terminal, states[N] with its goal, so a guess for a neighbouring problem is
-    accepted as it is. `plan` starts from it when its KKT residual is smaller than the
-    straight line's (a guess moved to far-away end points can be worse than the straight
-    line), and solves again from the straight line if the warm solve does not converge. The
+    accepted as it is. With `compare` (the default of `moved`), `plan` starts from it only
+    when its KKT residual is smaller than the straight line's (a guess moved to far-away end
+    points can be worse than the straight line: on the agents' replans in avoidance scenes, 46 %
+    of the moved guesses took more iterations than the straight line, 17 % fewer); a shifted
+    guess, whose residual is large where its rest is joined to the padding, is used as it is
+    (it never took more iterations there). `plan` solves again from the straight line if the
+    warm solve does not converge. The
     guess changes where the Newton iteration starts, not what it solves: it stops on the same
     KKT test (`NewtonCoordinator.tol`). source: a label for reports.
     """
@@ -136,6 +140,7 @@ class WarmStart:
     controls: np.ndarray
     multipliers: np.ndarray | None = None
     source: str = "given"
+    compare: bool = False  # start from it only if its KKT residual is below the straight line's
 
     def __post_init__(self) -> None:
         X = np.asarray(self.states, dtype=float)
@@ -190,7 +195,7 @@ class WarmStart:
             L = np.vstack([result.multipliers[index:], tail])
         return cls(X, U, L, source)
 
-    def moved(self, start, goal, source: str | None = None) -> WarmStart:
+    def moved(self, start, goal, source: str | None = None, *, compare: bool = True) -> WarmStart:
         """This guess for a problem with other end points: every state moved by the ramp
         (1 - s_k) (start - states[0]) + s_k (goal - states[N]), s_k = k / N (the difference of
         the two problems' straight-line guesses), controls and multipliers kept. A route the GCU
@@ -200,7 +205,7 @@ class WarmStart:
         xg = as_state(goal, "goal")
         s = np.linspace(0.0, 1.0, self.steps + 1)[:, None]
         X = self.states + (1.0 - s) * (x0 - self.states[0]) + s * (xg - self.states[-1])
-        return WarmStart(X, self.controls, self.multipliers, source or self.source)
+        return WarmStart(X, self.controls, self.multipliers, source or self.source, compare)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -568,10 +573,10 @@ def plan(
     settings object; terminal: "hard" (p_N = p_d, the paper's) or "soft" (minimax of w1 J1 and w2
     J2);
     weights: (w1, w2), w_i >= 0, summing to 1; warm_start: a `WarmStart` with N = steps to start
-    the Newton coordination from instead of the straight line (replanning), when its KKT
-    residual is the smaller of the two (the soft terminal starts its first inner solve from
-    it). If the warm solve does not converge, the problem is solved again from the straight
-    line (`PlanResult.initial_guess` says which start gave the result).
+    the Newton coordination from instead of the straight line (replanning; with its `compare`,
+    only when its KKT residual is the smaller of the two; the soft terminal starts its first
+    inner solve from it). If the warm solve does not converge, the problem is solved again
+    from the straight line (`PlanResult.initial_guess` says which start gave the result).
     The gradient coordinator ignores it (the paper's starts from zero multipliers).
     """
     t_start = time.perf_counter()
@@ -602,13 +607,14 @@ def plan(
         out = None
         cold = (*prob.straight_line(), prob.hover_multipliers())
         if warm_start is not None:
-            # Start from whichever guess has the smaller KKT residual (squared 2-norm): a guess
-            # moved to other end points can start further from the optimum than the straight
-            # line (`WarmStart` docstring); the residuals are computed once either way.
+            # With `compare`, start from whichever guess has the smaller KKT residual (squared
+            # 2-norm): a guess moved to other end points can start further from the optimum
+            # than the straight line (`WarmStart` docstring); each residual is computed once.
             solver = _NewtonSolver(prob)
             warm = _warm_guess(prob, warm_start)
-            res_w, res_c = solver.residual(*warm), solver.residual(*cold)
-            if res_w[9] <= res_c[9]:
+            res_w = solver.residual(*warm)
+            res_c = solver.residual(*cold) if warm_start.compare else None
+            if res_c is None or res_w[9] <= res_c[9]:
                 out = solver.solve(*warm, settings, res=res_w)
                 if out[3] != "converged":
                     first, out, guess = out, None, "warm_then_straight_line"
