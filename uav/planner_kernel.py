@@ -441,6 +441,8 @@ def riccati_factor(Ah, Qs, P, cT, soft, qlo):
     AY = np.empty((NX, NX))
     Mt = np.empty((NX, NX))
     tpiv = np.zeros(NX, np.int64)
+    cols = np.zeros((NX, NX), np.int64)  # per row of Ahat_k, its nonzero columns
+    ncol = np.zeros(NX, np.int64)
     for r in range(NX):
         for j in range(NX):
             W[1, r, j] = P[0, r, j]
@@ -469,23 +471,30 @@ def riccati_factor(Ah, Qs, P, cT, soft, qlo):
                 for t in range(nq):
                     s -= Wk[r, qlo + t] * T[t, j]
                 Y[r, j] = s
-        # W_{k+1} = P_k + Ahat Y Ahat^T (Ahat is sparse: zeros skipped), symmetrised.
+        # W_{k+1} = P_k + Ahat Y Ahat^T (Ahat is sparse: its nonzeros listed per row once, in
+        # column order, so the sums are those of skipping the zeros), symmetrised.
+        for r in range(NX):
+            n = 0
+            for t in range(NX):
+                if Ah[k, r, t] != 0.0:
+                    cols[r, n] = t
+                    n += 1
+            ncol[r] = n
         for r in range(NX):
             for j in range(NX):
                 AY[r, j] = 0.0
-            for t in range(NX):
+            for q in range(ncol[r]):
+                t = cols[r, q]
                 a = Ah[k, r, t]
-                if a != 0.0:
-                    for j in range(NX):
-                        AY[r, j] += a * Y[t, j]
+                for j in range(NX):
+                    AY[r, j] += a * Y[t, j]
         Wn = W[k + 1]
         for r in range(NX):
             for j in range(r + 1):
                 s = P[k, r, j]
-                for t in range(NX):
-                    a = Ah[k, j, t]
-                    if a != 0.0:
-                        s += AY[r, t] * a
+                for q in range(ncol[j]):
+                    t = cols[j, q]
+                    s += AY[r, t] * Ah[k, j, t]
                 Wn[r, j] = s
         for r in range(NX):
             for j in range(r + 1, NX):
