@@ -116,8 +116,28 @@ def test_an_impossible_climb_is_reported_not_clipped():
 def test_newton_settings_are_validated():
     with pytest.raises(ValueError, match="tol"):
         NewtonCoordinator(tol=0)
+    with pytest.raises(ValueError, match="yaw_regularisation_above"):
+        NewtonCoordinator(yaw_regularisation_above=-1e-3)
     with pytest.raises(ValueError, match="safety"):
         GradientCoordinator(safety=1.5)
+
+
+def test_plain_newton_steps_near_the_solution_reach_the_same_optimum_sooner():
+    # N = 200, dt = 0.05 s: with the yaw proximal term on down to the solution and the first
+    # full step judged by the KKT merit alone, the residual zig-zagged (seed 0: 14 iterations,
+    # seed 3: 16); plain Newton steps below 1e-3 and the first step judged by the defects
+    # take 9 for either. The same KKT point (the stopping test is unchanged).
+    from dcuav.uav.reference import random_pair
+
+    before = NewtonCoordinator(yaw_regularisation_above=0.0, first_step_by_defects=False)
+    for seed in (0, 3):
+        start, goal = random_pair(seed, 10.0)
+        new = plan(start, goal, steps=200, dt=0.05)
+        old = plan(start, goal, steps=200, dt=0.05, coordinator=before)
+        assert new.converged and old.converged
+        assert new.iterations <= 9 < old.iterations, (new.iterations, old.iterations)
+        assert abs(new.J1 - old.J1) <= 1e-9 * old.J1
+        assert np.max(np.abs(new.controls - old.controls)) <= 1e-6
 
 
 @pytest.mark.parametrize(
@@ -187,10 +207,11 @@ def test_plan_command_prints_a_readable_table():
     from dcuav.common.domain.model import CONTROL_NAMES, ROTOR_NAMES, STATE_NAMES
 
     # Case 1; one far from the origin (wide numbers, and it does not converge in 80
-    # iterations: exit 1); a soft terminal.
+    # iterations: exit 1; with 12 steps it converges since the plain Newton steps near the
+    # solution); a soft terminal.
     cases = [
         (0, "--start", "5,7,2", "--goal", "10,33,45", "--steps", "5", "--dt", "2"),
-        (1, "--start=-950,-7,2", "--goal", "990,-330,450", "--steps", "12"),
+        (1, "--start=-950,-7,2", "--goal", "990,-330,450", "--steps", "11"),
         (0, "--start", "0,0,0", "--goal", "3,4,5", "--terminal", "soft"),
     ]
     for code, *args in cases:

@@ -22,8 +22,10 @@ form, its own copies p_k, mu_k). The two coordinators differ in how the levels a
   min(`FORCING_MAX`, ||r||)), and, when the check fails, in band storage by Gaussian
   elimination with partial pivoting (LAPACK's banded algorithm, compiled with the stages);
   then each stage back-substitutes its own control update.
-  A backtracking line search on the squared KKT residual makes it converge from the
-  straight-line guess; near the solution full steps give quadratic convergence. The fixed
+  A backtracking line search on the squared KKT residual (the first full step also accepted
+  when it reduces the dynamics defects) makes it converge from the straight-line guess; near
+  the solution plain, full Newton steps give quadratic convergence (the yaw proximal term of
+  `NewtonCoordinator` is dropped below a residual of 1e-3). The fixed
   point is the KKT point of the whole problem, so it is the optimum an independent solver
   finds (tests compare with CasADi + IPOPT).
 * ``GradientCoordinator``: the paper's gradient flows (eqs. 36-43) with the adaptive
@@ -221,19 +223,33 @@ class NewtonCoordinator:
     only through the tilt), which makes the KKT matrix nearly singular; a proximal term
     c * r on the yaw states, r the current max-abs KKT residual, keeps the steps there short
     and vanishes at the solution (the fixed point is unchanged, the convergence stays
-    superlinear, as with Levenberg-Marquardt's mu ~ ||r||). nonmonotone: the line search
-    accepts a step that decreases the squared KKT residual below the largest of the last
-    `nonmonotone` values (Grippo-Lampariello-Lucidi). min_step: smallest step tried.
+    superlinear, as with Levenberg-Marquardt's mu ~ ||r||). yaw_regularisation_above: the
+    proximal term is applied only while r is above it, plain Newton steps below (near the
+    solution the term, small as it is, is not small against the yaw curvature: at N = 200,
+    dt = 0.05 s it shortened the yaw steps and kept the residual zig-zagging between 1e-3 and
+    1e-7 for 6-10 iterations, docs/benchmarks.md); once a plain step had to be shortened by
+    the line search, the term is applied for the rest of the solve (without that, Case 1 at
+    N = 4 cycled). nonmonotone: the line search accepts a step that decreases the squared
+    KKT residual below the largest of the last `nonmonotone` values
+    (Grippo-Lampariello-Lucidi). first_step_by_defects: the first iteration also accepts the
+    full Newton step (step length 1: the angle bound did not shorten it) when it decreases
+    the dynamics defects (squared 2-norm), as a filter line search accepts a step that
+    reduces the infeasibility (FATROP and IPOPT take that first step): from the straight
+    line with the hover multipliers the stage conditions hold exactly, and the first step
+    trades a larger stationarity residual for near-feasibility, which the KKT merit alone
+    rejects. min_step: smallest step tried.
     """
 
     tol: float = 1e-10  # max-abs KKT residual, unscaled: at least as strict as IPOPT at 1e-10
     max_iter: int = 80
     max_angle_step_rad: float = 0.5
     yaw_regularisation: float = 0.1
+    yaw_regularisation_above: float = 1e-3
     # 8, not 4: on 40 random pairs at N = 200, dt = 0.05 s, 464 Newton iterations in all
     # instead of 624 (median 11 instead of 12, the longest 30 instead of 55); at N = 10, dt = 1 s
     # 329 instead of 367 (2 of 40 pairs changed); at N = 20, 50 and N = 10, dt = 0.2 s the same.
     nonmonotone: int = 8
+    first_step_by_defects: bool = True
     min_step: float = 1e-6
     name: str = "newton"
 
@@ -242,6 +258,9 @@ class NewtonCoordinator:
         _check_positive(self, "min_step")
         if not (np.isfinite(self.yaw_regularisation) and self.yaw_regularisation >= 0):
             raise ValueError(f"yaw_regularisation must be >= 0, got {self.yaw_regularisation}")
+        above = self.yaw_regularisation_above
+        if not (np.isfinite(above) and above >= 0):
+            raise ValueError(f"yaw_regularisation_above must be >= 0, got {above}")
 
 
 @dataclass(frozen=True)
@@ -444,11 +463,14 @@ class _NewtonSolver:
         phi, rmax = res[9], res[10]
         residuals, lambdas, merits = [rmax], [], [phi]
         reason = "converged" if rmax <= settings.tol else "max_iterations"
+        shift_back = False
         for _ in range(settings.max_iter if reason != "converged" else 0):
             if not np.isfinite(phi):
                 reason = "nonfinite"
                 break
-            step = self.step(res, settings.yaw_regularisation * min(rmax, 1.0))
+            shift = settings.yaw_regularisation * min(rmax, 1.0)
+            plain = rmax <= settings.yaw_regularisation_above and not shift_back
+            step = self.step(res, 0.0 if plain else shift)
             if step is None:
                 reason = "singular_coordination"
                 break
@@ -456,12 +478,25 @@ class _NewtonSolver:
             dang = np.max(np.abs(dX[:, ANG]))
             alpha = min(1.0, settings.max_angle_step_rad / dang) if dang > 0 else 1.0
             reference = max(merits[-settings.nonmonotone :])
+            # The first iteration's full step is also accepted if it reduces the defects.
+            defects = (
+                float(np.sum(res[0] ** 2))
+                if settings.first_step_by_defects and len(merits) == 1 and alpha == 1.0
+                else None
+            )
             rejected_nonfinite = False
             while alpha >= settings.min_step:
                 Xt, Ut, Lt = X + alpha * dX, U + alpha * dU, Lam + alpha * dLam
                 trial = self.residual(Xt, Ut, Lt)
                 phi_t, rmax_t = trial[9], trial[10]
                 if phi_t <= (1.0 - 1e-4 * alpha) * reference:
+                    break
+                if (
+                    defects is not None
+                    and alpha == 1.0
+                    and np.isfinite(phi_t)
+                    and float(np.sum(trial[0] ** 2)) <= (1.0 - 1e-4) * defects
+                ):
                     break
                 rejected_nonfinite = not np.isfinite(phi_t)
                 alpha *= 0.5
@@ -471,6 +506,8 @@ class _NewtonSolver:
                 )
                 reason = "infeasible_rotor_command" if infeasible else "line_search_failed"
                 break
+            if plain and alpha < 1.0:
+                shift_back = True
             X, U, Lam, res = Xt, Ut, Lt, trial
             phi, rmax = phi_t, rmax_t
             residuals.append(rmax)
