@@ -645,3 +645,42 @@ def test_placements_name_the_first_pair_the_nested_loops_would():
             assert got is not None and all(w in got for w in want), (got, want)
         refused += want is not None
     assert 10 < refused < 50  # both outcomes were met
+
+
+def test_a_file_is_parsed_once_per_content(tmp_path):
+    """`from_file` gives the same immutable object for the same bytes at the same path (a
+    fleet's processes, forked from a server that parsed it, do not parse it again); a changed
+    file is read anew; a broken one raises every time, and once fixed it loads."""
+    path = tmp_path / "s.toml"
+    text = (SCENARIO_DIR / "case1.toml").read_text()
+    path.write_text(text)
+    first = Scenario.from_file(path)
+    assert Scenario.load(str(path)) is first and Scenario.from_file(path) is first
+    path.write_text(text.replace('name = "case1"', 'name = "changed"'))
+    assert Scenario.from_file(path).name == "changed"
+    path.write_text(text.replace("[scenario]", "[scenario", 1))
+    for _ in range(2):
+        with pytest.raises(ScenarioError, match="not valid TOML"):
+            Scenario.from_file(path)
+    path.write_text(text)
+    assert Scenario.from_file(path) == first
+    path.write_bytes(b"\xff\xfe[scenario]\n")
+    with pytest.raises(ScenarioError, match=r"s\.toml: toml: not valid TOML \(not UTF-8"):
+        Scenario.from_file(path)
+
+
+def test_the_fork_server_parses_a_service_childs_scenario_before_forking_it(tmp_path):
+    from dcuav.common.domain import scenario as module
+    from dcuav.common.runtime.forkserver import _parse_scenario
+
+    path = tmp_path / "fleet.toml"
+    path.write_text((SCENARIO_DIR / "crossing.toml").read_text())
+    before = module._parse.cache_info()
+    _parse_scenario(["uav", str(path), "--id", "west"])
+    assert module._parse.cache_info().misses == before.misses + 1  # parsed here
+    Scenario.load(str(path))  # what the child does: found parsed
+    assert module._parse.cache_info().hits == before.hits + 1
+    for args in (["auth", str(path)], ["uav", "--help"], ["gcu"], ["record", "no_such"]):
+        _parse_scenario(args)  # not a service's scenario, or one that does not load: no error
+    (tmp_path / "bad.toml").write_text("[scenario")
+    _parse_scenario(["gcu", str(tmp_path / "bad.toml")])  # left to the child to report

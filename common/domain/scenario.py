@@ -143,6 +143,7 @@ file.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
@@ -303,21 +304,21 @@ class Scenario:
     # -- constructors ------------------------------------------------------------------------
     @classmethod
     def from_file(cls, path: str | Path) -> Scenario:
-        """Read and validate a TOML scenario file."""
+        """Read and validate a TOML scenario file. The same bytes from the same path give the
+        same (immutable) object without being parsed again (`_parse`: a fork server's
+        children inherit what it parsed, `dcuav.common.runtime.forkserver`)."""
         path = Path(path)
         source = str(path)
         try:
             with path.open("rb") as fh:
-                data = tomllib.load(fh)
+                raw = fh.read()
         except FileNotFoundError:
             raise ScenarioError(source, "file", "no such file") from None
         except IsADirectoryError:
             raise ScenarioError(source, "file", "is a directory, not a TOML file") from None
         except OSError as exc:
             raise ScenarioError(source, "file", f"cannot read ({exc.strerror or exc})") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ScenarioError(source, "toml", f"not valid TOML ({exc})") from None
-        return cls.from_dict(data, source=source)
+        return _parse(source, raw)
 
     @classmethod
     def load(cls, name_or_path: str | Path) -> Scenario:
@@ -1033,6 +1034,21 @@ class _Frame:
     def diagonal_m(self) -> float:
         """D: the diagonal."""
         return math.dist(self.lo, self.hi)
+
+
+@functools.lru_cache(maxsize=8)
+def _parse(source: str, raw: bytes) -> Scenario:
+    """The scenario in a file's bytes `raw`, validated (ScenarioError naming `source`);
+    memoised on (source, bytes): a Scenario is immutable, and a file is parsed once per
+    process however many times it is loaded (each UAV process of a fleet would otherwise
+    spend ~35 ms on a 200-obstacle file). A failure is not memoised: it raises again."""
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(source, "toml", f"not valid TOML (not UTF-8: {exc})") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(source, "toml", f"not valid TOML ({exc})") from None
+    return Scenario.from_dict(data, source=source)
 
 
 def _position_at_zero(o: ObstacleSpec) -> Vec3:

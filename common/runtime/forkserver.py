@@ -11,6 +11,9 @@ started by `ForkServer.start`) that loads in two stages and forks one child per 
 2. before the first ``uav`` child, the UAV service and the planner's kernels: every UAV is
    forked from it. The GCU and the logger, forked before, start meanwhile.
 
+Before each ``gcu``, ``uav`` or ``record`` child it also parses the child's scenario
+(`_parse_scenario`: memoised by `Scenario.from_file`), so a fleet's UAVs do not each parse it.
+
 A child runs ``dcuav ARGS`` (`dcuav.common.cli.main`: ``gcu ...``, ``record ...``, ``uav ...``)
 like a freshly started process and shares the loaded code with the server and its siblings
 (copy on write).
@@ -59,6 +62,7 @@ from typing import IO
 MAX_PACKET = 1 << 16
 READY_TIMEOUT_S = 60.0  # a stage of the server's loading (kernels from the cache: ~0.35 s)
 PLANNER_COMMAND = "uav"  # the command whose children need the planner (stage 2)
+SCENARIO_COMMANDS = ("gcu", "uav", "record")  # their first argument is a scenario
 GRACE_S = 5.0
 
 
@@ -386,6 +390,7 @@ def serve(sock_fd: int) -> int:
                         planner = _load_planner()
                     if planner:
                         raise RuntimeError(planner)
+                _parse_scenario(args)
                 threads = len(os.listdir("/proc/self/task")) if os.path.isdir("/proc") else 1
                 if threads != 1:
                     raise RuntimeError(f"the server has {threads} threads: it cannot fork")
@@ -423,6 +428,20 @@ def serve(sock_fd: int) -> int:
                 os.kill(pid, signal.SIGKILL)
         reap(block=True)
     return 0
+
+
+def _parse_scenario(args: list[str]) -> None:
+    """Parse the scenario a service child is given (``gcu``, ``uav``, ``record`` SCENARIO
+    ...) here, before forking it: `Scenario.from_file` memoises what it parsed, so every
+    child forked after finds it parsed (a fleet's UAV processes each spent ~35 ms of CPU on a
+    200-obstacle file, 3.5 s for 100 of them). A scenario that does not load is left to the
+    child, which reports it as it would have."""
+    if len(args) < 2 or args[0] not in SCENARIO_COMMANDS or args[1].startswith("-"):
+        return
+    from dcuav.common.domain.scenario import Scenario, ScenarioError
+
+    with contextlib.suppress(ScenarioError):
+        Scenario.load(args[1])
 
 
 def _load_planner() -> str:
