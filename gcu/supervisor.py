@@ -247,6 +247,16 @@ class SupervisorSettings:
         return self.safety_radius_m + self.tube_m
 
     @property
+    def touch_m(self) -> float:
+        """Closer than this, two UAVs' hovers conflict: two traffic spheres (and round-off)."""
+        return 2.0 * self.traffic_radius_m + CHECK_EPS_M
+
+    @property
+    def make_way_m(self) -> float:
+        """A UAV resting this near a higher-priority UAV's goal is asked to make way."""
+        return self.touch_m + self.margin_m
+
+    @property
     def deviation_tolerance_m(self) -> float:
         """How far a report may be from its plan: the tube with the rigid body."""
         return self.tube_m if self.rigid else DEVIATION_TOLERANCE_M
@@ -494,6 +504,11 @@ class _Uav:
     # sequence number, cells, clear until t_s), or None.
     cleared: tuple | None = None
 
+    @property
+    def plan_id(self) -> int:
+        """The id of the plan approved last (-1: none yet)."""
+        return self.approved.plan_id if self.approved is not None else -1
+
 
 @dataclass(frozen=True)
 class FlownTrack:
@@ -577,6 +592,7 @@ class Supervisor:
             )
             self._dirty.add(spec.id)
         self._rank = {uid: i for i, uid in enumerate(self._uavs)}  # the order of their columns
+        self._uav_list = list(self._uavs.values())  # in that order (rows of `uav_positions`)
 
     # -- inputs ------------------------------------------------------------------------------
     def on_state(self, msg: UavState) -> None:
@@ -823,7 +839,7 @@ class Supervisor:
         """A deviating UAV: plan again from the reported state, through the goals it has left."""
         u.interventions += 1
         u.replans += 1
-        plan_id = u.approved.plan_id if u.approved is not None else -1
+        plan_id = u.plan_id
         if u.approved is not None:  # (where a new goal would go is not needed here)
             goals, _ = self._remaining_goals(u, 0)
         else:
@@ -991,7 +1007,7 @@ class Supervisor:
                 states[0, POS] = u.start_m
             # The plan flown from sample j is the one the UAV reports at sample j + 1; from
             # the last, the one the GCU approved last.
-            last = u.approved.plan_id if u.approved is not None else -1
+            last = u.plan_id
             flying = [*reported[1:], last]
             controls = np.empty((len(times), NU))
             for j, (t, pid) in enumerate(zip(times, flying, strict=True)):
@@ -1502,7 +1518,7 @@ class Supervisor:
         self._event(u, kind, why)
         return Verdict(
             uav_id=u.uav_id,
-            plan_id=u.approved.plan_id if u.approved is not None else -1,
+            plan_id=u.plan_id,
             sim_time_s=u.t_s,
             decision="continue",
             safe=False,
@@ -1538,20 +1554,22 @@ class Supervisor:
         one of lower priority resting within that and `margin_m` to make way (at the next
         `monitor`)."""
         st = self.settings
-        touch = 2.0 * st.traffic_radius_m + CHECK_EPS_M
-        ask = touch + st.margin_m
+        # A resting UAV's report is within deviation_tolerance_m of its plan, whose rest is
+        # within DEVIATION_TOLERANCE_M of its end: only the UAVs reported that near (and 1 m
+        # to spare) are looked at.
+        near = np.sum((self.uav_positions() - u.goal_m) ** 2, axis=1)
+        reach = st.make_way_m + st.deviation_tolerance_m + DEVIATION_TOLERANCE_M + 1.0
         blocked = False
-        for o in self._uavs.values():
-            if o is u:
-                continue
-            rest = self._resting_point(o)
+        for k in np.flatnonzero(near < reach**2):
+            o = self._uav_list[k]
+            rest = None if o is u else self._resting_point(o)
             if rest is None:
                 continue
             d = rest - u.goal_m
             dist = math.sqrt(float(d @ d))
-            if dist >= ask:
+            if dist >= st.make_way_m:
                 continue
-            blocked = blocked or dist < touch
+            blocked = blocked or dist < st.touch_m
             if self._rank[o.uav_id] > self._rank[u.uav_id] and o.uav_id not in self._make_way:
                 self._make_way[o.uav_id] = u.uav_id
         return blocked
@@ -1567,7 +1585,7 @@ class Supervisor:
         if rest is None or other.reached or busy:
             return None
         d = rest - other.goal_m
-        if math.sqrt(float(d @ d)) >= 2.0 * st.traffic_radius_m + CHECK_EPS_M + st.margin_m:
+        if math.sqrt(float(d @ d)) >= st.make_way_m:
             return None
         cands = parking_targets(
             rest,
@@ -1589,7 +1607,7 @@ class Supervisor:
         self._event(u, "hold", f"{target.label} at {target.point_m.round(2).tolist()}")
         return Verdict(
             uav_id=u.uav_id,
-            plan_id=u.approved.plan_id if u.approved is not None else -1,
+            plan_id=u.plan_id,
             sim_time_s=u.t_s,
             decision="hold",
             hold_target_m=target.point_m,

@@ -55,17 +55,24 @@ def grid_scenario_dict(per_side: int = 5) -> dict:
             for i, y in enumerate(lanes)]  # fmt: skip
     uavs += [{"id": f"n{i}", "start_m": [x + 1.0, 3.0, 10.0], "goal_m": [x + 1.0, 47.0, 10.0]}
              for i, x in enumerate(lanes)]  # fmt: skip
+    what = f"{2 * per_side} UAVs crossing a grid of lanes at one altitude"
+    return _scene(f"grid{2 * per_side}", what, [50, 50, 30], uavs)
+
+
+def _scene(name: str, description: str, bounds_max_m: list, uavs: list[dict]) -> dict:
+    """A generated scene of UAVs only: N = 10, dt = 1 s, the paper's parameters, 120 s, a
+    safety radius of 0.5 m, the world from the origin to `bounds_max_m`."""
     return {
         "scenario": {
-            "name": f"grid{2 * per_side}",
-            "description": f"{2 * per_side} UAVs crossing a grid of lanes at one altitude",
+            "name": name,
+            "description": description,
             "steps": 10,
             "dt_s": 1.0,
             "params": "paper",
             "duration_s": 120,
             "safety_radius_m": 0.5,
         },
-        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [50, 50, 30]},
+        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": bounds_max_m},
         "uav": uavs,
     }
 
@@ -91,19 +98,9 @@ def ring_scenario_dict(uavs: int = 10, radius_m: float = 15.0) -> dict:
         start = [round(c + x, 3), round(c + y, 3), 10.0]
         goal = [round(c - x, 3), round(c - y, 3), 10.0]
         out.append({"id": f"r{i:02d}", "start_m": start, "goal_m": goal})
-    return {
-        "scenario": {
-            "name": f"ring{uavs}" if radius_m == 15.0 else f"ring{uavs}-r{radius_m:g}",
-            "description": f"{uavs} UAVs on a ring swap places with the UAV opposite",
-            "steps": 10,
-            "dt_s": 1.0,
-            "params": "paper",
-            "duration_s": 120,
-            "safety_radius_m": 0.5,
-        },
-        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [2 * c, 2 * c, 20]},
-        "uav": out,
-    }
+    name = f"ring{uavs}" if radius_m == 15.0 else f"ring{uavs}-r{radius_m:g}"
+    what = f"{uavs} UAVs on a ring swap places with the UAV opposite"
+    return _scene(name, what, [2 * c, 2 * c, 20], out)
 
 
 def crossroads_scenario_dict(uavs: int = 50) -> dict:
@@ -123,19 +120,8 @@ def crossroads_scenario_dict(uavs: int = 50) -> dict:
             x, y = c + dx * along + dy * across, c + dy * along + dx * across
             out.append({"id": f"{name}{j:02d}", "start_m": [x, y, 10.0],
                         "goal_m": [2 * c - x, 2 * c - y, 10.0]})  # fmt: skip
-    return {
-        "scenario": {
-            "name": f"crossroads{uavs}",
-            "description": f"{uavs} UAVs from four arms through one 4-way crossing",
-            "steps": 10,
-            "dt_s": 1.0,
-            "params": "paper",
-            "duration_s": 120,
-            "safety_radius_m": 0.5,
-        },
-        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [100, 100, 20]},
-        "uav": sorted(out, key=lambda u: u["id"]),
-    }
+    what = f"{uavs} UAVs from four arms through one 4-way crossing"
+    return _scene(f"crossroads{uavs}", what, [100, 100, 20], sorted(out, key=lambda u: u["id"]))
 
 
 def shuffle_scenario_dict(seed: int = 0, per_side: int = 5, spacing_m: float = 4.0) -> dict:
@@ -152,21 +138,10 @@ def shuffle_scenario_dict(seed: int = 0, per_side: int = 5, spacing_m: float = 4
     while np.any(perm == np.arange(n)):  # a derangement: nobody stays (expected e tries)
         perm = rng.permutation(n)
     side = 20.0 + spacing_m * (per_side - 1)
-    return {
-        "scenario": {
-            "name": f"shuffle{n}-{seed}",
-            "description": f"{n} UAVs on a grid, each to another's start (seed {seed})",
-            "steps": 10,
-            "dt_s": 1.0,
-            "params": "paper",
-            "duration_s": 120,
-            "safety_radius_m": 0.5,
-        },
-        "world": {"bounds_min_m": [0, 0, 0], "bounds_max_m": [side, side, 20]},
-        "uav": [
-            {"id": f"u{i:02d}", "start_m": pts[i], "goal_m": pts[int(perm[i])]} for i in range(n)
-        ],  # fmt: skip
-    }
+    uavs = [{"id": f"u{i:02d}", "start_m": pts[i], "goal_m": pts[int(perm[i])]}
+            for i in range(n)]  # fmt: skip
+    what = f"{n} UAVs on a grid, each to another's start (seed {seed})"
+    return _scene(f"shuffle{n}-{seed}", what, [side, side, 20], uavs)
 
 
 def descendants(pid: int) -> list[int]:
