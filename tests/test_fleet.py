@@ -342,6 +342,33 @@ def test_bench_fleet_runs_both_runtimes_and_measures_memory(capsys):
     assert "multiprocess lockstep" in text and "MB per UAV" in text
 
 
+def test_peak_memory_keeps_each_process_s_own_peak_and_last_name():
+    """A child that renames itself after it starts, grows, shrinks and exits is reported
+    under its new name with its own peak, although the summed peak may fall elsewhere."""
+    import subprocess
+    import sys
+
+    from dcuav.common.bench.runtime import PeakMemory
+
+    script = (
+        "import time\n"
+        "time.sleep(0.3)\n"
+        "open('/proc/self/comm', 'w').write('dcuav-late')\n"
+        "block = bytearray(64 * 2**20)\n"  # touched: zero-filled pages, counted in PSS
+        "block[::4096] = b'x' * len(block[::4096])\n"
+        "time.sleep(0.4)\n"
+        "del block\n"
+        "time.sleep(0.3)\n"
+    )
+    with PeakMemory(0.02) as mem:
+        subprocess.run([sys.executable, "-c", script], check=True, timeout=30)
+    if mem.samples == 0:
+        pytest.skip("no /proc/PID/smaps_rollup here")
+    late = [mb for name, mb in mem.per_process if name == "dcuav-late"]
+    assert len(late) == 1 and 60 < late[0] <= mem.pss_mb  # 64 MB touched, plus the interpreter
+    assert mem.processes == 1
+
+
 def test_bench_fleet_refuses_a_bad_runtime():
     from dcuav.common.cli import main
 

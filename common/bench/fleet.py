@@ -33,8 +33,8 @@ no logger), each run's summary checked equal to the in-process one. Reported: th
 wall time from this process (start-up, joining, the flight, the summary, the exit) and the
 flight's (the GCU's ticks, run.json's ``flight_time_s``), each as x real time; and the memory,
 in one more run sampled every ``--memory-period`` s (`dcuav.common.bench.runtime.PeakMemory`):
-the peak of the summed PSS (and RSS) of the run's processes, the GCU's and the median UAV
-process's PSS at that peak, and over the sizes the fit peak PSS = fixed + per UAV x UAVs.
+the peak of the summed PSS (and RSS) of the run's processes, the GCU's peak PSS and the median
+of the UAV processes' peaks, and over the sizes the fit peak PSS = fixed + per UAV x UAVs.
 A run that cannot be made (processes that do not start, a bound exceeded) is a row with its
 error.
 """
@@ -320,8 +320,8 @@ def bench_multiprocess(
             if memory_period_s is not None:
                 with PeakMemory(memory_period_s) as mem:
                     once(repeats)
-                per_uav = [mb for comm, mb in mem.at_peak if comm in names]
-                gcu = [mb for comm, mb in mem.at_peak if comm == "dcuav-gcu"]
+                per_uav = [mb for comm, mb in mem.per_process if comm in names]
+                gcu = [mb for comm, mb in mem.per_process if comm == "dcuav-gcu"]
                 row.update(
                     peak_pss_mb=mem.pss_mb, peak_rss_mb=mem.rss_mb, processes=mem.processes,
                     gcu_pss_mb=gcu[0] if gcu else float("nan"),
@@ -464,7 +464,7 @@ def run_bench(args) -> int:
         )
         print(f"flight time per simulated second ~ UAVs^{mp_exponent:.2f}; peak PSS ~ "
               f"{fixed_mb:.0f} MB + {per_uav_mb:.1f} MB per UAV (least squares over the sizes); "
-              "UAV MB: the median UAV process's PSS at the peak")  # fmt: skip
+              "UAV MB: the median of the UAV processes' peak PSS")  # fmt: skip
     for r in rows:
         if "profile" in r:
             print(f"profile of one run of {r['uavs']} UAVs (cumulative):\n{r['profile']}")

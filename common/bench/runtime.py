@@ -187,14 +187,18 @@ class PeakMemory:
     descendant of this process (a run's processes; this process left out): `pss_mb` and
     `rss_mb` are the peaks of those sums (NaN without /proc), `processes` the most seen at
     once, `at_peak` each process's name (/proc/PID/comm, ``dcuav-NAME`` for a forked child)
-    and PSS in MB at the sample of the peak PSS, `samples` how many were taken. PSS divides
-    each shared page among the processes that share it, so its sum is what the run costs."""
+    and PSS in MB at the sample of the peak PSS, `per_process` each process ever seen with its
+    last name and its own peak PSS in MB, `samples` how many were taken. PSS divides each
+    shared page among the processes that share it, so its sum is what the run costs. The
+    summed peak can fall at a sample without some process (a UAV not yet forked, or gone):
+    read one kind of process's memory from `per_process`, not from `at_peak`."""
 
     def __init__(self, period_s: float = 0.05) -> None:
         self.period_s = float(period_s)
         self.pss_mb = self.rss_mb = float("nan")
         self.processes = self.samples = 0
         self.at_peak: list[tuple[str, float]] = []
+        self._seen: dict[int, tuple[str, float]] = {}
         self._done = None
         self._thread = None
 
@@ -213,6 +217,15 @@ class PeakMemory:
                 self.at_peak = [(_comm(p), kb / 1024) for p, kb, _ in rows if kb > 0]
             peak_rss = max(peak_rss, rss)
             self.pss_mb, self.rss_mb = peak_pss / 1024, peak_rss / 1024
+            for p, kb, _ in rows:
+                if kb > 0:  # the name read anew: a forked child renames itself after the fork
+                    name = _comm(p) or self._seen.get(p, ("", 0.0))[0]
+                    self._seen[p] = (name, max(kb / 1024, self._seen.get(p, ("", 0.0))[1]))
+
+    @property
+    def per_process(self) -> list[tuple[str, float]]:
+        """(name, peak PSS in MB) of every process seen, in the order first seen."""
+        return list(self._seen.values())
 
     def __enter__(self) -> PeakMemory:
         import threading
