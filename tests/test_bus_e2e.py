@@ -223,6 +223,23 @@ def test_liveliness_reports_appear_and_disappear(endpoint):
             inbox.close()
 
 
+def test_a_hub_takes_a_thousand_clients(endpoint):
+    """A 1000-UAV run's hub: every client joins and the last one's token reaches the hub.
+    With zenoh's shared memory on (its default), the hub refused every client after the 351st
+    ("No available SHM counters"); `BusConfig` turns it off."""
+    keys = wire.Keys("t1000")
+    assert bus.BusConfig(mode="peer").to_json()["transport"]["shared_memory"] == {"enabled": False}
+    with hub_and_clients(endpoint, 1000) as (hub, clients):
+        inbox = bus.Inbox()
+        try:
+            inbox.watch(hub, keys.alive_uavs)
+            token = clients[-1].liveliness().declare_token(keys.alive_uav("u999"))
+            assert inbox.get(WAIT_S) == bus.Presence(keys.alive_uav("u999"), True)
+            token.undeclare()
+        finally:
+            inbox.close()
+
+
 def test_arrays_cross_the_bus_bitwise(endpoint):
     """A float64 array goes through msgpack and zenoh unchanged (NaN included)."""
     from dataclasses import dataclass, field

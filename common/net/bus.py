@@ -214,6 +214,10 @@ class BusConfig:
             "connect": {"endpoints": list(self.connect)},
             "scouting": {"multicast": {"enabled": False}, "delay": 0},
             "transport": {
+                # Off: dcuav sends nothing through shared memory, and with it on a listening
+                # session refused every client after the 351st ("No available SHM counters",
+                # zenoh 1.10.2: a 1000-UAV run could not join); off, 1000 of 1000 join.
+                "shared_memory": {"enabled": False},
                 "link": {
                     "tx": {
                         "lease": self.lease_ms,
@@ -223,7 +227,7 @@ class BusConfig:
                             }
                         },
                     }
-                }
+                },
             },
             "adminspace": {"enabled": False},
         }

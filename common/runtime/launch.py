@@ -61,6 +61,10 @@ from dcuav.common.runtime.forkserver import ForkedProcess, ForkServer, ForkServe
 from dcuav.common.runtime.process import CliError, check_out_dir, parse_status
 
 READY_TIMEOUT_S = 30.0
+# How long the GCU waits for everyone to join: its own default (120 s), or longer for a fleet
+# whose processes take longer than that to start (2 s per UAV on top of READY_TIMEOUT_S).
+JOIN_TIMEOUT_S = 120.0
+JOIN_S_PER_UAV = 2.0
 GRACE_S = 5.0
 SERVICE_MODULE = (
     "dcuav.common.runtime.services"  # `python -m` of a fresh service: any dcuav command
@@ -455,9 +459,11 @@ def run_multiprocess(
                 creds = [*creds, "--lease-ms", str(int(lease_ms))]
             if faults:  # the logger publishes nothing: for it the flag changes nothing
                 creds = [*creds, "--faults", faults]
+            join_s = max(JOIN_TIMEOUT_S, READY_TIMEOUT_S + JOIN_S_PER_UAV * len(uav_ids))
             gcu_args = [
                 "gcu", scenario, "--run", run_id, "--mode", "peer", "--listen", endpoint,
-                "--out", str(out), "--status", "--parent-watch", *creds,
+                "--out", str(out), "--status", "--parent-watch", "--join-timeout", f"{join_s:g}",
+                *creds,
             ]  # fmt: skip
             if record:
                 gcu_args.append("--expect-recorder")
@@ -488,9 +494,9 @@ def run_multiprocess(
                 "the GCU to listen",
                 watch=everyone,
             )
-            launcher.wait_for(
+            launcher.wait_for(  # a little longer than the GCU: its error names who is missing
                 lambda n, s: n == "gcu" and s["event"] == "started",
-                READY_TIMEOUT_S + 2.0 * len(uav_ids),
+                join_s + READY_TIMEOUT_S,
                 f"{len(uav_ids)} UAV(s){' and the logger' if record else ''} to join",
                 watch=everyone,
             )
