@@ -187,7 +187,7 @@ class GcuNode(bus.Node):
         self._write_outputs()
         done = wire.RunDone(
             sim_time_s=float(sup.t_s),
-            reason=reason,
+            reason=reason[: wire.MAX_STR_LEN],  # sim keeps it short; the wire refuses more
             ok=bool(self.summary["ok"]),
             summary_json=json.dumps(self.summary, allow_nan=False),
             proposals=len(self._archive),

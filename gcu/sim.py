@@ -194,6 +194,15 @@ def _asks_replan(verdict: Verdict) -> bool:
     return verdict.decision in ("intermediate_goals", "hold")
 
 
+def _named(ids: list[str], most: int = 10) -> str:
+    """`ids` joined by commas, the first `most` of them and then how many more: a reason
+    stays one short line (the wire's `RunDone.reason` holds 4096 characters; 996 lost UAVs'
+    ids did not fit, and every UAV dropped the GCU's end of the run as invalid)."""
+    if len(ids) <= most:
+        return ", ".join(ids)
+    return f"{', '.join(ids[:most])} and {len(ids) - most} more"
+
+
 def fly(
     scenario: Scenario,
     sup: Supervisor,
@@ -253,7 +262,7 @@ def fly(
             if t >= scenario.duration_s - 1e-9:
                 done = "duration spent"
             elif sup.retired:
-                done = f"every goal reached but {', '.join(sup.retired)}'s (lost)"
+                done = f"every goal reached but {_named(sup.retired)}'s (lost)"
             else:
                 done = "every goal reached"
             flight.reason = done

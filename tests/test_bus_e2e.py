@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
 from dcuav.common.domain import messages
 from dcuav.common.net import bus, wire
@@ -238,6 +239,27 @@ def test_a_hub_takes_a_thousand_clients(endpoint):
             token.undeclare()
         finally:
             inbox.close()
+
+
+def test_a_session_that_does_not_close_in_time_is_logged_not_raised(endpoint, monkeypatch, caplog):
+    """The GCU of a starved 1000-UAV run crashed at its very end on zenoh's "close operation
+    timed out!" (its summary written, its exit code 4). A real session, wrapped so that its close
+    raises so (zenoh's timeout cannot be forced on a real one), is logged and left."""
+    real_open = zenoh.open
+
+    class TimesOut:
+        def __init__(self, config):
+            self.session = real_open(config)
+
+        def close(self):
+            self.session.close()
+            raise zenoh.ZError("close operation timed out!")
+
+    monkeypatch.setattr(zenoh, "open", TimesOut)
+    hub_cfg, _ = bus.hub_and_client(endpoint)
+    with bus.open_session(hub_cfg) as session:
+        assert isinstance(session, TimesOut)
+    assert "did not close cleanly: close operation timed out!" in caplog.text
 
 
 def test_arrays_cross_the_bus_bitwise(endpoint):

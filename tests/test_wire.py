@@ -1751,3 +1751,17 @@ def test_the_largest_messages_of_a_valid_run_are_within_the_bounds():
         np.zeros((k + 2, 12)), np.zeros((k + 1, 4)),
     )  # fmt: skip
     assert wire.fields_equal(wire.round_trip(plan), plan)
+
+
+def test_the_end_of_a_run_with_a_thousand_lost_uavs_is_a_valid_message():
+    """A 1000-UAV run on a starved machine lost 996 UAVs; its end's reason, naming every one,
+    was longer than the wire allows, and every UAV dropped the GCU's `RunDone`. The reason
+    now names ten and counts the rest."""
+    from dcuav.gcu.sim import _named
+
+    ids = [f"u{i:03d}" for i in range(1000)]
+    reason = f"every goal reached but {_named(ids)}'s (lost)"
+    assert reason.endswith("u009 and 990 more's (lost)") and len(reason) < wire.MAX_STR_LEN
+    done = wire.RunDone(sim_time_s=30.0, reason=reason, ok=False, summary_json="{}")
+    assert wire.decode(wire.encode(done), wire.RunDone) == done
+    assert _named(ids[:3]) == "u000, u001, u002"

@@ -285,7 +285,11 @@ def open_session(config: BusConfig) -> Iterator[Any]:
     try:
         yield session
     finally:
-        session.close()
+        try:
+            session.close()
+        except zenoh.ZError as exc:  # the process is leaving: its peers see it gone either way
+            # (a hub with 1000 clients on a starved machine: "close operation timed out!")
+            log.warning("the zenoh session did not close cleanly: %s", zenoh_reason(exc))
 
 
 # ---------------------------------------------------------------------------------------------
