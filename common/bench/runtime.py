@@ -186,18 +186,16 @@ class PeakMemory:
     """While entered, a thread samples every `period_s` the summed PSS and RSS of every live
     descendant of this process (a run's processes; this process left out): `pss_mb` and
     `rss_mb` are the peaks of those sums (NaN without /proc), `processes` the most seen at
-    once, `at_peak` each process's name (/proc/PID/comm, ``dcuav-NAME`` for a forked child)
-    and PSS in MB at the sample of the peak PSS, `per_process` each process ever seen with its
-    last name and its own peak PSS in MB, `samples` how many were taken. PSS divides each
-    shared page among the processes that share it, so its sum is what the run costs. The
-    summed peak can fall at a sample without some process (a UAV not yet forked, or gone):
-    read one kind of process's memory from `per_process`, not from `at_peak`."""
+    once, `per_process` each process ever seen with its last name (/proc/PID/comm,
+    ``dcuav-NAME`` for a forked child) and its own peak PSS in MB, `samples` how many were
+    taken. PSS divides each shared page among the processes that share it, so its sum is what
+    the run costs. A process's own peak, not its PSS at the summed peak: that sample can
+    miss it (a UAV not yet forked, or gone)."""
 
     def __init__(self, period_s: float = 0.05) -> None:
         self.period_s = float(period_s)
         self.pss_mb = self.rss_mb = float("nan")
         self.processes = self.samples = 0
-        self.at_peak: list[tuple[str, float]] = []
         self._seen: dict[int, tuple[str, float]] = {}
         self._done = None
         self._thread = None
@@ -212,15 +210,12 @@ class PeakMemory:
             pss, rss = sum(r[1] for r in rows), sum(r[2] for r in rows)
             self.samples += 1
             self.processes = max(self.processes, sum(1 for r in rows if r[1] > 0))
-            if pss > peak_pss:
-                peak_pss = pss
-                self.at_peak = [(_comm(p), kb / 1024) for p, kb, _ in rows if kb > 0]
-            peak_rss = max(peak_rss, rss)
+            peak_pss, peak_rss = max(peak_pss, pss), max(peak_rss, rss)
             self.pss_mb, self.rss_mb = peak_pss / 1024, peak_rss / 1024
             for p, kb, _ in rows:
                 if kb > 0:  # the name read anew: a forked child renames itself after the fork
-                    name = _comm(p) or self._seen.get(p, ("", 0.0))[0]
-                    self._seen[p] = (name, max(kb / 1024, self._seen.get(p, ("", 0.0))[1]))
+                    name, peak = self._seen.get(p, ("", 0.0))
+                    self._seen[p] = (_comm(p) or name, max(kb / 1024, peak))
 
     @property
     def per_process(self) -> list[tuple[str, float]]:
